@@ -10,8 +10,9 @@ Schedule (one restart, ``K = iterations`` moves):
   so that the average uphill move is accepted with probability ``chi0`` (``initial_acceptance``) at the start. With
   no uphill probe (a flat start) T0 falls back to the mean absolute change, else to ``1e-9 (1 + |cost|)``.
 * Geometric cooling from T0 to ``final_ratio * T0``:  T_k = T0 * final_ratio^(k / (K - 1)).
-* Move sizes shrinking with temperature: the proposal gets ``step_k = (T_k / T0)^gamma`` (1 at the start), with
-  gamma = ln(min_step) / ln(final_ratio), so the step falls geometrically from 1 to ``min_step`` with T.
+* Move sizes shrinking with temperature: the proposal gets ``step_k = s0 (T_k / T0)^gamma`` (s0 = ``first_step``,
+  1 by default, also the probe moves' size), with gamma = ln(min_step / s0) / ln(final_ratio), so the step falls
+  geometrically from s0 to ``min_step`` with T.
 * Metropolis acceptance: a move changing the cost by d is taken if d <= 0, else with probability exp(-d / T_k).
 
 Restart r starts from ``start(r, rng)`` with its own temperature probe; the best state over all restarts wins. The
@@ -57,7 +58,8 @@ class Schedule:
     initial_acceptance: float = 0.5  # chi0 (0.8, the textbook value, spent most moves in a random walk here)
     probe_moves: int = 48
     final_ratio: float = 1e-3  # T_end / T0
-    min_step: float = 0.03  # move size at T_end, relative to the first moves
+    min_step: float = 0.03  # move size at T_end, relative to full-size moves
+    first_step: float = 1.0  # move size of the probe and the first moves (< 1: a refinement from a good state)
 
     def __post_init__(self):
         checks = [("--iterations", self.iterations >= 1 and float(self.iterations).is_integer(), ">= 1"),
@@ -65,7 +67,8 @@ class Schedule:
                   ("initial_acceptance", 0.0 < self.initial_acceptance < 1.0, "in (0, 1)"),
                   ("probe_moves", self.probe_moves >= 1, ">= 1"),
                   ("final_ratio", 0.0 < self.final_ratio < 1.0, "in (0, 1)"),
-                  ("min_step", 0.0 < self.min_step <= 1.0, "in (0, 1]")]
+                  ("min_step", 0.0 < self.min_step <= 1.0, "in (0, 1]"),
+                  ("first_step", self.min_step <= self.first_step <= 1.0, "in [min_step, 1]")]
         for name, ok, what in checks:
             if not ok:
                 raise ConfigError(name, None, f"must be {what}, got {getattr(self, name.strip('-'), None)!r}")
@@ -74,7 +77,7 @@ class Schedule:
         return t0 * self.final_ratio ** (k / max(1, self.iterations - 1))
 
     def step(self, k: int) -> float:
-        return self.min_step ** (k / max(1, self.iterations - 1))
+        return self.first_step * (self.min_step / self.first_step) ** (k / max(1, self.iterations - 1))
 
 
 @dataclass
@@ -126,7 +129,8 @@ def anneal(problem: AnnealingProblem[State], start: Callable[[int, np.random.Gen
             result = AnnealResult(state, cost, cost, key[0], key[0])
             best_overall = key
         result.evaluations += 1
-        probes = [problem.trial(problem.propose(state, rng, 1.0)) - cost for _ in range(schedule.probe_moves)]
+        probes = [problem.trial(problem.propose(state, rng, schedule.first_step)) - cost
+                  for _ in range(schedule.probe_moves)]
         result.evaluations += len(probes)
         t0 = initial_temperature(np.array(probes), cost, schedule.initial_acceptance)
         result.temperatures.append(t0)

@@ -12,7 +12,11 @@ beacons is the same (:mod:`beacon_localizer.facemap`). The planner shrinks the f
   fixed, seeded set of sample points and standard-normal draws (common random numbers: every layout sees the same
   draws, so the annealer compares layouts, not noise).
 * **Simulated annealing** (:mod:`beacon_planner.annealing`) over the powers of a fixed topology (``power``), the
-  positions at equal power (``position``) or both (``joint``), powers within [--power-min, --power-max].
+  positions at equal power (``position``) or both (``joint``), powers within [--power-min, --power-max]. Besides
+  random moves of one beacon, a share ``--target-moves`` of the moves (max-area) aims at the largest face: a beacon
+  and its rank neighbour at a random cell of that face are made equal there, by power or by sliding the beacon
+  along the ray from the cell, so their equal-RSS locus cuts the face (:meth:`MoveSet.toward`). With
+  ``--refine-iterations`` the best layout is annealed further, with small moves, on a grid twice as fine.
 * **ZOOM**: for each zone box, the powers alone are re-optimised so that Max-Area *inside the box* is minimal; the
   layout records one power vector per zone (a receiver known to be in a zone asks the beacons for its vector).
 
@@ -91,10 +95,11 @@ class MoveSet:
     bounds: tuple[float, float]
     position_step: float
     power_step: float
+    eta: float = 2.0  # path-loss exponent: how far a beacon moves for a given change of its RSS (targeted moves)
 
     def propose(self, state: BeaconState, rng: np.random.Generator, step: float) -> BeaconState:
         k = int(rng.integers(state.count))
-        move_power = self.optimize == "power" or (self.optimize == "joint" and rng.random() < 0.5)
+        move_power = self._move_power(rng)
         if move_power:
             power = state.power_db.copy()
             power[k] = reflect(power[k] + rng.normal() * step * self.power_step, *self.bounds)
@@ -107,6 +112,42 @@ class MoveSet:
                 positions[k] = trial
                 break
         return BeaconState(positions, state.power_db)
+
+    def _move_power(self, rng: np.random.Generator) -> bool:
+        return self.optimize == "power" or (self.optimize == "joint" and rng.random() < 0.5)
+
+    def toward(self, state: BeaconState, rng: np.random.Generator, point: np.ndarray, rss: np.ndarray,
+               step: float) -> BeaconState:
+        """A move that cuts the face around ``point`` (mean dB ``rss`` (n,) there): a random beacon k and a beacon
+        j next to it in the ranking at ``point`` are made equal there, so their equal-RSS locus passes through it.
+        k gains d = rss_j - rss_k dB at ``point``: its power rises by d (else j's falls by d, if k's would leave the
+        bounds), or it moves along the ray from ``point`` to distance |b_k - point| 10^(-d / (10 eta)) (exact without
+        walls). A move that would leave the bounds or the free space is a random move instead."""
+        n = state.count
+        k = int(rng.integers(n))
+        order = np.argsort(-rss, kind="stable")
+        rank = int(np.flatnonzero(order == k)[0])
+        neighbours = [int(order[r]) for r in (rank - 1, rank + 1) if 0 <= r < n]
+        j = neighbours[int(rng.integers(len(neighbours)))]
+        gain = float(rss[j] - rss[k])
+        low, high = self.bounds
+        if self._move_power(rng):
+            power = state.power_db.copy()
+            for beacon, change in ((k, gain), (j, -gain)):
+                if low <= power[beacon] + change <= high:
+                    power[beacon] += change
+                    return BeaconState(state.positions, power)
+            return self.propose(state, rng, step)
+        offset = state.positions[k] - point
+        distance = float(np.hypot(*offset))
+        if distance > 0:
+            trial = point + offset * 10.0 ** (-gain / (10.0 * self.eta))
+            if 0 <= trial[0] <= self.plan.width and 0 <= trial[1] <= self.plan.height \
+                    and self.plan.is_free(trial[None])[0]:
+                positions = state.positions.copy()
+                positions[k] = trial
+                return BeaconState(positions, state.power_db)
+        return self.propose(state, rng, step)
 
 
 def reflect(value: float, low: float, high: float) -> float:
@@ -219,6 +260,8 @@ class _GridObjective:
         builder = FaceMapBuilder(plan, model, resolution, box)
         self.plan = plan
         self.model = model
+        self.resolution = float(resolution)
+        self.box = box
         self.grid = builder.grid
         self.pairs = builder.neighbour_pairs
         self.grid_columns = SiteColumns(plan, model, self.grid.points)
@@ -260,13 +303,14 @@ class FaceAreaObjective(_GridObjective):
         self.hash: np.ndarray | None = None
         self.max_area = math.nan  # A_max of the layout last reset or tried
         self._open_floor = len(plan.segments) == 0
+        self._largest_cells: np.ndarray | None = None  # of the current layout, computed on demand
 
     def reset(self, state: BeaconState) -> float:
         self.state = state
         self.values = self.grid_columns.matrix(state)
         self.keys = pair_keys(state.count)
         self.hash = rank_hash(self.values, self.keys)
-        self._pending = None
+        self._pending, self._largest_cells = None, None
         return self._cost(self.hash)
 
     def trial(self, state: BeaconState) -> float:
@@ -286,7 +330,7 @@ class FaceAreaObjective(_GridObjective):
         state, rows, h = self._pending
         for k, row in rows:
             self.values[k] = row
-        self.state, self.hash, self._pending = state, h, None
+        self.state, self.hash, self._pending, self._largest_cells = state, h, None, None
 
     def score(self) -> float:
         """Max-Area of the last reset or trial: what the best layout is chosen by (the cost is smoothed)."""
@@ -304,34 +348,50 @@ class FaceAreaObjective(_GridObjective):
     def max_area_of(self, h: np.ndarray) -> np.ndarray:
         """Sets :attr:`max_area` to the largest face area of hashes ``h``: groups of equal hash, split into connected
         faces largest group first. Returns the cells per group."""
-        codes, counts = np.unique(h, return_counts=True)
-        best = 0
-        for group in np.argsort(-counts, kind="stable"):
-            if counts[group] <= best:
-                break
-            best = max(best, self._largest_component(np.flatnonzero(h == codes[group])))
-        self.max_area = best * self.grid.cell_area
+        codes, counts = self._largest(h)
+        self.max_area = len(codes) * self.grid.cell_area
         return counts
 
-    def _largest_component(self, cells: np.ndarray) -> int:
-        """Cells of the largest connected face among ``cells`` (grid points of one rank vector)."""
+    def largest_face(self) -> np.ndarray:
+        """Grid cells (indices) of the current layout's largest face (kept until the next accept or reset)."""
+        if self._largest_cells is None:
+            self._largest_cells = self._largest(self.hash)[0]
+        return self._largest_cells
+
+    def _largest(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(cells of the largest face of hashes ``h``, cells per hash group)."""
+        codes, counts = np.unique(h, return_counts=True)
+        best = np.empty(0, dtype=np.int64)
+        for group in np.argsort(-counts, kind="stable"):
+            if counts[group] <= len(best):
+                break
+            face = self._largest_component(np.flatnonzero(h == codes[group]))
+            if len(face) > len(best):
+                best = face
+        return best, counts
+
+    def _largest_component(self, cells: np.ndarray) -> np.ndarray:
+        """The largest connected face among ``cells`` (grid points of one rank vector), as a subset of them."""
         if self._open_floor:  # no segment can separate neighbours: 8-connected labelling of the cells' bounding box
             index = self.grid.cell_index[cells]
             low = index.min(0)
             mask = np.zeros(tuple(index.max(0) - low + 1), dtype=bool)
             mask[index[:, 0] - low[0], index[:, 1] - low[1]] = True
             labels, count = ndimage.label(mask, structure=np.ones((3, 3), bool))
-            return int(np.bincount(labels.ravel())[1:].max()) if count else 0
+            if count <= 1:
+                return cells
+            label = labels[index[:, 0] - low[0], index[:, 1] - low[1]]
+            return cells[label == np.argmax(np.bincount(label))]
         member = np.zeros(self.grid.count, dtype=bool)
         member[cells] = True
         edges = self.pairs[member[self.pairs[:, 0]] & member[self.pairs[:, 1]]]
         if len(edges) == 0:
-            return 1
+            return cells[:1]
         local = np.searchsorted(cells, edges)
         graph = coo_matrix((np.ones(len(local), dtype=np.int8), (local[:, 0], local[:, 1])),
                            shape=(len(cells), len(cells)))
         _, comp = connected_components(graph, directed=False)
-        return int(np.bincount(comp).max())
+        return cells[comp == np.argmax(np.bincount(comp))]
 
 
 class MeanErrorObjective(_GridObjective):
@@ -396,9 +456,11 @@ class MeanErrorObjective(_GridObjective):
 class NusblProblem:
     """An objective plus a move set: the :class:`AnnealingProblem` the annealer sees."""
 
-    def __init__(self, objective: _GridObjective, moves: MoveSet):
+    def __init__(self, objective: _GridObjective, moves: MoveSet, *, target: float = 0.0):
         self.objective = objective
         self.moves = moves
+        # the share of moves aimed at the largest face (max-area only: the mean-error objective has no such face)
+        self.target = float(target) if isinstance(objective, FaceAreaObjective) else 0.0
 
     def reset(self, state: BeaconState) -> float:
         return self.objective.reset(state)
@@ -410,6 +472,12 @@ class NusblProblem:
         self.objective.accept()
 
     def propose(self, state: BeaconState, rng: np.random.Generator, step: float) -> BeaconState:
+        """A random move, or (a share ``target`` of them) one aimed at a random cell of the largest face."""
+        if self.target and rng.random() < self.target:
+            cells = self.objective.largest_face()
+            cell = int(cells[rng.integers(len(cells))])
+            return self.moves.toward(state, rng, self.objective.grid.points[cell], self.objective.values[:, cell],
+                                     step)
         return self.moves.propose(state, rng, step)
 
     def score(self) -> float:
@@ -436,10 +504,18 @@ class NusblConfig:
     error_points: int = 300  # mean-error: Monte Carlo sample positions
     error_draws: int = 4  # mean-error: fading draws per position
     smoothing: float = 2.0  # max-area: p of the p-norm of the face areas added to the cost (0: none)
+    target_moves: float = 0.5  # max-area: share of the moves aimed at the largest face (MoveSet.toward)
+    refine_iterations: int = 0  # max-area: moves of a final anneal of the best layout on a grid twice as fine
     seed: int = 0
 
     def schedule(self) -> Schedule:
         return Schedule(iterations=self.iterations, restarts=self.restarts)
+
+    def refine_schedule(self) -> Schedule:
+        """The refinement from the best layout: one run, moves a tenth of full size falling to 1/100, started
+        cool (the average uphill probe accepted with probability 0.2) and cooled 100-fold."""
+        return Schedule(iterations=self.refine_iterations, restarts=1, initial_acceptance=0.2, final_ratio=1e-2,
+                        first_step=0.1, min_step=0.01)
 
     def grid_resolution(self, plan: FloorPlan) -> float:
         return self.resolution if self.resolution is not None else max(plan.width, plan.height) / 200.0
@@ -493,18 +569,22 @@ def config_from_request(request: PlanRequest) -> NusblConfig:
     smoothing = _option(opts, "smoothing", d.smoothing, float)
     if smoothing < 0:
         raise ConfigError("--smoothing", None, f"must be >= 0, got {smoothing:g}")
+    target_moves = _option(opts, "target_moves", d.target_moves, float)
+    if not 0.0 <= target_moves <= 1.0:
+        raise ConfigError("--target-moves", None, f"must be in [0, 1], got {target_moves:g}")
     resolution = _option(opts, "resolution", None, float)
     if resolution is not None and resolution <= 0:
         raise ConfigError("--resolution", None, f"must be > 0, got {resolution:g}")
     ints = {}
     for key, default, minimum in (("iterations", d.iterations, 1), ("restarts", d.restarts, 1),
-                                  ("error_points", d.error_points, 1), ("error_draws", d.error_draws, 1)):
+                                  ("error_points", d.error_points, 1), ("error_draws", d.error_draws, 1),
+                                  ("refine_iterations", d.refine_iterations, 0)):
         ints[key] = _option(opts, key, default, int)
         if ints[key] < minimum:
             raise ConfigError(_flag(key), None, f"must be >= {minimum}, got {ints[key]}")
     config = NusblConfig(optimize=optimize, objective=objective, power_bounds=(low, high), resolution=resolution,
-                         smoothing=smoothing, topology=_option(opts, "topology", d.topology, str),
-                         seed=int(request.seed),
+                         smoothing=smoothing, target_moves=target_moves,
+                         topology=_option(opts, "topology", d.topology, str), seed=int(request.seed),
                          zones=parse_zones(request.plan, opts.get("zoom")), **ints)
     if config.resolution is not None and config.resolution > min(request.plan.width, request.plan.height) / 4:
         raise ConfigError("--resolution", None, f"{config.resolution:g} is too coarse for the "
@@ -639,18 +719,33 @@ def build_objective(plan: FloorPlan, model: LogDistanceModel, config: NusblConfi
 def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, config: NusblConfig, *,
              optimize: str | None = None, box: Box | None = None, objective=None, rng: np.random.Generator,
              report=None) -> AnnealResult:
-    """Anneal from ``start`` (restart 0) and random restarts; powers only, positions only or both."""
+    """Anneal from ``start`` (restart 0) and random restarts; powers only, positions only or both. With
+    ``refine_iterations`` (max-area), the best layout is then annealed on a grid twice as fine, with small moves
+    (:meth:`NusblConfig.refine_schedule`): the coarse grid's Max-Area of a layout tuned to it understates the
+    continuum's, the finer grid's much less so. The result is then the refined layout, scored on the finer grid."""
     optimize = optimize or config.optimize
     low, high = config.power_bounds
     moves = MoveSet(plan, optimize, (low, high), position_step=0.25 * max(plan.width, plan.height),
-                    power_step=max(0.5 * (high - low), 1e-9))
-    problem = NusblProblem(objective or build_objective(plan, model, config, box), moves)
+                    power_step=max(0.5 * (high - low), 1e-9), eta=model.eta)
+    objective = objective or build_objective(plan, model, config, box)
+    problem = NusblProblem(objective, moves, target=config.target_moves)
 
     def starts(r: int, generator: np.random.Generator) -> BeaconState:
         return start if r == 0 else random_state(plan, start, optimize, (low, high), generator)
 
     with torch_threads(1):
-        return anneal(problem, starts, config.schedule(), rng, report)
+        result = anneal(problem, starts, config.schedule(), rng, report)
+        if not config.refine_iterations or not isinstance(objective, FaceAreaObjective) or result.cancelled:
+            return result
+        finer = FaceAreaObjective(plan, model, objective.resolution / 2, objective.box,
+                                  smoothing=objective.smoothing)
+        refined = anneal(NusblProblem(finer, moves, target=config.target_moves), lambda r, g: result.state,
+                         config.refine_schedule(), rng)
+    refined.evaluations += result.evaluations
+    refined.start_cost, refined.start_score = result.start_cost, result.start_score
+    refined.restart_costs = result.restart_costs + refined.restart_costs
+    refined.temperatures = result.temperatures + refined.temperatures
+    return refined
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -680,6 +775,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smoothing", type=float, default=d.smoothing, metavar="P",
                         help="max-area: the annealer minimises A_max + p-norm of the face areas (0: A_max alone) "
                              f"(default {d.smoothing:g})")
+    parser.add_argument("--target-moves", type=float, default=d.target_moves, metavar="SHARE",
+                        help="max-area: share of the moves aimed at the largest face (a beacon and its rank "
+                             "neighbour made equal at a random cell of it, by power or by moving the beacon) "
+                             f"(default {d.target_moves:g})")
+    parser.add_argument("--refine-iterations", type=int, default=d.refine_iterations, metavar="K",
+                        help="max-area: then anneal the best layout K moves more on a grid twice as fine, with small "
+                             f"moves (default {d.refine_iterations})")
     parser.add_argument("--error-points", type=int, default=d.error_points,
                         help=f"mean-error: Monte Carlo positions (default {d.error_points})")
     parser.add_argument("--error-draws", type=int, default=d.error_draws,

@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,8 +18,8 @@ from beacon_localizer.base import build_estimator
 from beacon_localizer.facemap import FaceMapBuilder
 from beacon_planner.annealing import Schedule, anneal, initial_temperature
 from beacon_planner.base import PlanRequest, run_planner
-from beacon_planner.nusbl import (BeaconState, FaceAreaObjective, MeanErrorObjective, MoveSet, NusblConfig, optimise,
-                                  rank_hash, reflect)
+from beacon_planner.nusbl import (BeaconState, FaceAreaObjective, MeanErrorObjective, MoveSet, NusblConfig, SiteColumns,
+                                  optimise, rank_hash, reflect)
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import floorplan_from_dict
 from beacon_sim.layout import Layout, load_layout
@@ -141,6 +142,56 @@ def test_incremental_hash_and_max_area_equal_a_full_recomputation_with_walls():
     assert objective.face_map(state).max_area == pytest.approx(builder.build(state.tensors()).max_area, abs=0.02)
 
 
+@pytest.mark.parametrize("walls", [False, True])
+def test_largest_face_is_the_face_maps_largest_face(walls):
+    plan = room(walls=walls)
+    objective = FaceAreaObjective(plan, SBL, 0.1, smoothing=0)
+    rng = np.random.default_rng(4)
+    state = BeaconState(rng.uniform(0.5, 9.5, (5, 2)), rng.uniform(-10, 10, 5))
+    objective.reset(state)
+    cells = objective.largest_face()
+    faces = objective.face_map(state)
+    assert len(set(faces.cell_face[cells].tolist())) == 1  # one face ...
+    assert len(cells) * faces.grid.cell_area == pytest.approx(faces.max_area)  # ... the largest, whole
+    assert objective.largest_face() is cells  # kept until the layout changes
+    moved = MoveSet(plan, "joint", (-10.0, 10.0), position_step=3.0, power_step=5.0).propose(state, rng, 1.0)
+    objective.trial(moved)
+    assert objective.largest_face() is cells  # a trial is not the current layout
+    objective.accept()
+    assert len(objective.largest_face()) * faces.grid.cell_area == pytest.approx(objective.face_map(moved).max_area)
+
+
+@pytest.mark.parametrize("optimize", ["power", "position"])
+def test_a_targeted_move_puts_an_equal_rss_locus_through_the_point(optimize):
+    """Without walls, after the move the changed beacon and a beacon next to it in the ranking at the point receive
+    equal RSS there; a power move changes one power, a position move slides one beacon along the ray from the
+    point."""
+    plan = room(walls=False)
+    rng = np.random.default_rng(2)
+    state = BeaconState(rng.uniform(1, 9, (6, 2)), rng.uniform(-3, 3, 6))
+    moves = MoveSet(plan, optimize, (-10.0, 10.0), position_step=3.0, power_step=5.0, eta=SBL.eta)
+    point = np.array([4.1, 6.3])
+    at_point = SiteColumns(plan, SBL, point[None])
+
+    def rss(s):
+        return np.array([at_point.column(p, w)[0] for p, w in zip(s.positions, s.power_db)])
+
+    before = rss(state)
+    rank = np.argsort(np.argsort(-before, kind="stable"))
+    for _ in range(10):
+        moved = moves.toward(state, rng, point, before, 1.0)
+        (k,) = state.changed(moved)
+        after = rss(moved)
+        ties = [j for j in range(6) if j != k and after[j] == pytest.approx(after[k], abs=1e-9)]
+        assert any(abs(rank[j] - rank[k]) == 1 for j in ties)
+        if optimize == "power":
+            assert np.array_equal(moved.positions, state.positions)
+        else:
+            assert np.array_equal(moved.power_db, state.power_db)
+            d0, d1 = state.positions[k] - point, moved.positions[k] - point
+            assert d0[0] * d1[1] - d0[1] * d1[0] == pytest.approx(0.0, abs=1e-9) and d0 @ d1 > 0
+
+
 # ---- annealing --------------------------------------------------------------------------------------------------
 def test_schedule_is_geometric_in_temperature_and_step():
     s = Schedule(iterations=101, restarts=1, final_ratio=1e-2, min_step=0.1)
@@ -148,6 +199,11 @@ def test_schedule_is_geometric_in_temperature_and_step():
     assert s.temperature(5.0, 50) == pytest.approx(0.5)
     assert s.temperature(5.0, 100) == pytest.approx(0.05)
     assert s.step(0) == 1.0 and s.step(50) == pytest.approx(math.sqrt(0.1)) and s.step(100) == pytest.approx(0.1)
+    refine = Schedule(iterations=101, restarts=1, first_step=0.1, min_step=0.01)
+    assert refine.step(0) == pytest.approx(0.1) and refine.step(50) == pytest.approx(math.sqrt(1e-3))
+    assert refine.step(100) == pytest.approx(0.01)
+    with pytest.raises(ConfigError, match="first_step"):
+        Schedule(first_step=0.01, min_step=0.03)
     # T0: the mean uphill change is accepted with probability chi0
     t0 = initial_temperature(np.array([-3.0, 1.0, 2.0, 0.0, 3.0]), 10.0, 0.8)
     assert math.exp(-2.0 / t0) == pytest.approx(0.8)
@@ -203,6 +259,36 @@ def test_annealing_reduces_max_area_and_the_same_seed_gives_the_same_layout(opti
     if optimize == "position":
         assert np.array_equal(runs[0].state.power_db, start.power_db)
     assert np.all(np.abs(runs[0].state.power_db) <= 10.0)
+
+
+def test_targeted_moves_shrink_max_area_further_on_a_toy_case():
+    """Eight beacons on a 10 m floor, powers only from a collinear start: with half the moves aimed at the largest
+    face, the same number of moves ends lower, for each of three seeds, and a seed reproduces its layout."""
+    plan = room(walls=False)
+    start = BeaconState(np.column_stack([np.linspace(1, 9, 8), np.full(8, 5.0)]), np.zeros(8))
+    areas = {}
+    for target in (0.0, 0.5):
+        config = NusblConfig(optimize="power", iterations=300, restarts=1, resolution=0.25, target_moves=target)
+        areas[target] = [FaceAreaObjective(plan, SBL, 0.25).face_map(
+            optimise(plan, SBL, start, config, rng=np.random.default_rng(seed)).state).max_area for seed in range(3)]
+        again = optimise(plan, SBL, start, config, rng=np.random.default_rng(0)).state
+        assert FaceAreaObjective(plan, SBL, 0.25).face_map(again).max_area == areas[target][0]
+    assert all(a < b for a, b in zip(areas[0.5], areas[0.0])), areas
+
+
+def test_refinement_anneals_the_best_layout_on_a_grid_twice_as_fine():
+    plan = room(walls=False)
+    start = BeaconState(np.array([[1.0, 5.0], [3.5, 5.0], [6.0, 5.0], [8.5, 5.0]]), np.zeros(4))
+    config = NusblConfig(optimize="joint", iterations=300, restarts=1, resolution=0.5)
+    plain = optimise(plan, SBL, start, config, rng=np.random.default_rng(3))
+    refined = optimise(plan, SBL, start, replace(config, refine_iterations=200), rng=np.random.default_rng(3))
+    fine = FaceAreaObjective(plan, SBL, 0.25, smoothing=0)
+    # the refinement starts from the plain run's layout (same generator draws up to there) and keeps the best
+    assert refined.score == fine.reset(refined.state) <= fine.reset(plain.state)
+    assert refined.evaluations > plain.evaluations and len(refined.restart_costs) == 2
+    again = optimise(plan, SBL, start, replace(config, refine_iterations=200), rng=np.random.default_rng(3))
+    assert np.array_equal(again.state.positions, refined.state.positions)
+    assert np.array_equal(again.state.power_db, refined.state.power_db)
 
 
 # ---- the planner -------------------------------------------------------------------------------------------------
