@@ -17,15 +17,17 @@ time budget), so a short run follows the same course as a long one:
 * regularizer weight lambda(f) = lambda0 * decay^(periods * f) (paper: 0.2, decay 0.25 every 100k of 1e6 iterations,
   so periods = 10), or a fixed lambda.
 * for f >= hard_fraction (paper: 0.9) the layout is frozen to its argmax and the localizer alone is trained on it.
-* learning rate: constant, then (``fast`` profile) a cosine decay to 5 % over the hard phase.
+* learning rate: constant, then (``fast`` profile) a cosine decay to 5 % over the hard phase. The site weights' rate
+  (``fast``) is ``site_travel`` / (steps in the budget), so the layout settles at the same fraction of any budget.
 
 Training matmuls run under a bfloat16 autocast where the hardware makes that fast (``TrainConfig.precision``);
 evaluation, calibration and the ``net`` estimator run in float32.
 
-The expensive geometry (distances and wall crossings from every training location to every candidate site) is
-computed once for a pool of locations (:class:`SamplePool`); each step draws a batch from the pool and fresh phases and
-noise. Every random draw comes from one ``torch.Generator`` seeded by the run's seed: with an iteration budget the
-same seed gives the same numbers; a wall-clock budget stops at a machine-dependent iteration.
+The expensive geometry (distances and wall crossings from every training location to every candidate site, turned into
+the model's noise-free path terms) is computed once for a pool of locations (:class:`SamplePool`); each step draws a
+batch from the pool and fresh phases and noise. Every random draw comes from one ``torch.Generator`` seeded by the
+run's seed: with an iteration budget the same seed gives the same numbers; a wall-clock budget stops at a
+machine-dependent iteration.
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ import torch
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, plain_data
 from beacon_sim.floorplan import FloorPlan
-from beacon_sim.geometry import PathFeatures, path_features
+from beacon_sim.geometry import path_features
 from beacon_sim.layout import Layout
 from beacon_sim.propagation import BeaconTensors, PropagationModel
 from beacon_sim.scene import Scene
@@ -67,12 +69,15 @@ class TrainingProfile:
     network: dict  # NetworkSpec fields except ``inputs``
     optimizer: str  # "adam" | "sgd"
     lr: float
-    site_lr: float  # learning rate of the site weights w
+    site_lr: float  # learning rate of the site weights w (per step; see site_travel)
     momentum: float = 0.9  # sgd only
     batch_size: int = 1024
     pool_size: int = 120_000
     grad_clip: float | None = None  # element-wise gradient clipping (authors' code: 1.0)
     site_init_std: float = 1e-3  # w ~ N(0, site_init_std^2)
+    # If set, the site weights' learning rate is site_travel / (steps in the budget) instead of site_lr: Adam then moves
+    # each w by up to ~site_travel over the whole run whatever its length (site_lr 2e-3 over 10k steps is ~20).
+    site_travel: float | None = None
     lr_final: float = 1.0  # learning-rate multiplier reached at f = 1 (cosine from lr_decay_start); 1 = constant
     lr_decay_start: float = 0.9
 
@@ -92,9 +97,13 @@ class TrainingProfile:
 PROFILES = {
     # Cosine decay of the learning rate over the hard phase: 7 % lower RMSE for the same steps (fixed 25-beacon layout
     # on Map 1, 1500 steps: 0.108 vs 0.116).
+    # site_travel 6 instead of a fixed site_lr: with 2e-3 per step the layout settled after ~4k steps whatever the
+    # budget (by 7 % of a 15-minute run), so a longer run only polished the network; now it settles at the same
+    # fraction of any budget. Map 1, 5 min on one thread, 25 beacons: RMSE 0.042 / 0.044 / 0.050 over three seeds
+    # (site_lr 2e-3: 0.047); the spread between seeds is larger than the difference.
     "fast": TrainingProfile(name="fast", network={"kind": "mlp", "width": 512, "depth": 4, "transform": "log"},
-                            optimizer="adam", lr=2e-3, site_lr=2e-3, batch_size=1024, pool_size=120_000,
-                            lr_final=0.05, lr_decay_start=0.9),
+                            optimizer="adam", lr=2e-3, site_lr=2e-3, site_travel=6.0, batch_size=1024,
+                            pool_size=120_000, lr_final=0.05, lr_decay_start=0.9),
     "paper": TrainingProfile(name="paper", network={"kind": "paper", "width": 1024, "blocks": 6, "layers_per_block": 2,
                                                     "pool": 4, "transform": "identity"},
                              optimizer="sgd", lr=0.01, site_lr=0.01, momentum=0.9, batch_size=1000,
@@ -227,37 +236,41 @@ class TrainConfig:
 # ---- training locations --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SamplePool:
-    """Training locations (P, 2) and their path features to the L sites, stored in half precision (distance and
-    attenuation to ~5e-4 relative, wall counts exact) to halve the memory of a 120k x 625 pool."""
+    """Training locations (P, 2) and the noise-free part of their readings from the L sites, ``model.path_terms``
+    (P, L): amplitudes for the interference model, stored in float16 (0.05 % relative; a reading's noise is far
+    larger), or mean dB for log-distance, in float32. Per step only the random phases and noise are drawn."""
 
     points: torch.Tensor  # (P, 2) float32
-    features: PathFeatures  # (P, L) float16
+    terms: torch.Tensor  # (P, L)
 
     @property
     def size(self) -> int:
         return int(self.points.shape[0])
 
-    def batch(self, index: torch.Tensor, columns: torch.Tensor | None = None) -> tuple[torch.Tensor, PathFeatures]:
-        feats = self.features.select(index)
-        if columns is not None:
-            feats = feats.columns(columns)
-        return self.points[index], feats.to(dtype=torch.float32)
+    def batch(self, index: torch.Tensor, columns: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(points, float32 terms) of rows ``index``, restricted to sites ``columns`` (one gather)."""
+        terms = self.terms[index] if columns is None else self.terms[index[:, None], columns[None, :]]
+        return self.points[index], terms.to(dtype=torch.float32)
 
 
-def build_pool(plan: FloorPlan, sites: np.ndarray, count: int, seed: int, *, device="cpu",
-               storage: torch.dtype = torch.float16, chunk: int = 4096,
-               report: Callable[[float], None] | None = None) -> SamplePool:
-    """``count`` locations uniform over the free space (numpy generator seeded by ``seed``) with their features."""
+def build_pool(plan: FloorPlan, model: PropagationModel, sites: BeaconTensors, count: int, seed: int, *,
+               device="cpu", chunk: int = 4096, report: Callable[[float], None] | None = None) -> SamplePool:
+    """``count`` locations uniform over the free space (numpy generator seeded by ``seed``) with their path terms to
+    ``sites`` (positions and transmit powers; the assignment plays no part)."""
     points = plan.sample_free(count, np.random.default_rng(seed))
-    parts: list[PathFeatures] = []
+    positions = sites.positions.detach().cpu().numpy()
+    storage = torch.float16 if model.kind == "interference" else torch.float32
+    parts: list[torch.Tensor] = []
     for start in range(0, count, chunk):
-        parts.append(path_features(plan, points[start:start + chunk], sites, dtype=storage, device=device))
+        feats = path_features(plan, points[start:start + chunk], positions, dtype=torch.float32, device=device)
+        terms = model.path_terms(feats, sites)
+        if storage == torch.float16 and float(terms.abs().max()) > 6e4:  # out of float16's range: keep float32
+            storage = torch.float32
+            parts = [p.float() for p in parts]
+        parts.append(terms.to(storage))
         if report is not None:
             report(min(1.0, (start + chunk) / count))
-    distance, walls, loss = (torch.cat([getattr(p, k) for p in parts]) for k in ("distance", "walls", "wall_loss"))
-    if torch.equal(walls, loss):  # every wall weighs 1 (the NBP maps): one tensor serves both
-        walls = loss
-    return SamplePool(torch.as_tensor(points, dtype=torch.float32, device=device), PathFeatures(distance, walls, loss))
+    return SamplePool(torch.as_tensor(points, dtype=torch.float32, device=device), torch.cat(parts))
 
 
 # ---- the placement ---------------------------------------------------------------------------------------------------
@@ -350,8 +363,6 @@ class Trainer:
         self.generator.manual_seed(config.seed)
         prof = config.profile
         report = report or (lambda f, m: None)
-        self.pool = build_pool(plan, site_positions, config.pool, config.seed, device=self.device,
-                               report=lambda f: report(f, "computing wall crossings of the training locations"))
         eval_pts = plan.sample_free(config.eval_points, np.random.default_rng([config.seed, 1]))
         self.eval_points = torch.as_tensor(eval_pts, dtype=torch.float32, device=self.device)
         self.eval_features = path_features(plan, eval_pts, site_positions, dtype=torch.float32, device=self.device)
@@ -364,6 +375,10 @@ class Trainer:
             self.fixed = BeaconTensors(*(t.to(device=self.device, dtype=torch.float32)
                                          for t in (fixed.positions, fixed.assignment, fixed.tx_power_db)))
             inputs = model.num_channels(self.fixed)
+        site_tensors = self.fixed if self.fixed is not None else self._beacons(
+            None, torch.zeros((len(self.sites), channels), device=self.device))
+        self.pool = build_pool(plan, model, site_tensors, config.pool, config.seed, device=self.device,
+                               report=lambda f: report(f, "computing wall crossings of the training locations"))
         # dBm readings are already logarithmic: only linear interference power gets the profile's transform.
         spec = prof.network_spec(inputs, transform or (None if model.kind == "interference" else "identity"))
         self.network: Localizer = build_localizer(spec, plan.width, plan.height, seed=config.seed, device=self.device)
@@ -419,21 +434,21 @@ class Trainer:
         index = torch.randint(self.pool.size, (prof.batch_size,), generator=self.generator, device=self.device)
         reg = torch.zeros((), device=self.device)
         if not self.joint:
-            truth, feats = self.pool.batch(index)
-            beacons = self.fixed
+            truth, terms = self.pool.batch(index)
+            assignment = self.fixed.assignment
         elif self.hardened:
-            truth, feats = self.pool.batch(index, self.hard_sites)
-            beacons = self._beacons(self.hard_sites, one_hot(self.hard_channels, self.channels))
+            truth, terms = self.pool.batch(index, self.hard_sites)
+            assignment = one_hot(self.hard_channels, self.channels)
         else:
-            truth, feats = self.pool.batch(index)
+            truth, terms = self.pool.batch(index)
             soft = self.site_weights.soft(cfg.temperature.at(f))
-            beacons = self._beacons(None, soft[:, 1:])
+            assignment = soft[:, 1:]
             lam = cfg.reg.at(f)
             if lam > 0:
                 present = 1.0 - soft[:, 0]
                 reg = lam * (present.mean() if cfg.reg.reduction == "mean" else present.sum())
         self.network.train()
-        rss = self.model.sample(feats, beacons, self.generator)
+        rss = self.model.sample_from_terms(terms, assignment, self.generator)
         with torch.autocast(device_type=self.device.type, dtype=self.autocast or torch.bfloat16,
                             enabled=self.autocast is not None):
             predicted = self.network(rss)
@@ -455,6 +470,10 @@ class Trainer:
         factor = prof.lr_factor(f)
         for group in self.optimizer.param_groups:
             group["lr"] = group["base_lr"] * factor
+        if self.joint and prof.site_travel is not None:
+            # lr per step = travel x the budget fraction a step takes (the mean so far): Adam moves w by about lr
+            # per step, so the layout settles at the same fraction of any budget, long or short.
+            self.optimizer.param_groups[1]["lr"] = prof.site_travel * f / max(1, self.iteration)
         self.optimizer.step()
         self.iteration += 1
         return float(loss.detach()), float(mse.detach())

@@ -81,12 +81,21 @@ class InterferenceModel:
     def sample(self, features: PathFeatures, beacons: BeaconTensors, generator: torch.Generator | None = None,
                *, clip: bool = True) -> torch.Tensor:
         """One noisy measurement per point, (P, C). Differentiable in ``beacons.assignment`` (soft layouts)."""
-        amp = self.amplitudes(features, beacons)  # (P, L)
+        return self.sample_from_terms(self.amplitudes(features, beacons), beacons.assignment, generator, clip=clip)
+
+    def path_terms(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
+        """The noise-free part of a reading per (point, site): the amplitudes a_l, (P, L). A trainer caches these for
+        a pool of locations and draws only the random phases and noise per step (:meth:`sample_from_terms`)."""
+        return self.amplitudes(features, beacons)
+
+    def sample_from_terms(self, amp: torch.Tensor, assignment: torch.Tensor, generator: torch.Generator | None = None,
+                          *, clip: bool = True) -> torch.Tensor:
+        """Eq. 4 from the amplitudes ``amp`` (P, L) and the assignment I (L, C): one noisy reading per point, (P, C)."""
         n_p, n_l = amp.shape
         phase = torch.rand((n_p, n_l), generator=generator, dtype=amp.dtype, device=amp.device) * (2 * math.pi)
-        noise = torch.randn((2, n_p, self.num_channels(beacons)), generator=generator, dtype=amp.dtype,
+        noise = torch.randn((2, n_p, assignment.shape[1]), generator=generator, dtype=amp.dtype,
                             device=amp.device) * math.sqrt(self.noise_var)
-        assign = beacons.assignment.to(amp.dtype)
+        assign = assignment.to(amp.dtype)
         re = noise[0] + (amp * torch.cos(phase)) @ assign
         im = noise[1] + (amp * torch.sin(phase)) @ assign
         s = re * re + im * im
@@ -148,7 +157,16 @@ class LogDistanceModel:
 
     def sample(self, features: PathFeatures, beacons: BeaconTensors, generator: torch.Generator | None = None
                ) -> torch.Tensor:
-        mu = self.mean_db(features, beacons)
+        return self.sample_from_terms(self.mean_db(features, beacons), beacons.assignment, generator)
+
+    def path_terms(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
+        """The noise-free part of a reading per (point, beacon): the mean RSS in dB before the floor, (P, L)."""
+        return self.mean_db(features, beacons)
+
+    def sample_from_terms(self, mu: torch.Tensor, assignment: torch.Tensor | None = None,
+                          generator: torch.Generator | None = None) -> torch.Tensor:
+        """A reading from the mean ``mu`` (P, L) dB: mu + N(0, sigma^2), then the sensitivity floor. Each beacon is its
+        own channel, so ``assignment`` is not used (it is taken for the same call shape as the interference model)."""
         noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device) * self.sigma_db
         return self.apply_floor(mu + noise)
 

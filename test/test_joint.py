@@ -81,6 +81,21 @@ def test_gradient_reaches_site_weights_through_the_soft_model():
     assert (channel_grad > 0).all()
 
 
+def test_pool_holds_the_models_path_terms_of_the_training_locations():
+    plan = tiny_plan()
+    model = find_profile("nbp_paper").model
+    trainer = Trainer(plan, model, plan.candidates, 8, tiny_config())
+    pool = trainer.pool
+    rows = torch.arange(0, pool.size, 97)
+    feats = path_features(plan, pool.points[rows].numpy(), plan.candidates)
+    expected = model.path_terms(feats, trainer._beacons(None, torch.zeros(30, 8)))
+    points, terms = pool.batch(rows)
+    assert terms.dtype == torch.float32 and torch.equal(points, pool.points[rows])
+    assert torch.allclose(terms, expected, rtol=1e-3, atol=1e-6)  # float16 storage
+    cols = torch.tensor([3, 7, 11])
+    assert torch.equal(pool.batch(rows, cols)[1], terms[:, cols])
+
+
 def test_large_temperature_makes_the_soft_layout_the_argmax_layout():
     gen = torch.Generator().manual_seed(3)
     weights = SiteWeights(30, 8, 1.0, gen)

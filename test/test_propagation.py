@@ -130,6 +130,22 @@ def test_same_seed_same_samples_different_seed_different():
     assert not torch.equal(a, model.sample(feats, b, torch.Generator().manual_seed(6)))
 
 
+def test_sampling_from_cached_path_terms_is_sampling_from_features():
+    """Trainers cache path_terms for a pool of locations; drawing from them must be the model's own sample."""
+    feats = features([0.1, 0.3, 0.5], walls=[0, 1, 2], rows=50)
+    tx = [0.0, 3.0, -2.0]
+    for model in (paper_model(), LogDistanceModel(sigma_db=4.0, sensitivity_db=-60.0)):
+        b = beacons([0, 1, 1], 2, tx_db=tx)
+        terms = model.path_terms(feats, b)
+        assert terms.shape == (50, 3)
+        direct = model.sample(feats, b, torch.Generator().manual_seed(9))
+        cached = model.sample_from_terms(terms, b.assignment, torch.Generator().manual_seed(9))
+        assert torch.equal(direct, cached)
+    # the interference terms are the amplitudes sqrt(P_l), transmit power included
+    amp = paper_model().path_terms(features([0.2]), beacons([0], 1, tx_db=[10.0]))
+    assert float(amp[0, 0]) == pytest.approx(math.sqrt(P0 * 10.0 / 0.2 ** 2))
+
+
 def test_soft_assignment_is_differentiable():
     model = paper_model()
     feats = features([0.1, 0.3], rows=64)
