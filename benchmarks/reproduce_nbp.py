@@ -58,7 +58,9 @@ def run_method(method: str, plan, profile, map_ref: str, out_dir: Path, args) ->
     from beacon_planner.joint import train_for_layout
 
     options = {"minutes": args.minutes, "profile": args.profile, "reg": args.reg, "device": args.device}
-    request = PlanRequest(plan, profile, map_ref, profile.name, out_dir, seed=args.seed, options=options)
+    paper = PAPER.get((args.map_number, "joint"))
+    cap = paper[2] if method == "joint" and args.cap and paper and profile.name == "nbp_paper" else None
+    request = PlanRequest(plan, profile, map_ref, profile.name, out_dir, beacons=cap, seed=args.seed, options=options)
     start = time.monotonic()
     result = run_planner(method, request)
     if method != "joint":
@@ -101,13 +103,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
-    parser.add_argument("--baselines", action="store_true", help="also handcrafted A and B with a trained localizer")
+    parser.add_argument("--methods", nargs="+", default=["joint"], choices=["joint", "grid-a", "grid-b"],
+                        help="planners to run (handcrafted layouts get a localizer trained for the same time)")
+    parser.add_argument("--baselines", action="store_true", help="shorthand for adding grid-a and grid-b")
     parser.add_argument("--profiles", nargs="+", default=["nbp_paper"],
                         help="propagation profiles; Table II: nbp_low_attenuation nbp_high_noise nbp_4ch nbp_16ch")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="several training seeds (mean and spread)")
     parser.add_argument("--locations", type=int, default=2000, help="test locations (the paper: >= 2000)")
     parser.add_argument("--samples", type=int, default=20, help="readings per test location (the paper: 20)")
     parser.add_argument("--test-seed", type=int, default=12345)
+    parser.add_argument("--no-cap", dest="cap", action="store_false",
+                        help="let the joint planner keep any number of beacons (default: at most the paper's count "
+                             "for the map, 25 / 35 / 43, the goal's 'no more beacons')")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "nbp_bench")
     args = parser.parse_args(argv)
     if not MAPS.is_dir():
@@ -121,9 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     for number in args.maps:
         map_path = MAPS / f"map{number}.txt"
         plan = load_floorplan(map_path)
+        args.map_number = number
         for profile, seed in [(find_profile(p), s) for p in args.profiles for s in args.seeds or [args.seed]]:
             args.seed = seed
-            for method in ["joint"] + (["grid-a", "grid-b"] if args.baselines else []):
+            methods = list(dict.fromkeys(args.methods + (["grid-a", "grid-b"] if args.baselines else [])))
+            for method in methods:
                 out_dir = args.out / f"map{number}" / profile.name / f"{method}-seed{seed}"
                 record = run_method(method, plan, profile, str(map_path), out_dir, args)
                 record.update(map=number, seed=seed, profile=profile.name,
