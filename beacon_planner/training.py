@@ -17,8 +17,7 @@ time budget), so a short run follows the same course as a long one:
 * regularizer weight lambda(f) = lambda0 * decay^(periods * f) (paper: 0.2, decay 0.25 every 100k of 1e6 iterations,
   so periods = 10), or a fixed lambda.
 * for f >= hard_fraction (paper: 0.9) the layout is frozen to its argmax and the localizer alone is trained on it.
-* learning rate: constant, then (``fast`` profile) a cosine decay to 5 % over the hard phase. The site weights' rate
-  (``fast``) is ``site_travel`` / (steps in the budget), so the layout settles at the same fraction of any budget.
+* learning rate: constant, then (``fast`` profile) a cosine decay to 5 % over the hard phase.
 
 Training matmuls run under a bfloat16 autocast where the hardware makes that fast (``TrainConfig.precision``);
 evaluation, calibration and the ``net`` estimator run in float32.
@@ -69,15 +68,12 @@ class TrainingProfile:
     network: dict  # NetworkSpec fields except ``inputs``
     optimizer: str  # "adam" | "sgd"
     lr: float
-    site_lr: float  # learning rate of the site weights w (per step; see site_travel)
+    site_lr: float  # learning rate of the site weights w
     momentum: float = 0.9  # sgd only
     batch_size: int = 1024
     pool_size: int = 120_000
     grad_clip: float | None = None  # element-wise gradient clipping (authors' code: 1.0)
     site_init_std: float = 1e-3  # w ~ N(0, site_init_std^2)
-    # If set, the site weights' learning rate is site_travel / (steps in the budget) instead of site_lr: Adam then moves
-    # each w by up to ~site_travel over the whole run whatever its length (site_lr 2e-3 over 10k steps is ~20).
-    site_travel: float | None = None
     lr_final: float = 1.0  # learning-rate multiplier reached at f = 1 (cosine from lr_decay_start); 1 = constant
     lr_decay_start: float = 0.9
 
@@ -97,13 +93,9 @@ class TrainingProfile:
 PROFILES = {
     # Cosine decay of the learning rate over the hard phase: 7 % lower RMSE for the same steps (fixed 25-beacon layout
     # on Map 1, 1500 steps: 0.108 vs 0.116).
-    # site_travel 6 instead of a fixed site_lr: with 2e-3 per step the layout settled after ~4k steps whatever the
-    # budget (by 7 % of a 15-minute run), so a longer run only polished the network; now it settles at the same
-    # fraction of any budget. Map 1, 5 min on one thread, 25 beacons: RMSE 0.042 / 0.044 / 0.050 over three seeds
-    # (site_lr 2e-3: 0.047); the spread between seeds is larger than the difference.
     "fast": TrainingProfile(name="fast", network={"kind": "mlp", "width": 512, "depth": 4, "transform": "log"},
-                            optimizer="adam", lr=2e-3, site_lr=2e-3, site_travel=6.0, batch_size=1024,
-                            pool_size=120_000, lr_final=0.05, lr_decay_start=0.9),
+                            optimizer="adam", lr=2e-3, site_lr=2e-3, batch_size=1024, pool_size=120_000,
+                            lr_final=0.05, lr_decay_start=0.9),
     "paper": TrainingProfile(name="paper", network={"kind": "paper", "width": 1024, "blocks": 6, "layers_per_block": 2,
                                                     "pool": 4, "transform": "identity"},
                              optimizer="sgd", lr=0.01, site_lr=0.01, momentum=0.9, batch_size=1000,
@@ -470,10 +462,6 @@ class Trainer:
         factor = prof.lr_factor(f)
         for group in self.optimizer.param_groups:
             group["lr"] = group["base_lr"] * factor
-        if self.joint and prof.site_travel is not None:
-            # lr per step = travel x the budget fraction a step takes (the mean so far): Adam moves w by about lr
-            # per step, so the layout settles at the same fraction of any budget, long or short.
-            self.optimizer.param_groups[1]["lr"] = prof.site_travel * f / max(1, self.iteration)
         self.optimizer.step()
         self.iteration += 1
         return float(loss.detach()), float(mse.detach())
