@@ -17,10 +17,13 @@ Setting: the 40 m x 40 m open square (``square40``), profile ``sbl_paper`` (log-
   quadrant is given, the setting of a region of interest). All methods see the same standard-normal draws per
   sigma (common random numbers).
 
-    python benchmarks/reproduce_nusbl.py [--quick] [--jobs J] [--seed S] [--out benchmarks/results/reproduce_nusbl.json]
+    python benchmarks/reproduce_nusbl.py [--quick] [--jobs J] [--seed S] [--cells N:METHOD ...]
+                                         [--out benchmarks/results/reproduce_nusbl.json]
 
 ``--quick`` (about a minute): coarse grids and short anneals, Fig. 7 for eta = 2 only and few samples; the numbers
 show the pipeline, not the paper's values. The full mode is budgeted to about 30 min on 2 cores with ``--jobs 2``.
+``--cells 16:joint 8:power`` anneals and measures only those Table I cells (one at a time unless ``--jobs``), to
+time or tune one configuration.
 """
 from __future__ import annotations
 
@@ -54,8 +57,10 @@ FIG7_METHODS = ("LSE", "SBL grid", "SBL optimised locations", "NU-SBL", "NU-SBL-
 class Budget:
     resolution: float  # annealing face grid (m)
     check_resolution: float  # Max-Area re-measured here
-    iterations: dict  # N -> moves per restart
-    restarts: dict  # N -> annealing runs (the first from the grid); ZOOM zones use one
+    iterations: dict  # N or (N, method) -> moves per restart
+    restarts: dict  # N or (N, method) -> annealing runs (the first from the grid); ZOOM zones use one
+    refine_iterations: dict  # N or (N, method) -> moves of the final anneal on a grid twice as fine
+    target_moves: float  # share of the moves aimed at the largest face
     zone_resolution: float
     zone_iterations: int
     etas: tuple
@@ -66,15 +71,27 @@ class Budget:
     sbl_resolution: float  # face map of the sbl estimators
     lse_step: float
 
+    def for_cell(self, field: str, n: int, method: str) -> int:
+        """``field``'s value for Table I cell (n, method): its own entry, else N's."""
+        values = getattr(self, field)
+        return values.get((n, method), values[n])
+
 
 # Measured (seed 0, 0.4 m anneal grid, Max-Area on a 0.1 m grid, under CPU contention): N = 16 gains little from
 # restarts and keeps improving with the length of one run (joint: 2.82 m^2 after 20000 moves, 2.44 after 60000); N = 8
 # joint is multimodal (18.5-23.6 m^2 for single 40000-move runs of different seeds and smoothings, 17.2 as the best of
-# 4 x 20000), so it gets restarts.
+# 4 x 20000), so it gets restarts. N = 8 power is multimodal too, and with half the moves aimed at the largest face
+# (target_moves) 5000-move runs reach what 20000 did (8 seeds: 31.0-37.4 m^2, mean 33.9; 36.2 without): 16 x 5000
+# gave 31.93 (35.7 for 4 x 20000 without). N = 16 position barely moved with the schedule (chi0 0.2, T_end 1e-4 T0,
+# min_step 0.01), the smoothing (p = 0, 4, 8: 5.0, 4.5, 5.1 against 4.5-4.9 at p = 2) or top-k / weighted-max costs
+# (20000 moves each). The refinement (refine_iterations, a 0.2 m grid) closes part of the 5-17 % by which the anneal
+# grid's Max-Area understates the check grid's.
 QUICK = Budget(resolution=0.5, check_resolution=0.25, iterations={8: 8000, 16: 5000}, restarts={8: 1, 16: 1},
+               refine_iterations={8: 0, 16: 0}, target_moves=0.3,
                zone_resolution=0.4, zone_iterations=1500, etas=(2.0,), sigmas=(0.0, 2.0, 4.0, 6.0, 8.0, 10.0),
                samples=30, test_step=4.0, fig7_beacons=8, sbl_resolution=0.4, lse_step=2.0)
-FULL = Budget(resolution=0.4, check_resolution=0.1, iterations={8: 20000, 16: 60000}, restarts={8: 4, 16: 1},
+FULL = Budget(resolution=0.4, check_resolution=0.1, iterations={8: 20000, (8, "power"): 5000, 16: 60000},
+              restarts={8: 4, (8, "power"): 16, 16: 1}, refine_iterations={8: 5000, 16: 10000}, target_moves=0.5,
               zone_resolution=0.2, zone_iterations=10000, etas=(2.0, 2.5, 3.0),
               sigmas=tuple(float(s) for s in range(11)), samples=150, test_step=2.0, fig7_beacons=8,
               sbl_resolution=0.2, lse_step=1.0)
@@ -107,9 +124,12 @@ def anneal_job(n: int, optimize: str, eta: float, budget: Budget, seed: int, sta
     start = start or grid_state(n)
     t = time.perf_counter()
     resolution = budget.resolution if box is None else budget.zone_resolution
-    config = NusblConfig(optimize=optimize if optimize != "grid" else "power", resolution=resolution,
-                         iterations=budget.iterations[n] if box is None else budget.zone_iterations,
-                         restarts=budget.restarts[n] if box is None else 1, seed=seed)
+    method = optimize if optimize != "grid" else "power"
+    config = NusblConfig(optimize=method, resolution=resolution, target_moves=budget.target_moves,
+                         iterations=budget.for_cell("iterations", n, method) if box is None else budget.zone_iterations,
+                         restarts=budget.for_cell("restarts", n, method) if box is None else 1,
+                         refine_iterations=budget.for_cell("refine_iterations", n, method) if box is None else 0,
+                         seed=seed)
     if optimize == "grid":
         state, evaluations = start, 1
     else:
@@ -211,21 +231,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="coarse grids, short anneals, eta = 2 only (~1 min)")
     parser.add_argument("--jobs", type=int, default=1, help="worker processes for the independent runs")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "reproduce_nusbl.json")
+    parser.add_argument("--cells", nargs="+", type=cell, metavar="N:METHOD",
+                        help="only these Table I cells (e.g. 16:joint 8:power), no ZOOM or Fig. 7; written to "
+                             "results/reproduce_nusbl_cells.json unless --out is given")
+    parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     budget = QUICK if args.quick else FULL
+    out = args.out or ROOT / "results" / ("reproduce_nusbl_cells.json" if args.cells else "reproduce_nusbl.json")
     started = time.perf_counter()
 
     # Table I and the Fig. 7 layouts (independent anneals)
-    jobs = [(anneal_job, (n, m, 2.0, budget, args.seed), {}) for n in (8, 16) for m in METHODS]
+    cells = args.cells or [(n, m) for n in (8, 16) for m in METHODS]
+    jobs = [(anneal_job, (n, m, 2.0, budget, args.seed), {}) for n, m in cells]
     n7 = budget.fig7_beacons
-    fig7_joint = [eta for eta in budget.etas if not (eta == 2.0 and n7 in (8, 16))]
+    fig7_joint = [] if args.cells else [eta for eta in budget.etas if not (eta == 2.0 and n7 in (8, 16))]
     jobs += [(anneal_job, (n7, "joint", eta, budget, args.seed), {}) for eta in fig7_joint]
     rows = run_all(jobs, args.jobs)
-    table = {(r["beacons"], r["optimize"]): r for r in rows[:8]}
-    joint_by_eta = {2.0: table[(n7, "joint")]} if n7 in (8, 16) else {}
-    joint_by_eta.update({r["eta"]: r for r in rows[8:]})
+    table = {(r["beacons"], r["optimize"]): r for r in rows[:len(cells)]}
+    joint_by_eta = {2.0: table[(n7, "joint")]} if (n7, "joint") in table else {}
+    joint_by_eta.update({r["eta"]: r for r in rows[len(cells):]})
 
     print(f"Table I: Max-Area (m^2) in the 40 m x 40 m square, eta = 2 (annealed at {budget.resolution} m, "
           f"measured at {budget.check_resolution} m)")
@@ -237,6 +262,11 @@ def main(argv: list[str] | None = None) -> int:
         r["paper_max_area"] = PAPER_TABLE1[n][m]
         print(f"{n:>3} {m:>9} {r['max_area']:>8.2f} {PAPER_TABLE1[n][m]:>7.2f} {r['max_area_anneal_grid']:>12.2f} "
               f"{r['face_count']:>6} {bound:>7.0f} {r['seconds']:>7.1f}")
+    if args.cells:
+        return write_result(out, {"mode": "quick" if args.quick else "full", "seed": args.seed, "jobs": args.jobs,
+                                  "cells": [f"{n}:{m}" for n, m in cells], "budget": budget_dict(budget),
+                                  "seconds": round(time.perf_counter() - started, 1),
+                                  "table1": [dict(r) for r in table.values()]})
 
     # ZOOM: the powers of each eta's joint layout per quadrant
     boxes = quadrants(40.0, 40.0)
@@ -265,18 +295,34 @@ def main(argv: list[str] | None = None) -> int:
         for name in FIG7_METHODS:
             print(f"{name:>24} " + " ".join(f"{v:>5.2f}" for v in by_method[name]["worst"]))
 
-    elapsed = time.perf_counter() - started
-    result = {"mode": "quick" if args.quick else "full", "seed": args.seed, "jobs": args.jobs,
-              "seconds": round(elapsed, 1), "budget": dataclasses.asdict(budget),
-              "table1": [dict(r) for r in table.values()],
-              "zoom": {str(eta): rows for eta, rows in zones.items()},
-              "fig7": {str(eta): c for eta, c in curves.items()},
-              "fig7_joint_layouts": {str(eta): r for eta, r in joint_by_eta.items()}}
-    for key in ("iterations", "restarts"):
-        result["budget"][key] = {str(k): v for k, v in getattr(budget, key).items()}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.out, json.dumps(result, indent=1))
-    print(f"\n{elapsed:.0f} s; wrote {args.out}")
+    return write_result(out, {"mode": "quick" if args.quick else "full", "seed": args.seed, "jobs": args.jobs,
+                              "seconds": round(time.perf_counter() - started, 1), "budget": budget_dict(budget),
+                              "table1": [dict(r) for r in table.values()],
+                              "zoom": {str(eta): rows for eta, rows in zones.items()},
+                              "fig7": {str(eta): c for eta, c in curves.items()},
+                              "fig7_joint_layouts": {str(eta): r for eta, r in joint_by_eta.items()}})
+
+
+def cell(text: str) -> tuple[int, str]:
+    """``N:METHOD`` -> (N, METHOD), N in 8, 16 and METHOD one of Table I's columns."""
+    n, _, method = text.partition(":")
+    if n not in ("8", "16") or method not in METHODS:
+        raise argparse.ArgumentTypeError(f"expected N:METHOD with N 8 or 16 and METHOD one of {', '.join(METHODS)}, "
+                                         f"got {text!r}")
+    return int(n), method
+
+
+def budget_dict(budget: Budget) -> dict:
+    result = dataclasses.asdict(budget)
+    for key in ("iterations", "restarts", "refine_iterations"):
+        result[key] = {k if isinstance(k, int) else f"{k[0]}:{k[1]}": v for k, v in getattr(budget, key).items()}
+    return result
+
+
+def write_result(out: Path, result: dict) -> int:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, json.dumps(result, indent=1))
+    print(f"\n{result['seconds']:.0f} s; wrote {out}")
     return 0
 
 
