@@ -53,14 +53,13 @@ def evaluate(out_dir: Path, plan, profile, locations: int, samples: int, seed: i
             **{f"fail_{k}": v for k, v in d["failure_rate"].items()}}
 
 
-def run_method(method: str, plan, profile, map_ref: str, out_dir: Path, args) -> dict:
+def run_method(method: str, plan, profile, map_ref: str, out_dir: Path, args, beacons: int | None = None) -> dict:
     from beacon_planner.base import PlanRequest, run_planner
     from beacon_planner.joint import train_for_layout
 
     options = {"minutes": args.minutes, "profile": args.profile, "reg": args.reg, "device": args.device}
-    paper = PAPER.get((args.map_number, "joint"))
-    cap = paper[2] if method == "joint" and args.cap and paper and profile.name == "nbp_paper" else None
-    request = PlanRequest(plan, profile, map_ref, profile.name, out_dir, beacons=cap, seed=args.seed, options=options)
+    request = PlanRequest(plan, profile, map_ref, profile.name, out_dir, beacons=beacons, seed=args.seed,
+                          options=options)
     start = time.monotonic()
     result = run_planner(method, request)
     if method != "joint":
@@ -124,17 +123,18 @@ def main(argv: list[str] | None = None) -> int:
     from beacon_sim.floorplan import load_floorplan
     from beacon_sim.scene import find_profile
 
+    methods = list(dict.fromkeys(args.methods + (["grid-a", "grid-b"] if args.baselines else [])))
     rows = []
     for number in args.maps:
         map_path = MAPS / f"map{number}.txt"
         plan = load_floorplan(map_path)
-        args.map_number = number
         for profile, seed in [(find_profile(p), s) for p in args.profiles for s in args.seeds or [args.seed]]:
             args.seed = seed
-            methods = list(dict.fromkeys(args.methods + (["grid-a", "grid-b"] if args.baselines else [])))
             for method in methods:
                 out_dir = args.out / f"map{number}" / profile.name / f"{method}-seed{seed}"
-                record = run_method(method, plan, profile, str(map_path), out_dir, args)
+                paper = PAPER.get((number, "joint"))
+                cap = paper[2] if method == "joint" and args.cap and paper and profile.name == "nbp_paper" else None
+                record = run_method(method, plan, profile, str(map_path), out_dir, args, beacons=cap)
                 record.update(map=number, seed=seed, profile=profile.name,
                               **evaluate(out_dir, plan, profile, args.locations, args.samples, args.test_seed))
                 if method != "joint":  # the training-free reference for a fixed layout

@@ -393,6 +393,8 @@ def test_mean_error_objective_through_the_planner(tmp_path):
     ({"optimize": "everything"}, 4, "power, position, joint"),
     ({"iterations": 0}, 4, "--iterations"),
     ({"resolution": -1.0}, 4, "--resolution"),
+    ({"target_moves": 1.5}, 4, "--target-moves"),
+    ({"refine_iterations": -1}, 4, "--refine-iterations"),
 ])
 def test_bad_input_is_a_config_error(tmp_path, options, beacons, needle):
     with pytest.raises(ConfigError, match=needle):
