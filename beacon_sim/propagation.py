@@ -81,7 +81,7 @@ class InterferenceModel:
     def sample(self, features: PathFeatures, beacons: BeaconTensors, generator: torch.Generator | None = None,
                *, clip: bool = True) -> torch.Tensor:
         """One noisy measurement per point, (P, C). Differentiable in ``beacons.assignment`` (soft layouts)."""
-        return self.sample_from_terms(self.amplitudes(features, beacons), beacons.assignment, generator, clip=clip)
+        return self.sample_from_terms(self.path_terms(features, beacons), beacons.assignment, generator, clip=clip)
 
     def path_terms(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
         """The noise-free part of a reading per (point, site): the amplitudes a_l, (P, L). A trainer caches these for
@@ -157,7 +157,7 @@ class LogDistanceModel:
 
     def sample(self, features: PathFeatures, beacons: BeaconTensors, generator: torch.Generator | None = None
                ) -> torch.Tensor:
-        return self.sample_from_terms(self.mean_db(features, beacons), beacons.assignment, generator)
+        return self.sample_from_terms(self.path_terms(features, beacons), beacons.assignment, generator)
 
     def path_terms(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
         """The noise-free part of a reading per (point, beacon): the mean RSS in dB before the floor, (P, L)."""
