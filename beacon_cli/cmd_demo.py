@@ -13,7 +13,9 @@ def register(subparsers) -> None:
                                           "localizer and recorder nodes as processes on their own ROS domain, drive "
                                           "the robot, then evaluate the bag and write runs/<timestamp>/.")
     p.add_argument("--floorplan", default="office", help="floor plan: shipped name or file (default office)")
-    p.add_argument("--duration", type=positive_float, default=60.0, help="seconds of robot motion (default 60)")
+    p.add_argument("--duration", type=positive_float, default=60.0, help="seconds to run once every localizer is publishing (default 60)")
+    p.add_argument("--startup-timeout", type=positive_float, default=180.0,
+                   help="longest wait for every localizer's first pose before the run starts anyway (default 180)")
     p.add_argument("--skip-plan", action="store_true",
                    help="reuse the cached joint plan, or the shipped demo layout with a quickly trained network")
     p.add_argument("--plan-minutes", type=positive_float, default=3.0, help="joint planner budget (default 3)")
@@ -31,7 +33,8 @@ def run(args) -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     opts = DemoOptions(floorplan=args.floorplan, duration=args.duration, skip_plan=args.skip_plan,
                        out=Path(args.out) if args.out else None, plan_minutes=args.plan_minutes, seed=args.seed,
-                       domain=args.domain, cache=Path(args.cache))
+                       domain=args.domain, cache=Path(args.cache),
+                       startup_timeout=args.startup_timeout)
 
     def progress_factory(label):
         bar = ProgressBar(label)

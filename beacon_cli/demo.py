@@ -8,7 +8,9 @@ Steps (each printed as it runs):
    quickly trained network (also cached). A log-distance layout for the SBL/LSE localizers comes from the grid
    planner.
 2. run — ``config/graphs/demo.yaml`` through :mod:`beacon_cli.launcher` on a ROS domain of its own: two field nodes,
-   four localizers, the recorder; the running error of every localizer is printed every few seconds.
+   four localizers, the recorder; ``--duration`` seconds are counted from the moment every localizer has published
+   its first pose (start-up on a loaded machine takes a while), and the running error of every localizer is printed
+   every few seconds.
 3. stop — every node is stopped (recorder last) and the bag is closed.
 4. report — ``beacon bag-eval`` on the bag, then ``runs/<timestamp>/`` with report.json, report.md and pictures.
 
@@ -49,6 +51,7 @@ class DemoOptions:
     cache: Path = Path("runs/.cache")
     ld_beacons: int = 10
     quiet: bool = False
+    startup_timeout: float = 180.0
 
 
 def say(message: str) -> None:
@@ -208,6 +211,11 @@ class LiveMonitor:
                 p = msg.pose.pose.position
                 self.errors[pose_topic].add(math.hypot(p.x - truth[0], p.y - truth[1]))
 
+    def waiting_for(self) -> list[str]:
+        """Pose topics that have not yet delivered a pose paired with its ground truth."""
+        with self.lock:
+            return [topic for topic, e in self.errors.items() if e.count == 0]
+
     def line(self, elapsed: float) -> str:
         with self.lock:
             parts = [f"{topic.rsplit('/', 1)[-1].replace('pose_', '')} "
@@ -227,6 +235,22 @@ class LiveMonitor:
 # ---- the whole demo -------------------------------------------------------------------------------------------------
 def choose_domain() -> int:
     return 1 + (os.getpid() * 13 + int(time.time())) % 100
+
+
+def wait_until_publishing(launcher, monitor: LiveMonitor, timeout: float) -> None:
+    """Block until every localizer has published a pose, so ``--duration`` counts localization, not start-up.
+
+    Nodes import torch and build their grids first; on a loaded machine that takes seconds. After ``timeout`` the run
+    goes on with a warning naming the silent topics (their report rows will say how little they delivered).
+    """
+    t0 = time.monotonic()
+    while (silent := monitor.waiting_for()):
+        launcher.check()
+        if time.monotonic() - t0 > timeout:
+            say(f"[run] warning: no pose yet on {', '.join(silent)} after {timeout:.0f} s; running anyway")
+            return
+        time.sleep(0.1)
+    say(f"[run] all localizers publishing after {time.monotonic() - t0:.1f} s")
 
 
 def run_demo(opts: DemoOptions, progress_factory) -> Path:
@@ -256,6 +280,7 @@ def run_demo(opts: DemoOptions, progress_factory) -> Path:
     try:
         launcher.start()
         monitor = LiveMonitor(truth_topics)
+        wait_until_publishing(launcher, monitor, opts.startup_timeout)
         t0 = time.monotonic()
         next_print = t0 + 5.0
         while time.monotonic() - t0 < opts.duration:

@@ -461,6 +461,8 @@ class LocalizerNode(Node):
             try:
                 self._process(readings, active, pending)
             except Exception as exc:  # noqa: BLE001 - one bad batch must not stop the node
+                if not self.context.ok():
+                    return  # Ctrl-C shut the context down before destroy_node stopped this thread
                 with self.stats.lock:
                     self.stats.failed += len(readings)
                 self.warn("estimate", f"estimation failed on a batch of {len(readings)}: {exc}")

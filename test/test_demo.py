@@ -35,7 +35,11 @@ def test_demo_runs_the_graph_and_writes_a_report(tmp_path, ros_domain):
     assert set(localizers) == set(RMSE_BOUNDS)
     for topic, bound in RMSE_BOUNDS.items():
         r = localizers[topic]
-        assert r["count"] >= 50, (topic, r)  # 10 Hz for 15 s, less start-up
+        assert r["count"] >= 50, (topic, r)  # 10 Hz for 15 s once every localizer publishes
         assert r["rmse"] < bound, (topic, r)
+    assert "all localizers publishing after" in proc.stdout
+    for log in (out / "logs").glob("*.log"):  # stopping is quiet: no traceback, no publish on a dead context
+        text = log.read_text()
+        assert "Traceback" not in text and "estimation failed" not in text, (log.name, text[-2000:])
     md = (out / "report.md").read_text()
     assert all(t in md for t in RMSE_BOUNDS) and "![error_cdf](error_cdf.png)" in md
