@@ -164,8 +164,10 @@ class Launcher:
 
     def command(self, spec: NodeSpec) -> list[str]:
         module, func = entry_points()[spec.executable].split(":")
-        cmd = [sys.executable, "-c", f"import sys; from {module} import {func}; sys.exit({func}())", "--ros-args",
-               "-r", f"__node:={spec.name}"]
+        # A stop that arrives while the node is still importing its modules is a clean stop, not a traceback.
+        program = (f"import sys\ntry:\n    from {module} import {func}\nexcept KeyboardInterrupt:\n    sys.exit(0)\n"
+                   f"sys.exit({func}())")
+        cmd = [sys.executable, "-c", program, "--ros-args", "-r", f"__node:={spec.name}"]
         if spec.namespace:
             cmd += ["-r", f"__ns:=/{spec.namespace.strip('/')}"]
         for pf in spec.parameters:

@@ -137,6 +137,17 @@ def test_launcher_runs_renamed_remapped_nodes_and_stops_them_cleanly(tmp_path, r
 
 
 @pytest.mark.ros
+def test_a_node_stopped_while_still_importing_exits_cleanly(tmp_path, ros_domain):
+    graph = load_graph(_write(tmp_path, "nodes:\n  - {name: early, executable: field_node}\n"))
+    launcher = Launcher(graph, tmp_path / "logs").start()
+    time.sleep(0.3)  # the node is importing numpy/torch/scipy: SIGINT lands inside an import
+    assert launcher.running[0].process.poll() is None
+    codes = launcher.stop()
+    log = (tmp_path / "logs" / "early.log").read_text()
+    assert codes == {"early": 0} and "Traceback" not in log, log
+
+
+@pytest.mark.ros
 def test_launcher_reports_a_node_that_dies(tmp_path, ros_domain):
     graph = load_graph(_write(tmp_path, "nodes:\n  - name: broken\n    executable: field_node\n"
                                         "    params: {floorplan: /nonexistent/plan.yaml}\n"))
