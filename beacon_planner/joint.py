@@ -57,6 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--device", default=None, metavar="DEV", help="torch device for training, e.g. cpu (default) or cuda")
     add("--precision", default=None, choices=["auto", "float32", "bfloat16"],
         help="training arithmetic: bfloat16 autocast is ~3x faster where the hardware has it (auto, default)")
+    add("--hard-fraction", type=float, default=None, metavar="F",
+        help="budget fraction at which the layout is frozen to its argmax (default 0.3; profile paper: 0.9)")
+    add("--search", type=float, default=None, metavar="F",
+        help="budget fraction of the Bayes-scored layout search right after freezing (default 0.4; profile "
+             "paper: 0, the paper's recipe)")
     add("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings)")
 
 
@@ -76,10 +81,26 @@ def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None
         raise ConfigError("--device", None, f"{device}: CUDA is not available on this machine")
     if max_beacons is not None and max_beacons < 1:
         raise ConfigError("--beacons", None, f"must be >= 1, got {max_beacons}")
+    paper = profile_name == "paper"
+    hard = _fraction(options.get("hard_fraction"), 0.9 if paper else 0.3, "--hard-fraction")
+    search = _fraction(options.get("search"), 0.0 if paper else 0.4, "--search")
+    if hard + search > 1.0:
+        raise ConfigError("--search", None, f"--hard-fraction {hard:g} + --search {search:g} exceed the budget (1)")
     return TrainConfig(profile=PROFILES[profile_name], budget=budget, reg=RegSchedule.parse(options.get("reg") or
                                                                                              "anneal"),
-                       max_beacons=max_beacons, seed=int(seed), device=device,
-                       precision=options.get("precision") or "auto")
+                       hard_fraction=hard, search_fraction=search, max_beacons=max_beacons, seed=int(seed),
+                       device=device, precision=options.get("precision") or "auto")
+
+
+def _fraction(value, default: float, flag: str) -> float:
+    value = default if value is None else value
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(flag, None, f"must be a number in [0, 1], got {value!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(flag, None, f"must be in [0, 1], got {value:g}")
+    return value
 
 
 @dataclass
@@ -179,7 +200,8 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
     trained = finish_model(trainer.network, scene, config, training_record(config, trainer))
     artifacts = _write_artifacts(out, trainer, trained, scene)
     summary = {"beacons": layout.count, "heldout_rmse": trained.heldout["rmse"], "iterations": trainer.iteration,
-               "training_seconds": round(trainer.seconds, 1), "complete": complete}
+               "training_seconds": round(trainer.seconds, 1), "complete": complete,
+               "search": None if trainer.search_result is None else trainer.search_result.summary()}
     layout = layout.with_metadata(heldout_rmse=round(trained.heldout["rmse"], 6), iterations=trainer.iteration,
                                   training_seconds=round(trainer.seconds, 1), complete=complete,
                                   profile=config.profile.name, reg=request.options.get("reg") or "anneal")

@@ -16,7 +16,12 @@ time budget), so a short run follows the same course as a long one:
   iterations gamma = growth / T^2 (the authors' code: growth 125 over T = 1e6, i.e. gamma = 1.25e-10).
 * regularizer weight lambda(f) = lambda0 * decay^(periods * f) (paper: 0.2, decay 0.25 every 100k of 1e6 iterations,
   so periods = 10), or a fixed lambda.
-* for f >= hard_fraction (paper: 0.9) the layout is frozen to its argmax and the localizer alone is trained on it.
+* for f >= hard_fraction (paper: 0.9; ours 0.3) the layout is frozen to its argmax and the localizer alone is trained
+  on it.
+* layout search (beyond the paper, ``search_fraction`` of the budget right after hardening; ours 0.4, the paper's
+  recipe 0): the argmax layout is improved by a greedy local search scored by the grid-Bayes estimator
+  (:mod:`beacon_planner.layout_search`) before the localizer trains on it. Measured on Map 1 (one thread, 4 minutes
+  of search from a 5-minute joint layout): the layout's bayes RMSE 0.0498 -> 0.0315 on fresh readings.
 * learning rate: constant, then (``fast`` profile) a cosine decay to 5 % over the hard phase.
 
 Training matmuls run under a bfloat16 autocast where the hardware makes that fast (``TrainConfig.precision``);
@@ -53,6 +58,7 @@ from beacon_sim.scene import Scene
 
 from .base import NullProgress, Progress
 from .calibration import fit_covariance_table
+from .layout_search import LayoutScorer, SearchConfig, SearchResult, search_layout
 from .netfile import TrainedModel, scene_fingerprint
 from .networks import Localizer, NetworkSpec, build_localizer
 
@@ -185,7 +191,9 @@ class TrainConfig:
     budget: Budget = Budget(minutes=15.0)
     temperature: TemperatureSchedule = TemperatureSchedule()
     reg: RegSchedule = RegSchedule()
-    hard_fraction: float = 0.9
+    hard_fraction: float = 0.3
+    search_fraction: float = 0.4  # joint: budget share of the layout search after hardening (0: none, the paper's)
+    search: SearchConfig = SearchConfig()
     max_beacons: int | None = None  # joint: keep at most this many sites (highest beacon probability) when hardening
     seed: int = 0
     device: str = "cpu"
@@ -389,6 +397,8 @@ class Trainer:
         self.hard_channels: torch.Tensor | None = None
         self.history: list[TrainingRow] = []
         self._recent: list[tuple[float, float]] = []
+        self.search_result: SearchResult | None = None
+        self.searched = not self.joint or config.search_fraction <= 0
 
     # ---- state ---------------------------------------------------------------------------------------------------
     @property
@@ -417,6 +427,35 @@ class Trainer:
             return
         self.hard_sites, self.hard_channels = self.site_weights.hard(self.config.max_beacons)
         self.site_weights.weight.requires_grad_(False)
+
+    def search_evaluations(self) -> int | None:
+        """With an iteration-only budget the search is counted in evaluations (one costs about ten steps on an NBP
+        map), so a seed still fixes the result; with a time budget it runs until its share of the time is spent."""
+        budget = self.config.budget
+        if budget.minutes is not None:
+            return None
+        return max(1, round(self.config.search_fraction * budget.iterations / 10))
+
+    def run_search(self, progress: Progress, should_stop: Callable[[], bool]) -> None:
+        """Improve the hard layout with the Bayes-scored local search; keeps the best layout found when stopped."""
+        cfg = self.config
+        scorer = LayoutScorer(self.plan, self.model, self.sites.cpu().numpy().astype(float), self.channels,
+                              cfg.search, seed=cfg.seed, device=self.device)
+        last = [0.0]
+
+        def report(done: int, score: float) -> None:
+            now = time.monotonic()
+            if now - last[0] >= 1.0:
+                last[0] = now
+                progress(self.fraction, f"layout search: {done} evaluations, bayes RMSE {score:.4f}")
+
+        result = search_layout(scorer, self.hard_sites.cpu().numpy(), self.hard_channels.cpu().numpy(),
+                               seed=cfg.seed, max_beacons=cfg.max_beacons, evaluations=self.search_evaluations(),
+                               should_stop=should_stop, report=report)
+        self.hard_sites = torch.as_tensor(result.sites, device=self.device)
+        self.hard_channels = torch.as_tensor(result.channels, device=self.device)
+        self.search_result = result
+        self.searched = True
 
     # ---- one step --------------------------------------------------------------------------------------------------
     def batch_loss(self, f: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -522,6 +561,18 @@ class Trainer:
                 self._recent.append(self.step())
                 now = time.monotonic()
                 self.seconds = base_seconds + (now - start)
+                if self.hardened and not self.searched:
+                    self._report(progress, self.log_row())
+                    end = cfg.hard_fraction + cfg.search_fraction
+
+                    def stop_search() -> bool:
+                        self.seconds = base_seconds + (time.monotonic() - start)
+                        return self.fraction >= end or progress.cancelled() or interrupt.requested
+
+                    self.run_search(progress, stop_search)
+                    now = time.monotonic()
+                    self.seconds = base_seconds + (now - start)
+                    was_hard = False  # log a row for the searched layout
                 if ((every_it and self.iteration % every_it == 0) or (every_s and self.seconds - last_eval_s >= every_s)
                         or was_hard != self.hardened or self.fraction >= 1.0):
                     last_eval_s = self.seconds
@@ -555,6 +606,8 @@ class Trainer:
             "hard_channels": None if self.hard_channels is None else self.hard_channels.cpu(),
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
+            "searched": self.searched,
+            "search": None if self.search_result is None else self.search_result.summary(),
             "history": [asdict(r) for r in self.history],
         }
 
@@ -599,6 +652,12 @@ class Trainer:
         self.generator.set_state(state["generator"])
         self.iteration = int(state["iteration"])
         self.seconds = float(state["seconds"])
+        self.searched = bool(state.get("searched", self.searched))
+        if state.get("search") is not None:
+            summary = state["search"]
+            self.search_result = SearchResult(self.hard_sites.cpu().numpy(), self.hard_channels.cpu().numpy(),
+                                              summary["initial_score"], summary["score"], summary["evaluations"],
+                                              summary["accepted"])
         self.history = [TrainingRow(**r) for r in state["history"]]
 
 
@@ -639,7 +698,9 @@ def finish_model(network: Localizer, scene: Scene, config: TrainConfig, training
 def training_record(config: TrainConfig, trainer: Trainer) -> dict:
     return plain_data({"profile": asdict(config.profile), "budget": asdict(config.budget),
                    "temperature": asdict(config.temperature), "reg": asdict(config.reg),
-                   "hard_fraction": config.hard_fraction, "seed": config.seed, "pool_size": config.pool,
+                   "hard_fraction": config.hard_fraction, "search_fraction": config.search_fraction,
+                   "search": None if trainer.search_result is None else trainer.search_result.summary(),
+                   "seed": config.seed, "pool_size": config.pool,
                    "autocast": str(trainer.autocast),
                    "iterations": trainer.iteration, "seconds": round(trainer.seconds, 3),
                    "complete": trainer.fraction >= 1.0})

@@ -57,7 +57,8 @@ def run_method(method: str, plan, profile, map_ref: str, out_dir: Path, args, be
     from beacon_planner.base import PlanRequest, run_planner
     from beacon_planner.joint import train_for_layout
 
-    options = {"minutes": args.minutes, "profile": args.profile, "reg": args.reg, "device": args.device}
+    options = {"minutes": args.minutes, "profile": args.profile, "reg": args.reg, "device": args.device,
+               "search": args.search, "hard_fraction": args.hard_fraction}
     request = PlanRequest(plan, profile, map_ref, profile.name, out_dir, beacons=beacons, seed=args.seed,
                           options=options)
     start = time.monotonic()
@@ -114,6 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-cap", dest="cap", action="store_false",
                         help="let the joint planner keep any number of beacons (default: at most the paper's count "
                              "for the map, 25 / 35 / 43, the goal's 'no more beacons')")
+    parser.add_argument("--search", type=float, default=None,
+                        help="joint: budget fraction of the Bayes-scored layout search (default: the planner's)")
+    parser.add_argument("--hard-fraction", type=float, default=None,
+                        help="joint: budget fraction at which the layout is frozen (default: the planner's)")
+    parser.add_argument("--tag", default="", help="results file benchmarks/results/reproduce_nbp[-TAG].json, so "
+                                                  "runs in parallel (one core each) keep their own")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "nbp_bench")
     args = parser.parse_args(argv)
     if not MAPS.is_dir():
@@ -149,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "results.json").write_text(payload)
     results = ROOT / "benchmarks" / "results"
     results.mkdir(parents=True, exist_ok=True)
-    (results / "reproduce_nbp.json").write_text(payload)
+    (results / f"reproduce_nbp{'-' + args.tag if args.tag else ''}.json").write_text(payload)
     return 0
 
 

@@ -11,6 +11,7 @@ import torch
 
 from beacon_planner import joint
 from beacon_planner.base import NullProgress, PlanRequest, run_planner
+from beacon_planner.layout_search import SearchConfig
 from beacon_planner.training import (PROFILES, Budget, RegSchedule, SiteWeights, TemperatureSchedule, TrainConfig,
                                      Trainer, TrainingProfile, heldout_set, one_hot, rmse)
 from beacon_sim.errors import ConfigError
@@ -27,6 +28,9 @@ TINY = TrainingProfile(name="tiny", network={"kind": "mlp", "width": 64, "depth"
                        optimizer="adam", lr=5e-3, site_lr=2e-2, batch_size=256, pool_size=4000)
 
 
+TINY_SEARCH = SearchConfig(test_points=500, rounds_of_points=2, refresh_every=40, grid_step=0.02)
+
+
 def tiny_plan() -> FloorPlan:
     """1 x 0.7 floor, one interior wall, a 6 x 5 candidate grid (30 sites)."""
     walls = np.array([[0, 0, 1, 0], [1, 0, 1, .7], [1, .7, 0, .7], [0, .7, 0, 0], [0.5, 0, 0.5, 0.4]], float)
@@ -37,7 +41,7 @@ def tiny_plan() -> FloorPlan:
 
 def tiny_config(iterations: int = 300, **changes) -> TrainConfig:
     base = TrainConfig(profile=TINY, budget=Budget(iterations=iterations), eval_points=500,
-                       calibration_points=6000, test_points=3000, evaluations=10)
+                       calibration_points=6000, test_points=3000, evaluations=10, search=TINY_SEARCH)
     return replace(base, **changes)
 
 

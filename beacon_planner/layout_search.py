@@ -1,0 +1,177 @@
+"""Local search over a hard layout, scored by the grid-Bayes estimator (beyond the papers).
+
+The soft relaxation of the joint planner (Schaff et al.) settles the beacon count and a rough layout early; its
+argmax is then a good start, not a local optimum. This module improves it directly: a hard layout (sites of the
+candidate grid and 0-based channels) is scored by the RMSE of the ``bayes`` estimator's posterior mean over a fixed
+set of test readings,
+
+    score(layout) = sqrt( mean_n || E[v | s_n; layout] - v_n ||^2 ),   s_n ~ model(v_n; layout)
+
+where the posterior lives on the estimator's grid and uses the model's own measurement likelihood
+(:class:`beacon_localizer.bayes.MeasurementModel`); the readings come from the model's ``sample_from_terms`` over all
+candidate sites with a generator re-seeded per evaluation (common random numbers: every site keeps its phases and
+every channel its noise whatever the layout, so two layouts' scores differ by the layout, not by luck). The trained network of a layout ends close to this
+estimator on it (measured: within 1-3 %), so the score is what the planner's output will achieve.
+
+Moves, each kept only when the score improves (greedy hill climbing): give one beacon another channel, move one
+beacon to a free candidate site within ``neighbour_radius`` candidate spacings, or (while the layout has fewer than
+``max_beacons``) add a beacon at a free site. Every ``refresh_every`` evaluations the test readings are redrawn
+(another slice of test points, another draw seed) and the current layout rescored, so the search does not fit one set
+of readings.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from beacon_localizer.bayes import MeasurementModel
+from beacon_localizer.grids import default_step, position_grid
+from beacon_sim.floorplan import FloorPlan
+from beacon_sim.geometry import path_features
+from beacon_sim.propagation import BeaconTensors, PropagationModel
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    # Many readings on a coarse posterior grid rank layouts better than few on a fine one: from one Map 1 layout, 3
+    # minutes of search ended at a fresh bayes RMSE of 0.0363 (6000 readings, 1/50 grid) vs 0.0404 (1500, 1/100).
+    test_points: int = 6000  # readings per evaluation
+    rounds_of_points: int = 2  # the test points are drawn once for this many refreshes
+    refresh_every: int = 300  # evaluations between fresh test readings
+    channel_move: float = 0.4  # probability that a move changes a channel (else: relocate, or add when allowed)
+    add_move: float = 0.2  # probability of an add move while below max_beacons
+    neighbour_radius: float = 2.3  # relocation radius, in candidate-grid spacings
+    grid_step: float | None = None  # the scoring posterior's grid (default: 1/50 of the floor's longer side)
+    batch: int = 500  # readings per likelihood block
+
+
+@dataclass
+class SearchResult:
+    sites: np.ndarray  # (K,) candidate indices
+    channels: np.ndarray  # (K,) 0-based
+    initial_score: float
+    score: float  # on the last set of test readings
+    evaluations: int
+    accepted: int
+
+    def summary(self) -> dict:
+        return {"evaluations": self.evaluations, "accepted": self.accepted, "beacons": int(len(self.sites)),
+                "initial_score": round(self.initial_score, 6), "score": round(self.score, 6)}
+
+
+class LayoutScorer:
+    """Scores hard layouts over a fixed candidate set (path features to every candidate computed once)."""
+
+    def __init__(self, plan: FloorPlan, model: PropagationModel, candidates: np.ndarray, channels: int,
+                 config: SearchConfig = SearchConfig(), *, seed: int = 0, device: str | torch.device = "cpu"):
+        self.plan, self.model, self.channels, self.config = plan, model, channels, config
+        self.device = torch.device(device)
+        self.candidates = np.asarray(candidates, dtype=float).reshape(-1, 2)
+        grid = position_grid(plan, config.grid_step or 2.0 * default_step(plan))
+        self.grid_points = torch.as_tensor(grid.points, dtype=torch.float64, device=self.device)
+        self.grid_features = path_features(plan, grid.points, self.candidates, dtype=torch.float64,
+                                           device=self.device)
+        points = plan.sample_free(config.test_points * config.rounds_of_points, np.random.default_rng([seed, 31]))
+        self.all_points = torch.as_tensor(points, dtype=torch.float64, device=self.device)
+        everywhere = BeaconTensors(torch.as_tensor(self.candidates, dtype=torch.float64, device=self.device),
+                                   torch.zeros((len(self.candidates), channels), dtype=torch.float64,
+                                               device=self.device),
+                                   torch.zeros(len(self.candidates), dtype=torch.float64, device=self.device))
+        self.all_terms = model.path_terms(path_features(plan, points, self.candidates, dtype=torch.float64,
+                                                        device=self.device), everywhere)
+        self.seed = seed
+        self.round = 0
+
+    def next_round(self) -> None:
+        """Switch to the next slice of test points and draw seed."""
+        self.round += 1
+
+    def _test_slice(self) -> slice:
+        n = self.config.test_points
+        start = (self.round % self.config.rounds_of_points) * n
+        return slice(start, start + n)
+
+    @torch.no_grad()
+    def score(self, sites: np.ndarray, channels: np.ndarray) -> float:
+        """Posterior-mean RMSE of the layout (``sites`` candidate indices, 0-based ``channels``) on this round's
+        test readings."""
+        index = torch.as_tensor(np.asarray(sites, dtype=np.int64), device=self.device)
+        assignment = torch.zeros((len(index), self.channels), dtype=torch.float64, device=self.device)
+        assignment[torch.arange(len(index), device=self.device),
+                   torch.as_tensor(np.asarray(channels, dtype=np.int64), device=self.device)] = 1.0
+        beacons = BeaconTensors(torch.as_tensor(self.candidates[np.asarray(sites)], dtype=torch.float64,
+                                                device=self.device),
+                                assignment, torch.zeros(len(index), dtype=torch.float64, device=self.device))
+        # Readings drawn over every candidate site (unused ones with an all-zero assignment row) from a re-seeded
+        # generator: each site keeps its random phase whatever the layout, so layouts differ by placement, not luck.
+        full = torch.zeros((len(self.candidates), self.channels), dtype=torch.float64, device=self.device)
+        full[index] = assignment
+        part = self._test_slice()
+        generator = torch.Generator(device=self.device)
+        generator.manual_seed(self.seed * 1_000_003 + self.round)
+        rss = self.model.sample_from_terms(self.all_terms[part], full, generator)
+        truth = self.all_points[part]
+        measurement = MeasurementModel(self.model, beacons, device=self.device)
+        tables = measurement.tables(self.grid_features.columns(index))
+        total = 0.0
+        for start in range(0, len(rss), self.config.batch):
+            w = torch.softmax(measurement.log_likelihood(rss[start:start + self.config.batch], tables), dim=1)
+            total += float(((w @ self.grid_points - truth[start:start + self.config.batch]) ** 2).sum())
+        return math.sqrt(total / len(rss))
+
+
+def neighbour_table(candidates: np.ndarray, radius: float) -> list[np.ndarray]:
+    """For each candidate, the other candidates within ``radius`` candidate spacings (the smallest pairwise
+    distance)."""
+    tree = cKDTree(candidates)
+    spacing = float(tree.query(candidates, k=2)[0][:, 1].min()) if len(candidates) > 1 else 1.0
+    return [np.array(sorted(set(n) - {i}), dtype=np.int64)
+            for i, n in enumerate(tree.query_ball_point(candidates, radius * spacing))]
+
+
+def search_layout(scorer: LayoutScorer, sites: np.ndarray, channels: np.ndarray, *, seed: int,
+                  max_beacons: int | None = None, evaluations: int | None = None,
+                  should_stop: Callable[[], bool] = lambda: False,
+                  report: Callable[[int, float], None] | None = None) -> SearchResult:
+    """Greedy local search from (``sites``, ``channels``) until ``evaluations`` scores (None: no limit) or
+    ``should_stop()`` (a deadline, a cancel flag). Deterministic for a given seed and evaluation count."""
+    cfg = scorer.config
+    rng = np.random.default_rng([seed, 41])
+    neighbours = neighbour_table(scorer.candidates, cfg.neighbour_radius)
+    sites, channels = np.asarray(sites, dtype=np.int64).copy(), np.asarray(channels, dtype=np.int64).copy()
+    current = initial = scorer.score(sites, channels)
+    done = accepted = 0
+    while (evaluations is None or done < evaluations) and not should_stop() and len(sites):
+        if done and done % cfg.refresh_every == 0:
+            scorer.next_round()
+            current = scorer.score(sites, channels)
+        trial_sites, trial_channels = sites.copy(), channels.copy()
+        occupied = set(sites.tolist())
+        can_add = max_beacons is not None and len(sites) < max_beacons and len(sites) < len(scorer.candidates)
+        if can_add and rng.random() < cfg.add_move:
+            free = np.setdiff1d(np.arange(len(scorer.candidates)), sites)
+            trial_sites = np.append(trial_sites, rng.choice(free))
+            trial_channels = np.append(trial_channels, rng.integers(scorer.channels))
+        elif scorer.channels > 1 and rng.random() < cfg.channel_move:
+            i = rng.integers(len(sites))
+            trial_channels[i] = (trial_channels[i] + rng.integers(1, scorer.channels)) % scorer.channels
+        else:
+            i = rng.integers(len(sites))
+            options = [j for j in neighbours[sites[i]] if j not in occupied]
+            if not options:
+                continue
+            trial_sites[i] = rng.choice(options)
+        value = scorer.score(trial_sites, trial_channels)
+        done += 1
+        if value < current:
+            current, sites, channels = value, trial_sites, trial_channels
+            accepted += 1
+        if report is not None:
+            report(done, current)
+    order = np.argsort(sites, kind="stable")
+    return SearchResult(sites[order], channels[order], initial, current, done, accepted)

@@ -1,0 +1,116 @@
+"""The Bayes-scored layout search: its score is the bayes estimator's RMSE, moves only help, the trainer runs it."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from beacon_localizer.bayes import GridBayesEstimator
+from beacon_planner import joint
+from beacon_planner.layout_search import LayoutScorer, SearchConfig, neighbour_table, search_layout
+from beacon_planner.training import Trainer
+from beacon_sim.errors import ConfigError
+from beacon_sim.layout import Layout
+from beacon_sim.scene import Scene, find_profile
+
+from test_joint import single_torch_thread, tiny_config, tiny_plan  # noqa: F401 (autouse fixture)
+
+pytestmark = pytest.mark.timeout(120)
+SMALL = SearchConfig(test_points=300, rounds_of_points=2, refresh_every=40, grid_step=0.02)
+
+
+@pytest.fixture(scope="module")
+def scorer() -> LayoutScorer:
+    plan = tiny_plan()
+    return LayoutScorer(plan, find_profile("nbp_paper").model, plan.candidates, 8, SMALL, seed=3)
+
+
+def test_score_is_the_bayes_estimators_rmse_on_the_same_readings(scorer):
+    plan, profile = tiny_plan(), find_profile("nbp_paper")
+    sites, channels = np.array([0, 7, 14, 22, 29]), np.array([0, 1, 2, 1, 3])
+    layout = Layout(positions=plan.candidates[sites], channel=channels, tx_power_db=np.zeros(5), channels=8)
+    estimator = GridBayesEstimator(Scene(plan, profile, layout), grid_step=SMALL.grid_step)
+    assignment = torch.zeros((len(plan.candidates), 8), dtype=torch.float64)  # every site; unused rows zero
+    assignment[torch.as_tensor(sites), torch.as_tensor(channels)] = 1.0
+    gen = torch.Generator()
+    gen.manual_seed(scorer.seed * 1_000_003 + scorer.round)
+    part = slice(0, SMALL.test_points)
+    rss = profile.model.sample_from_terms(scorer.all_terms[part], assignment, gen)
+    truth = scorer.all_points[part].numpy()
+    est = estimator.estimate(rss.numpy()).position
+    expected = float(np.sqrt(np.mean(np.sum((est - truth) ** 2, axis=1))))
+    assert scorer.score(sites, channels) == pytest.approx(expected, rel=1e-9)
+    assert scorer.score(sites, channels) == scorer.score(sites, channels)  # common random numbers
+    order = np.array([3, 0, 4, 1, 2])
+    assert scorer.score(sites[order], channels[order]) == pytest.approx(expected, rel=1e-12)  # order plays no part
+
+
+def test_neighbours_are_the_sites_within_the_radius():
+    grid = np.array([[x, y] for x in range(3) for y in range(3)], float)
+    table = neighbour_table(grid, 1.5)
+    assert sorted(table[4].tolist()) == [0, 1, 2, 3, 5, 6, 7, 8]  # centre: all eight
+    assert sorted(table[0].tolist()) == [1, 3, 4]  # corner: its three
+    assert sorted(neighbour_table(grid, 1.0)[0].tolist()) == [1, 3]
+
+
+def test_search_improves_a_bad_layout_and_keeps_the_count(scorer):
+    plan = tiny_plan()
+    corner = np.argsort(np.hypot(*plan.candidates.T))[:4]  # four beacons crowded in one corner, one channel
+    channels = np.zeros(4, dtype=np.int64)
+    scorer.round = 0
+    start = scorer.score(corner, channels)
+    result = search_layout(scorer, corner, channels, seed=0, evaluations=35)  # no refresh within 35
+    assert result.evaluations == 35 and result.accepted >= 3
+    assert len(result.sites) == 4 and len(set(result.sites.tolist())) == 4
+    assert result.initial_score == pytest.approx(start)
+    assert result.score < 0.8 * start
+    scorer.round = 0
+    assert scorer.score(result.sites, result.channels) == pytest.approx(result.score)
+    again = search_layout(replace_round(scorer), corner, channels, seed=0, evaluations=35)
+    assert np.array_equal(again.sites, result.sites) and np.array_equal(again.channels, result.channels)
+
+
+def replace_round(scorer: LayoutScorer) -> LayoutScorer:
+    scorer.round = 0
+    return scorer
+
+
+def test_add_moves_fill_up_to_max_beacons_and_no_further(scorer):
+    scorer.round = 0
+    result = search_layout(scorer, np.array([3, 26]), np.array([0, 1]), seed=1, max_beacons=4, evaluations=60)
+    assert 2 < len(result.sites) <= 4
+    scorer.round = 0
+    same = search_layout(scorer, np.array([3, 26]), np.array([0, 1]), seed=1, evaluations=60)
+    assert len(same.sites) == 2
+
+
+def test_trainer_searches_after_hardening_and_outputs_the_searched_layout():
+    plan = tiny_plan()
+    model = find_profile("nbp_paper").model
+    config = replace(tiny_config(300), search=SMALL)
+    trainer = Trainer(plan, model, plan.candidates, 8, config)
+    assert trainer.search_evaluations() == round(0.4 * 300 / 10)
+    trainer.run()
+    result = trainer.search_result
+    assert result is not None and result.evaluations == trainer.search_evaluations()
+    sites, channels = trainer.current_hard_layout()
+    assert np.array_equal(sites.numpy(), result.sites) and np.array_equal(channels.numpy(), result.channels)
+    assert result.score <= result.initial_score or result.evaluations >= SMALL.refresh_every
+    off = Trainer(plan, model, plan.candidates, 8, replace(config, search_fraction=0.0))
+    off.run()
+    assert off.search_result is None
+
+
+def test_search_flags_parse_and_bad_values_are_config_errors():
+    config = joint.config_from_options({"iterations": 10, "search": 0.3, "hard_fraction": 0.4})
+    assert config.search_fraction == 0.3 and config.hard_fraction == 0.4
+    fast, paper = joint.config_from_options({"iterations": 10}), joint.config_from_options({"iterations": 10,
+                                                                                           "profile": "paper"})
+    assert (fast.hard_fraction, fast.search_fraction) == (0.3, 0.4)
+    assert (paper.hard_fraction, paper.search_fraction) == (0.9, 0.0)  # the paper's recipe
+    for options, flag in (({"search": 1.5}, "--search"), ({"hard_fraction": -0.1}, "--hard-fraction"),
+                          ({"search": "lots"}, "--search"), ({"search": 0.6, "hard_fraction": 0.6}, "--search")):
+        with pytest.raises(ConfigError, match=flag):
+            joint.config_from_options({"iterations": 10, **options})
