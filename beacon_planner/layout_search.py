@@ -10,8 +10,9 @@ set of test readings,
 where the posterior lives on the estimator's grid and uses the model's own measurement likelihood
 (:class:`beacon_localizer.bayes.MeasurementModel`); the readings come from the model's ``sample_from_terms`` over all
 candidate sites with a generator re-seeded per evaluation (common random numbers: every site keeps its phases and
-every channel its noise whatever the layout, so two layouts' scores differ by the layout, not by luck). The trained network of a layout ends close to this
-estimator on it (measured: within 1-3 %), so the score is what the planner's output will achieve.
+every channel its noise whatever the layout, so two layouts' scores differ by the layout, not by luck). The
+network trained for a layout ends close to this estimator on it or below (Map 1 layouts, RMSE net / bayes: 0.0469 /
+0.0470, 0.0462 / 0.0476, 0.0368 / 0.0428), so a better score is a better planner output.
 
 Moves, each kept only when the score improves (greedy hill climbing): give one beacon another channel, move one
 beacon to a free candidate site within ``neighbour_radius`` candidate spacings, or (while the layout has fewer than

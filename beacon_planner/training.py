@@ -20,8 +20,9 @@ time budget), so a short run follows the same course as a long one:
   on it.
 * layout search (beyond the paper, ``search_fraction`` of the budget right after hardening; ours 0.4, the paper's
   recipe 0): the argmax layout is improved by a greedy local search scored by the grid-Bayes estimator
-  (:mod:`beacon_planner.layout_search`) before the localizer trains on it. Measured on Map 1 (one thread, 4 minutes
-  of search from a 5-minute joint layout): the layout's bayes RMSE 0.0498 -> 0.0315 on fresh readings.
+  (:mod:`beacon_planner.layout_search`) before the localizer trains on it. Measured on Map 1 (15 minutes on one
+  core, 25 beacons): the search takes the layout's bayes score from ~0.050 to ~0.033 and the final network's RMSE
+  is 0.031-0.032, against 0.041-0.045 with the paper's recipe in the same time.
 * learning rate: constant, then (``fast`` profile) a cosine decay to 5 % over the hard phase.
 
 Training matmuls run under a bfloat16 autocast where the hardware makes that fast (``TrainConfig.precision``);
