@@ -2,8 +2,8 @@
 """Benchmark: Schaff et al.'s Table I setting on the NBP maps (not a test; minutes to hours of CPU).
 
 For each map: the joint planner (``--minutes`` of training) and, with ``--baselines``, the handcrafted layouts A and B
-(``grid-a``, ``grid-b``) with a localizer trained for them for the same time, also scored with the training-free
-``bayes`` estimator (the practical floor for a fixed layout). Every result is measured as the paper does, on
+(``grid-a``, ``grid-b``) with a localizer trained for them for the same time, also scored with the paper's ``knn``
+baseline and the training-free ``bayes`` estimator (the practical floor for a fixed layout). Every result is measured as the paper does, on
 ``--locations`` test locations x ``--samples`` readings each (2000 x 20, seed ``--test-seed``) through the ``net``
 estimator as a user would run it: RMSE, worst-case RMSE (sqrt of the mean over locations of the largest squared error
 of its readings), failure rates at 0.1 / 0.2 / 0.5. ``--seeds`` repeats the training for a mean and spread. Prints
@@ -72,7 +72,7 @@ def format_row(r: dict) -> str:
     paper = PAPER.get((r["map"], r["method"])) if r["profile"] == "nbp_paper" else None
     ref = "" if paper is None else f"  | paper RMSE {paper[0]:.4f}" + (f" worst {paper[1]:.4f}" if paper[1] else "") + \
         f" ({paper[2]} beacons)"
-    bayes = f"  bayes {r['bayes_rmse']:.4f}" if "bayes_rmse" in r else ""
+    bayes = (f"  knn {r['knn_rmse']:.4f}  bayes {r['bayes_rmse']:.4f}" if "bayes_rmse" in r else "")
     return (f"map {r['map']} {r['profile']} {r['method']:7s} seed {r['seed']}: {r['beacons']:4d} beacons  RMSE {r['rmse']:.4f}  "
             f"worst {r['worst_rmse']:.4f}  fail>0.1/0.2/0.5 {r['fail_0.1']:.3f}/{r['fail_0.2']:.3f}/{r['fail_0.5']:.3f}"
             f"{bayes}  ({r['wall_s']:.0f} s){ref}")
@@ -144,9 +144,11 @@ def main(argv: list[str] | None = None) -> int:
                 record = run_method(method, plan, profile, str(map_path), out_dir, args, beacons=cap)
                 record.update(map=number, seed=seed, profile=profile.name,
                               **evaluate(out_dir, plan, profile, args.locations, args.samples, args.test_seed))
-                if method != "joint":  # the training-free reference for a fixed layout
-                    bayes = evaluate(out_dir, plan, profile, args.locations, args.samples, args.test_seed, "bayes")
-                    record["bayes_rmse"] = bayes["rmse"]
+                if method != "joint":  # the paper's kNN line and our training-free reference for a fixed layout
+                    for name in ("knn", "bayes"):
+                        other = evaluate(out_dir, plan, profile, args.locations, args.samples, args.test_seed, name)
+                        record[f"{name}_rmse"] = other["rmse"]
+                        record[f"{name}_worst_rmse"] = other["worst_rmse"]
                 rows.append(record)
                 print(format_row(record), flush=True)
     print(summary_table(rows))
