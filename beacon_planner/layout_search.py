@@ -7,7 +7,8 @@ set of test readings,
 
     score(layout) = sqrt( mean_n || E[v | s_n; layout] - v_n ||^2 ),   s_n ~ model(v_n; layout)
 
-where the posterior lives on the estimator's grid and uses the model's own measurement likelihood
+where the posterior lives on a grid of cells 1/50 of the floor's longer side (half the estimator's resolution: many
+readings on a coarse grid rank layouts better than few on a fine one, see SearchConfig) and uses the model's own measurement likelihood
 (:class:`beacon_localizer.bayes.MeasurementModel`); the readings come from the model's ``sample_from_terms`` over all
 candidate sites with a generator re-seeded per evaluation (common random numbers: every site keeps its phases and
 every channel its noise whatever the layout, so two layouts' scores differ by the layout, not by luck). The
