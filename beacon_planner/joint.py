@@ -201,7 +201,7 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
     artifacts = _write_artifacts(out, trainer, trained, scene)
     summary = {"beacons": layout.count, "heldout_rmse": trained.heldout["rmse"], "iterations": trainer.iteration,
                "training_seconds": round(trainer.seconds, 1), "complete": complete,
-               "search": None if trainer.search_result is None else trainer.search_result.summary()}
+               "search": trainer.search_summary}
     layout = layout.with_metadata(heldout_rmse=round(trained.heldout["rmse"], 6), iterations=trainer.iteration,
                                   training_seconds=round(trainer.seconds, 1), complete=complete,
                                   profile=config.profile.name, reg=request.options.get("reg") or "anneal")

@@ -35,7 +35,7 @@ from beacon_localizer.bayes import MeasurementModel
 from beacon_localizer.grids import default_step, position_grid
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.geometry import path_features
-from beacon_sim.propagation import BeaconTensors, PropagationModel
+from beacon_sim.propagation import BeaconTensors, PropagationModel, one_hot
 
 
 @dataclass(frozen=True)
@@ -103,9 +103,8 @@ class LayoutScorer:
         """Posterior-mean RMSE of the layout (``sites`` candidate indices, 0-based ``channels``) on this round's
         test readings."""
         index = torch.as_tensor(np.asarray(sites, dtype=np.int64), device=self.device)
-        assignment = torch.zeros((len(index), self.channels), dtype=torch.float64, device=self.device)
-        assignment[torch.arange(len(index), device=self.device),
-                   torch.as_tensor(np.asarray(channels, dtype=np.int64), device=self.device)] = 1.0
+        assignment = one_hot(torch.as_tensor(np.asarray(channels, dtype=np.int64), device=self.device),
+                             self.channels, torch.float64)
         beacons = BeaconTensors(torch.as_tensor(self.candidates[np.asarray(sites)], dtype=torch.float64,
                                                 device=self.device),
                                 assignment, torch.zeros(len(index), dtype=torch.float64, device=self.device))

@@ -54,7 +54,7 @@ from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, plain_data
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.geometry import path_features
 from beacon_sim.layout import Layout
-from beacon_sim.propagation import BeaconTensors, PropagationModel
+from beacon_sim.propagation import BeaconTensors, PropagationModel, one_hot
 from beacon_sim.scene import Scene
 
 from .base import NullProgress, Progress
@@ -299,13 +299,6 @@ class SiteWeights(torch.nn.Module):
         return sites, best[sites] - 1
 
 
-def one_hot(channels: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
-    out = torch.zeros((len(channels), count), dtype=dtype, device=channels.device)
-    if len(channels):
-        out[torch.arange(len(channels), device=channels.device), channels] = 1.0
-    return out
-
-
 # ---- the trainer -----------------------------------------------------------------------------------------------------
 class _DeferredInterrupt:
     """Turns the first Ctrl-C into a flag checked between steps (a second one interrupts at once). Only in the main
@@ -399,12 +392,20 @@ class Trainer:
         self.history: list[TrainingRow] = []
         self._recent: list[tuple[float, float]] = []
         self.search_result: SearchResult | None = None
-        self.searched = not self.joint or config.search_fraction <= 0
 
     # ---- state ---------------------------------------------------------------------------------------------------
     @property
     def fraction(self) -> float:
         return self.config.budget.fraction(self.iteration, self.seconds)
+
+    @property
+    def searched(self) -> bool:
+        """No search is due: a fixed layout, the search switched off, or done (also when it was stopped early)."""
+        return not self.joint or self.config.search_fraction <= 0 or self.search_result is not None
+
+    @property
+    def search_summary(self) -> dict | None:
+        return None if self.search_result is None else self.search_result.summary()
 
     @property
     def hardened(self) -> bool:
@@ -456,7 +457,6 @@ class Trainer:
         self.hard_sites = torch.as_tensor(result.sites, device=self.device)
         self.hard_channels = torch.as_tensor(result.channels, device=self.device)
         self.search_result = result
-        self.searched = True
 
     # ---- one step --------------------------------------------------------------------------------------------------
     def batch_loss(self, f: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -607,8 +607,7 @@ class Trainer:
             "hard_channels": None if self.hard_channels is None else self.hard_channels.cpu(),
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
-            "searched": self.searched,
-            "search": None if self.search_result is None else self.search_result.summary(),
+            "search": self.search_summary,
             "history": [asdict(r) for r in self.history],
         }
 
@@ -653,7 +652,6 @@ class Trainer:
         self.generator.set_state(state["generator"])
         self.iteration = int(state["iteration"])
         self.seconds = float(state["seconds"])
-        self.searched = bool(state.get("searched", self.searched))
         if state.get("search") is not None:
             summary = state["search"]
             self.search_result = SearchResult(self.hard_sites.cpu().numpy(), self.hard_channels.cpu().numpy(),
@@ -700,7 +698,7 @@ def training_record(config: TrainConfig, trainer: Trainer) -> dict:
     return plain_data({"profile": asdict(config.profile), "budget": asdict(config.budget),
                    "temperature": asdict(config.temperature), "reg": asdict(config.reg),
                    "hard_fraction": config.hard_fraction, "search_fraction": config.search_fraction,
-                   "search": None if trainer.search_result is None else trainer.search_result.summary(),
+                   "search": trainer.search_summary,
                    "seed": config.seed, "pool_size": config.pool,
                    "autocast": str(trainer.autocast),
                    "iterations": trainer.iteration, "seconds": round(trainer.seconds, 3),

@@ -25,7 +25,7 @@ import torch
 from .errors import ConfigError
 from .fileio import atomic_write_text, dump_yaml, parse_yaml, plain_data, read_yaml
 from .floorplan import FloorPlan
-from .propagation import BeaconTensors, Profile
+from .propagation import BeaconTensors, Profile, one_hot
 from .validate import Fields
 
 FORMAT = "beacon_localization/layout"
@@ -53,9 +53,7 @@ class Layout:
 
     def tensors(self, *, dtype: torch.dtype = torch.float32, device=None) -> BeaconTensors:
         """Hard assignment (one-hot rows)."""
-        assign = torch.zeros(self.count, self.channels, dtype=dtype, device=device)
-        if self.count:
-            assign[torch.arange(self.count), torch.as_tensor(self.channel, dtype=torch.long)] = 1.0
+        assign = one_hot(torch.as_tensor(self.channel, dtype=torch.long, device=device), self.channels, dtype)
         return BeaconTensors(torch.as_tensor(self.positions, dtype=dtype, device=device), assign,
                              torch.as_tensor(self.tx_power_db, dtype=dtype, device=device))
 

@@ -35,6 +35,14 @@ class BeaconTensors:
         return int(self.positions.shape[0])
 
 
+def one_hot(channels: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
+    """The hard assignment I (len(channels), count) of 0-based ``channels``: one 1 per row."""
+    out = torch.zeros((len(channels), count), dtype=dtype, device=channels.device)
+    if len(channels):
+        out[torch.arange(len(channels), device=channels.device), channels] = 1.0
+    return out
+
+
 def _power_ratio(db: torch.Tensor) -> torch.Tensor:
     return torch.pow(10.0, db / 10.0)
 

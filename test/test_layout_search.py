@@ -68,13 +68,8 @@ def test_search_improves_a_bad_layout_and_keeps_the_count(scorer):
     assert result.score < 0.8 * start
     scorer.round = 0
     assert scorer.score(result.sites, result.channels) == pytest.approx(result.score)
-    again = search_layout(replace_round(scorer), corner, channels, seed=0, evaluations=35)
+    again = search_layout(scorer, corner, channels, seed=0, evaluations=35)  # scorer.round is 0 again
     assert np.array_equal(again.sites, result.sites) and np.array_equal(again.channels, result.channels)
-
-
-def replace_round(scorer: LayoutScorer) -> LayoutScorer:
-    scorer.round = 0
-    return scorer
 
 
 def test_add_moves_fill_up_to_max_beacons_and_no_further(scorer):
