@@ -164,9 +164,12 @@ class Launcher:
 
     def command(self, spec: NodeSpec) -> list[str]:
         module, func = entry_points()[spec.executable].split(":")
-        # A stop that arrives while the node is still importing its modules is a clean stop, not a traceback.
-        program = (f"import sys\ntry:\n    from {module} import {func}\nexcept KeyboardInterrupt:\n    sys.exit(0)\n"
-                   f"sys.exit({func}())")
+        # A stop that arrives before the node has its own handling (importing its modules, before rclpy.init; slow
+        # under CPU load) is a clean stop, not a traceback. SIGUSR1 prints every thread's stack into the log: the
+        # launcher sends it to a node that ignored SIGINT for the whole grace period, before escalating.
+        program = (f"import faulthandler, signal, sys\nfaulthandler.register(signal.SIGUSR1, all_threads=True)\n"
+                   f"try:\n    from {module} import {func}\n    code = {func}()\nexcept KeyboardInterrupt:\n"
+                   f"    code = 0\nsys.exit(code)")
         cmd = [sys.executable, "-c", program, "--ros-args", "-r", f"__node:={spec.name}"]
         if spec.namespace:
             cmd += ["-r", f"__ns:=/{spec.namespace.strip('/')}"]
@@ -215,6 +218,8 @@ class Launcher:
             alive = [n for n in nodes if n.process.poll() is None]
             if not alive:
                 break
+            if sig == signal.SIGTERM:
+                self._dump_stacks(alive)
             for n in alive:
                 try:
                     n.process.send_signal(sig)
@@ -224,6 +229,17 @@ class Launcher:
             while time.monotonic() < deadline and any(n.process.poll() is None for n in alive):
                 time.sleep(0.05)
         return {n.label: n.process.poll() for n in nodes}
+
+    @staticmethod
+    def _dump_stacks(nodes: list[RunningNode], settle_s: float = 0.5) -> None:
+        """Ask nodes that did not stop on SIGINT for their threads' stacks (faulthandler, see :meth:`command`): it
+        needs neither the GIL nor the main thread, so it shows where a hung node is stuck."""
+        for n in nodes:
+            try:
+                n.process.send_signal(signal.SIGUSR1)
+            except ProcessLookupError:
+                pass
+        time.sleep(settle_s)
 
     def __enter__(self) -> "Launcher":
         return self.start()

@@ -61,6 +61,7 @@ METHODS = ("net", "sbl", "lse", "knn", "bayes")
 UNOBSERVED_VARIANCE = 1e6  # z, roll, pitch, yaw: not estimated from RSS
 TRACK_RESET_S = 5.0  # a gap (or a backwards step) in RSS stamps longer than this restarts the particle filter
 ODOM_MATCH_S = 0.5  # odometry older than this before an RSS stamp is not used for it
+STOP_JOIN_S = 2.0  # destroy_node waits this long in all for the worker and builder threads
 
 PARAMS = (
     ParamSpec("floorplan", "", "Floor plan: shipped name or file. Empty: the layout's reference, else 'office'",
@@ -353,8 +354,12 @@ class LocalizerNode(Node):
         if hasattr(self, "_build_cond"):
             with self._build_cond:
                 self._build_cond.notify_all()
+        # One bound for both threads, not one each: a batch or a build in progress is abandoned (they are daemon
+        # threads and publish nothing once the context is down), and a stop under CPU load stays well inside the
+        # launcher's grace period.
+        deadline = time.monotonic() + STOP_JOIN_S
         for thread in self._threads:
-            thread.join(timeout=2.0)  # a build in progress is a daemon thread: it does not hold up the exit
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
         return super().destroy_node()
 
     # ---- callbacks (executor thread): quick ----

@@ -369,6 +369,7 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
         print(f"{program}: command line: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
         return 2
     node = None
+    context = rclpy.get_default_context()
     try:
         node = factory()
         rclpy.spin(node)
@@ -377,6 +378,11 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # rclpy's signal handling thread shuts the context down while a callback may still be running on this
+        # thread: its next publish raises "context is invalid". That is the stop arriving, not a failure.
+        if context.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import ast
+import signal
+import subprocess
+import sys
 import time
 from importlib import metadata
 from pathlib import Path
@@ -9,7 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from beacon_cli.launcher import Launcher, NodeDied, load_graph, substitute
+from beacon_cli.launcher import GraphSpec, Launcher, NodeDied, NodeSpec, RunningNode, load_graph, substitute
 from beacon_sim.errors import ConfigError
 from beacon_sim.resources import config_dir
 
@@ -168,3 +171,41 @@ def test_nodes_sharing_a_name_across_namespaces_get_their_own_parameters(tmp_pat
     assert len(set(files)) == 2
     rates = [yaml.safe_load(Path(f).read_text())["/**"]["ros__parameters"]["rate"] for f in files]
     assert rates == [5.0, 7.0]
+
+
+def test_a_node_that_ignores_sigint_leaves_its_stacks_in_its_log_before_escalation(tmp_path):
+    # Stands in for a hung node: SIGINT ignored, SIGTERM default; faulthandler on SIGUSR1 as the launcher's program has.
+    hung = ("import faulthandler, signal, time\nfaulthandler.register(signal.SIGUSR1, all_threads=True)\n"
+            "signal.signal(signal.SIGINT, signal.SIG_IGN)\nprint('ready', flush=True)\n"
+            "def stuck_in_cleanup():\n    while True:\n        time.sleep(1)\nstuck_in_cleanup()\n")
+    log_path = tmp_path / "hung.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-c", hung], stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 30.0
+    while "ready" not in log_path.read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    launcher = Launcher(GraphSpec(()), tmp_path / "logs", grace_s=0.5)
+    codes = launcher._stop_group([RunningNode(NodeSpec("hung", "field_node"), proc, log_path)])
+    assert codes == {"hung": -signal.SIGTERM}
+    assert "stuck_in_cleanup" in log_path.read_text()  # the stack dumped before SIGTERM
+
+
+@pytest.mark.ros
+def test_launched_nodes_dump_their_stacks_on_sigusr1_and_still_stop_cleanly(tmp_path, ros_domain):
+    graph = load_graph(_write(tmp_path, "nodes:\n  - {name: probe, executable: field_node}\n"))
+    launcher = Launcher(graph, tmp_path / "logs").start()
+    log_path = tmp_path / "logs" / "probe.log"
+    try:
+        deadline = time.monotonic() + 60.0
+        while "trajectory" not in log_path.read_text() and time.monotonic() < deadline:
+            launcher.check()
+            time.sleep(0.1)
+        launcher._dump_stacks(launcher.running)
+        while "run_node" not in log_path.read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert launcher.running[0].process.poll() is None  # SIGUSR1 only prints
+    finally:
+        codes = launcher.stop()
+    text = log_path.read_text()
+    assert "run_node" in text and "most recent call first" in text, text
+    assert codes == {"probe": 0}

@@ -2,6 +2,10 @@
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -181,3 +185,40 @@ def test_declare_parameters_on_a_node(ros_domain):
                 declare_parameters(bad, SPECS)
         finally:
             bad.destroy_node()
+
+
+# A stop that lands while a callback runs: rclpy's signal thread shuts the context down (SIGTERM: it does only that,
+# no KeyboardInterrupt), then the callback publishes on the dead context, as field_node's timer did under CPU load.
+_STOPPED_MID_CALLBACK = '''
+import os, signal, sys, time
+from beacon_sim.ros_interface import run_node
+from rclpy.node import Node
+from std_msgs.msg import String
+
+class Stopping(Node):
+    def __init__(self):
+        super().__init__("stopping")
+        self.pub = self.create_publisher(String, "chatter", 10)
+        self.create_timer(0.01, self.tick)
+
+    def tick(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        deadline = time.monotonic() + 20.0
+        while self.context.ok() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        print("context ok after the stop:", self.context.ok(), flush=True)
+        self.pub.publish(String(data="late"))
+
+sys.exit(run_node(Stopping, program="stopping"))
+'''
+
+
+@pytest.mark.ros
+def test_run_node_treats_a_publish_on_the_context_a_stop_shut_down_as_a_clean_stop(tmp_path, ros_domain):
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-c", _STOPPED_MID_CALLBACK], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path, env=env)
+    out = proc.stdout + proc.stderr
+    assert "context ok after the stop: False" in out, out  # the callback did publish on the shut-down context
+    assert proc.returncode == 0 and "Traceback" not in out, out
