@@ -17,6 +17,9 @@ beacons is the same (:mod:`beacon_localizer.facemap`). The planner shrinks the f
   and its rank neighbour at a random cell of that face are made equal there, by power or by sliding the beacon
   along the ray from the cell, so their equal-RSS locus cuts the face (:meth:`MoveSet.toward`). With
   ``--refine-iterations`` the best layout is annealed further, with small moves, on a grid twice as fine.
+* **Minimax polish** (:func:`polish`, ``--polish-steps``): annealed optima have many faces of nearly the largest
+  area, which no one-beacon move shrinks together; trust-region linear programs over smoothed, differentiable face
+  areas (:func:`soft_face_area`) move all beacons at once to shrink them all, each step confirmed on a fine grid.
 * **ZOOM**: for each zone box, the powers alone are re-optimised so that Max-Area *inside the box* is minimal; the
   layout records one power vector per zone (a receiver known to be in a zone asks the beacons for its vector).
 
@@ -38,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from scipy import ndimage
+from scipy.optimize import linprog
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -46,7 +50,7 @@ from beacon_localizer.grids import Box, check_box
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import read_yaml
 from beacon_sim.floorplan import FloorPlan
-from beacon_sim.geometry import path_features
+from beacon_sim.geometry import PathFeatures, path_features
 from beacon_sim.layout import Layout
 from beacon_sim.propagation import BeaconTensors, LogDistanceModel, Profile
 from beacon_sim.scene import find_layout
@@ -58,6 +62,7 @@ from .handcrafted import regular_grid
 from .nbp_text import floorplan_hash
 
 OPTIMIZE = ("power", "position", "joint")
+POLISH_MAX_CELLS = 2_000_000  # the polish finds every face on its grid each step: 2e6 cells take ~1 s
 OBJECTIVES = ("max-area", "mean-error")
 _PAIR_KEY_SEED = 0x5B1  # fixed: the hash keys are an implementation detail, not part of the user's seed
 
@@ -484,6 +489,158 @@ class NusblProblem:
         return self.objective.score()
 
 
+# ---- minimax polish -----------------------------------------------------------------------------------------------
+def soft_face_area(plan: FloorPlan, model: LogDistanceModel, state: BeaconState, ranking: np.ndarray,
+                   points: np.ndarray, spacing: float, *, width: float = 0.5) -> tuple[float, np.ndarray, np.ndarray]:
+    """Smoothed area of the face with beacon order ``ranking`` (n,), strongest first, over sample ``points`` (P, 2)
+    on a lattice of ``spacing``, and its gradient with respect to the positions (n, 2) and powers (n,)::
+
+        A(b, P) = h^2 sum_v prod_k s(D_k(v) / (w h |grad_v D_k(v)|)),   D_k = RSS_sigma_k - RSS_sigma_k+1
+
+    (s the logistic function, h = ``spacing``, w = ``width``): the indicator of the face (every consecutive pair in
+    order) with each pair's dB margin turned into a signed distance to its equal-RSS locus (the spatial gradient by
+    central differences, held constant), so the smoothing band is w h metres wide everywhere. The RSS is the model's
+    ``mean_db`` with the distances as a differentiable function of the positions; wall crossings are held constant
+    (their derivative is a delta)."""
+    pts = torch.from_numpy(np.asarray(points, dtype=np.float64))
+    positions = torch.tensor(state.positions, dtype=torch.float64, requires_grad=True)
+    power = torch.tensor(state.power_db, dtype=torch.float64, requires_grad=True)
+    walls = path_features(plan, points, state.positions, dtype=torch.float64)
+    n = state.count
+    beacons = BeaconTensors(positions, torch.eye(n, dtype=torch.float64), power)
+    order = torch.as_tensor(np.asarray(ranking), dtype=torch.long)
+
+    def rss(at: torch.Tensor) -> torch.Tensor:
+        distance = torch.linalg.norm(at[:, None, :] - positions[None, :, :], dim=-1)
+        return model.mean_db(PathFeatures(distance, walls.walls, walls.wall_loss), beacons)[:, order]
+
+    values = rss(pts)
+    with torch.no_grad():
+        eps = 1e-4 * spacing
+        steps = torch.tensor([[eps, 0.0], [0.0, eps]], dtype=torch.float64)
+        grads = [(rss(pts + e) - rss(pts - e)) / (2 * eps) for e in steps]
+        slope = torch.hypot(grads[0][:, :-1] - grads[0][:, 1:], grads[1][:, :-1] - grads[1][:, 1:]).clamp(min=1e-9)
+    margin = (values[:, :-1] - values[:, 1:]) / (slope * width * spacing)
+    area = torch.exp(torch.nn.functional.logsigmoid(margin).sum(1)).sum() * spacing ** 2
+    area.backward()
+    return float(area.detach()), positions.grad.numpy().copy(), power.grad.numpy().copy()
+
+
+@dataclass(frozen=True)
+class PolishConfig:
+    """The minimax polish (:func:`polish`): ``steps`` linear programs at most, faces down to ``face_share`` of the
+    largest (at most ``max_faces``) in each, a trust region starting at ``radius`` (metres for positions, dB for
+    powers) and ending the polish below ``min_radius``."""
+
+    steps: int = 20
+    resolution: float = 0.05  # grid the faces are found and Max-Area is judged on
+    face_share: float = 0.6
+    max_faces: int = 150
+    radius: float = 0.05
+    max_radius: float = 1.0
+    min_radius: float = 1e-3
+    window: float = 0.3  # sample points extend this far around a face's cells (the face may grow)
+
+
+@dataclass
+class PolishResult:
+    state: BeaconState
+    max_area: float  # on the polish grid
+    start_max_area: float
+    steps: int = 0
+    accepted: int = 0
+    cancelled: bool = False
+
+
+def polish(plan: FloorPlan, model: LogDistanceModel, state: BeaconState, optimize: str,
+           bounds: tuple[float, float], config: PolishConfig, box: Box | None = None, report=None) -> PolishResult:
+    """Shrink the largest faces together by sequential linear programming (minimax with a trust region).
+
+    Annealing moves one beacon at a time; its optima have many faces of nearly the same largest area (N = 16 on
+    square40: 10 within 10 %), and no single-beacon move shrinks them all. With F of them tied and 2n (or 3n)
+    variables, a joint move that shrinks all of them exists unless the F gradients are positively dependent. Each
+    step finds the connected faces of the current layout on the polish grid, takes those of at least ``face_share``
+    of the largest, linearises their areas A_f(x) with :func:`soft_face_area` and solves the LP::
+
+        min t   s.t.   A_f + g_f . dx <= t  (every such face f),   |dx_i| <= r,   x + dx within the floor / bounds
+
+    (``scipy.optimize.linprog``, HiGHS). The step is kept unless the grid's Max-Area rises: r grows 1.5x when it
+    falls, stays when it is unchanged (a step smaller than a cell may not change the count: the LP's faces still
+    shrank), and halves when the step is refused; the polish ends after ``config.steps`` LPs or when
+    r < ``min_radius``. So it never returns a layout worse than ``state`` on its grid. It ends in a local minimax
+    optimum of the linearisation or where steps the LP predicts to help are refused: faces merging (two faces of
+    one rank vector, as the face between them vanishes) are invisible to the gradients.
+    ``report(step, max_area) -> True`` stops it (the best layout so far is kept)."""
+    objective = FaceAreaObjective(plan, model, config.resolution, box, smoothing=0.0)
+    objective.reset(state)
+    grid, n = objective.grid, state.count
+    move_positions, move_power = optimize in ("position", "joint"), optimize in ("power", "joint")
+    low, high = bounds
+    result = PolishResult(state, objective.max_area, objective.max_area)
+    radius, spacing = config.radius, config.resolution
+
+    def linearised(cells: np.ndarray) -> tuple[float, np.ndarray]:
+        """Grid area of ``cells`` (one rank vector) and the gradient of its smoothed area in the LP's variables."""
+        xy = grid.points[cells]
+        (x0, y0), (x1, y1) = xy.min(0) - config.window, xy.max(0) + config.window
+        gx, gy = np.meshgrid(np.arange(max(x0, grid.box[0]) + spacing / 2, min(x1, grid.box[2]), spacing),
+                             np.arange(max(y0, grid.box[1]) + spacing / 2, min(y1, grid.box[3]), spacing),
+                             indexing="ij")
+        points = np.stack([gx.ravel(), gy.ravel()], 1)
+        ranking = np.argsort(-objective.values[:, cells[0]], kind="stable")
+        _, d_pos, d_power = soft_face_area(plan, model, result.state, ranking, points[plan.is_free(points)], spacing)
+        return len(cells) * grid.cell_area, np.concatenate(([d_pos.ravel()] if move_positions else []) +
+                                                            ([d_power] if move_power else []))
+
+    for step in range(config.steps):
+        faces = faces_from_values(grid, objective.pairs, objective.values.T)
+        keep = min(int(np.sum(faces.counts >= config.face_share * faces.counts[0])), config.max_faces)
+        constraints = [linearised(np.flatnonzero(faces.cell_face == f)) for f in range(keep)]
+        areas = np.array([a for a, _ in constraints])
+        gradients = np.array([g for _, g in constraints])
+        count = gradients.shape[1]
+        current = result.state
+        limits = [(-radius, radius)] * count
+        if move_positions:
+            for i in range(n):
+                for axis, extent in enumerate((plan.width, plan.height)):
+                    x = current.positions[i, axis]
+                    limits[2 * i + axis] = (max(-radius, -x), min(radius, extent - x))
+        if move_power:
+            for i in range(n):
+                p = current.power_db[i]
+                limits[count - n + i] = (max(-radius, low - p), min(radius, high - p))
+        lp = linprog(np.r_[np.zeros(count), 1.0], A_ub=np.hstack([gradients, -np.ones((len(areas), 1))]),
+                     b_ub=-areas, bounds=limits + [(None, None)], method="highs")
+        result.steps += 1
+        accepted = improved = False
+        if lp.status == 0:
+            dx = lp.x[:count]
+            positions, power = current.positions, current.power_db
+            if move_positions:
+                positions = np.clip(positions + dx[:2 * n].reshape(n, 2), 0.0, (plan.width, plan.height))
+            if move_power:
+                power = np.clip(power + dx[count - n:], low, high)
+            candidate = BeaconState(positions, power)
+            if plan.is_free(candidate.positions[candidate.changed(current)]).all():
+                objective.trial(candidate)
+                if objective.max_area <= result.max_area:
+                    improved = objective.max_area < result.max_area
+                    objective.accept()
+                    result.state, result.max_area, accepted = candidate, objective.max_area, True
+        result.accepted += accepted
+        if improved:
+            radius = min(radius * 1.5, config.max_radius)
+        elif not accepted:
+            radius /= 2
+        if report is not None and report(step + 1, result.max_area):
+            result.cancelled = True
+            break
+        if radius < config.min_radius:
+            break
+    return result
+
+
 # ---- configuration ------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Zone:
@@ -506,6 +663,8 @@ class NusblConfig:
     smoothing: float = 2.0  # max-area: p of the p-norm of the face areas added to the cost (0: none)
     target_moves: float = 0.5  # max-area: share of the moves aimed at the largest face (MoveSet.toward)
     refine_iterations: int = 0  # max-area: moves of a final anneal of the best layout on a grid twice as fine
+    polish_steps: int = 20  # max-area: linear programs of the minimax polish (:func:`polish`) at the end (0: none)
+    polish_resolution: float | None = None  # its grid; None: a quarter of the anneal grid's cell
     seed: int = 0
 
     def schedule(self) -> Schedule:
@@ -519,6 +678,14 @@ class NusblConfig:
 
     def grid_resolution(self, plan: FloorPlan) -> float:
         return self.resolution if self.resolution is not None else max(plan.width, plan.height) / 200.0
+
+    def polish_config(self, plan: FloorPlan) -> PolishConfig:
+        """The polish on ``polish_resolution``, by default a quarter of the anneal grid's cell (but no finer than
+        :data:`POLISH_MAX_CELLS` cells over the floor)."""
+        resolution = self.polish_resolution
+        if resolution is None:
+            resolution = max(self.grid_resolution(plan) / 4, math.sqrt(plan.width * plan.height / POLISH_MAX_CELLS))
+        return PolishConfig(steps=self.polish_steps, resolution=resolution)
 
 
 def _flag(key: str) -> str:
@@ -575,17 +742,26 @@ def config_from_request(request: PlanRequest) -> NusblConfig:
     resolution = _option(opts, "resolution", None, float)
     if resolution is not None and resolution <= 0:
         raise ConfigError("--resolution", None, f"must be > 0, got {resolution:g}")
+    polish_resolution = _option(opts, "polish_resolution", None, float)
+    if polish_resolution is not None and polish_resolution <= 0:
+        raise ConfigError("--polish-resolution", None, f"must be > 0, got {polish_resolution:g}")
     ints = {}
     for key, default, minimum in (("iterations", d.iterations, 1), ("restarts", d.restarts, 1),
                                   ("error_points", d.error_points, 1), ("error_draws", d.error_draws, 1),
-                                  ("refine_iterations", d.refine_iterations, 0)):
+                                  ("refine_iterations", d.refine_iterations, 0),
+                                  ("polish_steps", d.polish_steps, 0)):
         ints[key] = _option(opts, key, default, int)
         if ints[key] < minimum:
             raise ConfigError(_flag(key), None, f"must be >= {minimum}, got {ints[key]}")
     config = NusblConfig(optimize=optimize, objective=objective, power_bounds=(low, high), resolution=resolution,
-                         smoothing=smoothing, target_moves=target_moves,
+                         smoothing=smoothing, target_moves=target_moves, polish_resolution=polish_resolution,
                          topology=_option(opts, "topology", d.topology, str), seed=int(request.seed),
                          zones=parse_zones(request.plan, opts.get("zoom")), **ints)
+    if polish_resolution is not None and request.plan.width * request.plan.height / polish_resolution ** 2 \
+            > POLISH_MAX_CELLS:
+        raise ConfigError("--polish-resolution", None, f"{polish_resolution:g} gives more than {POLISH_MAX_CELLS:,} "
+                                                       f"cells on the {request.plan.width:g} x "
+                                                       f"{request.plan.height:g} floor")
     if config.resolution is not None and config.resolution > min(request.plan.width, request.plan.height) / 4:
         raise ConfigError("--resolution", None, f"{config.resolution:g} is too coarse for the "
                                                 f"{request.plan.width:g} x {request.plan.height:g} floor")
@@ -718,11 +894,15 @@ def build_objective(plan: FloorPlan, model: LogDistanceModel, config: NusblConfi
 
 def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, config: NusblConfig, *,
              optimize: str | None = None, box: Box | None = None, objective=None, rng: np.random.Generator,
-             report=None) -> AnnealResult:
+             report=None, polish_report=None) -> AnnealResult:
     """Anneal from ``start`` (restart 0) and random restarts; powers only, positions only or both. With
     ``refine_iterations`` (max-area), the best layout is then annealed on a grid twice as fine, with small moves
     (:meth:`NusblConfig.refine_schedule`): the coarse grid's Max-Area of a layout tuned to it understates the
-    continuum's, the finer grid's much less so. The result is then the refined layout, scored on the finer grid."""
+    continuum's, the finer grid's much less so. The result is then the refined layout, scored on the finer grid.
+    With ``polish_steps`` (max-area), that layout is last polished (:func:`polish`, on
+    :meth:`NusblConfig.polish_config`'s grid; ``polish_report(step, max_area) -> True`` stops it); the result's
+    state is the polished layout, its score and cost its Max-Area on the polish grid, ``evaluations`` counts each
+    polish step once."""
     optimize = optimize or config.optimize
     low, high = config.power_bounds
     moves = MoveSet(plan, optimize, (low, high), position_step=0.25 * max(plan.width, plan.height),
@@ -733,19 +913,26 @@ def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, confi
     def starts(r: int, generator: np.random.Generator) -> BeaconState:
         return start if r == 0 else random_state(plan, start, optimize, (low, high), generator)
 
+    max_area = isinstance(objective, FaceAreaObjective)
     with torch_threads(1):
         result = anneal(problem, starts, config.schedule(), rng, report)
-        if not config.refine_iterations or not isinstance(objective, FaceAreaObjective) or result.cancelled:
-            return result
-        finer = FaceAreaObjective(plan, model, objective.resolution / 2, objective.box,
-                                  smoothing=objective.smoothing)
-        refined = anneal(NusblProblem(finer, moves, target=config.target_moves), lambda r, g: result.state,
-                         config.refine_schedule(), rng)
-    refined.evaluations += result.evaluations
-    refined.start_cost, refined.start_score = result.start_cost, result.start_score
-    refined.restart_costs = result.restart_costs + refined.restart_costs
-    refined.temperatures = result.temperatures + refined.temperatures
-    return refined
+        if config.refine_iterations and max_area and not result.cancelled:
+            finer = FaceAreaObjective(plan, model, objective.resolution / 2, objective.box,
+                                      smoothing=objective.smoothing)
+            refined = anneal(NusblProblem(finer, moves, target=config.target_moves), lambda r, g: result.state,
+                             config.refine_schedule(), rng)
+            refined.evaluations += result.evaluations
+            refined.start_cost, refined.start_score = result.start_cost, result.start_score
+            refined.restart_costs = result.restart_costs + refined.restart_costs
+            refined.temperatures = result.temperatures + refined.temperatures
+            result = refined
+        if config.polish_steps and max_area and not result.cancelled:
+            polished = polish(plan, model, result.state, optimize, (low, high), config.polish_config(plan),
+                              objective.box, polish_report)
+            result.state, result.score, result.cost = polished.state, polished.max_area, polished.max_area
+            result.evaluations += polished.steps
+            result.cancelled = polished.cancelled
+    return result
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -782,6 +969,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--refine-iterations", type=int, default=d.refine_iterations, metavar="K",
                         help="max-area: then anneal the best layout K moves more on a grid twice as fine, with small "
                              f"moves (default {d.refine_iterations})")
+    parser.add_argument("--polish-steps", type=int, default=d.polish_steps, metavar="K",
+                        help="max-area: then shrink the largest faces together, all beacons moving at once, by up to "
+                             f"K trust-region linear programs (default {d.polish_steps}; 0: off)")
+    parser.add_argument("--polish-resolution", type=float, metavar="STEP",
+                        help="face grid of the polish (default: a quarter of --resolution)")
     parser.add_argument("--error-points", type=int, default=d.error_points,
                         help=f"mean-error: Monte Carlo positions (default {d.error_points})")
     parser.add_argument("--error-draws", type=int, default=d.error_draws,
@@ -810,9 +1002,16 @@ def plan_nusbl(request: PlanRequest, progress: Progress) -> PlanResult:
             return progress.cancelled()
         return report
 
+    def polish_reporter(run: int, label: str):
+        def report(step: int, max_area: float) -> bool:
+            progress((run + 1) / runs, f"{label}: polish", step=f"{step}/{config.polish_steps}",
+                     max_area=round(max_area, 3))
+            return progress.cancelled()
+        return report
+
     progress(0.0, "annealing")
     result = optimise(plan, model, start, config, rng=np.random.default_rng(seeds[0]),
-                      report=reporter(0, config.objective))
+                      report=reporter(0, config.objective), polish_report=polish_reporter(0, config.objective))
     best: BeaconState = result.state
     resolution = config.grid_resolution(plan)
     faces = FaceAreaObjective(plan, model, resolution).face_map(best)
@@ -826,6 +1025,11 @@ def plan_nusbl(request: PlanRequest, progress: Progress) -> PlanResult:
                 "max_area_check": _round(finer.max_area), "check_resolution": _round(finer.grid.cell[0]),
                 "power_bounds_db": list(config.power_bounds), "iterations": config.iterations,
                 "restarts": config.restarts, "evaluations": result.evaluations}
+    if config.objective == "max-area" and config.polish_steps:
+        # the polish judged the layout on its own, finer grid: its Max-Area there
+        metadata.update(polish_max_area=_round(result.score),
+                        polish_resolution=_round(config.polish_config(plan).resolution),
+                        polish_steps=config.polish_steps)
     if config.objective == "mean-error":
         metadata.update(mean_error=_round(result.score), start_mean_error=_round(result.start_score))
     zones = []
@@ -836,7 +1040,8 @@ def plan_nusbl(request: PlanRequest, progress: Progress) -> PlanResult:
         objective = FaceAreaObjective(plan, model, config.grid_resolution(plan), zone.box,
                                       smoothing=config.smoothing)
         zres = optimise(plan, model, best, zone_config, optimize="power", objective=objective,
-                        rng=np.random.default_rng(seeds[1 + z]), report=reporter(1 + z, f"zone {zone.name}"))
+                        rng=np.random.default_rng(seeds[1 + z]), report=reporter(1 + z, f"zone {zone.name}"),
+                        polish_report=polish_reporter(1 + z, f"zone {zone.name}"))
         zones.append({"name": zone.name, "box": [float(v) for v in zone.box],
                       "tx_power_db": [_round(p) for p in zres.state.power_db],
                       "max_area": _round(objective.face_map(zres.state).max_area),
@@ -850,8 +1055,8 @@ def plan_nusbl(request: PlanRequest, progress: Progress) -> PlanResult:
                     channels=n, floorplan=request.floorplan_ref, propagation=request.propagation_ref,
                     floorplan_hash=floorplan_hash(plan), metadata=metadata)
     progress(1.0, "done", max_area=metadata["max_area"], faces=faces.face_count)
-    summary = {k: metadata[k] for k in ("max_area", "max_area_check", "start_max_area", "face_count", "mean_area",
-                                        "evaluations")}
+    summary = {k: metadata[k] for k in ("max_area", "max_area_check", "polish_max_area", "start_max_area",
+                                        "face_count", "mean_area", "evaluations") if k in metadata}
     if zones:
         summary["zone_max_area"] = [z["max_area"] for z in zones]
     if config.objective == "mean-error":

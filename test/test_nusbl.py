@@ -18,8 +18,8 @@ from beacon_localizer.base import build_estimator
 from beacon_localizer.facemap import FaceMapBuilder
 from beacon_planner.annealing import Schedule, anneal, initial_temperature
 from beacon_planner.base import PlanRequest, run_planner
-from beacon_planner.nusbl import (BeaconState, FaceAreaObjective, MeanErrorObjective, MoveSet, NusblConfig, SiteColumns,
-                                  optimise, rank_hash, reflect)
+from beacon_planner.nusbl import (BeaconState, FaceAreaObjective, MeanErrorObjective, MoveSet, NusblConfig,
+                                  PolishConfig, SiteColumns, optimise, polish, rank_hash, reflect, soft_face_area)
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import floorplan_from_dict
 from beacon_sim.layout import Layout, load_layout
@@ -246,7 +246,7 @@ def test_anneal_minimises_a_quadratic_and_keeps_the_best_state():
 def test_annealing_reduces_max_area_and_the_same_seed_gives_the_same_layout(optimize):
     plan = room(walls=False)
     start = BeaconState(np.array([[1.0, 5.0], [3.5, 5.0], [6.0, 5.0], [8.5, 5.0]]), np.zeros(4))
-    config = NusblConfig(optimize=optimize, iterations=400, restarts=1, resolution=0.25)
+    config = NusblConfig(optimize=optimize, iterations=400, restarts=1, resolution=0.25, polish_steps=0)
     start_area = grid_max_area(plan, start.positions, start.power_db, 0.25)
     assert start_area == pytest.approx(27.5)  # collinear: strips between the bisectors x = 2.25, 4.75, 7.25
     runs = [optimise(plan, SBL, start, config, rng=np.random.default_rng(7)) for _ in range(2)]
@@ -268,7 +268,8 @@ def test_targeted_moves_shrink_max_area_further_on_a_toy_case():
     start = BeaconState(np.column_stack([np.linspace(1, 9, 8), np.full(8, 5.0)]), np.zeros(8))
     areas = {}
     for target in (0.0, 0.5):
-        config = NusblConfig(optimize="power", iterations=300, restarts=1, resolution=0.25, target_moves=target)
+        config = NusblConfig(optimize="power", iterations=300, restarts=1, resolution=0.25, target_moves=target,
+                             polish_steps=0)
         areas[target] = [FaceAreaObjective(plan, SBL, 0.25).face_map(
             optimise(plan, SBL, start, config, rng=np.random.default_rng(seed)).state).max_area for seed in range(3)]
         again = optimise(plan, SBL, start, config, rng=np.random.default_rng(0)).state
@@ -279,7 +280,7 @@ def test_targeted_moves_shrink_max_area_further_on_a_toy_case():
 def test_refinement_anneals_the_best_layout_on_a_grid_twice_as_fine():
     plan = room(walls=False)
     start = BeaconState(np.array([[1.0, 5.0], [3.5, 5.0], [6.0, 5.0], [8.5, 5.0]]), np.zeros(4))
-    config = NusblConfig(optimize="joint", iterations=300, restarts=1, resolution=0.5)
+    config = NusblConfig(optimize="joint", iterations=300, restarts=1, resolution=0.5, polish_steps=0)
     plain = optimise(plan, SBL, start, config, rng=np.random.default_rng(3))
     refined = optimise(plan, SBL, start, replace(config, refine_iterations=200), rng=np.random.default_rng(3))
     fine = FaceAreaObjective(plan, SBL, 0.25, smoothing=0)
@@ -289,6 +290,91 @@ def test_refinement_anneals_the_best_layout_on_a_grid_twice_as_fine():
     again = optimise(plan, SBL, start, replace(config, refine_iterations=200), rng=np.random.default_rng(3))
     assert np.array_equal(again.state.positions, refined.state.positions)
     assert np.array_equal(again.state.power_db, refined.state.power_db)
+
+
+# ---- minimax polish ----------------------------------------------------------------------------------------------
+def lattice(box, step):
+    x0, y0, x1, y1 = box
+    gx, gy = np.meshgrid(np.arange(x0 + step / 2, x1, step), np.arange(y0 + step / 2, y1, step), indexing="ij")
+    return np.stack([gx.ravel(), gy.ravel()], 1)
+
+
+def test_soft_face_area_and_its_gradient_match_the_bisector_by_hand():
+    """Beacons at (3, 5) and (7, 5) in the 10 m room, equal power: beacon 0's face is x < 5, area 50. Moving either
+    beacon by dx along x moves the bisector by dx / 2: dA/dx_0 = dA/dx_1 = 10 / 2 = 5, and dA/dy = 0 (the bisector
+    turns about (5, 5)). Raising P_0 by dP shifts the locus at (5, y), where d_0 = d_1 = D, D^2 = 4 + (y - 5)^2, by
+    dx = ln(10) D^2 / (40 eta) dP (from RSS_0 - RSS_1 = dP - 10 eta log10(d_0 / d_1)), so
+    dA/dP_0 = ln(10) / (40 eta) * int_0^10 (4 + (y - 5)^2) dy = ln(10) / (40 eta) * (40 + 250 / 3) = -dA/dP_1."""
+    plan = room(walls=False)
+    state = BeaconState(np.array([[3.0, 5.0], [7.0, 5.0]]), np.zeros(2))
+    step = 0.05
+    area, d_pos, d_power = soft_face_area(plan, SBL, state, np.array([0, 1]), lattice((0, 0, 10, 10), step), step)
+    assert area == pytest.approx(50.0, rel=1e-3)
+    assert d_pos[:, 0] == pytest.approx([5.0, 5.0], rel=1e-2)
+    assert np.abs(d_pos[:, 1]).max() < 1e-2
+    by_hand = math.log(10) / (40 * SBL.eta) * (40 + 250 / 3)
+    assert d_power == pytest.approx([by_hand, -by_hand], rel=1e-2)
+    # the other order is the rest of the room
+    other, _, _ = soft_face_area(plan, SBL, state, np.array([1, 0]), lattice((0, 0, 10, 10), step), step)
+    assert area + other == pytest.approx(100.0, rel=1e-6)
+
+
+@pytest.mark.parametrize("optimize", ["position", "power", "joint"])
+def test_polish_shrinks_the_largest_face_and_is_deterministic(optimize):
+    """Four collinear beacons: the largest faces are the strips between the bisectors (exact polygons). The polish
+    moves every beacon at once and never keeps a step the grid does not confirm: Max-Area falls on its grid and on
+    the exact arrangement, positions stay on the floor and powers in bounds, and a rerun gives the same layout."""
+    plan = room(walls=False)
+    start = BeaconState(np.array([[1.0, 5.0], [3.5, 5.0], [6.0, 5.0], [8.5, 5.0]]), np.zeros(4))
+    config = PolishConfig(steps=8, resolution=0.1)
+    runs = [polish(plan, SBL, start, optimize, (-10.0, 10.0), config) for _ in range(2)]
+    result = runs[0]
+    grid = FaceAreaObjective(plan, SBL, 0.1, smoothing=0)
+    assert result.start_max_area == grid.reset(start) == pytest.approx(27.5, abs=0.5)  # a column of ties
+    assert result.max_area == grid.reset(result.state) < 0.9 * result.start_max_area
+    assert 1 <= result.accepted <= result.steps <= 8
+    exact = max(p.area for p in exact_faces(result.state.positions, result.state.power_db, SBL.eta, (0, 0, 10, 10)))
+    assert exact < 0.9 * 27.5 and exact == pytest.approx(result.max_area, rel=0.05)
+    assert np.array_equal(runs[1].state.positions, result.state.positions)
+    assert np.array_equal(runs[1].state.power_db, result.state.power_db)
+    assert np.all((result.state.positions >= 0) & (result.state.positions <= 10))
+    assert np.all(np.abs(result.state.power_db) <= 10.0)
+    if optimize == "power":
+        assert np.array_equal(result.state.positions, start.positions)
+    if optimize == "position":
+        assert np.array_equal(result.state.power_db, start.power_db)
+
+
+def test_polish_after_annealing_keeps_beacons_in_free_space_and_stops_on_request():
+    """With a wall the polish still only keeps grid-confirmed steps (faces do not connect through the wall) and no
+    beacon leaves the free space; ``report`` returning True stops it after that step, the best layout kept."""
+    plan = plan_with_wall()
+    start = BeaconState(np.array([[2.0, 5.0], [6.0, 2.0], [13.0, 8.0], [17.0, 4.0], [9.0, 7.0]]), np.zeros(5))
+    annealed = optimise(plan, SBL, start, NusblConfig(optimize="joint", iterations=300, resolution=0.5,
+                                                      polish_steps=0), rng=np.random.default_rng(1)).state
+    result = polish(plan, SBL, annealed, "joint", (-10.0, 10.0), PolishConfig(steps=6, resolution=0.1))
+    grid = FaceAreaObjective(plan, SBL, 0.1, smoothing=0)
+    assert result.max_area == grid.reset(result.state) <= grid.reset(annealed)
+    assert result.accepted >= 1 and result.max_area < result.start_max_area
+    assert plan.is_free(result.state.positions).all()
+    calls = []
+    stopped = polish(plan, SBL, annealed, "joint", (-10.0, 10.0), PolishConfig(steps=6, resolution=0.1),
+                     report=lambda step, area: calls.append((step, area)) or True)
+    assert stopped.cancelled and stopped.steps == 1 and calls == [(1, stopped.max_area)]
+
+
+def test_optimise_ends_with_the_polish():
+    """``polish_steps`` runs the polish on the best annealed layout: the result is the polished layout, scored on
+    the polish grid (a quarter of the anneal grid's cell), no worse there than the unpolished one."""
+    plan = room(walls=False)
+    start = BeaconState(np.array([[1.0, 5.0], [3.5, 5.0], [6.0, 5.0], [8.5, 5.0]]), np.zeros(4))
+    config = NusblConfig(optimize="position", iterations=200, restarts=1, resolution=0.4, polish_steps=0)
+    plain = optimise(plan, SBL, start, config, rng=np.random.default_rng(2))
+    polished = optimise(plan, SBL, start, replace(config, polish_steps=5), rng=np.random.default_rng(2))
+    assert replace(config, polish_steps=5).polish_config(plan).resolution == pytest.approx(0.1)
+    grid = FaceAreaObjective(plan, SBL, 0.1, smoothing=0)
+    assert polished.score == grid.reset(polished.state) <= grid.reset(plain.state)
+    assert polished.evaluations > plain.evaluations
 
 
 # ---- the planner -------------------------------------------------------------------------------------------------
@@ -395,6 +481,9 @@ def test_mean_error_objective_through_the_planner(tmp_path):
     ({"resolution": -1.0}, 4, "--resolution"),
     ({"target_moves": 1.5}, 4, "--target-moves"),
     ({"refine_iterations": -1}, 4, "--refine-iterations"),
+    ({"polish_steps": -1}, 4, "--polish-steps"),
+    ({"polish_resolution": 0.0}, 4, "--polish-resolution"),
+    ({"polish_resolution": 0.005}, 4, "more than 2,000,000 cells"),
 ])
 def test_bad_input_is_a_config_error(tmp_path, options, beacons, needle):
     with pytest.raises(ConfigError, match=needle):
@@ -423,8 +512,14 @@ def test_cli_plan_writes_the_objective_and_refuses_interference(tmp_path, capsys
     layout = load_layout(tmp_path / "a" / "layout.yaml")
     assert layout.propagation.endswith("sbl_paper.yaml") or layout.propagation == "sbl_paper"
     assert layout.metadata["planner"] == "nu-sbl" and layout.metadata["zones"][0]["box"] == [0, 0, 20, 20]
+    # polished on a quarter of the 1 m grid: its Max-Area there is what the summary reports beside the grid's
+    assert layout.metadata["polish_resolution"] == 0.25 and layout.metadata["polish_steps"] == 20
+    assert report["summary"]["polish_max_area"] == layout.metadata["polish_max_area"] > 0
     assert main(args + ["--out", str(tmp_path / "b")]) == 0
     capsys.readouterr()
+    assert main(args + ["--out", str(tmp_path / "d"), "--polish-steps", "0"]) == 0
+    capsys.readouterr()
+    assert "polish_max_area" not in load_layout(tmp_path / "d" / "layout.yaml").metadata
     assert (tmp_path / "a" / "layout.yaml").read_text() == (tmp_path / "b" / "layout.yaml").read_text()
     code = main(args + ["--out", str(tmp_path / "c"), "--propagation", "nbp_paper"])
     err = capsys.readouterr().err
