@@ -895,44 +895,61 @@ def build_objective(plan: FloorPlan, model: LogDistanceModel, config: NusblConfi
 def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, config: NusblConfig, *,
              optimize: str | None = None, box: Box | None = None, objective=None, rng: np.random.Generator,
              report=None, polish_report=None) -> AnnealResult:
-    """Anneal from ``start`` (restart 0) and random restarts; powers only, positions only or both. With
-    ``refine_iterations`` (max-area), the best layout is then annealed on a grid twice as fine, with small moves
-    (:meth:`NusblConfig.refine_schedule`): the coarse grid's Max-Area of a layout tuned to it understates the
-    continuum's, the finer grid's much less so. The result is then the refined layout, scored on the finer grid.
-    With ``polish_steps`` (max-area), that layout is last polished (:func:`polish`, on
-    :meth:`NusblConfig.polish_config`'s grid; ``polish_report(step, max_area) -> True`` stops it); the result's
-    state is the polished layout, its score and cost its Max-Area on the polish grid, ``evaluations`` counts each
-    polish step once."""
+    """Anneal from ``start`` (restart 0) and random restarts; powers only, positions only or both.
+
+    Each restart runs the whole pipeline and the best final layout wins (by its last stage's score, so every
+    restart is judged on the same grid): the anneal; with ``refine_iterations`` (max-area) an anneal of its best
+    layout on a grid twice as fine, with small moves (:meth:`NusblConfig.refine_schedule`: the coarse grid's
+    Max-Area of a layout tuned to it understates the continuum's, the finer grid's much less so); with
+    ``polish_steps`` (max-area) the minimax polish (:func:`polish`, on :meth:`NusblConfig.polish_config`'s grid;
+    ``polish_report(step, max_area) -> True`` stops it). The polish's optimum depends on the basin more than on the
+    annealed score (N = 16 joint, five seeds: 1.85-2.27 m^2 polished from 2.2-2.6 annealed), hence per restart.
+    The result's state is the winning layout, its score and cost its final score; ``evaluations`` counts each
+    polish step once and ``restart_costs`` holds each stage's best score, restart by restart."""
     optimize = optimize or config.optimize
     low, high = config.power_bounds
     moves = MoveSet(plan, optimize, (low, high), position_step=0.25 * max(plan.width, plan.height),
                     power_step=max(0.5 * (high - low), 1e-9), eta=model.eta)
     objective = objective or build_objective(plan, model, config, box)
     problem = NusblProblem(objective, moves, target=config.target_moves)
-
-    def starts(r: int, generator: np.random.Generator) -> BeaconState:
-        return start if r == 0 else random_state(plan, start, optimize, (low, high), generator)
-
     max_area = isinstance(objective, FaceAreaObjective)
+    schedule = replace(config.schedule(), restarts=1)
+    finer = FaceAreaObjective(plan, model, objective.resolution / 2, objective.box, smoothing=objective.smoothing) \
+        if config.refine_iterations and max_area else None
+    best: AnnealResult | None = None
+    evaluations, restart_costs, temperatures = 0, [], []
     with torch_threads(1):
-        result = anneal(problem, starts, config.schedule(), rng, report)
-        if config.refine_iterations and max_area and not result.cancelled:
-            finer = FaceAreaObjective(plan, model, objective.resolution / 2, objective.box,
-                                      smoothing=objective.smoothing)
-            refined = anneal(NusblProblem(finer, moves, target=config.target_moves), lambda r, g: result.state,
-                             config.refine_schedule(), rng)
-            refined.evaluations += result.evaluations
-            refined.start_cost, refined.start_score = result.start_cost, result.start_score
-            refined.restart_costs = result.restart_costs + refined.restart_costs
-            refined.temperatures = result.temperatures + refined.temperatures
-            result = refined
-        if config.polish_steps and max_area and not result.cancelled:
-            polished = polish(plan, model, result.state, optimize, (low, high), config.polish_config(plan),
-                              objective.box, polish_report)
-            result.state, result.score, result.cost = polished.state, polished.max_area, polished.max_area
-            result.evaluations += polished.steps
-            result.cancelled = polished.cancelled
-    return result
+        for r in range(config.restarts):
+            first = start if r == 0 else random_state(plan, start, optimize, (low, high), rng)
+            forward = None if report is None else (lambda _r, k, b, c, r=r: report(r, k, b, c))
+            result = anneal(problem, lambda _r, g: first, schedule, rng, forward)
+            start_cost, start_score = result.start_cost, result.start_score
+            evaluations += result.evaluations
+            restart_costs += result.restart_costs
+            temperatures += result.temperatures
+            if finer is not None and not result.cancelled:
+                result = anneal(NusblProblem(finer, moves, target=config.target_moves),
+                                lambda _r, g, s=result.state: s, config.refine_schedule(), rng)
+                evaluations += result.evaluations
+                restart_costs += result.restart_costs
+                temperatures += result.temperatures
+            if config.polish_steps and max_area and not result.cancelled:
+                polished = polish(plan, model, result.state, optimize, (low, high), config.polish_config(plan),
+                                  objective.box, polish_report)
+                result.state, result.score, result.cost = polished.state, polished.max_area, polished.max_area
+                result.cancelled = polished.cancelled
+                evaluations += polished.steps
+                restart_costs.append(polished.max_area)
+            if r == 0:
+                first_costs = (start_cost, start_score)
+            if best is None or (result.score, result.cost) < (best.score, best.cost):
+                best = result
+            if result.cancelled:
+                best.cancelled = True
+                break
+    best.start_cost, best.start_score = first_costs
+    best.evaluations, best.restart_costs, best.temperatures = evaluations, restart_costs, temperatures
+    return best
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -364,8 +364,8 @@ def test_polish_after_annealing_keeps_beacons_in_free_space_and_stops_on_request
 
 
 def test_optimise_ends_with_the_polish():
-    """``polish_steps`` runs the polish on the best annealed layout: the result is the polished layout, scored on
-    the polish grid (a quarter of the anneal grid's cell), no worse there than the unpolished one."""
+    """``polish_steps`` runs the polish on each restart's annealed layout: the result is the best polished layout,
+    scored on the polish grid (a quarter of the anneal grid's cell), no worse there than the unpolished one."""
     plan = room(walls=False)
     start = BeaconState(np.array([[1.0, 5.0], [3.5, 5.0], [6.0, 5.0], [8.5, 5.0]]), np.zeros(4))
     config = NusblConfig(optimize="position", iterations=200, restarts=1, resolution=0.4, polish_steps=0)
@@ -375,6 +375,12 @@ def test_optimise_ends_with_the_polish():
     grid = FaceAreaObjective(plan, SBL, 0.1, smoothing=0)
     assert polished.score == grid.reset(polished.state) <= grid.reset(plain.state)
     assert polished.evaluations > plain.evaluations
+    # restarts: each is annealed and polished, and the best polished layout wins
+    three = optimise(plan, SBL, start, replace(config, polish_steps=5, restarts=3), rng=np.random.default_rng(2))
+    annealed, polished_scores = three.restart_costs[0::2], three.restart_costs[1::2]
+    assert len(annealed) == len(polished_scores) == 3
+    assert three.score == min(polished_scores) == grid.reset(three.state)
+    assert polished_scores[0] == polished.score  # restart 0 draws what the single run drew
 
 
 # ---- the planner -------------------------------------------------------------------------------------------------
