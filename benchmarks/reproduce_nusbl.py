@@ -5,8 +5,9 @@ Setting: the 40 m x 40 m open square (``square40``), profile ``sbl_paper`` (log-
 
 * Table I: Max-Area (largest SBL face, m^2) for N = 8 and 16 beacons: a regular grid at equal power, powers only on
   that grid, positions only at equal power, and joint positions + powers, each annealed by the ``nu-sbl`` planner's
-  :func:`beacon_planner.nusbl.optimise` at ``resolution`` and re-measured on a grid twice as fine (``check``). Next to
-  it the face count and the paper's bounds on the number of faces of n beacons in the whole plane:
+  :func:`beacon_planner.nusbl.optimise` at ``resolution`` (refined on a grid twice as fine, then polished by the
+  minimax linear programs on ``polish_resolution``) and measured on ``check_resolution``, a grid the optimisation
+  never judged a layout on ("ours"; the anneal and polish grids' values beside it). Next to it the face count and the paper's bounds on the number of faces of n beacons in the whole plane:
   n^4/8 - 5n^3/12 + 7n^2/8 - 7n/12 + 1 (equal power), n^4/4 - n^3/2 - n^2/4 + n/2 + 2 (unequal).
 * Fig. 7: for eta = 2, 2.5, 3 and fading sigma = 0..10 dB, the worst-case expected location error: the largest, over
   the test points of a regular grid, of the mean error over ``samples`` noisy readings per point, for LSE and SBL on
@@ -61,6 +62,8 @@ class Budget:
     restarts: dict  # N or (N, method) -> annealing runs (the first from the grid); ZOOM zones use one
     refine_iterations: dict  # N or (N, method) -> moves of the final anneal on a grid twice as fine
     target_moves: dict  # N or (N, method) -> share of the moves aimed at the largest face
+    polish_steps: dict  # N or (N, method) -> linear programs of the final minimax polish (ZOOM zones: N's)
+    polish_resolution: float  # its grid (m)
     zone_resolution: float
     zone_iterations: int
     etas: tuple
@@ -92,16 +95,22 @@ class Budget:
 # are many of nearly equal area (the last full run's N = 16 layouts: 10 (position) and 4 (joint) faces within 10 % of
 # the largest, most of them on the square's edge), which no single-beacon move shrinks together. Targeted moves hurt
 # N = 8 position and joint (seed 0: 24.43 and 16.66-16.69 m^2 with a share of 0.5, 23.42 and 14.98 without; the
-# refinement changes neither), so they are off there.
+# refinement changes neither), so they are off there. The minimax polish (polish_steps, 0.05 m grid; each restart
+# is polished, the best polished layout wins) is what closed N = 16: on the previous full run's layouts, position
+# 3.92 -> 3.23 m^2 and joint 2.44 -> 1.92 (check grid). Polished N = 16 joint runs from the grid, seeds 0-4: 1.92,
+# 2.27, 2.09, 1.88, 1.85 (the basin matters more than the annealed score), so that cell gets 4 restarts: 1.90.
+# N = 8 joint with 4 polished restarts: 12.70 (14.98 unpolished).
 QUICK = Budget(resolution=0.5, check_resolution=0.25, iterations={8: 8000, 16: 5000}, restarts={8: 1, 16: 1},
                refine_iterations={8: 0, 16: 0}, target_moves={8: 0.3, 16: 0.3},
+               polish_steps={8: 3, 16: 3}, polish_resolution=0.125,
                zone_resolution=0.4, zone_iterations=1500, etas=(2.0,), sigmas=(0.0, 2.0, 4.0, 6.0, 8.0, 10.0),
                samples=30, test_step=4.0, fig7_beacons=8, sbl_resolution=0.4, lse_step=2.0)
 FULL = Budget(resolution=0.4, check_resolution=0.1,
               iterations={8: 20000, (8, "power"): 5000, 16: 60000, (16, "position"): 180000},
-              restarts={8: 4, (8, "power"): 16, 16: 1},
+              restarts={8: 4, (8, "power"): 16, 16: 1, (16, "joint"): 4},
               refine_iterations={8: 5000, 16: 10000, (16, "position"): 20000},
               target_moves={8: 0.0, (8, "power"): 0.5, 16: 0.5},
+              polish_steps={8: 40, 16: 60}, polish_resolution=0.05,
               zone_resolution=0.2, zone_iterations=10000, etas=(2.0, 2.5, 3.0),
               sigmas=tuple(float(s) for s in range(11)), samples=150, test_step=2.0, fig7_beacons=8,
               sbl_resolution=0.2, lse_step=1.0)
@@ -140,7 +149,8 @@ def anneal_job(n: int, optimize: str, eta: float, budget: Budget, seed: int, sta
                          iterations=budget.for_cell("iterations", n, method) if box is None else budget.zone_iterations,
                          restarts=budget.for_cell("restarts", n, method) if box is None else 1,
                          refine_iterations=budget.for_cell("refine_iterations", n, method) if box is None else 0,
-                         seed=seed)
+                         polish_steps=budget.for_cell("polish_steps", n, method if box is None else "zone"),
+                         polish_resolution=budget.polish_resolution, seed=seed)
     if optimize == "grid":
         state, evaluations = start, 1
     else:
@@ -151,8 +161,10 @@ def anneal_job(n: int, optimize: str, eta: float, budget: Budget, seed: int, sta
     seconds = time.perf_counter() - t
     coarse = FaceAreaObjective(plan, model, resolution, box).face_map(state)
     fine = FaceAreaObjective(plan, model, budget.check_resolution, box).face_map(state)
+    polished = FaceAreaObjective(plan, model, budget.polish_resolution, box).face_map(state)
     return {"beacons": n, "optimize": optimize, "eta": eta, "box": box, "max_area": fine.max_area,
-            "max_area_anneal_grid": coarse.max_area, "face_count": fine.face_count, "mean_area": fine.mean_area,
+            "max_area_anneal_grid": coarse.max_area, "max_area_polish_grid": polished.max_area,
+            "face_count": fine.face_count, "mean_area": fine.mean_area,
             "seconds": round(seconds, 1), "evaluations": evaluations, "positions": state.positions.tolist(),
             "tx_power_db": state.power_db.tolist()}
 
@@ -265,14 +277,14 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"Table I: Max-Area (m^2) in the 40 m x 40 m square, eta = 2 (annealed at {budget.resolution} m, "
           f"measured at {budget.check_resolution} m)")
-    print(f"{'N':>3} {'method':>9} {'ours':>8} {'paper':>7} {'anneal grid':>12} {'faces':>6} {'bound':>7} "
-          f"{'time s':>7}")
+    print(f"{'N':>3} {'method':>9} {'ours':>8} {'paper':>7} {'anneal grid':>12} {'polish grid':>12} {'faces':>6} "
+          f"{'bound':>7} {'time s':>7}")
     for (n, m), r in table.items():
         bound = bound_equal(n) if m in ("grid", "position") else bound_unequal(n)
         r["face_bound"] = bound
         r["paper_max_area"] = PAPER_TABLE1[n][m]
         print(f"{n:>3} {m:>9} {r['max_area']:>8.2f} {PAPER_TABLE1[n][m]:>7.2f} {r['max_area_anneal_grid']:>12.2f} "
-              f"{r['face_count']:>6} {bound:>7.0f} {r['seconds']:>7.1f}")
+              f"{r['max_area_polish_grid']:>12.3f} {r['face_count']:>6} {bound:>7.0f} {r['seconds']:>7.1f}")
     if args.cells:
         return write_result(out, {"mode": "quick" if args.quick else "full", "seed": args.seed, "jobs": args.jobs,
                                   "cells": [f"{n}:{m}" for n, m in cells], "budget": budget_dict(budget),
