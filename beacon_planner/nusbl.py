@@ -902,7 +902,7 @@ def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, confi
     layout on a grid twice as fine, with small moves (:meth:`NusblConfig.refine_schedule`: the coarse grid's
     Max-Area of a layout tuned to it understates the continuum's, the finer grid's much less so); with
     ``polish_steps`` (max-area) the minimax polish (:func:`polish`, on :meth:`NusblConfig.polish_config`'s grid;
-    ``polish_report(step, max_area) -> True`` stops it). The polish's optimum depends on the basin more than on the
+    ``polish_report(restart, step, max_area) -> True`` stops it). The polish's optimum depends on the basin more than on the
     annealed score (N = 16 joint, five seeds: 1.85-2.27 m^2 polished from 2.2-2.6 annealed), hence per restart.
     The result's state is the winning layout, its score and cost its final score; ``evaluations`` counts each
     polish step once and ``restart_costs`` holds each stage's best score, restart by restart."""
@@ -934,8 +934,9 @@ def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, confi
                 restart_costs += result.restart_costs
                 temperatures += result.temperatures
             if config.polish_steps and max_area and not result.cancelled:
+                forward_polish = None if polish_report is None else (lambda k, a, r=r: polish_report(r, k, a))
                 polished = polish(plan, model, result.state, optimize, (low, high), config.polish_config(plan),
-                                  objective.box, polish_report)
+                                  objective.box, forward_polish)
                 result.state, result.score, result.cost = polished.state, polished.max_area, polished.max_area
                 result.cancelled = polished.cancelled
                 evaluations += polished.steps
@@ -1010,18 +1011,25 @@ def plan_nusbl(request: PlanRequest, progress: Progress) -> PlanResult:
     start = start_state(request, config)
     seeds = np.random.SeedSequence(config.seed).spawn(1 + len(config.zones))
     runs = 1 + len(config.zones)
-    total = config.restarts * config.iterations
+
+    # Progress: each run (the layout, then each zone) an equal share, split equally over its restarts; within a
+    # restart the annealing takes the first 90 % and the polish (if any) the rest.
+    anneal_share = 0.9 if config.objective == "max-area" and config.polish_steps else 1.0
+
+    def fraction(run: int, restart: int, part: float) -> float:
+        return (run + (restart + part) / config.restarts) / runs
 
     def reporter(run: int, label: str):
         def report(restart: int, k: int, best: float, current: float) -> bool:
-            done = (run * total + restart * config.iterations + k) / (runs * total)
-            progress(done, label, restart=restart + 1, best=round(best, 3), current=round(current, 3))
+            progress(fraction(run, restart, anneal_share * k / config.iterations), label, restart=restart + 1,
+                     best=round(best, 3), current=round(current, 3))
             return progress.cancelled()
         return report
 
     def polish_reporter(run: int, label: str):
-        def report(step: int, max_area: float) -> bool:
-            progress((run + 1) / runs, f"{label}: polish", step=f"{step}/{config.polish_steps}",
+        def report(restart: int, step: int, max_area: float) -> bool:
+            progress(fraction(run, restart, anneal_share + (1 - anneal_share) * step / config.polish_steps),
+                     f"{label}: polish", restart=restart + 1, step=f"{step}/{config.polish_steps}",
                      max_area=round(max_area, 3))
             return progress.cancelled()
         return report

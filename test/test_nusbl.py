@@ -432,6 +432,24 @@ def test_the_planner_stops_when_cancelled_and_keeps_the_best_layout_so_far(tmp_p
     assert "best" in progress.calls[1][1]
 
 
+def test_progress_runs_through_each_restart_and_its_polish_in_order(tmp_path):
+    calls = []
+
+    class Record:
+        def __call__(self, fraction, message="", **values):
+            calls.append((fraction, message, values))
+
+        def cancelled(self):
+            return False
+
+    run_planner("nu-sbl", request(tmp_path, iterations=200, restarts=2, polish_steps=3), Record())
+    fractions = [f for f, _, _ in calls]
+    assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
+    polish = [(f, v["restart"]) for f, m, v in calls if m.endswith("polish")]
+    assert {r for _, r in polish} == {1, 2}  # both restarts polished, each in the last 10 % of its half
+    assert all(0.45 <= f <= 0.5 for f, r in polish if r == 1) and all(0.95 <= f <= 1.0 for f, r in polish if r == 2)
+
+
 def test_topology_from_a_layout_file_keeps_its_positions_for_power_optimisation(tmp_path):
     positions = np.array([[1.0, 1.0], [8.0, 2.0], [5.0, 8.5], [2.0, 6.0], [7.0, 6.0]])
     path = tmp_path / "start.yaml"
