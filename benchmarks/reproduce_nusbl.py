@@ -98,7 +98,8 @@ class Budget:
 # refinement changes neither), so they are off there. The minimax polish (polish_steps, 0.05 m grid; each restart
 # is polished, the best polished layout wins) is what closed N = 16: on the previous full run's layouts, position
 # 3.92 -> 3.23 m^2 and joint 2.44 -> 1.92 (check grid). Polished N = 16 joint runs from the grid, seeds 0-4: 1.92,
-# 2.27, 2.09, 1.88, 1.85 (the basin matters more than the annealed score), so that cell gets 4 restarts: 1.90.
+# 2.27, 2.09, 1.88, 1.85 (the basin matters more than the annealed score), so that cell gets 4 restarts: 1.90
+# (polished restarts 1.91, 2.10, 1.89, 2.21 on the polish grid; 6 restarts add 1.96 and 1.97 and change nothing).
 # N = 8 joint with 4 polished restarts: 12.70 (14.98 unpolished).
 QUICK = Budget(resolution=0.5, check_resolution=0.25, iterations={8: 8000, 16: 5000}, restarts={8: 1, 16: 1},
                refine_iterations={8: 0, 16: 0}, target_moves={8: 0.3, 16: 0.3},
