@@ -902,8 +902,9 @@ def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, confi
     layout on a grid twice as fine, with small moves (:meth:`NusblConfig.refine_schedule`: the coarse grid's
     Max-Area of a layout tuned to it understates the continuum's, the finer grid's much less so); with
     ``polish_steps`` (max-area) the minimax polish (:func:`polish`, on :meth:`NusblConfig.polish_config`'s grid;
-    ``polish_report(restart, step, max_area) -> True`` stops it). The polish's optimum depends on the basin more than on the
-    annealed score (N = 16 joint, five seeds: 1.85-2.27 m^2 polished from 2.2-2.6 annealed), hence per restart.
+    ``polish_report(restart, step, max_area) -> True`` stops it). The polish's optimum depends on the basin more
+    than on the annealed score (N = 16 joint, five seeds: 1.85-2.27 m^2 polished from 2.2-2.6 annealed), hence per
+    restart.
     The result's state is the winning layout, its score and cost its final score; ``evaluations`` counts each
     polish step once and ``restart_costs`` holds each stage's best score, restart by restart."""
     optimize = optimize or config.optimize
@@ -917,39 +918,40 @@ def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, confi
     finer = FaceAreaObjective(plan, model, objective.resolution / 2, objective.box, smoothing=objective.smoothing) \
         if config.refine_iterations and max_area else None
     best: AnnealResult | None = None
-    evaluations, restart_costs, temperatures = 0, [], []
+    totals = AnnealResult(start, math.nan, math.nan)  # counts over every stage of every restart
+
+    def absorb(stage: AnnealResult) -> AnnealResult:
+        totals.evaluations += stage.evaluations
+        totals.restart_costs += stage.restart_costs
+        totals.temperatures += stage.temperatures
+        return stage
+
     with torch_threads(1):
         for r in range(config.restarts):
             first = start if r == 0 else random_state(plan, start, optimize, (low, high), rng)
             forward = None if report is None else (lambda _r, k, b, c, r=r: report(r, k, b, c))
-            result = anneal(problem, lambda _r, g: first, schedule, rng, forward)
-            start_cost, start_score = result.start_cost, result.start_score
-            evaluations += result.evaluations
-            restart_costs += result.restart_costs
-            temperatures += result.temperatures
+            result = absorb(anneal(problem, lambda _r, g: first, schedule, rng, forward))
+            if r == 0:
+                totals.start_cost, totals.start_score = result.start_cost, result.start_score
             if finer is not None and not result.cancelled:
-                result = anneal(NusblProblem(finer, moves, target=config.target_moves),
-                                lambda _r, g, s=result.state: s, config.refine_schedule(), rng)
-                evaluations += result.evaluations
-                restart_costs += result.restart_costs
-                temperatures += result.temperatures
+                result = absorb(anneal(NusblProblem(finer, moves, target=config.target_moves),
+                                       lambda _r, g, s=result.state: s, config.refine_schedule(), rng))
             if config.polish_steps and max_area and not result.cancelled:
                 forward_polish = None if polish_report is None else (lambda k, a, r=r: polish_report(r, k, a))
                 polished = polish(plan, model, result.state, optimize, (low, high), config.polish_config(plan),
                                   objective.box, forward_polish)
                 result.state, result.score, result.cost = polished.state, polished.max_area, polished.max_area
                 result.cancelled = polished.cancelled
-                evaluations += polished.steps
-                restart_costs.append(polished.max_area)
-            if r == 0:
-                first_costs = (start_cost, start_score)
+                totals.evaluations += polished.steps
+                totals.restart_costs.append(polished.max_area)
             if best is None or (result.score, result.cost) < (best.score, best.cost):
                 best = result
             if result.cancelled:
                 best.cancelled = True
                 break
-    best.start_cost, best.start_score = first_costs
-    best.evaluations, best.restart_costs, best.temperatures = evaluations, restart_costs, temperatures
+    best.start_cost, best.start_score = totals.start_cost, totals.start_score
+    best.evaluations, best.restart_costs, best.temperatures = totals.evaluations, totals.restart_costs, \
+        totals.temperatures
     return best
 
 

@@ -22,9 +22,10 @@ time budget), so a short run follows the same course as a long one:
   recipe 0): the argmax layout is improved by a greedy local search scored by the grid-Bayes estimator
   (:mod:`beacon_planner.layout_search`) before the localizer trains on it. Measured on Map 1 (15 minutes on one
   core, at most 25 beacons, three seeds): the search takes the layout's bayes score from 0.053-0.060 to 0.029-0.033
-  and the final network's RMSE is 0.029-0.030, against 0.041-0.045 with the paper's recipe in the same time. The search is checkpointed like
-  the training (:class:`~beacon_planner.layout_search.SearchState`): ``--resume`` after Ctrl-C or a crash continues
-  it where it stood (with an iteration budget: the same moves and scores as a run that never stopped).
+  and the final network's RMSE is 0.029-0.030, against 0.041-0.045 with the paper's recipe in the same time. The
+  search is checkpointed like the training (:class:`~beacon_planner.layout_search.SearchState`): ``--resume``
+  after Ctrl-C or a crash continues it where it stood (with an iteration budget: the same moves and scores as a run
+  that never stopped).
 * learning rate: constant, then (``fast`` profile) a cosine decay to 5 % over the hard phase.
 
 Training matmuls run under a bfloat16 autocast where the hardware makes that fast (``TrainConfig.precision``);

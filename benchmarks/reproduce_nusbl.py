@@ -7,7 +7,8 @@ Setting: the 40 m x 40 m open square (``square40``), profile ``sbl_paper`` (log-
   that grid, positions only at equal power, and joint positions + powers, each annealed by the ``nu-sbl`` planner's
   :func:`beacon_planner.nusbl.optimise` at ``resolution`` (refined on a grid twice as fine, then polished by the
   minimax linear programs on ``polish_resolution``) and measured on ``check_resolution``, a grid the optimisation
-  never judged a layout on ("ours"; the anneal and polish grids' values beside it). Next to it the face count and the paper's bounds on the number of faces of n beacons in the whole plane:
+  never judged a layout on ("ours"; the anneal and polish grids' values beside it). Next to it the face count and
+  the paper's bounds on the number of faces of n beacons in the whole plane:
   n^4/8 - 5n^3/12 + 7n^2/8 - 7n/12 + 1 (equal power), n^4/4 - n^3/2 - n^2/4 + n/2 + 2 (unequal).
 * Fig. 7: for eta = 2, 2.5, 3 and fading sigma = 0..10 dB, the worst-case expected location error: the largest, over
   the test points of a regular grid, of the mean error over ``samples`` noisy readings per point, for LSE and SBL on

@@ -16,6 +16,7 @@ from shapely.ops import polygonize, unary_union
 from beacon_cli.main import main
 from beacon_localizer.base import build_estimator
 from beacon_localizer.facemap import FaceMapBuilder
+from beacon_localizer.grids import position_grid
 from beacon_planner.annealing import Schedule, anneal, initial_temperature
 from beacon_planner.base import PlanRequest, run_planner
 from beacon_planner.nusbl import (BeaconState, FaceAreaObjective, MeanErrorObjective, MoveSet, NusblConfig,
@@ -293,12 +294,6 @@ def test_refinement_anneals_the_best_layout_on_a_grid_twice_as_fine():
 
 
 # ---- minimax polish ----------------------------------------------------------------------------------------------
-def lattice(box, step):
-    x0, y0, x1, y1 = box
-    gx, gy = np.meshgrid(np.arange(x0 + step / 2, x1, step), np.arange(y0 + step / 2, y1, step), indexing="ij")
-    return np.stack([gx.ravel(), gy.ravel()], 1)
-
-
 def test_soft_face_area_and_its_gradient_match_the_bisector_by_hand():
     """Beacons at (3, 5) and (7, 5) in the 10 m room, equal power: beacon 0's face is x < 5, area 50. Moving either
     beacon by dx along x moves the bisector by dx / 2: dA/dx_0 = dA/dx_1 = 10 / 2 = 5, and dA/dy = 0 (the bisector
@@ -308,14 +303,15 @@ def test_soft_face_area_and_its_gradient_match_the_bisector_by_hand():
     plan = room(walls=False)
     state = BeaconState(np.array([[3.0, 5.0], [7.0, 5.0]]), np.zeros(2))
     step = 0.05
-    area, d_pos, d_power = soft_face_area(plan, SBL, state, np.array([0, 1]), lattice((0, 0, 10, 10), step), step)
+    points = position_grid(plan, step).points
+    area, d_pos, d_power = soft_face_area(plan, SBL, state, np.array([0, 1]), points, step)
     assert area == pytest.approx(50.0, rel=1e-3)
     assert d_pos[:, 0] == pytest.approx([5.0, 5.0], rel=1e-2)
     assert np.abs(d_pos[:, 1]).max() < 1e-2
     by_hand = math.log(10) / (40 * SBL.eta) * (40 + 250 / 3)
     assert d_power == pytest.approx([by_hand, -by_hand], rel=1e-2)
     # the other order is the rest of the room
-    other, _, _ = soft_face_area(plan, SBL, state, np.array([1, 0]), lattice((0, 0, 10, 10), step), step)
+    other, _, _ = soft_face_area(plan, SBL, state, np.array([1, 0]), points, step)
     assert area + other == pytest.approx(100.0, rel=1e-6)
 
 
