@@ -145,6 +145,21 @@ class RunningNode:
         return "\n".join(text[-lines:])
 
 
+def node_program(module: str, func: str) -> str:
+    """The ``python -c`` program that runs node entry point ``module:func`` under the launcher.
+
+    A stop that arrives before the node has its own handling (importing its modules, before rclpy.init; slow under
+    CPU load) is a clean stop, not a traceback. During the imports SIGINT only sets a flag: a KeyboardInterrupt raised
+    inside a callback there (importlib's module-lock weakref callbacks) is printed and swallowed ("Exception ignored
+    in"), and the node ran on as if never stopped. SIGUSR1 prints every thread's stack into the log: the launcher
+    sends it to a node that ignored SIGINT for the whole grace period, before escalating."""
+    return (f"import faulthandler, signal, sys\nfaulthandler.register(signal.SIGUSR1, all_threads=True)\n"
+            f"stopped = []\nsignal.signal(signal.SIGINT, lambda *_: stopped.append(True))\n"
+            f"from {module} import {func}\n"
+            f"try:\n    signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            f"    code = 0 if stopped else {func}()\nexcept KeyboardInterrupt:\n    code = 0\nsys.exit(code)")
+
+
 class Launcher:
     """Start a :class:`GraphSpec`, watch it, stop it. Use as a context manager (stops on exit, also on errors)."""
 
@@ -164,12 +179,7 @@ class Launcher:
 
     def command(self, spec: NodeSpec) -> list[str]:
         module, func = entry_points()[spec.executable].split(":")
-        # A stop that arrives before the node has its own handling (importing its modules, before rclpy.init; slow
-        # under CPU load) is a clean stop, not a traceback. SIGUSR1 prints every thread's stack into the log: the
-        # launcher sends it to a node that ignored SIGINT for the whole grace period, before escalating.
-        program = (f"import faulthandler, signal, sys\nfaulthandler.register(signal.SIGUSR1, all_threads=True)\n"
-                   f"try:\n    from {module} import {func}\n    code = {func}()\nexcept KeyboardInterrupt:\n"
-                   f"    code = 0\nsys.exit(code)")
+        program = node_program(module, func)
         cmd = [sys.executable, "-c", program, "--ros-args", "-r", f"__node:={spec.name}"]
         if spec.namespace:
             cmd += ["-r", f"__ns:=/{spec.namespace.strip('/')}"]

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from beacon_cli.launcher import GraphSpec, Launcher, NodeDied, NodeSpec, RunningNode, load_graph, substitute
+from beacon_cli.launcher import (GraphSpec, Launcher, NodeDied, NodeSpec, RunningNode, load_graph, node_program,
+                                 substitute)
 from beacon_sim.errors import ConfigError
 from beacon_sim.resources import config_dir
 
@@ -137,6 +138,33 @@ def test_launcher_runs_renamed_remapped_nodes_and_stops_them_cleanly(tmp_path, r
         assert ("sim", "/demo") in names
         codes = launcher.stop()
     assert codes == {"demo/sim": 0}
+
+
+# A node module whose import takes a SIGINT inside a weakref callback, where a KeyboardInterrupt is printed and
+# swallowed ("Exception ignored in"), as it was inside importlib's module-lock callbacks; its main() leaves a mark.
+_INTERRUPTED_IMPORT = """
+import os, pathlib, signal, time, weakref
+class _Held:
+    pass
+def _interrupted(_):
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(1.0)  # the Python-level handler runs here, inside the callback
+_held = _Held()
+_ref = weakref.ref(_held, _interrupted)
+del _held
+def main():
+    pathlib.Path("main_ran").write_text("yes")
+    return 0
+"""
+
+
+def test_a_sigint_during_the_imports_stops_the_node_even_inside_a_callback(tmp_path):
+    (tmp_path / "interrupted_import.py").write_text(_INTERRUPTED_IMPORT)
+    proc = subprocess.run([sys.executable, "-c", node_program("interrupted_import", "main")], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60, env={"PYTHONPATH": str(tmp_path)})
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0 and "Traceback" not in out, out
+    assert not (tmp_path / "main_ran").exists()  # stopped before main(), not run as if never stopped
 
 
 @pytest.mark.ros
