@@ -1,5 +1,9 @@
 """The estimator interface: built from a :class:`~beacon_sim.scene.Scene`, maps a batch of RSS vectors to positions
 and a 2x2 covariance per estimate. Estimators register under a method name; :func:`build_estimator` makes one.
+
+Readings may be partial: ``estimate(rss, mask)`` takes values (B, K) and a presence mask (B, K) (True = the entry was
+received). Absent entries carry no information (their values are ignored, NaN or not); ``mask=None`` means every
+entry is present. Every estimator uses only the present entries of each row.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ class Estimator(ABC):
     """Subclasses set ``name`` and implement :meth:`estimate`. Construction does the heavy precomputation."""
 
     name: str = ""
+    accepts_partial: bool = True  # takes readings with entries absent (a net trained on full ones does not)
 
     def __init__(self, scene: Scene):
         if scene.layout is None:
@@ -35,20 +40,49 @@ class Estimator(ABC):
         return self.scene.rss_length
 
     @abstractmethod
-    def estimate(self, rss: np.ndarray) -> Estimate:
-        """``rss`` (B, K) -> :class:`Estimate`. Inputs are assumed checked (right length, finite)."""
+    def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
+        """``rss`` (B, K) and ``mask`` (B, K) bool (None: all present) -> :class:`Estimate`. Inputs are assumed
+        checked (right length, every present entry finite, at least one present per row): see :meth:`check_input`."""
 
-    def check_input(self, rss: np.ndarray) -> np.ndarray:
-        """Shape/finite check used by callers that take untrusted data (the node, bag replay)."""
+    def check_input(self, rss: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Shape/finite check used by callers that take untrusted data: (rss (B, K), mask (B, K) or None)."""
         arr = np.asarray(rss, dtype=np.float64)
         if arr.ndim == 1:
             arr = arr[None]
         if arr.ndim != 2 or arr.shape[1] != self.input_length:
             raise ValueError(f"RSS vector has {arr.shape[-1] if arr.ndim else 0} entries, the layout needs "
                              f"{self.input_length}")
-        if not np.all(np.isfinite(arr)):
+        mask = presence_mask(arr, mask)
+        present = np.isfinite(arr) if mask is None else mask
+        if mask is not None and not np.all(np.isfinite(arr[mask])):
+            raise ValueError("RSS vector contains NaN or inf in a present entry")
+        if mask is None and not np.all(present):
             raise ValueError("RSS vector contains NaN or inf")
-        return arr
+        if not present.any(1).all():
+            raise ValueError("RSS vector has no present entry")
+        return arr, mask
+
+
+def presence_mask(rss: np.ndarray, mask) -> np.ndarray | None:
+    """``mask`` as a (B, K) bool array shaped like ``rss``, or None when every entry is present (the fast path)."""
+    if mask is None:
+        return None
+    m = np.asarray(mask, dtype=bool).reshape(np.shape(rss))
+    return None if m.all() else m
+
+
+def filled(rss: np.ndarray, mask: np.ndarray | None, value: float = 0.0) -> np.ndarray:
+    """``rss`` with every absent entry replaced by ``value`` (so that masked arithmetic never meets a NaN)."""
+    if mask is None:
+        return rss
+    return np.where(mask, rss, value)
+
+
+def group_rows(mask: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Rows of a (B, K) mask grouped by their pattern: [(pattern (K,), row indices)], for per-subset work."""
+    patterns, inverse = np.unique(mask, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    return [(patterns[g], np.flatnonzero(inverse == g)) for g in range(len(patterns))]
 
 
 ESTIMATORS: dict[str, Callable[..., Estimator]] = {}

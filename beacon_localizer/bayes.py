@@ -14,6 +14,11 @@ the cell's uniform spread) are the estimate. The likelihood of a reading vector 
 Both log-likelihoods are linear in a few per-point parameter tables, so a batch (B, K) against G points is a handful
 of (B, K) x (K, G) matrix products (:class:`MeasurementModel`). :meth:`GridBayesEstimator.log_likelihood_at`
 evaluates the same model at arbitrary points (path features computed for them): the particle filter uses it.
+
+Partial readings: the entries are independent given the position, so the likelihood of a reading with entries
+absent is the product over the present ones only (an absent entry is marginalised out, never imputed):
+log p(s_present | v) = sum_{k present} log p(s_k | v). At arbitrary points only the present entries' beacons get
+path features (:meth:`MeasurementModel.subset`), so one beacon's reading costs one beacon's geometry.
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ from beacon_sim.geometry import PathFeatures, path_features
 from beacon_sim.propagation import BeaconTensors, PropagationModel
 from beacon_sim.scene import Scene
 
-from .base import Estimate, Estimator, register
+from .base import Estimate, Estimator, presence_mask, register
 from .grids import PositionGrid, check_box, check_device, check_positive, default_step, position_grid
 
 _LOG_TINY = -700.0  # log of a probability that underflowed (keeps every cell finite)
@@ -56,8 +61,8 @@ class MeasurementModel:
         self.model = model
         self.kind = model.kind
         self.device = torch.device(device)
-        self.beacons = BeaconTensors(*(t.detach().to(device=self.device, dtype=torch.float64) for t in
-                                       (beacons.positions, beacons.assignment, beacons.tx_power_db)))
+        self.beacons = beacons.to(device=self.device, dtype=torch.float64)
+        self._model_error_db = model_error_db
         if self.kind == "log_distance":
             self.sigma = math.sqrt(model.sigma_db ** 2 + model_error_db ** 2)
             if self.sigma <= 0:
@@ -89,6 +94,26 @@ class MeasurementModel:
         censored = torch.log(survival.clamp(min=1e-300)).clamp(min=_LOG_TINY)
         return LikelihoodTables(-1.0 / scale, shape - 1.0, constant, censored)
 
+    @property
+    def entries(self) -> int:
+        return self.model.num_channels(self.beacons)
+
+    def subset(self, entries: np.ndarray) -> tuple["MeasurementModel", np.ndarray]:
+        """The model of RSS entries ``entries`` alone and the indices of the beacons it needs: the same beacons
+        (log-distance: entry = beacon), or the beacons on those channels (interference)."""
+        entries = np.asarray(entries, dtype=np.int64)
+        b = self.beacons
+        if self.kind == "log_distance":
+            sites = entries
+            sub = b.select(torch.as_tensor(sites, device=self.device))
+        else:
+            assign = b.assignment[:, torch.as_tensor(entries, device=self.device)]
+            sites = np.flatnonzero((assign != 0).any(1).cpu().numpy())
+            index = torch.as_tensor(sites, device=self.device)
+            sub = BeaconTensors(b.positions[index], assign[index], b.tx_power_db[index],
+                                None if b.heights is None else b.heights[index])
+        return MeasurementModel(self.model, sub, model_error_db=self._model_error_db, device=self.device), sites
+
     def censored_mask(self, rss: torch.Tensor) -> torch.Tensor:
         """Readings at the sensitivity floor (log_distance) or the clip value (interference)."""
         if self.threshold is None:
@@ -96,15 +121,21 @@ class MeasurementModel:
         tol = 1e-9 * max(1.0, abs(self.threshold))
         return rss <= self.threshold + tol if self.kind == "log_distance" else rss >= self.threshold - tol
 
-    def log_likelihood(self, rss, tables: LikelihoodTables) -> torch.Tensor:
-        """log p(rss_b | point p), (B, P), for rss (B, K).
+    def log_likelihood(self, rss, tables: LikelihoodTables, mask=None) -> torch.Tensor:
+        """log p(rss_b | point p), (B, P), for rss (B, K) with presence ``mask`` (B, K) (None: all present).
 
         Uncensored entries contribute  linear * s + log_term * log s + constant  (+ the Gaussian's -s^2 / (2 sigma^2)),
-        censored ones the tabled log-probability: up to four (B, K) x (K, P) products.
+        censored ones the tabled log-probability, absent ones nothing: up to four (B, K) x (K, P) products.
         """
         s = torch.as_tensor(rss, dtype=torch.float64, device=self.device).reshape(-1, tables.linear.shape[1])
         cens = self.censored_mask(s)
-        keep = (~cens).to(torch.float64)
+        if mask is None:
+            keep = (~cens).to(torch.float64)
+        else:
+            present = torch.as_tensor(np.array(mask, dtype=bool), device=self.device).reshape(s.shape)
+            s = torch.where(present, s, torch.zeros((), dtype=s.dtype, device=s.device))
+            cens = cens & present
+            keep = (present & ~cens).to(torch.float64)
         out = (keep * s) @ tables.linear.T + keep @ tables.constant.T
         if bool(cens.any()):
             out += cens.to(torch.float64) @ tables.censored.T
@@ -136,33 +167,54 @@ class GridBayesEstimator(Estimator):
         self._points = pts
         self._outer = torch.stack([pts[:, 0] ** 2, pts[:, 0] * pts[:, 1], pts[:, 1] ** 2], 1)
         self._cell_cov = torch.as_tensor(self.grid.cell_covariance, dtype=torch.float64, device=self.device)
+        self._subsets: dict[bytes, tuple[MeasurementModel, np.ndarray]] = {}  # entries -> model of them alone
 
     @property
     def points(self) -> np.ndarray:
         """The grid points (G, 2) the posterior lives on."""
         return self.grid.points
 
-    def log_likelihood(self, rss, points_index=None) -> torch.Tensor:
+    def log_likelihood(self, rss, points_index=None, mask=None) -> torch.Tensor:
         """log p(rss | grid point), (B, G) over all grid points, or (B, len(points_index)) over a subset."""
         tables = self.tables if points_index is None else self.tables.select(
             torch.as_tensor(points_index, dtype=torch.long, device=self.device))
-        return self.measurement.log_likelihood(rss, tables)
+        return self.measurement.log_likelihood(rss, tables, presence_mask(rss, mask))
 
-    def log_likelihood_at(self, rss, points: np.ndarray) -> torch.Tensor:
-        """log p(rss | v) at arbitrary free-space points (P, 2): (B, P). Path features are computed for them."""
-        features = path_features(self.scene.plan, points, self.scene.layout.positions, dtype=torch.float64)
-        return self.measurement.log_likelihood(rss, self.measurement.tables(features))
-
-    def posterior(self, rss) -> torch.Tensor:
-        """Normalised posterior weights over the grid points, (B, G)."""
-        return torch.softmax(self.log_likelihood(rss), dim=1)
-
-    def estimate(self, rss: np.ndarray) -> Estimate:
+    def log_likelihood_at(self, rss, points: np.ndarray, mask=None) -> torch.Tensor:
+        """log p(rss | v) at arbitrary free-space points (P, 2): (B, P). Path features are computed for them, for
+        the beacons of the present entries only when every row has the same ``mask``."""
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
+        mask = presence_mask(rss, mask)
+        if mask is not None and (mask == mask[0]).all():
+            entries = np.flatnonzero(mask[0])
+            sub, sites = self._subset(entries)
+            features = path_features(self.scene.plan, points, self.scene.layout.positions[sites],
+                                     dtype=torch.float64)
+            return sub.log_likelihood(rss[:, entries], sub.tables(features))
+        features = path_features(self.scene.plan, points, self.scene.layout.positions, dtype=torch.float64)
+        return self.measurement.log_likelihood(rss, self.measurement.tables(features), mask)
+
+    def _subset(self, entries: np.ndarray) -> tuple[MeasurementModel, np.ndarray]:
+        key = entries.tobytes()
+        found = self._subsets.get(key)
+        if found is None:
+            if len(self._subsets) >= 256:
+                self._subsets.pop(next(iter(self._subsets)))
+            found = self._subsets[key] = self.measurement.subset(entries)
+        return found
+
+    def posterior(self, rss, mask=None) -> torch.Tensor:
+        """Normalised posterior weights over the grid points, (B, G)."""
+        return torch.softmax(self.log_likelihood(rss, mask=mask), dim=1)
+
+    def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
+        rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
+        mask = presence_mask(rss, mask)
         if len(rss) > self.batch_rows:  # keep the (rows, G) tables in cache
-            parts = [self.estimate(rss[s:s + self.batch_rows]) for s in range(0, len(rss), self.batch_rows)]
+            parts = [self.estimate(rss[s:s + self.batch_rows], None if mask is None else mask[s:s + self.batch_rows])
+                     for s in range(0, len(rss), self.batch_rows)]
             return Estimate(np.concatenate([p.position for p in parts]), np.concatenate([p.covariance for p in parts]))
-        w = self.posterior(rss)
+        w = self.posterior(rss, mask)
         mean = w @ self._points
         second = w @ self._outer
         cxx = second[:, 0] - mean[:, 0] ** 2

@@ -24,8 +24,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from beacon_planner.base import NullProgress, Progress
 from beacon_sim.errors import ConfigError
+from beacon_sim.progress import NullProgress, Progress
 from beacon_sim.scene import Scene
 
 from .base import Estimator

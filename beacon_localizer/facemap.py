@@ -11,6 +11,11 @@ The Kendall-tau distance between two rankings is the number of discordant pairs,
 An observation's tied pairs (readings at the receiver floor, or several channels saturated at the clip value)
 carry no order and are masked out of the count.
 
+Partial readings rank only the items present: their faces are the faces of those items alone, each a connected
+union of full faces whose rankings agree on the present items (:meth:`FaceMap.subset`: grouping F faces by their
+restricted codes and joining adjacent ones of a group, O(F) instead of relabelling the grid). Matching then counts
+discordant pairs among the present items only.
+
 What is ranked is one value per RSS entry: beacons for ``log_distance`` (mean dB before the sensitivity floor, the
 physical order), channels for ``interference`` (the channel's mean power sum_l I_lc^2 P_l + 2 sigma_z^2 before
 clipping; the papers' setting is ``log_distance``, where a channel is a beacon).
@@ -122,6 +127,8 @@ class FaceMap:
     centroids: np.ndarray  # (F, 2)
     covariances: np.ndarray  # (F, 2, 2) of a uniform position over the face (cells + within-cell term)
     items: int  # ranked entries: beacons (log_distance) or channels (interference)
+    pairs: np.ndarray | None = None  # (E, 2) the wall-free neighbour pairs that joined cells into faces
+    pair_mask: np.ndarray | None = None  # (W,) uint64: the item pairs these faces rank (None: all of them)
 
     @property
     def labels(self) -> np.ndarray:
@@ -153,11 +160,59 @@ class FaceMap:
         return np.ascontiguousarray(self.codes.T)
 
     def match(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest face to each observation (B, K) in Kendall-tau distance: (face (B,), distance (B,))."""
+        """Nearest face to each observation (B, K) in Kendall-tau distance: (face (B,), distance (B,)). A map of a
+        subset (:meth:`subset`) compares the pairs of its present items only (the other values are ignored)."""
         order, known = encode_ranking(values)
+        if self.pair_mask is not None:
+            known &= self.pair_mask[None]
         dist = _kendall_words_first(self._codes_t, order, known)
         face = np.argmin(dist, axis=1)
         return face, dist[np.arange(len(face)), face]
+
+    @cached_property
+    def face_pairs(self) -> np.ndarray:
+        """(E', 2) pairs of adjacent faces (a < b): faces with cells joined by a neighbour pair."""
+        a, b = self.cell_face[self.pairs[:, 0]], self.cell_face[self.pairs[:, 1]]
+        cut = a != b
+        both = np.stack([np.minimum(a[cut], b[cut]), np.maximum(a[cut], b[cut])], 1)
+        return np.unique(both, axis=0) if len(both) else np.zeros((0, 2), dtype=np.int64)
+
+    def subset(self, present: np.ndarray) -> "FaceMap":
+        """The face map of the present items alone (``present`` (K,) bool): faces are the connected unions of this
+        map's faces whose rankings agree on every pair of present items, numbered by decreasing area again; their
+        centroids and covariances are those of a uniform position over the union."""
+        present = np.asarray(present, dtype=bool).reshape(self.items)
+        if present.all():
+            return self
+        i, j, words = _pairs(self.items)
+        pair_mask = _pack((present[i] & present[j])[None], words)[0]
+        codes = self.codes & pair_mask[None]
+        _, group = np.unique(codes, axis=0, return_inverse=True)
+        group = group.reshape(-1)
+        fp = self.face_pairs
+        same = fp[group[fp[:, 0]] == group[fp[:, 1]]]
+        n = self.face_count
+        graph = coo_matrix((np.ones(len(same), dtype=np.int8), (same[:, 0], same[:, 1])), shape=(n, n))
+        n_sub, comp = connected_components(graph, directed=False)
+        counts = np.bincount(comp, weights=self.counts, minlength=n_sub)
+        first = np.full(n_sub, n, dtype=np.int64)
+        np.minimum.at(first, comp, np.arange(n))  # faces are in decreasing-area order: the first is the largest
+        rank = np.lexsort((first, -counts))
+        relabel = np.empty(n_sub, dtype=np.int64)
+        relabel[rank] = np.arange(n_sub)
+        comp = relabel[comp]
+        counts, first = counts[rank], first[rank]
+        weights = self.counts.astype(np.float64)
+        centroids = np.stack([np.bincount(comp, weights=weights * self.centroids[:, k], minlength=n_sub)
+                              for k in range(2)], 1) / counts[:, None]
+        cell = self.grid.cell_covariance
+        d = self.centroids - centroids[comp]
+        spread = self.covariances - cell + d[:, :, None] * d[:, None, :]  # about the union's centroid
+        cov = np.stack([np.bincount(comp, weights=weights * spread[:, a, b], minlength=n_sub)
+                        for a in range(2) for b in range(2)], 1).reshape(n_sub, 2, 2) / counts[:, None, None]
+        return FaceMap(grid=self.grid, cell_face=comp[self.cell_face], codes=codes[first],
+                       counts=counts.astype(np.int64), areas=counts * self.grid.cell_area, centroids=centroids,
+                       covariances=cov + cell, items=self.items, pairs=self.pairs, pair_mask=pair_mask)
 
 
 class FaceMapBuilder:
@@ -207,8 +262,7 @@ class FaceMapBuilder:
         return features
 
     def build(self, beacons: BeaconTensors) -> FaceMap:
-        beacons = BeaconTensors(*(t.detach().to(torch.float64).cpu() for t in
-                                  (beacons.positions, beacons.assignment, beacons.tx_power_db)))
+        beacons = beacons.to(device="cpu", dtype=torch.float64)
         values = ranking_values(self.model, self.features(beacons.positions.numpy()), beacons)
         return faces_from_values(self.grid, self._pairs, values)
 
@@ -250,7 +304,7 @@ def faces_from_values(grid: PositionGrid, pairs: np.ndarray, values: np.ndarray)
     i, j, words = _pairs(n_items)
     codes = _pack(position[:, i] < position[:, j], words)
     return FaceMap(grid=grid, cell_face=cell_face, codes=codes, counts=counts,
-                   areas=counts * grid.cell_area, centroids=centroids, covariances=cov, items=n_items)
+                   areas=counts * grid.cell_area, centroids=centroids, covariances=cov, items=n_items, pairs=pairs)
 
 
 def build_face_map(plan: FloorPlan, model: PropagationModel, beacons: BeaconTensors, resolution: float,

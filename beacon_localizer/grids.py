@@ -136,11 +136,13 @@ def nearest_psd(matrix: np.ndarray) -> np.ndarray:
     return (v * np.clip(w, 0.0, None)[..., None, :]) @ np.swapaxes(v, -1, -2)
 
 
-def calibration_covariance(estimate, scene, samples: int, seed: int, box: Box | None = None) -> np.ndarray:
+def calibration_covariance(estimate, scene, samples: int, seed: int, box: Box | None = None, *,
+                           present: int | None = None) -> np.ndarray:
     """The covariance an estimator misses on its model's own noise: psd(mean(e e^T) - mean(Sigma_reported)).
 
     ``samples`` positions uniform over the free space (inside ``box``), one seeded noisy reading each, are run
-    through ``estimate`` (RSS (B, K) -> Estimate); e = true - estimated position.
+    through ``estimate`` (RSS (B, K), mask (B, K) or None -> Estimate); e = true - estimated position. With
+    ``present`` = n < K, each reading keeps n of its K entries (one of up to 32 seeded random subsets).
     """
     rng = np.random.default_rng(seed)
     x0, y0, x1, y1 = box if box is not None else (0.0, 0.0, scene.plan.width, scene.plan.height)
@@ -154,6 +156,50 @@ def calibration_covariance(estimate, scene, samples: int, seed: int, box: Box | 
     if len(points) == 0:
         return np.zeros((2, 2))
     import torch  # local: the rest of this module is numpy only
-    result = estimate(scene.sample_rss(points, torch.Generator().manual_seed(seed)))
+    rss = scene.sample_rss(points, torch.Generator().manual_seed(seed))
+    mask = None
+    k = rss.shape[1]
+    if present is not None and present < k:
+        subsets = np.stack([rng.permutation(k) < present for _ in range(min(32, len(points)))])
+        mask = subsets[np.arange(len(points)) % len(subsets)]
+    result = estimate(rss, mask)
     err = points - result.position
     return nearest_psd(err.T @ err / len(points) - result.covariance.mean(0))
+
+
+class PresenceCalibration:
+    """Sigma_cal(n): the calibrated covariance term of readings with n of their K entries present.
+
+    The full-reading term is fitted at construction (:func:`calibration_covariance`); the term for a smaller n the
+    first time a reading with n entries comes (a partial reading localises worse, and its covariance must say so),
+    then kept. ``estimate`` is the estimator's own estimate without this term.
+    """
+
+    def __init__(self, estimate, scene, samples: int, seed: int, box: Box | None = None):
+        self._estimate, self._scene, self.samples, self.seed, self.box = estimate, scene, samples, seed, box
+        self.entries = scene.rss_length
+        self._by_count: dict[int, np.ndarray] = {}
+        self.full = self.for_count(self.entries)
+
+    def for_count(self, present: int) -> np.ndarray:
+        found = self._by_count.get(present)
+        if found is None:
+            if not self.samples:
+                found = np.zeros((2, 2))
+            elif present >= self.entries:
+                found = calibration_covariance(self._estimate, self._scene, self.samples, self.seed, self.box)
+            else:
+                found = calibration_covariance(self._estimate, self._scene, self.samples, self.seed + present,
+                                               self.box, present=present)
+            self._by_count[present] = found
+        return found
+
+    def __call__(self, mask: np.ndarray | None, rows: int) -> np.ndarray:
+        """(rows, 2, 2): each row's term for its count of present entries (``mask`` None: all present)."""
+        if mask is None:
+            return np.broadcast_to(self.full, (rows, 2, 2))
+        counts = mask.sum(1)
+        out = np.empty((rows, 2, 2))
+        for n in np.unique(counts).tolist():
+            out[counts == n] = self.for_count(int(n))
+        return out

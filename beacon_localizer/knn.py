@@ -8,18 +8,23 @@ the k nearest fingerprints' positions (scipy cKDTree); the covariance is their w
 spacing's uniform-cell term plus a term calibrated on the model's own noise at construction
 (:func:`~beacon_localizer.grids.calibration_covariance`; the neighbours' spread alone says nothing about noise).
 
+Partial readings: the distance runs over the present entries only, normalised by their count,
+d = sqrt(sum_{k present} (x_k - f_k)^2 / n), in a tree over those dimensions (built on first use per subset, kept);
+the calibrated term is the one fitted on readings with n entries (:class:`PresenceCalibration`).
+
 Survey files:
 
 * ``format: beacon_localization/survey`` (YAML): ``points: [[x, y], ...]`` and, optionally, ``rss: [[...], ...]``
   (one row per point, the entries of the ``rss`` topic) and ``labels: [name, ...]``. Without ``rss`` the readings
   are generated from the model at the points.
 * ``format: beacon_localization/survey_plan`` (YAML, the APEC planner's output): its per-region survey spots, one
-  fingerprint per spot, readings generated from the model (:func:`beacon_planner.apec.load_survey_plan`).
+  fingerprint per spot, readings generated from the model (:func:`beacon_localizer.survey_plan.load_survey_plan`).
 * ``.npz`` with arrays ``points`` (N, 2) and ``rss`` (N, K) (and optionally ``labels``): measured fingerprints.
 """
 from __future__ import annotations
 
 import io
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,8 +37,11 @@ from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, dump_yaml, 
 from beacon_sim.scene import Scene
 from beacon_sim.validate import Fields, number_array
 
-from .base import Estimate, Estimator, register
-from .grids import calibration_covariance, check_positive, default_step, position_grid
+from .base import Estimate, Estimator, group_rows, presence_mask, register
+from .grids import PresenceCalibration, check_positive, default_step, position_grid
+from .survey_plan import survey_plan_from_dict
+
+SUBSET_TREES = 64  # search trees of entry subsets kept
 
 SURVEY_FORMAT = "beacon_localization/survey"
 SURVEY_PLAN_FORMAT = "beacon_localization/survey_plan"
@@ -74,7 +82,6 @@ def survey_from_dict(data: object, source: str) -> Survey:
     f = Fields(data, source)
     fmt = f.string("format", SURVEY_FORMAT)
     if fmt == SURVEY_PLAN_FORMAT:
-        from beacon_planner.apec import survey_plan_from_dict
         plan = survey_plan_from_dict(data, source)
         return _checked(Survey(plan.points, None, tuple(plan.labels()), source))
     if fmt != SURVEY_FORMAT:
@@ -159,13 +166,29 @@ class FingerprintEstimator(Estimator):
             raise ConfigError(db.source, "rss", f"fingerprints have {db.rss.shape[1]} entries, the layout needs "
                                                 f"{self.input_length}")
         self.survey = db
-        self.tree = cKDTree(fingerprint_features(scene, db.rss))
+        self._features = fingerprint_features(scene, db.rss)
+        self.tree = cKDTree(self._features)
+        self._trees: OrderedDict[bytes, cKDTree] = OrderedDict()
         if self.k > len(db.points):
             raise ConfigError("option", "k", f"k = {self.k} exceeds the {len(db.points)} fingerprints")
         samples = check_positive("calibration_samples", calibration_samples, integer=True, allow_zero=True)
-        self.calibration = np.zeros((2, 2))
-        if samples:
-            self.calibration = calibration_covariance(self.estimate, scene, samples, int(seed) + 1)
+        self.calibrations = PresenceCalibration(self._estimate, scene, samples, int(seed) + 1)
+
+    @property
+    def calibration(self) -> np.ndarray:
+        """The calibrated term of full readings."""
+        return self.calibrations.full
+
+    def _subset_tree(self, present: np.ndarray) -> cKDTree:
+        key = present.tobytes()
+        tree = self._trees.get(key)
+        if tree is None:
+            tree = self._trees[key] = cKDTree(self._features[:, present])
+            if len(self._trees) > SUBSET_TREES:
+                self._trees.popitem(last=False)
+        else:
+            self._trees.move_to_end(key)
+        return tree
 
     def _generate(self, db: Survey, samples: int, seed: int) -> Survey:
         if samples == 0:
@@ -175,13 +198,30 @@ class FingerprintEstimator(Estimator):
         labels = tuple(np.repeat(np.array(db.labels, dtype=object), samples)) if db.labels is not None else None
         return Survey(points, rss, labels, db.source)
 
-    def neighbours(self, rss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Feature distances and survey indices of the k nearest fingerprints, each (B, k)."""
-        dist, idx = self.tree.query(fingerprint_features(self.scene, rss), k=self.k)
-        return dist.reshape(len(idx), -1), idx.reshape(len(idx), -1)
+    def neighbours(self, rss: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Feature distances (over the present entries, normalised by their count) and survey indices of the k
+        nearest fingerprints, each (B, k)."""
+        rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
+        mask = presence_mask(rss, mask)
+        if mask is None:
+            dist, idx = self.tree.query(fingerprint_features(self.scene, rss), k=self.k)
+            return dist.reshape(len(idx), -1) / np.sqrt(self.input_length), idx.reshape(len(idx), -1)
+        dist, idx = np.empty((len(rss), self.k)), np.empty((len(rss), self.k), dtype=np.int64)
+        for pattern, rows in group_rows(mask):
+            d, i = self._subset_tree(pattern).query(fingerprint_features(self.scene, rss[rows][:, pattern]),
+                                                    k=self.k)
+            dist[rows], idx[rows] = d.reshape(len(rows), -1) / np.sqrt(pattern.sum()), i.reshape(len(rows), -1)
+        return dist, idx
 
-    def estimate(self, rss: np.ndarray) -> Estimate:
-        dist, idx = self.neighbours(np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length))
+    def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
+        rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
+        mask = presence_mask(rss, mask)
+        raw = self._estimate(rss, mask)
+        return Estimate(raw.position, raw.covariance + self.calibrations(mask, len(rss)))
+
+    def _estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
+        """Neighbours' mean and spread plus the survey cell term, without the calibrated term."""
+        dist, idx = self.neighbours(rss, mask)
         if self.weighted:
             w = 1.0 / np.maximum(dist, 1e-9 * (1.0 + dist.max(1, keepdims=True)))
         else:
@@ -190,7 +230,7 @@ class FingerprintEstimator(Estimator):
         pts = self.survey.points[idx]  # (B, k, 2)
         mean = np.einsum("bk,bki->bi", w, pts)
         d = pts - mean[:, None]
-        cov = np.einsum("bk,bki,bkj->bij", w, d, d) + self.cell_covariance + self.calibration
+        cov = np.einsum("bk,bki,bkj->bij", w, d, d) + self.cell_covariance
         return Estimate(mean, cov)
 
 

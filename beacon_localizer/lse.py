@@ -1,9 +1,12 @@
 """``lse``: least-squares multilateration, the baseline of Deora & Krishnamachari (log_distance profiles only).
 
 Each reading is inverted to a distance, d_i = d0 * 10^((P_T,i - P_d0 - RSS_i) / (10 eta))
-(:meth:`LogDistanceModel.distance_from_rss`), and the position minimises
+(:meth:`LogDistanceModel.distance_from_rss`), and the position minimises, over the beacons i whose reading is
+present,
 
-    S(x) = sum_i e_i(x)^2,     e_i(x) = f_i(x) * ||x - b_i|| - d_i,
+    S(x) = sum_i e_i(x)^2,     e_i(x) = f_i(x) * rho_i(x) - d_i,    rho_i(x) = sqrt(||x - b_i||^2 + dz_i^2),
+
+with dz_i the beacon's height above the receiver (0 for beacons without a height: rho_i is the plan distance),
 
 where f_i = 10^(wall_loss_db * walls_i(x) / (10 eta)) is the wall loss expressed as apparent extra distance
 (``walls=False`` gives the paper's open-space f_i = 1). A reading at the receiver floor only says d_i >= d_floor:
@@ -30,9 +33,10 @@ import torch
 
 from beacon_sim.errors import ConfigError
 from beacon_sim.geometry import segments_cross_walls
+from beacon_sim.propagation import slant_distance, vertical_offsets
 from beacon_sim.scene import Scene
 
-from .base import Estimate, Estimator, register
+from .base import Estimate, Estimator, filled, presence_mask, register
 from .grids import check_positive, default_step, position_grid
 
 _CHUNK = 1 << 22  # (batch x grid x beacons) entries materialised at once
@@ -58,14 +62,17 @@ class LeastSquaresEstimator(Estimator):
         self.starts = check_positive("starts", starts, integer=True)
         self.beacon_xy = np.asarray(scene.layout.positions, dtype=np.float64)
         self._tx_power = torch.as_tensor(scene.layout.tx_power_db, dtype=torch.float64)
+        self._dz2 = vertical_offsets(scene.beacons, model.receiver_z).numpy() ** 2  # (L,)
         features = scene.features(grid.points)
-        self.grid_distance = np.maximum(features.distance.numpy(), model.d_min)  # r_i, (G, L)
+        self.grid_distance = np.maximum(slant_distance(features, scene.beacons, model.receiver_z).numpy(),
+                                        model.d_min)  # rho_i, (G, L)
         factor = 10.0 ** (model.wall_loss_db * features.wall_loss.numpy() / (10.0 * model.eta))
         if not walls:
             factor = np.ones_like(factor)
         self.factor_lo, self.factor_hi = _neighbourhood_range(grid, factor, scene.plan.segments)
         self.grid_range = self.grid_distance * factor  # the cell's own f_i r_i
-        self._range_sq = (self.grid_range ** 2).sum(1)
+        self._range_sq_each = self.grid_range ** 2  # (G, L)
+        self._range_sq = self._range_sq_each.sum(1)
         self.ambiguous = self.factor_lo < self.factor_hi  # (G, L) wall-ambiguous pairs
         self._cell_ambiguous = self.ambiguous.any(1)
         self._range_lo = self.factor_lo * self.grid_distance  # [f_lo r_i, f_hi r_i] per cell and beacon
@@ -81,21 +88,37 @@ class LeastSquaresEstimator(Estimator):
         floor = self.scene.model.sensitivity_db
         return rss <= floor + 1e-9 if floor is not None else np.zeros(rss.shape, dtype=bool)
 
-    def grid_cost(self, rss: np.ndarray) -> np.ndarray:
+    def grid_cost(self, rss: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         """S at every grid cell, (B, G)."""
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
-        return self._grid_cost(self.distances(rss), self._floored(rss))
+        d, floored, weight = self._inputs(rss, mask)
+        return self._grid_cost(d, floored, weight)
 
-    def _grid_cost(self, d: np.ndarray, floored: np.ndarray) -> np.ndarray:
+    def _inputs(self, rss: np.ndarray, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(distances d (B, L), floored (B, L), weight (B, L): 1 present, 0 absent, or None when all present)."""
+        mask = presence_mask(rss, mask)
+        rss = filled(rss, mask, 0.0)
+        floored = self._floored(rss)
+        if mask is None:
+            return self.distances(rss), floored, None
+        return self.distances(rss), floored & mask, mask.astype(np.float64)
+
+    def _grid_cost(self, d: np.ndarray, floored: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
         cost = np.empty((len(d), self.grid.count))
         step = max(1, _CHUNK // self.grid_range.size)
         if self._cell_ambiguous.any():
             for s in range(0, len(d), step):
                 e = _interval_residual(self._range_lo[None], self._range_hi[None], d[s:s + step, None],
                                        floored[s:s + step, None])
+                if weight is not None:
+                    e = e * weight[s:s + step, None]
                 cost[s:s + step] = (e * e).sum(-1)
             return cost
-        cost[:] = (d * d).sum(1, keepdims=True) - 2.0 * d @ self.grid_range.T + self._range_sq[None]
+        if weight is None:
+            cost[:] = (d * d).sum(1, keepdims=True) - 2.0 * d @ self.grid_range.T + self._range_sq[None]
+        else:
+            wd = weight * d
+            cost[:] = (wd * d).sum(1, keepdims=True) - 2.0 * wd @ self.grid_range.T + weight @ self._range_sq_each.T
         rows = np.flatnonzero(floored.any(1))
         for s in range(0, len(rows), step):  # a floored term does not count where the cell is too far
             r = rows[s:s + step]
@@ -103,7 +126,7 @@ class LeastSquaresEstimator(Estimator):
             cost[r] -= (too_far ** 2 * floored[r, None, :]).sum(-1)
         return cost
 
-    def best_cells(self, rss: np.ndarray, k: int) -> np.ndarray:
+    def best_cells(self, rss: np.ndarray, k: int, mask: np.ndarray | None = None) -> np.ndarray:
         """The k cells of lowest S for each reading, (B, k) (in no particular order).
 
         Open floors: S everywhere by one matrix product. With walls: best-first branch and bound over a two-level
@@ -112,27 +135,30 @@ class LeastSquaresEstimator(Estimator):
         exact.
         """
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
-        return self._best_cells(self.distances(rss), self._floored(rss), k)
+        return self._best_cells(*self._inputs(rss, mask), k)
 
-    def _best_cells(self, d: np.ndarray, floored: np.ndarray, k: int) -> np.ndarray:
+    def _best_cells(self, d: np.ndarray, floored: np.ndarray, weight: np.ndarray | None, k: int) -> np.ndarray:
         k = min(k, self.grid.count)
         if not self._cell_ambiguous.any():
-            cost = self._grid_cost(d, floored)
+            cost = self._grid_cost(d, floored, weight)
             return np.argpartition(cost, k - 1, axis=1)[:, :k] if k > 1 else np.argmin(cost, axis=1)[:, None]
-        return np.stack([self._blocks.search(d[b], floored[b], k, self._range_lo, self._range_hi)
+        return np.stack([self._blocks.search(d[b], floored[b], k, self._range_lo, self._range_hi,
+                                             None if weight is None else weight[b])
                          for b in range(len(d))])
 
-    def estimate(self, rss: np.ndarray) -> Estimate:
+    def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         n_b = len(rss)
         k = min(self.starts if self.refine else 1, self.grid.count)
-        d, floored = self.distances(rss), self._floored(rss)
-        best = self._best_cells(d, floored, k).reshape(-1)  # (B k,) start cells, k per observation
+        d, floored, weight = self._inputs(rss, mask)
+        best = self._best_cells(d, floored, weight, k).reshape(-1)  # (B k,) start cells, k per observation
         d, floored = np.repeat(d, k, axis=0), np.repeat(floored, k, axis=0)
+        if weight is not None:
+            weight = np.repeat(weight, k, axis=0)
         lo, hi = self.factor_lo[best], self.factor_hi[best]
         start = self.grid.points[best]
         x = start.copy()
-        e, jac, total = self._terms(x, d, floored, lo, hi)
+        e, jac, total = self._terms(x, d, floored, lo, hi, weight)
         if self.refine:
             half = np.asarray(self.grid.cell)
             box_lo = np.maximum(start - half, 0.0)
@@ -140,7 +166,7 @@ class LeastSquaresEstimator(Estimator):
             for _ in range(self.iterations):
                 h, g = _normal_equations(e, jac)
                 trial = np.clip(x - _solve2(h, g), box_lo, box_hi)
-                t_e, t_jac, t_total = self._terms(trial, d, floored, lo, hi)
+                t_e, t_jac, t_total = self._terms(trial, d, floored, lo, hi, weight)
                 better = t_total < total * (1.0 - 1e-12)
                 if not better.any():
                     break
@@ -149,8 +175,9 @@ class LeastSquaresEstimator(Estimator):
             blocked = ~self.scene.plan.is_free(x)
             if blocked.any():
                 x[blocked] = start[blocked]
-                e[blocked], jac[blocked], total[blocked] = self._terms(x[blocked], d[blocked], floored[blocked],
-                                                                       lo[blocked], hi[blocked])
+                e[blocked], jac[blocked], total[blocked] = self._terms(
+                    x[blocked], d[blocked], floored[blocked], lo[blocked], hi[blocked],
+                    None if weight is None else weight[blocked])
         pick = np.arange(n_b) * k + np.argmin(total.reshape(n_b, k), axis=1)
         x, e, jac = x[pick], e[pick], jac[pick]
         h, _ = _normal_equations(e, jac)
@@ -166,11 +193,14 @@ class LeastSquaresEstimator(Estimator):
         cov[cell_only] += self.grid.cell_covariance
         return Estimate(x, cov)
 
-    def _terms(self, x, d, floored, lo, hi):
-        """Residuals e_i (B, L), their Jacobian d e_i / dx (B, L, 2) and S (B,) at x with factor ranges lo, hi."""
+    def _terms(self, x, d, floored, lo, hi, weight=None):
+        """Residuals e_i (B, L), their Jacobian d e_i / dx (B, L, 2) and S (B,) at x with factor ranges lo, hi
+        (absent readings, ``weight`` 0, give no residual)."""
         v = x[:, None, :] - self.beacon_xy[None]
-        dist = np.maximum(np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2), self.scene.model.d_min)
+        dist = np.maximum(np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2 + self._dz2), self.scene.model.d_min)
         e = _interval_residual(lo * dist, hi * dist, d, floored)
+        if weight is not None:
+            e = e * weight
         slope = (e > 0) * lo + (e < 0) * hi
         jac = (slope / dist)[..., None] * v
         return e, jac, np.einsum("bl,bl->b", e, e)
@@ -196,9 +226,11 @@ class _Blocks:
         self.coarse_lo = np.minimum.reduceat(self.fine_lo[coarse[0]], coarse[1], axis=0)
         self.coarse_hi = np.maximum.reduceat(self.fine_hi[coarse[0]], coarse[1], axis=0)
 
-    def search(self, d, floored, k, range_lo, range_hi) -> np.ndarray:
+    def search(self, d, floored, k, range_lo, range_hi, weight=None) -> np.ndarray:
         def bound(lo, hi):
             e = _interval_residual(lo, hi, d[None], floored[None])
+            if weight is not None:
+                e = e * weight[None]
             return (e * e).sum(1)
 
         best_cost, best_cell = np.full(k, np.inf), np.zeros(k, dtype=np.int64)

@@ -5,10 +5,14 @@ field (relative to the layout file). A network trained for another floor plan, p
 beacon layout is refused with a :class:`~beacon_sim.errors.ConfigError`.
 
 Position: the network's output. Covariance: not a network output but a calibrated per-region residual table made at
-the end of training (:mod:`beacon_planner.calibration`): held-out residuals are grouped by the cell of a coarse grid
+the end of training (:mod:`beacon_localizer.covariance_table`): held-out residuals are grouped by the cell of a coarse grid
 over the floor that the *predicted* position falls in, each cell stores its residual second moment (shrunk towards the
 floor-wide one), and one global factor makes the 95 % ellipses hold 95 % of the calibration residuals. An estimate's
-covariance is its cell's entry.
+covariance is its cell's entry, scaled for a partial reading by the factor calibrated for its share of entries.
+
+Partial readings: a network trained with random presence masks (``masked`` in its architecture, the default of the
+planners) takes any subset of entries; one trained on full readings only takes full readings
+(:attr:`accepts_partial` is False and the node drops partial ones, counted).
 """
 from __future__ import annotations
 
@@ -16,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from beacon_planner.netfile import check_compatible, load_model
-from beacon_planner.training import predict
 from beacon_sim.errors import ConfigError
 from beacon_sim.scene import Scene
 
-from .base import Estimate, Estimator, register
+from .base import Estimate, Estimator, presence_mask, register
+from .netfile import check_compatible, load_model
+from .networks import predict
 
 
 @register("net")
@@ -41,6 +45,16 @@ class NetEstimator(Estimator):
         value = self.trained.heldout.get("rmse")
         return None if value is None else float(value)
 
-    def estimate(self, rss: np.ndarray) -> Estimate:
-        position = predict(self.trained.network, np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length))
-        return Estimate(position, self.trained.covariance.covariance(position))
+    @property
+    def accepts_partial(self) -> bool:
+        return bool(self.trained.network.spec.masked)
+
+    def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
+        rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
+        mask = presence_mask(rss, mask)
+        if mask is not None and not self.accepts_partial:
+            raise ValueError(f"{self.model_path} was trained on full readings only; retrain it (the planners "
+                             "train for partial readings by default) to localize partial ones")
+        position = predict(self.trained.network, rss, mask)
+        fraction = None if mask is None else mask.mean(1)
+        return Estimate(position, self.trained.covariance.covariance(position, fraction))

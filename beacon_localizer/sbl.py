@@ -4,22 +4,30 @@ The observed RSS vector is reduced to its ranking; the estimate is the centroid 
 nearest in Kendall-tau distance (discordant pairs; among equally near faces the largest wins). See
 :mod:`beacon_localizer.facemap` for the face map, what is ranked for each propagation model, and the matcher.
 
+A partial reading ranks its present entries only: it is matched against the faces of those entries alone
+(:meth:`FaceMap.subset`, built on first use from the full map and kept for the next reading with the same entries).
+
 Covariance: the face's own spread (uniform over its cells) plus one calibrated term Sigma_cal, fitted at
 construction from ``calibration_samples`` seeded noisy readings at uniformly drawn positions::
 
     Sigma_cal = psd( mean(e e^T) - mean(Sigma_face) ),   e = true position - matched centroid
 
 so the reported covariance matches the mean squared error on the model's own noise (zero for noise-free data).
+Readings with n < K entries get the term fitted on readings with n entries (:class:`PresenceCalibration`).
 """
 from __future__ import annotations
+
+from collections import OrderedDict
 
 import numpy as np
 
 from beacon_sim.scene import Scene
 
-from .base import Estimate, Estimator, register
+from .base import Estimate, Estimator, group_rows, presence_mask, register
 from .facemap import FaceMap, FaceMapBuilder
-from .grids import calibration_covariance, check_positive, default_step
+from .grids import PresenceCalibration, check_positive, default_step
+
+SUBSET_CACHE = 128  # face maps of entry subsets kept
 
 
 @register("sbl")
@@ -34,11 +42,43 @@ class SequenceEstimator(Estimator):
         resolution = default_step(scene.plan) / 2 if resolution is None else resolution
         self.builder = FaceMapBuilder(scene.plan, scene.model, resolution, box)
         self.face_map: FaceMap = self.builder.build(scene.beacons)
+        self._subsets: OrderedDict[bytes, FaceMap] = OrderedDict()
         samples = check_positive("calibration_samples", calibration_samples, integer=True, allow_zero=True)
-        self.calibration = np.zeros((2, 2))
-        if samples:
-            self.calibration = calibration_covariance(self.estimate, scene, samples, int(seed), self.face_map.box)
+        self.calibrations = PresenceCalibration(self._match, scene, samples, int(seed), self.face_map.box)
 
-    def estimate(self, rss: np.ndarray) -> Estimate:
-        face, _ = self.face_map.match(rss)
-        return Estimate(self.face_map.centroids[face].copy(), self.face_map.covariances[face] + self.calibration)
+    @property
+    def calibration(self) -> np.ndarray:
+        """The calibrated term of full readings."""
+        return self.calibrations.full
+
+    def subset_map(self, present: np.ndarray) -> FaceMap:
+        """The face map of the entries ``present`` (K,) alone (cached)."""
+        key = np.asarray(present, dtype=bool).tobytes()
+        found = self._subsets.get(key)
+        if found is None:
+            found = self._subsets[key] = self.face_map.subset(present)
+            if len(self._subsets) > SUBSET_CACHE:
+                self._subsets.popitem(last=False)
+        else:
+            self._subsets.move_to_end(key)
+        return found
+
+    def _match(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
+        """The matched faces' centroids and spreads, without the calibrated term."""
+        rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
+        mask = presence_mask(rss, mask)
+        if mask is None:
+            face, _ = self.face_map.match(rss)
+            return Estimate(self.face_map.centroids[face].copy(), self.face_map.covariances[face].copy())
+        position, covariance = np.empty((len(rss), 2)), np.empty((len(rss), 2, 2))
+        for pattern, rows in group_rows(mask):
+            faces = self.subset_map(pattern)
+            face, _ = faces.match(rss[rows])
+            position[rows], covariance[rows] = faces.centroids[face], faces.covariances[face]
+        return Estimate(position, covariance)
+
+    def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
+        rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
+        mask = presence_mask(rss, mask)
+        raw = self._match(rss, mask)
+        return Estimate(raw.position, raw.covariance + self.calibrations(mask, len(rss)))

@@ -7,7 +7,7 @@
 * ``survey.yaml`` -- the fingerprint survey plan (format below).
 * ``survey.png`` -- the floor plan with the routers, the survey spots and a circle per region sized by its count.
 
-Survey-plan format (``format: beacon_localization/survey_plan``), read by :func:`load_survey_plan` and used by the
+Survey-plan format (``format: beacon_localization/survey_plan``), read by :func:`beacon_localizer.survey_plan.load_survey_plan` and used by the
 ``knn`` localizer as its survey database (take fingerprints at ``points``, label them with the region)::
 
     format: beacon_localization/survey_plan
@@ -33,67 +33,18 @@ from __future__ import annotations
 import argparse
 import io
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
 from beacon_sim.errors import ConfigError
-from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, dump_yaml, read_yaml
+from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, dump_yaml
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.layout import Layout
-from beacon_sim.validate import Fields, number_array
+
+from beacon_localizer.survey_plan import SURVEY_FORMAT
 
 from .apec_model import ApecConfig, ApecProblem, ApecSolution, build_problem, pair_probabilities, solve, survey_points
 from .base import PlanRequest, PlanResult, Progress, register
-
-SURVEY_FORMAT = "beacon_localization/survey_plan"
-
-
-# ---- the survey-plan file ------------------------------------------------------------------------------------------
-class SurveyPlan(NamedTuple):
-    points: np.ndarray  # (sum(counts), 2), grouped by region in `regions` order
-    regions: list[str]  # region names
-    counts: np.ndarray  # (N,) int, fingerprints per region
-
-    def labels(self) -> np.ndarray:
-        """The region name of every point."""
-        return np.repeat(np.array(self.regions, dtype=object), self.counts)
-
-
-def load_survey_plan(path: str | Path) -> SurveyPlan:
-    """Read a survey plan: (points (N, 2), region names, counts). Bad files raise :class:`ConfigError`."""
-    return survey_plan_from_dict(read_yaml(path), str(path))
-
-
-def survey_plan_from_dict(data: object, source: str) -> SurveyPlan:
-    f = Fields(data, source)
-    f.unknown_keys(["format", "floorplan", "floorplan_hash", "propagation", "layout", "fingerprints",
-                    "expected_loss", "regions", "metadata"])
-    if f.string("format", SURVEY_FORMAT) != SURVEY_FORMAT:
-        raise f.error("format", f"expected {SURVEY_FORMAT!r}")
-    items = f.sequence("regions")
-    if not items:
-        raise f.error("regions", "needs at least one region")
-    names, counts, points = [], [], []
-    for i, item in enumerate(items):
-        fld = f"regions[{i}]"
-        rf = Fields(item, source, fld)
-        rf.unknown_keys(["name", "count", "priority", "frequency", "neighbors", "confusion", "points"])
-        name = rf.string("name")
-        if name in names:
-            raise rf.error("name", f"duplicate region name {name!r}")
-        count = rf.integer("count", minimum=1)
-        pts = number_array(rf.raw("points"), source, f"{fld}.points", (None, 2))
-        if len(pts) != count:
-            raise rf.error("points", f"region {name!r} has count {count} but {len(pts)} points")
-        names.append(name)
-        counts.append(count)
-        points.append(pts)
-    counts_arr = np.array(counts, dtype=int)
-    if f.has("fingerprints") and f.integer("fingerprints") != int(counts_arr.sum()):
-        raise f.error("fingerprints", f"is {f.integer('fingerprints')} but the region counts sum to {counts_arr.sum()}")
-    return SurveyPlan(np.concatenate(points), names, counts_arr)
-
 
 def survey_plan_dict(problem: ApecProblem, solution: ApecSolution, points: list[np.ndarray], *, floorplan: str,
                      propagation: str, layout: str = "layout.yaml") -> dict:

@@ -9,11 +9,12 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Callable
 
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.layout import Layout
+from beacon_sim.progress import NullProgress, Progress  # noqa: F401 - re-exported for the planners
 from beacon_sim.propagation import Profile
 from beacon_sim.resources import interference_profile_for
 
@@ -42,20 +43,6 @@ class PlanResult:
     layout: Layout
     artifacts: dict[str, Path] = field(default_factory=dict)  # name -> file written next to layout.yaml
     summary: dict = field(default_factory=dict)  # numbers worth printing (objective, beacons, time)
-
-
-class Progress(Protocol):
-    def __call__(self, fraction: float, message: str = "", **values) -> None: ...
-
-    def cancelled(self) -> bool: ...
-
-
-class NullProgress:
-    def __call__(self, fraction: float, message: str = "", **values) -> None:
-        pass
-
-    def cancelled(self) -> bool:
-        return False
 
 
 @dataclass(frozen=True)

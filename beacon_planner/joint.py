@@ -8,7 +8,7 @@ weights together. The temperature rises until the softmax is nearly one-hot; for
 layout is frozen to its argmax and only the network trains.
 
 Artifacts in the output directory: ``layout.yaml`` (written by :func:`beacon_planner.base.run_planner`, its ``model``
-field pointing at ``model.pt``), ``model.pt`` (see :mod:`beacon_planner.netfile`), ``training.csv``, ``training.png``
+field pointing at ``model.pt``), ``model.pt`` (see :mod:`beacon_localizer.netfile`), ``training.csv``, ``training.png``
 and ``checkpoint.pt`` (what ``--resume`` continues from). Every file is written atomically.
 """
 from __future__ import annotations
@@ -20,13 +20,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from beacon_localizer.netfile import TrainedModel
 from beacon_sim.errors import ConfigError
 from beacon_sim.layout import Layout
 from beacon_sim.scene import Scene
 
 from .base import NullProgress, PlanRequest, PlanResult, Progress, register
 from .nbp_text import floorplan_hash
-from .netfile import TrainedModel
 from .training import (PROFILES, Budget, RegSchedule, TrainConfig, Trainer, TrainingRow, finish_model, plot_training,
                        training_record, write_history_csv)
 
@@ -62,6 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--search", type=float, default=None, metavar="F",
         help="budget fraction of the Bayes-scored layout search right after freezing (default 0.4; profile "
              "paper: 0, the paper's recipe)")
+    add("--input-dropout", type=float, default=None, metavar="F",
+        help="share of training readings with random entries absent, so that the network localizes partial "
+             "readings (missed scans, dead beacons) too (default 0.5; profile paper: 0, full readings only)")
     add("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings)")
 
 
@@ -86,10 +89,11 @@ def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None
     search = _fraction(options.get("search"), 0.0 if paper else 0.4, "--search")
     if hard + search > 1.0:
         raise ConfigError("--search", None, f"--hard-fraction {hard:g} + --search {search:g} exceed the budget (1)")
+    dropout = _fraction(options.get("input_dropout"), 0.0 if paper else 0.5, "--input-dropout")
     return TrainConfig(profile=PROFILES[profile_name], budget=budget, reg=RegSchedule.parse(options.get("reg") or
                                                                                              "anneal"),
                        hard_fraction=hard, search_fraction=search, max_beacons=max_beacons, seed=int(seed),
-                       device=device, precision=options.get("precision") or "auto")
+                       device=device, precision=options.get("precision") or "auto", input_dropout=dropout)
 
 
 def _fraction(value, default: float, flag: str) -> float:

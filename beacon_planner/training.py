@@ -52,6 +52,9 @@ from typing import Callable
 import numpy as np
 import torch
 
+from beacon_localizer.covariance_table import fit_covariance_table
+from beacon_localizer.netfile import TrainedModel, scene_fingerprint
+from beacon_localizer.networks import Localizer, NetworkSpec, build_localizer, predict
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, plain_data
 from beacon_sim.floorplan import FloorPlan
@@ -61,10 +64,7 @@ from beacon_sim.propagation import BeaconTensors, PropagationModel, one_hot
 from beacon_sim.scene import Scene
 
 from .base import NullProgress, Progress
-from .calibration import fit_covariance_table
 from .layout_search import LayoutScorer, SearchConfig, SearchResult, SearchState, search_layout
-from .netfile import TrainedModel, scene_fingerprint
-from .networks import Localizer, NetworkSpec, build_localizer
 
 CHECKPOINT_FORMAT = "beacon_localization/training-checkpoint"
 
@@ -87,11 +87,11 @@ class TrainingProfile:
     lr_final: float = 1.0  # learning-rate multiplier reached at f = 1 (cosine from lr_decay_start); 1 = constant
     lr_decay_start: float = 0.9
 
-    def network_spec(self, inputs: int, transform: str | None = None) -> NetworkSpec:
+    def network_spec(self, inputs: int, transform: str | None = None, *, masked: bool = False) -> NetworkSpec:
         net = dict(self.network)
         if transform is not None:
             net["transform"] = transform
-        return NetworkSpec(inputs=inputs, **net)
+        return NetworkSpec(inputs=inputs, masked=masked, **net)
 
     def lr_factor(self, f: float) -> float:
         if self.lr_final == 1.0 or f <= self.lr_decay_start:
@@ -202,6 +202,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     precision: str = "auto"  # training matmuls: "float32", "bfloat16" (autocast) or "auto" (bf16 where it is fast)
+    input_dropout: float = 0.5  # share of training readings with entries absent (0: a full-readings-only network)
     pool_size: int | None = None  # None: the profile's
     eval_points: int = 2000  # fixed held-out set logged during training
     evaluations: int = 50  # log rows over the budget
@@ -377,7 +378,8 @@ class Trainer:
         self.pool = build_pool(plan, model, site_tensors, config.pool, config.seed, device=self.device,
                                report=lambda f: report(f, "computing wall crossings of the training locations"))
         # dBm readings are already logarithmic: only linear interference power gets the profile's transform.
-        spec = prof.network_spec(inputs, transform or (None if model.kind == "interference" else "identity"))
+        spec = prof.network_spec(inputs, transform or (None if model.kind == "interference" else "identity"),
+                                 masked=config.input_dropout > 0 and inputs > 1)
         self.network: Localizer = build_localizer(spec, plan.width, plan.height, seed=config.seed, device=self.device)
         groups = [{"params": list(self.network.parameters()), "lr": prof.lr, "base_lr": prof.lr}]
         if self.joint:
@@ -479,10 +481,11 @@ class Trainer:
         spent = (state.evaluations >= evaluations) if evaluations is not None else self.fraction >= end
         if spent or len(state.sites) == 0:
             self.search_result, self.search_state = state.result(), None
+            self._adopt(self.search_result)  # in site order, as the result lists it
         else:
             self.search_state = state
 
-    def _adopt(self, state: SearchState) -> None:
+    def _adopt(self, state: SearchState | SearchResult) -> None:
         """The search's current layout becomes the hard layout (what the run outputs and checkpoints)."""
         self.hard_sites = torch.as_tensor(state.sites, device=self.device)
         self.hard_channels = torch.as_tensor(state.channels, device=self.device)
@@ -510,9 +513,12 @@ class Trainer:
                 reg = lam * (present.mean() if cfg.reg.reduction == "mean" else present.sum())
         self.network.train()
         rss = self.model.sample_from_terms(terms, assignment, self.generator)
+        mask = None
+        if self.network.spec.masked:
+            mask = random_presence(rss.shape[0], rss.shape[1], cfg.input_dropout, self.generator)
         with torch.autocast(device_type=self.device.type, dtype=self.autocast or torch.bfloat16,
                             enabled=self.autocast is not None):
-            predicted = self.network(rss)
+            predicted = self.network(rss, mask)
         mse = ((predicted - truth) ** 2).sum(1).mean()
         return mse / self.loss_scale ** 2 + reg, mse
 
@@ -700,16 +706,6 @@ class Trainer:
 
 
 # ---- finishing: calibration, held-out test, artifacts --------------------------------------------------------------
-@torch.no_grad()
-def predict(network: Localizer, rss: np.ndarray, *, batch: int = 65536) -> np.ndarray:
-    """Positions (B, 2) float64 for RSS vectors (B, K); the one code path shared by the planner and the estimator."""
-    network.eval()
-    device = network.center.device
-    x = torch.as_tensor(np.asarray(rss, dtype=np.float32))
-    out = [network(x[i:i + batch].to(device)).double().cpu() for i in range(0, len(x), batch)]
-    return torch.cat(out).numpy() if out else np.zeros((0, 2))
-
-
 def heldout_set(scene: Scene, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """``count`` fresh locations and one RSS sample each, drawn from ``seed`` through the scene's own float64 model
     (the path live data takes). Returns (points (count, 2), rss (count, K))."""
@@ -723,10 +719,49 @@ def rmse(truth: np.ndarray, predicted: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((np.asarray(truth) - np.asarray(predicted)) ** 2, axis=1))))
 
 
+def random_presence(rows: int, entries: int, fraction: float, generator: torch.Generator, *,
+                    max_rate: float = 0.75) -> torch.Tensor:
+    """Presence masks (rows, entries) bool for training a masked localizer: a share ``fraction`` of the rows lose
+    each entry with a rate r ~ U(0, max_rate) drawn per row (the rest keep every entry); every row keeps at least
+    one entry (the one with the largest draw)."""
+    device = generator.device
+    partial = torch.rand(rows, generator=generator, device=device) < fraction
+    rate = torch.rand(rows, generator=generator, device=device) * max_rate * partial
+    keys = torch.rand((rows, entries), generator=generator, device=device)
+    mask = keys >= rate[:, None]
+    mask[torch.arange(rows, device=device), keys.argmax(1)] = True
+    return mask
+
+
+PRESENCE_FRACTIONS = (0.25, 0.5, 0.75)  # shares of entries present at which a masked net's covariance is calibrated
+
+
+def presence_masks(rows: int, entries: int, present: int, seed: int) -> np.ndarray:
+    """(rows, entries) masks with exactly ``present`` entries each, seeded."""
+    rng = np.random.default_rng(seed)
+    return np.argsort(rng.random((rows, entries)), axis=1) < present
+
+
 def finish_model(network: Localizer, scene: Scene, config: TrainConfig, training: dict) -> TrainedModel:
-    """Calibrate the covariance table and measure the held-out RMSE for the final layout (``scene.layout``)."""
+    """Calibrate the covariance table and measure the held-out RMSE for the final layout (``scene.layout``).
+
+    A masked network's table also gets its factors for partial readings (:class:`CovarianceTable`), fitted on the
+    same calibration readings with a share of PRESENCE_FRACTIONS of their entries present."""
     cal_points, cal_rss = heldout_set(scene, config.calibration_points, config.seed + 1000)
     table = fit_covariance_table(cal_points, predict(network, cal_rss), scene.plan.width, scene.plan.height)
+    entries = cal_rss.shape[1]
+    if network.spec.masked and entries > 1:
+        fractions, scales = [], []
+        for q in PRESENCE_FRACTIONS:
+            present = max(1, int(round(q * entries)))
+            mask = presence_masks(len(cal_rss), entries, present, config.seed + 2000 + present)
+            predicted = predict(network, cal_rss, mask)
+            fractions.append(present / entries)
+            scales.append(table.level_factor(cal_points, predicted))
+        order = np.argsort(fractions)
+        fractions = list(np.asarray(fractions)[order]) + [1.0]
+        scales = list(np.maximum.accumulate(np.asarray(scales)[order][::-1])[::-1]) + [1.0]
+        table = table.with_presence_scale(fractions, np.maximum(scales, 1.0))
     test_points, test_rss = heldout_set(scene, config.test_points, config.seed)
     heldout = {"rmse": rmse(test_points, predict(network, test_rss)), "samples": config.test_points,
                "seed": config.seed}

@@ -9,13 +9,18 @@ YAML format::
     channels: 8
     beacons:
       - {x: 1.5, y: 2.0, channel: 0, tx_power_db: 0.0}
+      - {id: "c4:7c:8d:6a:01:02", x: 4.0, y: 2.0, z: 2.3}   # optional: unique id (default b<i>), height (m)
     model: model.pt              # optional trained inference network (relative to this file)
     metadata: {planner: grid}    # optional: who made it, objective value, ...
 
-The same YAML text travels on the ``layout`` topic (``std_msgs/String``, transient local).
+A beacon's ``id`` names its entry in RSS messages (log-distance profiles; default ``b<i>``, its place in the list).
+A beacon with a height ``z`` (floor units above the floor) is at the slant distance sqrt(r^2 + (z - receiver_z)^2)
+from a receiver at the profile's ``receiver_z``; one without ``z`` is taken at the receiver's height (the plan
+geometry of the papers). The same YAML text travels on the ``layout`` topic (``std_msgs/String``, transient local).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -43,10 +48,28 @@ class Layout:
     model: str | None = None
     metadata: dict = field(default_factory=dict)
     source: str = ""
+    ids: tuple[str, ...] = ()  # one per beacon; empty: the defaults b0, b1, ...
+    heights: np.ndarray | None = None  # (N,) heights above the floor, NaN where unset; None: none set
 
     @property
     def count(self) -> int:
         return int(len(self.positions))
+
+    @property
+    def beacon_ids(self) -> tuple[str, ...]:
+        """The id of every beacon: as given, else ``b<i>``."""
+        return self.ids if self.ids else default_ids(self.count)
+
+    @property
+    def has_heights(self) -> bool:
+        return self.heights is not None and bool(np.isfinite(self.heights).any())
+
+    def subset(self, keep) -> "Layout":
+        """The layout of beacons ``keep`` (indices or a boolean mask), ids and heights kept with them."""
+        index = np.arange(self.count)[np.asarray(keep)]
+        return replace(self, positions=self.positions[index], channel=self.channel[index],
+                       tx_power_db=self.tx_power_db[index], ids=tuple(self.beacon_ids[i] for i in index),
+                       heights=None if self.heights is None else self.heights[index], model=None)
 
     def beacons_per_channel(self) -> list[int]:
         return np.bincount(self.channel, minlength=self.channels).astype(int).tolist()
@@ -54,8 +77,9 @@ class Layout:
     def tensors(self, *, dtype: torch.dtype = torch.float32, device=None) -> BeaconTensors:
         """Hard assignment (one-hot rows)."""
         assign = one_hot(torch.as_tensor(self.channel, dtype=torch.long, device=device), self.channels, dtype)
+        heights = torch.as_tensor(self.heights, dtype=dtype, device=device) if self.has_heights else None
         return BeaconTensors(torch.as_tensor(self.positions, dtype=dtype, device=device), assign,
-                             torch.as_tensor(self.tx_power_db, dtype=dtype, device=device))
+                             torch.as_tensor(self.tx_power_db, dtype=dtype, device=device), heights)
 
     def model_path(self) -> Path | None:
         if not self.model:
@@ -78,6 +102,7 @@ class Layout:
                 raise ConfigError(src, f"beacons[{i}]",
                                   f"position ({x:g}, {y:g}) is outside the {plan.width:g} x {plan.height:g} extent of "
                                   f"{plan.name}")
+        check_ids(self.beacon_ids, self.count, src)
         if profile is not None and profile.kind == "interference" and self.channels != profile.model.channels:
             raise ConfigError(src, "channels",
                               f"layout has {self.channels} channels, profile {profile.name} has {profile.model.channels}")
@@ -92,9 +117,15 @@ class Layout:
         if self.floorplan_hash:
             out["floorplan_hash"] = self.floorplan_hash
         out["channels"] = int(self.channels)
-        out["beacons"] = [{"x": round(float(x), 6), "y": round(float(y), 6), "channel": int(c),
-                           "tx_power_db": round(float(p), 4)}
-                          for (x, y), c, p in zip(self.positions, self.channel, self.tx_power_db)]
+        beacons = []
+        for i, ((x, y), c, p) in enumerate(zip(self.positions, self.channel, self.tx_power_db)):
+            item = {"id": self.ids[i]} if self.ids else {}
+            item.update({"x": round(float(x), 6), "y": round(float(y), 6)})
+            if self.heights is not None and np.isfinite(self.heights[i]):
+                item["z"] = round(float(self.heights[i]), 6)
+            item.update({"channel": int(c), "tx_power_db": round(float(p), 4)})
+            beacons.append(item)
+        out["beacons"] = beacons
         if self.model:
             out["model"] = self.model
         if self.metadata:
@@ -116,20 +147,54 @@ def layout_from_dict(data: object, source: str) -> Layout:
         raise f.error("format", f"expected {FORMAT!r}")
     channels = f.integer("channels", minimum=1, maximum=256)
     items = f.sequence("beacons")
-    pos, chan, power = [], [], []
+    pos, chan, power, ids, heights = [], [], [], [], []
     for i, item in enumerate(items):
         bf = Fields(item, source, f"beacons[{i}]")
-        bf.unknown_keys(["x", "y", "channel", "tx_power_db", "id"])
+        bf.unknown_keys(["id", "x", "y", "z", "channel", "tx_power_db"])
+        if bf.has("id") and not isinstance(bf.raw("id"), str):
+            raise bf.error("id", f"expected a string, got {bf.raw('id')!r} (quote it: id: \"...\")")
+        ids.append(bf.string("id", None))
         pos.append((bf.number("x"), bf.number("y")))
+        heights.append(bf.number("z", math.nan, minimum=0.0, maximum=MAX_HEIGHT))
         chan.append(bf.integer("channel", 0, minimum=0, maximum=channels - 1))
         power.append(bf.number("tx_power_db", 0.0, minimum=-100.0, maximum=100.0))
     meta = f.raw("metadata", {})
     if not isinstance(meta, dict):
         raise f.error("metadata", "expected a mapping")
+    given_ids = tuple(v if v is not None else default_id(i) for i, v in enumerate(ids)) \
+        if any(v is not None for v in ids) else ()
+    check_ids(given_ids or default_ids(len(items)), len(items), source)
+    z = np.array(heights, float)
     return Layout(positions=np.array(pos, float).reshape(-1, 2), channel=np.array(chan, int),
                   tx_power_db=np.array(power, float), channels=channels, floorplan=f.string("floorplan", ""),
                   propagation=f.string("propagation", ""), floorplan_hash=f.string("floorplan_hash", None),
-                  model=f.string("model", None), metadata=meta, source=source)
+                  model=f.string("model", None), metadata=meta, source=source, ids=given_ids,
+                  heights=z if np.isfinite(z).any() else None)
+
+
+MAX_HEIGHT = 1000.0  # floor units: a beacon height above this is a typo, not a building
+
+
+def default_id(index: int) -> str:
+    return f"b{index}"
+
+
+def default_ids(count: int) -> tuple[str, ...]:
+    return tuple(default_id(i) for i in range(count))
+
+
+def check_ids(ids: tuple[str, ...], count: int, source: str) -> None:
+    """One id per beacon, each a non-empty string without surrounding blanks, none twice (ConfigError)."""
+    if len(ids) != count:
+        raise ConfigError(source, "beacons", f"{len(ids)} ids for {count} beacons")
+    seen: dict[str, int] = {}
+    for i, name in enumerate(ids):
+        if not isinstance(name, str) or not name or name != name.strip():
+            raise ConfigError(source, f"beacons[{i}].id", f"expected a non-empty id without surrounding blanks, "
+                                                          f"got {name!r}")
+        if name in seen:
+            raise ConfigError(source, f"beacons[{i}].id", f"id {name!r} is also beacons[{seen[name]}]'s")
+        seen[name] = i
 
 
 def load_layout(path: str | Path) -> Layout:

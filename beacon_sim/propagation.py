@@ -22,6 +22,9 @@ from .geometry import PathFeatures
 from .validate import Fields
 
 
+READING_MARGIN_DB = 10.0  # the least margin around a model's noise-free range that a real reading may reach
+
+
 @dataclass(frozen=True)
 class BeaconTensors:
     """What transmits at each of L sites."""
@@ -29,10 +32,38 @@ class BeaconTensors:
     positions: torch.Tensor  # (L, 2)
     assignment: torch.Tensor  # (L, C): I_lc, one-hot (hard) or probabilities (soft)
     tx_power_db: torch.Tensor  # (L,) transmit power offset in dB
+    heights: torch.Tensor | None = None  # (L,) height above the floor; NaN (or no tensor): at the receiver's height
 
     @property
     def count(self) -> int:
         return int(self.positions.shape[0])
+
+    def to(self, device=None, dtype=None) -> "BeaconTensors":
+        """The same beacons on ``device`` / in ``dtype``, detached."""
+        return BeaconTensors(*(None if t is None else t.detach().to(device=device, dtype=dtype)
+                               for t in (self.positions, self.assignment, self.tx_power_db, self.heights)))
+
+    def select(self, index) -> "BeaconTensors":
+        """Beacons ``index`` (a subset: the layout without its dead beacons)."""
+        return BeaconTensors(self.positions[index], self.assignment[index], self.tx_power_db[index],
+                             None if self.heights is None else self.heights[index])
+
+
+def slant_distance(features: PathFeatures, beacons: BeaconTensors, receiver_z: float) -> torch.Tensor:
+    """Distance from each receiver to each beacon, (P, L): the plan distance r, or sqrt(r^2 + (z_l - z_rx)^2) for
+    beacons with a height z_l (a beacon without one is taken at the receiver's height: the plan geometry)."""
+    d = features.distance
+    if beacons.heights is None:
+        return d
+    dz = torch.nan_to_num(beacons.heights.to(device=d.device, dtype=d.dtype) - receiver_z, nan=0.0)
+    return torch.sqrt(d * d + dz * dz)
+
+
+def vertical_offsets(beacons: BeaconTensors, receiver_z: float) -> torch.Tensor:
+    """|z_l - z_rx| per beacon (L,), zero for beacons without a height."""
+    if beacons.heights is None:
+        return torch.zeros(beacons.count, dtype=beacons.tx_power_db.dtype, device=beacons.tx_power_db.device)
+    return torch.nan_to_num(beacons.heights - receiver_z, nan=0.0).abs()
 
 
 def one_hot(channels: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
@@ -51,7 +82,8 @@ def _power_ratio(db: torch.Tensor) -> torch.Tensor:
 class InterferenceModel:
     """Schaff et al.'s channel-interference model.
 
-    Received power of beacon l at v (eq. 3), with r in model units (floor units / ``length_scale``)::
+    Received power of beacon l at v (eq. 3), with r in model units (floor units / ``length_scale``; the plan
+    distance, or the slant distance to a beacon with a height, see :func:`slant_distance`)::
 
         P_l(v) = P0 * 10^(tx_l / 10) * max(r_lv, r_min)^-zeta * beta^walls(l, v)
 
@@ -69,15 +101,23 @@ class InterferenceModel:
     clip: float = 1.0  # tau
     r_min: float = 1e-3
     length_scale: float = 1.0  # floor-plan units per model unit
+    receiver_z: float = 0.0  # receiver height above the floor, floor units (matters only for beacons with heights)
 
     unit = "power (linear, clipped)"
 
     def num_channels(self, beacons: BeaconTensors) -> int:
         return int(beacons.assignment.shape[1])
 
+    def reading_bounds(self, beacons: BeaconTensors) -> tuple[torch.Tensor, torch.Tensor]:
+        """The physically possible range of each entry, (K,) low and high: a channel reading is a power, clipped by
+        the receiver at tau, so anything outside [0, tau] cannot come from this model's receiver."""
+        k = self.num_channels(beacons)
+        tol = 1e-6 * self.clip
+        return torch.full((k,), -tol, dtype=torch.float64), torch.full((k,), self.clip + tol, dtype=torch.float64)
+
     def received_power(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
         """P_l(v), shape (P, L)."""
-        r = torch.clamp(features.distance / self.length_scale, min=self.r_min)
+        r = torch.clamp(slant_distance(features, beacons, self.receiver_z) / self.length_scale, min=self.r_min)
         walls = features.wall_loss
         return (self.p0 * _power_ratio(beacons.tx_power_db.to(r.dtype)) * r.pow(-self.zeta)
                 * torch.pow(torch.as_tensor(self.beta, dtype=r.dtype, device=r.device), walls))
@@ -133,8 +173,9 @@ class LogDistanceModel:
 
         RSS_l(v) [dBm] = P_T,l - P_d0 - 10 eta log10(max(d, d_min) / d0) - wall_loss_db * walls(l, v) + N(0, sigma^2)
 
-    ``P_T,l`` is the beacon's ``tx_power_db``. Readings below ``sensitivity_db`` (if set) are reported as that floor.
-    The RSS vector has one entry per beacon.
+    ``P_T,l`` is the beacon's ``tx_power_db``; d is the 3-D distance sqrt(r^2 + (z_l - receiver_z)^2) to a beacon at
+    height z_l (the plan distance r for a beacon without a height, :func:`slant_distance`). Readings below
+    ``sensitivity_db`` (if set) are reported as that floor. The RSS vector has one entry per beacon.
     """
 
     kind: str = field(default="log_distance", init=False)
@@ -147,15 +188,34 @@ class LogDistanceModel:
     sensitivity_db: float | None = None
     d_min: float = 0.01
     tx_power_bounds_db: tuple[float, float] = (-10.0, 10.0)  # range the NU-SBL planner may choose from
+    receiver_z: float = 0.0  # receiver height above the floor (matters only for beacons with heights)
 
     unit = "dBm"
 
     def num_channels(self, beacons: BeaconTensors) -> int:
         return beacons.count
 
+    def reading_margin_db(self) -> float:
+        """How far outside the noise-free range a real reading may still fall: max(10 dB, 4 sigma)."""
+        return max(READING_MARGIN_DB, 4.0 * self.sigma_db)
+
+    def reading_bounds(self, beacons: BeaconTensors) -> tuple[torch.Tensor, torch.Tensor]:
+        """The physically possible range of each beacon's reading, (L,) low and high, in dBm.
+
+        High: the strongest mean this beacon can give anywhere (at the closest distance the geometry allows,
+        max(d_min, |z_l - z_rx|), no wall) plus :meth:`reading_margin_db`. Low: the sensitivity floor minus that
+        margin (-inf without a floor: an ideal receiver hears any power).
+        """
+        closest = torch.clamp(vertical_offsets(beacons, self.receiver_z).to(torch.float64), min=self.d_min)
+        strongest = (beacons.tx_power_db.to(torch.float64) - self.p_d0_db
+                     - 10.0 * self.eta * torch.log10(closest / self.d0))
+        margin = self.reading_margin_db()
+        low = -math.inf if self.sensitivity_db is None else self.sensitivity_db - margin
+        return torch.full_like(strongest, low), strongest + margin
+
     def mean_db(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
         """Noise-free RSS in dB, (P, L), before the sensitivity floor."""
-        d = torch.clamp(features.distance, min=self.d_min)
+        d = torch.clamp(slant_distance(features, beacons, self.receiver_z), min=self.d_min)
         return (beacons.tx_power_db.to(d.dtype) - self.p_d0_db - 10.0 * self.eta * torch.log10(d / self.d0)
                 - self.wall_loss_db * features.wall_loss)
 
@@ -182,7 +242,7 @@ class LogDistanceModel:
         return rss if self.sensitivity_db is None else torch.clamp(rss, min=self.sensitivity_db)
 
     def distance_from_rss(self, rss_db: torch.Tensor, tx_power_db: torch.Tensor) -> torch.Tensor:
-        """Inverse of the wall-free mean: d = d0 * 10^((P_T - P_d0 - RSS) / (10 eta))."""
+        """Inverse of the wall-free mean: d = d0 * 10^((P_T - P_d0 - RSS) / (10 eta)), the (slant) distance."""
         return self.d0 * torch.pow(10.0, (tx_power_db - self.p_d0_db - rss_db) / (10.0 * self.eta))
 
 
@@ -233,7 +293,7 @@ def profile_from_dict(data: object, source: str, name: str | None = None) -> Pro
             kwargs[key] = f.number(key, minimum=0.0, maximum=1.0, exclusive_minimum=True)
         elif key in ("p0", "noise_var", "clip", "r_min", "length_scale", "d0", "eta", "d_min"):
             kwargs[key] = f.number(key, minimum=0.0, exclusive_minimum=(key != "noise_var"))
-        elif key in ("sigma_db", "wall_loss_db", "zeta"):
+        elif key in ("sigma_db", "wall_loss_db", "zeta", "receiver_z"):
             kwargs[key] = f.number(key, minimum=0.0)
         else:
             kwargs[key] = f.number(key)

@@ -11,7 +11,8 @@ import pytest
 import shapely
 import yaml
 
-from beacon_planner.apec import config_from_request, load_survey_plan, survey_plan_from_dict
+from beacon_localizer.survey_plan import load_survey_plan, survey_plan_from_dict
+from beacon_planner.apec import config_from_request
 from beacon_planner.apec_model import (ApecConfig, all_router_sets, build_problem, compositions, exhaustive_allocation,
                                        expected_loss, greedy_allocation, pair_error_probability, pair_probabilities,
                                        predictive_variances, region_neighbors, simulate_actual_loss, solve,

@@ -9,7 +9,7 @@ import torch
 
 from beacon_localizer.base import build_estimator
 from beacon_planner.base import run_planner
-from beacon_planner.calibration import ellipse_coverage, fit_covariance_table
+from beacon_localizer.covariance_table import ellipse_coverage, fit_covariance_table
 from beacon_planner.joint import train_for_layout, train_localizer
 from beacon_planner.training import PROFILES, heldout_set, rmse
 from beacon_sim.errors import ConfigError
@@ -151,7 +151,7 @@ def test_train_net_for_a_given_layout_rewrites_its_layout_file(tmp_path, tiny_pr
 
 def test_paper_architecture_matches_the_authors_network():
     """6 blocks of 2 x (FC 1024 + batch norm + ReLU), max pool over groups of 4 after each block, FC 2 output."""
-    from beacon_planner.networks import NetworkSpec, build_localizer, parameter_count
+    from beacon_localizer.networks import NetworkSpec, build_localizer, parameter_count
     net = build_localizer(PROFILES["paper"].network_spec(8), 1.0, 0.7)
     linear = [m for m in net.body if isinstance(m, torch.nn.Linear)]
     assert [(m.in_features, m.out_features) for m in linear] == (

@@ -9,11 +9,17 @@ Bodies (chosen by :class:`NetworkSpec`):
 * ``mlp`` -- ``depth`` fully connected layers of ``width`` units with SiLU, then a linear 2-unit output.
 * ``paper`` -- Schaff et al.: ``blocks`` blocks of ``layers_per_block`` fully connected ``width``-unit layers with batch
   norm and ReLU, max pooling over groups of ``pool`` units after each block, a linear 2-unit output.
+
+A ``masked`` localizer takes partial readings: its input is (x_k m_k, m_k) per entry k, the standardised value
+zeroed where absent and the presence m_k in {0, 1}, so one network serves any subset of entries (trained with
+random presence masks: ``beacon_planner.training.random_presence``). The input statistics are then the mean and
+variance over present values only.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -36,6 +42,7 @@ class NetworkSpec:
     transform: str = "log"  # "log": x = log(s + log_offset) (linear power); "identity": x = s (dBm, or raw power)
     log_offset: float = 1e-5
     standardize_momentum: float = 0.01  # EMA rate of the input mean/variance while training
+    masked: bool = False  # input (value, presence) per entry: partial readings
 
     def __post_init__(self):
         if self.kind not in ("mlp", "paper"):
@@ -75,11 +82,17 @@ class Standardize(nn.Module):
         self.register_buffer("var", torch.ones(size))
         self.register_buffer("initialized", torch.zeros((), dtype=torch.bool))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``mask`` (B, n) in {0, 1}: the statistics are taken over the present values only."""
         if self.training:
             with torch.no_grad():
-                m = x.mean(0)
-                v = x.var(0, unbiased=False)
+                if mask is None:
+                    m = x.mean(0)
+                    v = x.var(0, unbiased=False)
+                else:
+                    count = mask.sum(0).clamp(min=1.0)
+                    m = (x * mask).sum(0) / count
+                    v = ((x - m) ** 2 * mask).sum(0) / count
                 if not bool(self.initialized):
                     self.mean.copy_(m)
                     self.var.copy_(v)
@@ -107,7 +120,7 @@ class GroupMaxPool(nn.Module):
 
 def _mlp_body(spec: NetworkSpec) -> nn.Sequential:
     layers: list[nn.Module] = []
-    prev = spec.inputs
+    prev = spec.inputs * (2 if spec.masked else 1)
     for _ in range(spec.depth):
         layers += [nn.Linear(prev, spec.width), nn.SiLU()]
         prev = spec.width
@@ -118,7 +131,7 @@ def _mlp_body(spec: NetworkSpec) -> nn.Sequential:
 def _paper_body(spec: NetworkSpec) -> nn.Sequential:
     # Batch-norm decay 0.99 and eps 1e-4 as in the authors' code (models/inf.py).
     layers: list[nn.Module] = []
-    prev = spec.inputs
+    prev = spec.inputs * (2 if spec.masked else 1)
     for _ in range(spec.blocks):
         for _ in range(spec.layers_per_block):
             layers += [nn.Linear(prev, spec.width), nn.BatchNorm1d(spec.width, eps=1e-4, momentum=0.01), nn.ReLU()]
@@ -130,7 +143,8 @@ def _paper_body(spec: NetworkSpec) -> nn.Sequential:
 
 
 class Localizer(nn.Module):
-    """v_hat = center + half_extent * body(standardize(transform(s))).
+    """v_hat = center + half_extent * body(standardize(transform(s))), or for a ``masked`` spec
+    v_hat = center + half_extent * body([standardize(transform(s)) * m, m]).
 
     ``center`` and ``half_extent`` (buffers) map the body's roughly unit-scale output onto the floor, so the same
     optimiser settings work for a 1 x 0.7 map and a 30 m office.
@@ -149,8 +163,19 @@ class Localizer(nn.Module):
             return torch.log(torch.clamp(rss, min=0.0) + self.spec.log_offset)
         return rss
 
-    def forward(self, rss: torch.Tensor) -> torch.Tensor:
-        x = self.standardize(self.features(rss.to(self.center.dtype)))
+    def forward(self, rss: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Positions (B, 2) of readings ``rss`` (B, K); ``mask`` (B, K) bool / {0, 1}: the entries present (only a
+        ``masked`` network takes one; None: all present)."""
+        rss = rss.to(self.center.dtype)
+        if self.spec.masked:
+            m = torch.ones_like(rss) if mask is None else mask.to(device=rss.device, dtype=rss.dtype)
+            values = torch.where(m > 0, rss, torch.zeros((), dtype=rss.dtype, device=rss.device))
+            x = self.standardize(self.features(values), m) * m
+            x = torch.cat([x, m], dim=1)
+        else:
+            if mask is not None and not bool(mask.all()):
+                raise ValueError("this network was trained on full readings only; it cannot take a partial one")
+            x = self.standardize(self.features(rss))
         hidden = self.body[:-1](x)
         # Under a bfloat16 autocast (training) the output layer still runs in float32: bf16 would round positions
         # to ~0.4 % of the floor's extent.
@@ -170,3 +195,17 @@ def build_localizer(spec: NetworkSpec, width: float, height: float, *, seed: int
 
 def parameter_count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
+
+
+@torch.no_grad()
+def predict(network: Localizer, rss: np.ndarray, mask: np.ndarray | None = None, *, batch: int = 65536
+            ) -> np.ndarray:
+    """Positions (B, 2) float64 for RSS vectors (B, K) with presence ``mask`` (B, K) (None: all present); the one code
+    path shared by the planner and the estimator."""
+    network.eval()
+    device = network.center.device
+    x = torch.as_tensor(np.nan_to_num(np.asarray(rss, dtype=np.float32)))
+    m = None if mask is None else torch.as_tensor(np.asarray(mask, dtype=bool))
+    out = [network(x[i:i + batch].to(device), None if m is None else m[i:i + batch].to(device)).double().cpu()
+           for i in range(0, len(x), batch)]
+    return torch.cat(out).numpy() if out else np.zeros((0, 2))

@@ -11,11 +11,16 @@ ellipse from S_c alone does not hold 95 % of the errors. One global factor fixes
     Sigma_c = g * S_c,   g = q_0.95(r_i^T S_c(i)^-1 r_i) / chi2_2(0.95)
 
 after which the 95 % ellipse of Sigma_c contains 95 % of the calibration residuals (other levels are not exact).
+
+A localizer that takes partial readings errs more the fewer entries it gets. For such a one, residuals of readings
+with a fraction q of their entries present give a factor per q the same way, h(q) = q_0.95(r^T Sigma_c^-1 r) /
+chi2_2(0.95) (``presence_scale`` at ``presence_fraction``, h(1) = 1), and a reading with a fraction q present gets
+h(q) Sigma_c, h interpolated linearly in q.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -29,6 +34,8 @@ class CovarianceTable:
     table: np.ndarray  # (nx, ny, 2, 2)
     counts: np.ndarray  # (nx, ny) calibration samples per cell
     scale: float  # the global factor g (already applied to ``table``)
+    presence_fraction: np.ndarray | None = None  # (M,) increasing fractions of entries present, ending at 1
+    presence_scale: np.ndarray | None = None  # (M,) the factor h(q) at each
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -42,21 +49,42 @@ class CovarianceTable:
         iy = np.clip(np.floor(p[:, 1] / self.height * ny), 0, ny - 1).astype(int)
         return ix, iy
 
-    def covariance(self, positions: np.ndarray) -> np.ndarray:
-        """(B, 2, 2) covariance for predictions at ``positions``."""
+    def covariance(self, positions: np.ndarray, present_fraction: np.ndarray | None = None) -> np.ndarray:
+        """(B, 2, 2) covariance for predictions at ``positions`` from readings with ``present_fraction`` (B,) of
+        their entries (None: full readings)."""
         ix, iy = self.cells(positions)
-        return self.table[ix, iy].copy()
+        out = self.table[ix, iy].copy()
+        if present_fraction is not None and self.presence_scale is not None:
+            out *= np.interp(np.asarray(present_fraction, float), self.presence_fraction,
+                             self.presence_scale)[:, None, None]
+        return out
+
+    def with_presence_scale(self, fractions, scales) -> "CovarianceTable":
+        return replace(self, presence_fraction=np.asarray(fractions, float), presence_scale=np.asarray(scales, float))
 
     def to_dict(self) -> dict:
         import torch
-        return {"width": float(self.width), "height": float(self.height),
-                "table": torch.as_tensor(self.table, dtype=torch.float64),
-                "counts": torch.as_tensor(self.counts, dtype=torch.int64), "scale": float(self.scale)}
+        out = {"width": float(self.width), "height": float(self.height),
+               "table": torch.as_tensor(self.table, dtype=torch.float64),
+               "counts": torch.as_tensor(self.counts, dtype=torch.int64), "scale": float(self.scale)}
+        if self.presence_scale is not None:
+            out["presence_fraction"] = torch.as_tensor(self.presence_fraction, dtype=torch.float64)
+            out["presence_scale"] = torch.as_tensor(self.presence_scale, dtype=torch.float64)
+        return out
 
     @classmethod
     def from_dict(cls, data: dict) -> "CovarianceTable":
+        fractions, scales = data.get("presence_fraction"), data.get("presence_scale")
         return cls(float(data["width"]), float(data["height"]), np.asarray(data["table"], dtype=float),
-                   np.asarray(data["counts"], dtype=int), float(data["scale"]))
+                   np.asarray(data["counts"], dtype=int), float(data["scale"]),
+                   None if fractions is None else np.asarray(fractions, dtype=float),
+                   None if scales is None else np.asarray(scales, dtype=float))
+
+    def level_factor(self, truth: np.ndarray, predicted: np.ndarray, level_quantile: float = 0.95) -> float:
+        """The factor that makes this table's ``level_quantile`` ellipses hold that share of the residuals."""
+        r = np.asarray(truth, float).reshape(-1, 2) - np.asarray(predicted, float).reshape(-1, 2)
+        d2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(self.covariance(predicted)), r)
+        return max(float(np.quantile(d2, level_quantile) / CHI2_2DOF_95), 1e-12) if len(d2) else 1.0
 
 
 def grid_shape(width: float, height: float, cells: int) -> tuple[int, int]:

@@ -19,7 +19,7 @@ import hashlib
 import io
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -29,21 +29,25 @@ from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import atomic_write_bytes
 from beacon_sim.scene import Scene
 
-from .calibration import CovarianceTable
+from .covariance_table import CovarianceTable
 from .networks import Localizer, NetworkSpec
 
 FORMAT = "beacon_localization/net"
 VERSION = 1
 
 
-def beacons_hash(positions: np.ndarray, channel: np.ndarray, tx_power_db: np.ndarray) -> str:
-    """SHA-256 over the beacons as a layout file stores them (positions to 1e-6, powers to 1e-4), in order."""
-    payload = json.dumps({
+def beacons_hash(positions: np.ndarray, channel: np.ndarray, tx_power_db: np.ndarray,
+                 heights: np.ndarray | None = None) -> str:
+    """SHA-256 over the beacons as a layout file stores them (positions to 1e-6, powers to 1e-4, heights to 1e-6
+    where set), in order."""
+    content = {
         "positions": np.round(np.asarray(positions, float).reshape(-1, 2), 6).tolist(),
         "channel": np.asarray(channel, int).reshape(-1).tolist(),
         "tx_power_db": np.round(np.asarray(tx_power_db, float).reshape(-1), 4).tolist(),
-    }).encode()
-    return hashlib.sha256(payload).hexdigest()
+    }
+    if heights is not None and np.isfinite(heights).any():  # planar layouts keep the hash they always had
+        content["heights"] = [None if not np.isfinite(z) else round(float(z), 6) for z in np.asarray(heights, float)]
+    return hashlib.sha256(json.dumps(content).encode()).hexdigest()
 
 
 def profile_params(scene: Scene) -> dict:
@@ -62,7 +66,7 @@ def scene_fingerprint(scene: Scene) -> dict:
         "channels": int(lay.channels),
         "rss_length": int(scene.rss_length),
         "beacon_count": int(lay.count),
-        "beacons_hash": beacons_hash(lay.positions, lay.channel, lay.tx_power_db),
+        "beacons_hash": beacons_hash(lay.positions, lay.channel, lay.tx_power_db, lay.heights),
     }
 
 
@@ -83,6 +87,10 @@ def check_compatible(trained: dict, scene: Scene, source: str) -> None:
                           f"({str(trained.get('floorplan_hash'))[:12]}), the scene's {now['floorplan']!r} is "
                           f"{now['floorplan_hash'][:12]}")
     old_params, new_params = trained.get("profile_params", {}), now["profile_params"]
+    # A parameter added to the model after the network was trained had its default then.
+    defaults = {f.name: f.default for f in fields(type(scene.model)) if f.init}
+    old_params = {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in defaults.items() if k in new_params},
+                  **old_params}
     differing = sorted(k for k in set(old_params) | set(new_params)
                        if not _same_value(old_params.get(k), new_params.get(k)))
     if differing:

@@ -1,0 +1,124 @@
+"""RSS readings as receivers deliver them: named entries, any subset of a layout's, each checked on its own.
+
+An RSS vector has one entry per beacon (log-distance profiles, named by the beacon's ``id``) or per channel
+(interference profiles, ``ch<i>``). A real scanner reports some of them at a time: one beacon per message, a burst
+of most, or all. A message (names, values) becomes a :class:`Reading`: the values in layout order and a presence
+mask. Entries that cannot be used are dropped one by one and counted by cause (``DROP_CAUSES``); the rest of the
+message is kept. A message without names keeps the original meaning: the whole vector in layout order.
+
+Absent entries are absent: their value is NaN and their mask False; nothing is imputed. A reading outside the range
+the profile can physically produce (:meth:`reading_bounds` of the propagation model: a negative linear power, a
++42 dBm BLE RSSI) is impossible and dropped like a NaN.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Sequence
+
+import numpy as np
+
+DROP_CAUSES = ("unknown_name", "duplicate_name", "not_finite", "out_of_range")
+
+
+def channel_labels(count: int) -> tuple[str, ...]:
+    return tuple(f"ch{i}" for i in range(count))
+
+
+def entry_labels(scene) -> tuple[str, ...]:
+    """The name of each RSS entry of ``scene``: its beacons' ids (log-distance) or ``ch<i>`` (interference)."""
+    if scene.profile.kind == "interference":
+        return channel_labels(scene.rss_length)
+    return scene.layout.beacon_ids
+
+
+class MalformedMessage(ValueError):
+    """The message as a whole cannot be read (names and values disagree, an unnamed vector of the wrong length,
+    no entries at all)."""
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One message's entries in layout order: ``values`` (K,) with NaN where absent, ``mask`` (K,) present."""
+
+    values: np.ndarray
+    mask: np.ndarray
+    dropped: dict[str, int] = field(default_factory=dict)  # cause -> entries dropped from this message
+
+    @property
+    def present(self) -> int:
+        return int(self.mask.sum())
+
+
+@dataclass(frozen=True)
+class ReadingSchema:
+    """How the entries of one scene's RSS messages are named and what values they may take."""
+
+    labels: tuple[str, ...]
+    low: np.ndarray  # (K,) lowest possible reading per entry
+    high: np.ndarray  # (K,) highest possible reading per entry
+
+    @classmethod
+    def for_scene(cls, scene) -> "ReadingSchema":
+        low, high = scene.model.reading_bounds(scene.beacons)
+        return cls(entry_labels(scene), low.double().cpu().numpy(), high.double().cpu().numpy())
+
+    @property
+    def length(self) -> int:
+        return len(self.labels)
+
+    @cached_property
+    def index(self) -> dict[str, int]:
+        """Entry name -> position in the layout's RSS vector."""
+        return {name: i for i, name in enumerate(self.labels)}
+
+    def parse(self, names: Sequence[str], values) -> Reading:
+        """Entries of one message (``names`` may be empty: then ``values`` is the whole vector in layout order).
+
+        Raises :class:`MalformedMessage` when the message as a whole is unusable; otherwise returns the usable
+        entries (possibly none) and the count of dropped ones by cause.
+        """
+        vals = np.asarray(values, dtype=np.float64).reshape(-1)
+        k = self.length
+        if not len(vals):
+            raise MalformedMessage("the message has no readings")
+        if len(names) == 0:
+            if len(vals) != k:
+                raise MalformedMessage(f"an unnamed RSS vector has {len(vals)} entries, the layout needs {k} "
+                                       "(name the entries to send a subset)")
+            slots = np.arange(k)
+            dropped: dict[str, int] = {}
+        else:
+            if len(names) != len(vals):
+                raise MalformedMessage(f"RSS message has {len(names)} names but {len(vals)} values")
+            index = self.index
+            slots = np.array([index.get(str(n), -1) for n in names], dtype=np.int64)
+            dropped = {}
+            unknown = slots < 0
+            if unknown.any():
+                dropped["unknown_name"] = int(unknown.sum())
+            counts = np.bincount(slots[~unknown], minlength=k)
+            repeated = ~unknown & (counts[np.maximum(slots, 0)] > 1)
+            if repeated.any():  # two values for one beacon: neither can be trusted
+                dropped["duplicate_name"] = int(repeated.sum())
+            keep = ~unknown & ~repeated
+            slots, vals = slots[keep], vals[keep]
+        finite = np.isfinite(vals)
+        if not finite.all():
+            dropped["not_finite"] = int((~finite).sum())
+        inside = finite & (vals >= self.low[slots]) & (vals <= self.high[slots])
+        if (finite & ~inside).any():
+            dropped["out_of_range"] = int((finite & ~inside).sum())
+        out = np.full(k, np.nan)
+        mask = np.zeros(k, dtype=bool)
+        out[slots[inside]] = vals[inside]
+        mask[slots[inside]] = True
+        return Reading(out, mask, dropped)
+
+    def describe_drops(self, dropped: dict[str, int]) -> str:
+        return ", ".join(f"{n} {cause.replace('_', ' ')}" for cause, n in dropped.items())
+
+
+def stack(readings: Sequence[Reading]) -> tuple[np.ndarray, np.ndarray]:
+    """(values (N, K), mask (N, K)) of several readings."""
+    return np.stack([r.values for r in readings]), np.stack([r.mask for r in readings])
