@@ -42,6 +42,7 @@ from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
 from .floorplan import FloorPlan  # noqa: E402
 from .layout import Layout, layout_from_yaml  # noqa: E402
+from .poses import UNOBSERVED_VARIANCE, pose_covariance  # noqa: E402
 
 
 # ---- QoS ----------------------------------------------------------------------------------------------------------
@@ -59,12 +60,6 @@ def latched_qos(depth: int = 1) -> QoSProfile:
 
 
 # ---- RSS <-> JointState --------------------------------------------------------------------------------------------
-def rss_labels(kind: str, count: int) -> list[str]:
-    """Entry names: ``ch<i>`` for interference channels, ``b<i>`` for log-distance beacons."""
-    prefix = "ch" if kind == "interference" else "b"
-    return [f"{prefix}{i}" for i in range(count)]
-
-
 def rss_to_msg(values: np.ndarray, labels: Sequence[str], stamp: Time, frame_id: str) -> JointState:
     vals = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
     if len(labels) != len(vals):
@@ -82,6 +77,15 @@ def rss_from_msg(msg: JointState) -> np.ndarray:
     return values
 
 
+def rss_entries(msg: JointState) -> tuple[list[str], np.ndarray]:
+    """(names, values float64) of an RSS message, unchecked: :class:`beacon_sim.readings.ReadingSchema` checks."""
+    return list(msg.name), np.asarray(msg.position, dtype=np.float64)
+
+
+def stamp_ns(stamp: Time) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
 # ---- layout <-> String --------------------------------------------------------------------------------------------
 def layout_to_msg(layout: Layout) -> String:
     return String(data=layout.to_yaml())
@@ -93,7 +97,6 @@ def layout_from_msg(msg: String, source: str = "layout message") -> Layout:
 
 
 # ---- poses ----------------------------------------------------------------------------------------------------------
-UNKNOWN_VARIANCE = 1e6  # variance for a quantity we do not estimate (e.g. heading from RSS)
 
 
 @dataclass(frozen=True)
@@ -122,19 +125,12 @@ def pose_stamped(x: float, y: float, yaw: float, stamp: Time, frame_id: str) -> 
     return PoseStamped(header=Header(stamp=stamp, frame_id=frame_id), pose=make_pose(x, y, yaw))
 
 
-def planar_covariance(covariance_xy: np.ndarray, yaw_variance: float = UNKNOWN_VARIANCE) -> list[float]:
-    """Row-major 6x6 over (x, y, z, roll, pitch, yaw): the 2x2 block, the yaw variance, zero for the planar rest."""
-    cov = np.zeros((6, 6))
-    cov[:2, :2] = np.asarray(covariance_xy, dtype=float).reshape(2, 2)
-    cov[5, 5] = yaw_variance
-    return cov.reshape(-1).tolist()
-
-
 def pose_with_covariance(x: float, y: float, yaw: float, covariance_xy: np.ndarray, stamp: Time, frame_id: str,
-                         *, yaw_variance: float = UNKNOWN_VARIANCE) -> PoseWithCovarianceStamped:
+                         *, yaw_variance: float = UNOBSERVED_VARIANCE) -> PoseWithCovarianceStamped:
+    """A planar pose estimate with the suite's covariance convention (:func:`beacon_sim.poses.pose_covariance`)."""
     msg = PoseWithCovarianceStamped(header=Header(stamp=stamp, frame_id=frame_id))
     msg.pose.pose = make_pose(x, y, yaw)
-    msg.pose.covariance = planar_covariance(covariance_xy, yaw_variance)
+    msg.pose.covariance = array.array("d", pose_covariance(covariance_xy, yaw_variance=yaw_variance).tobytes())
     return msg
 
 
@@ -145,11 +141,13 @@ def odometry_msg(x: float, y: float, yaw: float, twist: Sequence[float], stamp: 
     (x, y, yaw) of the pose and (vx, vy, wz) of the twist."""
     msg = Odometry(header=Header(stamp=stamp, frame_id=frame_id), child_frame_id=child_frame_id)
     msg.pose.pose = make_pose(x, y, yaw)
-    msg.pose.covariance = planar_covariance(np.diag(pose_variance[:2]), pose_variance[2])
+    msg.pose.covariance = pose_covariance(np.diag(pose_variance[:2]), yaw_variance=pose_variance[2],
+                                          planar_variance=0.0).tolist()
     vx, vy, wz = (float(v) for v in twist)
     msg.twist.twist.linear = Vector3(x=vx, y=vy, z=0.0)
     msg.twist.twist.angular = Vector3(x=0.0, y=0.0, z=wz)
-    msg.twist.covariance = planar_covariance(np.diag(twist_variance[:2]), twist_variance[2])
+    msg.twist.covariance = pose_covariance(np.diag(twist_variance[:2]), yaw_variance=twist_variance[2],
+                                           planar_variance=0.0).tolist()
     return msg
 
 
@@ -231,6 +229,7 @@ def scene_markers(plan: FloorPlan, layout: Layout | None, stamp: Time, frame_id:
         out.append(lines("obstacles", plan.segments[len(plan.walls):], ColorRGBA(r=0.55, g=0.35, b=0.15, a=1.0)))
     if layout is not None:
         diameters = beacon_marker_size(plan, layout.tx_power_db)
+        ids = layout.beacon_ids
         for i, ((x, y), ch, d) in enumerate(zip(layout.positions, layout.channel, diameters)):
             out.append(Marker(header=header, ns="beacons", id=i, type=Marker.SPHERE, action=Marker.ADD,
                               pose=make_pose(x, y), scale=Vector3(x=float(d), y=float(d), z=float(d)),
@@ -238,7 +237,7 @@ def scene_markers(plan: FloorPlan, layout: Layout | None, stamp: Time, frame_id:
             out.append(Marker(header=header, ns="beacon_labels", id=i, type=Marker.TEXT_VIEW_FACING,
                               action=Marker.ADD, pose=make_pose(x + 0.6 * d, y + 0.6 * d),
                               scale=Vector3(x=0.0, y=0.0, z=0.02 * size), color=ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0),
-                              text=f"b{i} ch{int(ch)}"))
+                              text=f"{ids[i]} ch{int(ch)}"))
     return MarkerArray(markers=out)
 
 

@@ -9,9 +9,9 @@ import pytest
 import yaml
 
 from beacon_sim.errors import ConfigError
-from beacon_sim.field_node import FieldSimulator, default_layout, resolve_scene
 from beacon_sim.layout import Layout
-from beacon_sim.scene import Scene, find_floorplan, find_profile
+from beacon_sim.scene import Scene, default_layout, find_floorplan, find_profile, load_scene
+from beacon_sim.simulator import FieldSimulator
 from beacon_sim.trajectory import Trajectory, TrajectoryConfig, plan_trajectory
 
 from ros_helpers import NodeProcess, ros_graph, run_to_exit  # noqa: F401 - ros_graph is a fixture
@@ -24,6 +24,12 @@ from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
+
+
+def resolve_scene(floorplan=None, propagation=None, layout=None) -> Scene:
+    """The field node's scene: load_scene, and the default grid layout when none is given."""
+    scene = load_scene(floorplan, propagation, layout)
+    return scene if scene.layout is not None else scene.with_layout(default_layout(scene.plan, scene.profile))
 
 
 @pytest.fixture

@@ -10,12 +10,15 @@ import pytest
 import torch
 import yaml
 
-from beacon_localizer.localizer_node import (PARAMS, UNOBSERVED_VARIANCE, EstimatorConfig, OdometryBuffer,
-                                             PendingQueue, Track, build_pipeline, check_config)
+from beacon_localizer.localizer_node import PARAMS
+from beacon_localizer.pipeline import EstimatorConfig, build_pipeline, check_config
+from beacon_localizer.stream import Incoming, OdometryBuffer, PendingQueue, StreamLocalizer
 from beacon_sim.errors import ConfigError
-from beacon_sim.field_node import FieldSimulator, default_layout, resolve_scene
+from beacon_sim.poses import UNOBSERVED_VARIANCE
+from beacon_sim.readings import DROP_CAUSES
 from beacon_sim.resources import config_dir
-from beacon_sim.scene import Scene, find_floorplan, find_profile
+from beacon_sim.scene import Scene, default_layout, find_floorplan, find_profile, load_scene
+from beacon_sim.simulator import FieldSimulator
 from beacon_sim.trajectory import TrajectoryConfig, plan_trajectory
 
 from ros_helpers import NodeProcess, ros_graph, run_to_exit  # noqa: F401 - ros_graph is a fixture
@@ -105,10 +108,9 @@ def test_odometry_motion_is_in_the_robot_frame():
 
 
 def test_incompatible_configurations_are_refused_cheaply(office):
-    scene = resolve_scene("office", str(office / "quiet1.yaml"), str(office / "nine.yaml"))
+    scene = load_scene("office", str(office / "quiet1.yaml"), str(office / "nine.yaml"))
     check_config(scene, EstimatorConfig(method="lse"))
-    with pytest.raises(ConfigError, match="parameter tracking: .*bayes"):
-        check_config(scene, EstimatorConfig(method="sbl", tracking=True))
+    check_config(scene, EstimatorConfig(method="sbl", tracking=True))  # any estimator can be tracked
     interference = Scene(scene.plan, find_profile("nbp_metric"), None)
     with pytest.raises(ConfigError, match="parameter method: lse needs a log_distance profile"):
         check_config(interference, EstimatorConfig(method="lse"))
@@ -121,7 +123,7 @@ def test_incompatible_configurations_are_refused_cheaply(office):
 def test_poses_from_field_node_are_the_estimators_near_the_truth_and_method_switches_live(ros_graph, tmp_path,
                                                                                          office):
     layout = str(office / "nine.yaml")
-    scene = resolve_scene(layout=layout)
+    scene = load_scene(layout=layout)
     bayes = build_pipeline(scene, EstimatorConfig(method="bayes"))
     knn = build_pipeline(scene, EstimatorConfig(method="knn"))
     g = ros_graph
@@ -158,8 +160,8 @@ def test_poses_from_field_node_are_the_estimators_near_the_truth_and_method_swit
             return future.result().results
 
         assert set_params(method="knn")[0].successful
-        refused = set_params(tracking=True)[0]  # knn has no likelihood for the particle filter
-        assert not refused.successful and "bayes" in refused.reason
+        refused = set_params(k=0)[0]  # out of range: refused, the node keeps its knn
+        assert not refused.successful
         assert g.spin_until(lambda: _diag_value(diag, "method") == "knn"), loc.output()
         start = len(poses)
         assert g.wait_for_messages(poses, start + 15), loc.output()
@@ -175,8 +177,8 @@ def test_poses_from_field_node_are_the_estimators_near_the_truth_and_method_swit
 @pytest.mark.timeout(120)
 def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path, office):
     profile = str(office / "quiet1.yaml")
-    nine = resolve_scene(layout=str(office / "nine.yaml"))
-    twelve = nine.with_layout(resolve_scene(layout=str(office / "twelve.yaml")).layout)
+    nine = load_scene(layout=str(office / "nine.yaml"))
+    twelve = nine.with_layout(load_scene(layout=str(office / "twelve.yaml")).layout)
     points = np.array([[3.0, 4.0], [12.0, 15.0], [25.0, 6.0]])
     g = ros_graph
     poses = g.collect(PoseWithCovarianceStamped, "pose", stream_qos(1000))
@@ -185,9 +187,12 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
     layout_pub = g.publisher(String, "layout", latched_qos())
     sent: dict[int, np.ndarray] = {}
 
-    def reading(scene, point, labels=None, values=None):
+    def reading(scene, point, labels=None, values=None, keep=None):
         vals = np.asarray(scene.mean_rss(point[None])[0] if values is None else values, float)
-        msg = rss_to_msg(vals, [f"b{i}" for i in range(len(vals))], g.node.get_clock().now().to_msg(), "base_link")
+        names = [f"b{i}" for i in range(len(vals))]
+        if keep is not None:  # a named subset, in the order given
+            vals, names = vals[keep], [names[i] for i in keep]
+        msg = rss_to_msg(vals, names, g.node.get_clock().now().to_msg(), "base_link")
         if labels is not None:
             msg.name = labels  # deliberately inconsistent with the values
         sent[_stamp_ns(msg)] = point
@@ -197,7 +202,9 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
         return any(len(sent.get(_stamp_ns(p), ())) and np.linalg.norm(_xy(p) - sent[_stamp_ns(p)]) < 0.5
                    for p in poses[since:]) and scene.layout.count == int(_diag_value(diag, "beacons") or 0)
 
-    params = {"floorplan": "office", "propagation": profile, "method": "bayes", "diagnostics_period": 0.2}
+    # window 0: each estimate from its own message's readings, so a partial message stands on its own
+    params = {"floorplan": "office", "propagation": profile, "method": "bayes", "diagnostics_period": 0.2,
+              "window": 0.0}
     with NodeProcess("localizer_node", tmp_path, params=params) as loc:
         assert g.spin_until(lambda: diag and diag[-1].status[0].message == "waiting for a layout"), loc.output()
         assert g.wait_for_matched(rss_pub) and g.wait_for_matched(layout_pub), loc.output()
@@ -205,17 +212,34 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
         # Noise-free readings: the bayes posterior mean is within a cell or two of the point.
         assert g.publish_until(rss_pub, lambda: reading(nine, points[0]), lambda: answered(0, nine)), loc.output()
 
-        # Malformed: wrong length, NaN, empty, names and values disagreeing. All dropped, counted, node alive.
+        # Malformed as a whole: empty, names and values disagreeing, an unnamed vector of the wrong length, every
+        # entry unknown. Dropped, counted, no pose, node alive.
         start = len(poses)
-        bad = [reading(nine, points[1], values=np.zeros(5)),
-               reading(nine, points[1], values=np.r_[np.full(8, -60.0), np.nan]),
-               reading(nine, points[1], labels=[], values=np.zeros(0)),
-               reading(nine, points[1], labels=["b0", "b1"], values=np.full(9, -60.0))]
+        unnamed = reading(nine, points[1], values=np.zeros(5))
+        unnamed.name = []
+        bad = [reading(nine, points[1], labels=[], values=np.zeros(0)),
+               reading(nine, points[1], labels=["b0", "b1"], values=np.full(9, -60.0)), unnamed,
+               reading(nine, points[1], labels=["x1", "x2"], values=np.full(2, -60.0))]
         for msg in bad:
             rss_pub.publish(msg)
         assert g.spin_until(lambda: _diag_value(diag, "malformed") == "4"), _diagnostics(diag)
-        assert g.publish_until(rss_pub, lambda: reading(nine, points[1]), lambda: answered(start, nine))
+        # One NaN and one impossible value (+42 dBm) in an otherwise good message: those two entries are dropped,
+        # the pose comes from the other seven.
+        good = nine.mean_rss(points[1][None])[0]
+        spoiled = good.copy()
+        spoiled[[2, 6]] = np.nan, 42.0
+        assert g.publish_until(rss_pub, lambda: reading(nine, points[1], values=spoiled),
+                               lambda: answered(start, nine)), _diagnostics(diag)
+        assert g.spin_until(lambda: int(_diag_value(diag, "dropped_out_of_range")) >= 1), _diagnostics(diag)
+        d = _diagnostics(diag)
+        assert int(d["dropped_not_finite"]) >= 1 and int(d["dropped_out_of_range"]) >= 1
+        assert d["dropped_unknown_name"] == "2"  # the message of two unknown names
+        assert int(d["dropped_entries"]) == sum(int(d[f"dropped_{cause}"]) for cause in DROP_CAUSES)
         assert not {_stamp_ns(m) for m in bad} & {_stamp_ns(p) for p in poses}
+        # Any named subset, in any order.
+        start = len(poses)
+        assert g.publish_until(rss_pub, lambda: reading(nine, points[2], keep=[7, 0, 4, 2, 5]),
+                               lambda: answered(start, nine)), _diagnostics(diag)
 
         # A burst well above 200 msg/s is batched, every reading answered, nothing dropped.
         burst = [reading(nine, points[i % 3]) for i in range(300)]
@@ -237,7 +261,7 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
         assert d["rss_length"] == "12" and d["dropped"] == "0" and d["malformed"] == "4" and d["failed"] == "0"
         assert loc.alive and loc.stop(signal.SIGTERM) == 0
     err = loc.stderr()
-    assert "dropped a malformed RSS message" in err and "Traceback" not in err
+    assert "dropped RSS entries or messages" in err and "Traceback" not in err
 
 
 @pytest.mark.timeout(120)
@@ -245,7 +269,7 @@ def test_tracking_steps_the_seeded_particle_filter_in_stamp_order(ros_graph, tmp
     """A burst of readings along a trajectory, no odometry: the node's poses are exactly those of the same seeded
     filter stepped in-process through the same readings (dt from the stamps, batching notwithstanding)."""
     layout = str(office / "nine.yaml")
-    scene = resolve_scene(layout=layout)
+    scene = load_scene(layout=layout)
     sim = FieldSimulator(scene, plan_trajectory(scene.plan, TrajectoryConfig(seed=3)), seed=3)
     ticks = [sim.tick(t) for t in np.arange(0.0, 4.0, 0.1)]
     g = ros_graph
@@ -266,47 +290,50 @@ def test_tracking_steps_the_seeded_particle_filter_in_stamp_order(ros_graph, tmp
         assert g.wait_for_messages(poses, len(msgs)), loc.output()
         assert loc.stop() == 0
     assert [_stamp_ns(p) for p in poses] == [_stamp_ns(m) for m in msgs]
-    replay = build_pipeline(scene, EstimatorConfig(tracking=True, particles=300, seed=5))
-    track = Track(replay.tracker, OdometryBuffer())
-    for pose, msg in zip(poses, msgs):
-        expected = track.step(rss_from_msg(msg), _stamp_ns(msg))
-        np.testing.assert_allclose(_xy(pose), expected.position[0], rtol=0, atol=1e-6)
-        np.testing.assert_allclose(_covariance(pose)[:2, :2], expected.covariance[0], rtol=1e-6, atol=1e-9)
+    replay = StreamLocalizer(build_pipeline(scene, EstimatorConfig(tracking=True, particles=300, seed=5)),
+                             OdometryBuffer())
+    expected = replay.process([Incoming(list(m.name), rss_from_msg(m), _stamp_ns(m), 0.0) for m in msgs])
+    assert len(expected) == len(poses)
+    for pose, want in zip(poses, expected):
+        assert _stamp_ns(pose) == want.stamp_ns
+        np.testing.assert_allclose(_xy(pose), want.position, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(_covariance(pose)[:2, :2], want.covariance, rtol=1e-6, atol=1e-9)
     errors = np.linalg.norm(np.array([_xy(p) for p in poses]) - [t.position for t in ticks], axis=1)
     assert np.sqrt(np.mean(errors[5:] ** 2)) < 1.0, errors  # 1 dB readings: ~0.3-0.4 m in-process
 
 
-def test_track_feeds_the_filter_odometry_between_stamps_and_resets_after_a_gap(office):
-    scene = resolve_scene(layout=str(office / "nine.yaml"))
+def test_stream_feeds_the_filter_odometry_between_stamps_and_resets_after_a_gap(office):
+    scene = load_scene(layout=str(office / "nine.yaml"))
     readings = scene.sample_rss(np.array([[3.0, 4.0], [3.5, 4.0], [3.5, 4.5], [3.5, 4.5]]),
                                 torch.Generator().manual_seed(0))
     odom = OdometryBuffer()
     for i, (x, y, yaw) in enumerate([(0.0, 0.0, 0.0), (0.5, 0.0, math.pi / 2), (0.5, 0.5, math.pi / 2)]):
         odom.add(i * 100_000_000, x, y, yaw)
-    track = Track(build_pipeline(scene, EstimatorConfig(tracking=True, particles=200)).tracker, odom)
+    stream = StreamLocalizer(build_pipeline(scene, EstimatorConfig(tracking=True, particles=200)), odom)
     manual = build_pipeline(scene, EstimatorConfig(tracking=True, particles=200)).tracker
     expected = [manual.step(readings[0], 0.0),
                 manual.step(readings[1], 0.1, np.array([0.5, 0.0, math.pi / 2])),  # robot frame of the pose before
                 manual.step(readings[2], 0.1, np.array([0.5, 0.0, 0.0]))]
-    got = [track.step(readings[i], i * 100_000_000) for i in range(3)]
+    got = stream.process([Incoming([], readings[i], i * 100_000_000, 0.0) for i in range(3)])
     for e, o in zip(expected, got):
-        np.testing.assert_allclose(o.position, e.position, atol=1e-12)
+        np.testing.assert_allclose(o.position, e.position[0], atol=1e-12)
     manual.reset()
     restart = manual.step(readings[3], 0.0)
-    np.testing.assert_allclose(track.step(readings[3], 200_000_000 + 6_000_000_000).position, restart.position)
+    after_gap = stream.process([Incoming([], readings[3], 200_000_000 + 6_000_000_000, 0.0)])
+    np.testing.assert_allclose(after_gap[0].position, restart.position[0])
 
 
 BAD_LAYOUT = "channels: 1\nbeacons: [{x: 1, y: oops}]\n"
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("case", ["method", "tracking", "lse", "layout"])
+@pytest.mark.parametrize("case", ["method", "receiver_z", "lse", "layout"])
 def test_bad_configuration_exits_2_with_one_line(tmp_path, ros_domain, office, case):
     (tmp_path / "bad_layout.yaml").write_text(BAD_LAYOUT)
     params, expected = {
         "method": ({"method": "teleport"}, "parameter method: must be one of"),
-        "tracking": ({"layout": str(office / "nine.yaml"), "method": "sbl", "tracking": True},
-                     "parameter tracking: the particle filter needs a likelihood-based method"),
+        "receiver_z": ({"layout": str(office / "nine.yaml"), "receiver_z": 5000.0},
+                       "receiver_z: must be a height in [0, 1000]"),
         "lse": ({"floorplan": "office", "propagation": "nbp_metric", "method": "lse"},
                 "lse needs a log_distance profile"),
         "layout": ({"layout": str(tmp_path / "bad_layout.yaml")}, "bad_layout.yaml: beacons[0].y"),

@@ -179,3 +179,34 @@ def test_batch_norm_network_round_trips_through_model_pt(tmp_path):
     points, rss = heldout_set(scene, 1000, 0)
     assert rmse(points, estimator.estimate(rss).position) == pytest.approx(result.rmse, rel=1e-6)
     assert torch.load(tmp_path / "model.pt", weights_only=True)["metadata"]["network"]["kind"] == "paper"
+
+
+def test_a_masked_net_localizes_partial_readings_with_honest_ellipses(tmp_path):
+    """Trained with random presence masks, one network serves full and partial readings: with 2 of 5 beacons
+    absent it is worse than with all five but far better than the centroid, and its partial-reading covariance
+    factor keeps the 95 % ellipses near 95 %. A network trained on full readings only refuses partial ones."""
+    plan = tiny_plan()
+    sites = np.array([[0.1, 0.1], [0.9, 0.1], [0.1, 0.6], [0.9, 0.6], [0.5, 0.55]])
+    layout = Layout(positions=sites, channel=np.zeros(5, int), tx_power_db=np.zeros(5), channels=1,
+                    floorplan="tiny", propagation="log_distance", model="model.pt",
+                    source=str(tmp_path / "layout.yaml"))
+    scene = Scene(plan, find_profile("log_distance"), layout)
+    train_localizer(scene, tiny_config(600), out_dir=tmp_path)
+    estimator = build_estimator("net", scene)
+    assert estimator.trained.network.spec.masked and estimator.accepts_partial
+    table = estimator.trained.covariance
+    assert table.presence_fraction[-1] == 1.0 and np.all(np.diff(table.presence_scale) <= 0)
+    points, rss = heldout_set(scene, 4000, 11)
+    mask = np.argsort(np.random.default_rng(2).random(rss.shape), axis=1) < 3
+    rss_nan = np.where(mask, rss, np.nan)  # absent values are never looked at
+    full, partial = estimator.estimate(rss), estimator.estimate(rss_nan, mask)
+    assert rmse(points, full.position) < rmse(points, partial.position) < 0.8 * centroid_rmse(points)
+    assert ellipse_coverage(points, partial.position, partial.covariance) == pytest.approx(0.95, abs=0.04)
+
+    plain = tmp_path / "plain"
+    train_localizer(scene, tiny_config(100, input_dropout=0.0), out_dir=plain)
+    old = build_estimator("net", scene, model_path=str(plain / "model.pt"))
+    assert not old.trained.network.spec.masked and not old.accepts_partial
+    old.estimate(rss)
+    with pytest.raises(ValueError, match="full readings only"):
+        old.estimate(rss_nan, mask)

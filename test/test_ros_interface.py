@@ -13,10 +13,11 @@ import pytest
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import floorplan_from_dict
 from beacon_sim.layout import Layout
+from beacon_sim.readings import channel_labels
 from beacon_sim.ros_interface import (OCCUPIED, ParamSpec, ThrottledWarning, beacon_marker_size, channel_color,
                                       declare_parameters, layout_from_msg, layout_to_msg, occupancy_cells,
                                       odometry_msg, pose_from_msg, pose_stamped, pose_with_covariance,
-                                      quaternion_to_yaw, rss_from_msg, rss_labels, rss_to_msg, scene_markers,
+                                      quaternion_to_yaw, rss_entries, rss_from_msg, rss_to_msg, scene_markers,
                                       yaw_to_quaternion)
 from builtin_interfaces.msg import Time
 from rclpy.parameter import Parameter
@@ -40,11 +41,11 @@ def room():
 
 def test_rss_round_trip_and_labels():
     values = np.array([1e-4, 0.25, 1.0])
-    msg = rss_to_msg(values, rss_labels("interference", 3), STAMP, "base_link")
+    msg = rss_to_msg(values, channel_labels(3), STAMP, "base_link")
     assert list(msg.name) == ["ch0", "ch1", "ch2"] and msg.header.frame_id == "base_link"
     assert msg.header.stamp == STAMP and not msg.velocity and not msg.effort
     np.testing.assert_array_equal(rss_from_msg(msg), values)
-    assert rss_labels("log_distance", 2) == ["b0", "b1"]
+    assert rss_entries(msg) == (["ch0", "ch1", "ch2"], pytest.approx(values))
     with pytest.raises(ValueError):
         rss_to_msg(values, ["ch0"], STAMP, "base_link")
     msg.name = ["a"]
@@ -75,7 +76,7 @@ def test_pose_messages_carry_planar_covariance():
     msg = pose_with_covariance(1.5, -2.0, 0.3, cov, STAMP, "map", yaw_variance=0.2)
     c = np.array(msg.pose.covariance).reshape(6, 6)
     np.testing.assert_array_equal(c[:2, :2], cov)
-    assert c[5, 5] == 0.2 and c[2, 2] == c[3, 3] == c[4, 4] == 0.0
+    assert c[5, 5] == 0.2 and c[2, 2] == c[3, 3] == c[4, 4] == 1e6  # z, roll, pitch: not estimated
     for m in (msg, pose_stamped(1.5, -2.0, 0.3, STAMP, "map"),
               odometry_msg(1.5, -2.0, 0.3, (1.0, 0.0, 0.1), STAMP, "odom", "base_link")):
         p = pose_from_msg(m)

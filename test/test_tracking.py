@@ -10,7 +10,6 @@ import torch
 
 from beacon_localizer.base import build_estimator
 from beacon_localizer.tracking import ParticleFilter
-from beacon_sim.errors import ConfigError
 from beacon_sim.geometry import segments_cross_walls
 
 from localizer_toys import single_torch_thread  # noqa: F401 (autouse fixture)
@@ -116,7 +115,9 @@ def test_systematic_resampling_below_half_the_particles(bayes):
         resample.step(rss[k], DT)
         if k:
             assert keep.effective_sample_size() < 500  # each reading sharpens the weights below N / 2 here ...
-            assert np.allclose(resample.weights, 1e-3)  # ... so the default filter resamples to equal weights
+            assert not keep.resample_if_needed(None)  # (never, with resample_below 0)
+            assert resample.resample_if_needed(None)  # ... so the default filter resamples (at the next scan)
+            assert np.allclose(resample.weights, 1e-3)  # to equal weights
     # systematic: every particle with weight w gets floor(N w) or ceil(N w) copies
     w = keep.weights
     before = keep.state.copy()
@@ -125,10 +126,45 @@ def test_systematic_resampling_below_half_the_particles(bayes):
     assert np.all((copies >= np.floor(1000 * w) - 1e-9) & (copies <= np.ceil(1000 * w) + 1e-9))
 
 
-def test_tracking_needs_a_likelihood_estimator():
+@pytest.mark.parametrize("method, options", [("lse", {"grid_step": 0.25}), ("knn", {"survey_step": 0.5}),
+                                             ("sbl", {"resolution": 0.1})])
+def test_any_estimator_tracks_through_its_pose_and_covariance(method, options):
+    """An estimator without a likelihood feeds its estimate and calibrated covariance in as a pose measurement:
+    with odometry the track beats the single estimates, and its ellipses stay honest."""
     scene = log_distance_scene(sigma_db=4.0)
-    with pytest.raises(ConfigError, match="likelihood"):
-        ParticleFilter(build_estimator("lse", scene, grid_step=0.5))
+    est = build_estimator(method, scene, **options)
+    steps, burn_in = 150, 10
+    truth, heading = loop_track(steps)
+    rss = scene.sample_rss(truth, torch.Generator().manual_seed(3))
+    pf = ParticleFilter(est, particles=1000, seed=3)
+    assert not pf.by_likelihood
+    pos, cov = run(pf, rss, odometry(truth, heading, np.random.default_rng(3)))
+    single = est.estimate(rss).position
+    err = np.sqrt(((pos[burn_in:] - truth[burn_in:]) ** 2).sum(1).mean())
+    err_single = np.sqrt(((single[burn_in:] - truth[burn_in:]) ** 2).sum(1).mean())
+    assert err < 0.6 * err_single, (err, err_single)
+    assert np.mean(mahalanobis2(truth[burn_in:], pos[burn_in:], cov[burn_in:]) < 5.991) > 0.8
+
+
+def test_readings_one_beacon_at_a_time_give_the_track_of_whole_vectors(bayes):
+    """The likelihood of a vector is the product of its entries': one-beacon measurements sharing a stamp, then the
+    next stamp, weigh the particles as the vectors do (the first scan starts the same, split or not)."""
+    scene, est = bayes
+    truth, heading = loop_track(20)
+    rss = scene.sample_rss(truth, torch.Generator().manual_seed(5))
+    odom = odometry(truth, heading, np.random.default_rng(5))
+    whole = ParticleFilter(est, particles=400, seed=2)
+    split = ParticleFilter(est, particles=400, seed=2)
+    order = np.random.default_rng(0).permutation(rss.shape[1])
+    for k in range(len(rss)):
+        motion = None if k == 0 else odom[k - 1]
+        want = whole.update(whole.measurement(rss[k]), k * DT, motion)
+        for j, entry in enumerate(order):
+            alone = np.zeros(rss.shape[1], bool)
+            alone[entry] = True
+            got = split.update(split.measurement(rss[k], alone), k * DT, motion if j == 0 else None)
+        np.testing.assert_allclose(got.position, want.position, atol=1e-9)
+        np.testing.assert_allclose(got.covariance, want.covariance, atol=1e-9)
 
 
 @pytest.mark.parametrize("inject", [0.0, 0.05])

@@ -28,3 +28,13 @@
     odom_noise: 0.0        # std-dev of white noise on each odometry twist component (units/s, rad/s)
 
     map_resolution: 0.0    # OccupancyGrid cell size (0: 1/300 of the larger extent)
+    receiver_z: -1.0       # receiver height above the floor (< 0: the profile's receiver_z); for beacons with a z
+
+    # How a real scanner delivers the readings (read-only). The defaults: an ideal receiver, one vector per tick.
+    publish_mode: vector   # vector: one message per tick | burst: one message per reading, all with the tick's
+                           # stamp | per_beacon: one message per reading, each at its own time (like a BLE scanner)
+    detection: 1.0         # probability that a reading is delivered (well above the sensitivity floor)
+    detection_width_db: 0.0  # log-distance: delivery falls as Phi((mean RSS - floor) / width) towards the floor
+    scan_jitter: 0.01      # per_beacon: readings spread over this many seconds before the tick
+    dead_beacons: ""       # ids of beacons that never transmit, comma separated
+    beacon_failure_rate: 0.0  # failures per beacon per second: beacons die during the run (seeded)

@@ -9,10 +9,16 @@
     floorplan_scale: 0.0   # NBP text maps only: coordinate scale (0: the format default 1/1000)
     layout: ""             # empty: wait for a layout on the "layout" topic (later layouts always come that way)
     propagation: ""        # empty: the layout's reference, else nbp_metric (metre plans) / nbp_paper (NBP units)
+    receiver_z: -1.0       # receiver height above the floor (< 0: the profile's receiver_z); for beacons with a z
 
     # Estimator
     method: bayes          # net | sbl | lse | knn | bayes  (lse: log_distance profiles only; net: needs model.pt)
-    tracking: false        # wrap bayes in the particle filter (uses odom when it is published)
+    tracking: false        # wrap the estimator in the particle filter: every reading updates it at its own stamp
+                           # (bayes by its likelihood, the others by their pose and covariance); uses odom if published
+    window: 1.0            # seconds: an estimate uses the latest reading of each beacon within this long of the
+                           # newest (0: only the newest stamp's readings); with tracking: what a pose measurement of
+                           # net/lse/sbl/knn is made from
+    publish_rate: 0.0      # poses per second of stamp time at most (0: one per message, or per filter update)
     k: 4                   # knn: neighbours
     grid_step: 0.0         # sbl face-map cell / lse, bayes grid / knn survey spacing, floor units
                            # (0: the method's default, 1/100 of the longer side; sbl 1/200)

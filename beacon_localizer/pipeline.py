@@ -1,0 +1,88 @@
+"""What a live localizer is built from (ROS-free): an estimator configuration, and the estimator (optionally inside
+the particle filter) built for one scene. The localizer node and bag replay build theirs the same way."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from beacon_sim.errors import ConfigError
+from beacon_sim.readings import ReadingSchema
+from beacon_sim.scene import Scene
+
+from .base import Estimator, build_estimator, load_estimators
+from .evaluation import estimator_options
+from .tracking import ParticleFilter
+
+METHODS = ("net", "sbl", "lse", "knn", "bayes")
+ESTIMATOR_FIELDS = ("method", "tracking", "k", "grid_step", "particles", "max_speed", "model_path", "device", "seed")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """What the estimator is built from, besides the scene (the node's parameters of the same names)."""
+
+    method: str = "bayes"
+    tracking: bool = False
+    k: int = 4
+    grid_step: float = 0.0  # 0: the method's default
+    particles: int = 2000
+    max_speed: float = 0.0  # 0: see default_max_speed
+    model_path: str = ""
+    device: str = "cpu"
+    seed: int = 0
+
+    @classmethod
+    def from_params(cls, params: dict) -> "EstimatorConfig":
+        return cls(**{name: params[name] for name in ESTIMATOR_FIELDS})
+
+    def options(self) -> dict:
+        return estimator_options(self.method, k=self.k, grid_step=self.grid_step or None,
+                                 model_path=self.model_path or None, device=self.device, seed=self.seed)
+
+    def describe(self) -> str:
+        return f"{self.method}{' + particle filter' if self.tracking else ''}"
+
+
+def check_config(scene: Scene, config: EstimatorConfig) -> None:
+    """Cheap compatibility checks, so a parameter change that cannot work is refused at once (ConfigError)."""
+    estimators = load_estimators()
+    if config.method not in estimators:
+        raise ConfigError("parameter method", None, f"{config.method!r} is not available "
+                                                    f"(have: {', '.join(sorted(estimators))})")
+    if config.method == "lse" and scene.profile.kind != "log_distance":
+        raise ConfigError("parameter method", None, f"lse needs a log_distance profile, {scene.profile.name} is "
+                                                    f"{scene.profile.kind} (use bayes, knn or sbl)")
+
+
+def default_max_speed(scene: Scene) -> float:
+    """Twice field_node's default trajectory speed: 2 m/s on metre plans, 1/15 of the larger extent per second."""
+    plan = scene.plan
+    return 2.0 if plan.units == "m" else max(plan.width, plan.height) / 15.0
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """One built estimator (optionally inside a particle filter) for one scene: swapped as a whole."""
+
+    scene: Scene
+    config: EstimatorConfig
+    estimator: Estimator
+    tracker: ParticleFilter | None
+    schema: ReadingSchema
+    build_seconds: float
+
+    @property
+    def input_length(self) -> int:
+        return self.estimator.input_length
+
+
+def build_pipeline(scene: Scene, config: EstimatorConfig) -> Pipeline:
+    """Build the estimator (the slow part: grids, face maps, surveys, model loading). ConfigError when it cannot."""
+    check_config(scene, config)
+    start = time.perf_counter()
+    estimator = build_estimator(config.method, scene, **config.options())
+    tracker = None
+    if config.tracking:
+        tracker = ParticleFilter(estimator, particles=config.particles, seed=config.seed,
+                                 max_speed=config.max_speed or default_max_speed(scene))
+    return Pipeline(scene, config, estimator, tracker, ReadingSchema.for_scene(scene), time.perf_counter() - start)
