@@ -15,13 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from beacon_localizer.base import build_estimator, load_estimators
-from beacon_localizer.evaluation import (DEFAULT_LOCATIONS, DEFAULT_SAMPLES, Evaluation, estimator_options,
-                                         evaluate)
+from beacon_localizer.evaluation import (DEFAULT_LOCATIONS, DEFAULT_SAMPLES, Evaluation, check_method_options,
+                                         estimator_options, evaluate)
 from beacon_localizer.metrics import DEFAULT_THRESHOLDS
 from beacon_sim.errors import ConfigError
 from beacon_sim.scene import Scene, load_scene
 
-from .cmd_replay import check_method_options
 from .common import (ProgressBar, add_localizer_options, add_monte_carlo_arguments, add_propagation_argument,
                      interrupts, localizer_options, positive_float, print_json)
 

@@ -5,6 +5,11 @@ default 20), estimated in batches. Reports Schaff et al.'s metrics: RMSE over al
 (sqrt of the mean over locations of the largest squared error of its samples), failure rates (fraction of samples
 with an error above each threshold, in floor units: metres, or NBP map units), the beacon count and the batched
 latency per estimate; also the median, p95, max error and the 95 % ellipse coverage of the reported covariances.
+
+Readings as real receivers deliver them, besides: ``--missing P`` (each entry of each reading lost with probability
+P) gives the same figures again for such readings; ``--dead K`` runs every set of K dead beacons (or, when there
+are more than ``--dead-sets``, a seeded sample of that many) and reports the mean and the worst RMSE over the sets
+(with ``--missing``, readings lose entries there too).
 Ctrl-C stops at the next chunk and reports the locations done (a second Ctrl-C aborts).
 """
 from __future__ import annotations
@@ -13,14 +18,16 @@ import argparse
 import math
 
 from beacon_localizer.base import build_estimator, load_estimators
-from beacon_localizer.evaluation import DEFAULT_LOCATIONS, DEFAULT_SAMPLES, estimator_options, evaluate
+from beacon_localizer.evaluation import (DEFAULT_LOCATIONS, DEFAULT_SAMPLES, estimator_options, evaluate,
+                                         evaluate_failures)
 from beacon_localizer.metrics import DEFAULT_THRESHOLDS
 from beacon_localizer.report import check_report_target, write_evaluation_report
 from beacon_sim.errors import ConfigError
 from beacon_sim.scene import load_scene
 
 from .common import (ProgressBar, add_localizer_options, add_monte_carlo_arguments, add_propagation_argument,
-                     format_value, interrupts, localizer_options, positive_float, print_json)
+                     format_value, interrupts, localizer_options, positive_float, positive_int, print_json,
+                     probability)
 
 
 def register(subparsers) -> None:
@@ -34,6 +41,12 @@ def register(subparsers) -> None:
                    help="multiplier for NBP text map coordinates (default: the layout's, else 0.001)")
     add_propagation_argument(p, None, "the layout's reference")
     add_monte_carlo_arguments(p, DEFAULT_LOCATIONS, DEFAULT_SAMPLES, list(DEFAULT_THRESHOLDS))
+    p.add_argument("--missing", type=probability, default=None, metavar="P",
+                   help="also evaluate readings whose entries are each lost with probability P")
+    p.add_argument("--dead", type=positive_int, default=None, metavar="K",
+                   help="also evaluate with K dead beacons: every set of K (or --dead-sets of them), mean and worst")
+    p.add_argument("--dead-sets", type=positive_int, default=64, metavar="N",
+                   help="at most this many sets of dead beacons (a seeded sample beyond; default %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="also write a report folder: report.json, report.md, layout / heat map / CDF pictures")
@@ -48,11 +61,31 @@ def handle(args: argparse.Namespace) -> int:
     scene = load_scene(args.floorplan, args.propagation, args.layout, scale=args.scale)
     options = estimator_options(args.method, strict=True, **localizer_options(args))
     estimator = build_estimator(args.method, scene, **options)
+    if args.missing is not None and args.missing >= 1.0:
+        raise ConfigError("--missing", None, "must be below 1 (a reading keeps at least one entry)")
+    if (args.missing or args.dead) and not estimator.accepts_partial and (
+            args.missing or scene.profile.kind == "log_distance"):
+        raise ConfigError("--missing" if args.missing else "--dead", None,
+                          f"{args.method} cannot take partial readings (its model was trained on full readings only)")
+    if args.dead is not None and args.dead >= scene.layout.count:
+        raise ConfigError("--dead", None, f"must leave a beacon: the layout has {scene.layout.count}")
     with ProgressBar(f"evaluate {args.method}", enabled=not args.quiet) as bar, interrupts(bar):
         result = evaluate(scene, estimator, args.locations, args.samples, args.seed, args.thresholds, progress=bar)
+        partial = failures = None
+        if args.missing and not bar.cancelled():
+            partial = evaluate(scene, estimator, result.locations, args.samples, args.seed, args.thresholds,
+                               progress=bar, missing=args.missing)
+        if args.dead and not bar.cancelled():
+            failures = evaluate_failures(scene, estimator, args.dead, result.locations, args.samples, args.seed,
+                                         args.thresholds, max_sets=args.dead_sets, missing=args.missing or 0.0,
+                                         progress=bar)
     if not result.count:
         raise ConfigError("evaluate", None, "stopped before the first batch: nothing to report")
     report = result.to_dict()
+    if partial is not None:
+        report["missing"] = {"probability": args.missing, **partial.to_dict()}
+    if failures is not None:
+        report["failures"] = failures.to_dict()
     if args.out:
         write_evaluation_report(args.out, scene, result)
     if args.json:
@@ -65,7 +98,16 @@ def handle(args: argparse.Namespace) -> int:
             ("p95", report["p95"]), ("max", report["max"]),
             *((f"failure > {t}", v) for t, v in report["failure_rate"].items()),
             ("coverage95", report["coverage95"]), ("latency_ms", report["latency_ms"])]
+    if partial is not None:
+        rows += [(f"rmse, {args.missing:g} missing", partial.rmse), (f"worst_rmse, {args.missing:g} missing",
+                                                                     partial.worst_rmse),
+                 (f"coverage95, {args.missing:g} missing", report["missing"]["coverage95"])]
+    if failures is not None:
+        label = f"{args.dead} dead ({len(failures.sets)} sets{', all' if failures.exhaustive else ', sampled'})"
+        rows += [(f"rmse, {label}: mean", failures.mean_rmse), (f"rmse, {label}: worst", failures.worst_rmse)]
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
         print(f"  {name.ljust(width)}  {'-' if value is None or not math.isfinite(value) else format_value(value)}")
+    if failures is not None and failures.evaluations:
+        print(f"  worst set: {', '.join(failures.worst_set)}")
     return 0

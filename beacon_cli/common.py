@@ -45,6 +45,23 @@ def positive_float(text: str) -> float:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def probability(text: str) -> float:
+    value = non_negative_float(text)
+    if value > 1:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {text!r}")
+    return value
+
+
 def add_floorplan_arguments(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
     """``--floorplan F`` (shipped name, YAML or NBP text map) and ``--scale`` (NBP coordinates -> plan units)."""
     parser.add_argument("--floorplan", required=required, metavar="F",

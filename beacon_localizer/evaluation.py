@@ -9,14 +9,22 @@ errors e_ns = ||x_hat(s_ns) - p_n||_2:
 * 95 % ellipse coverage = mean_{n,s} [d_ns^2 <= chi2_2(0.95)] with the estimator's reported covariance
 * latency = wall time of ``estimator.estimate`` over all batches / (N S): per estimate, batched
 
+Readings as real receivers deliver them: with ``missing`` = P each entry of each reading is lost with probability P
+(a reading keeps at least one entry), and ``dead`` beacons do not transmit at all (log-distance: their entries are
+absent; interference: their signal is missing from their channel's sum). :func:`evaluate_failures` runs every set
+of K dead beacons (or a seeded sample of them) and reports the mean and worst RMSE over the sets.
+
 Same seed, same locations and readings: locations come from ``np.random.default_rng(seed)``, readings from a
-``torch.Generator`` seeded with ``seed``, drawn for the locations in a fixed order and fixed chunks.
+``torch.Generator`` seeded with ``seed``, drawn for the locations in a fixed order and fixed chunks; the lost
+entries from ``np.random.default_rng([seed, 17])``.
 
 :func:`estimator_options` maps the shared option names of the node and the CLI (``k``, ``grid_step``,
 ``model_path``, ``device``, ``seed``) onto each method's own constructor arguments.
 """
 from __future__ import annotations
 
+import itertools
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -65,6 +73,15 @@ def estimator_options(method: str, *, strict: bool = False, **given) -> dict:
             continue
         out[table[name]] = value
     return out
+
+
+def check_method_options(methods: Sequence[str], given: dict) -> None:
+    """An option no chosen method takes is a flag that would silently do nothing: say so."""
+    for name, value in given.items():
+        if value is not None and not any(name in METHOD_OPTIONS.get(m, {}) for m in methods):
+            users = sorted(m for m, t in METHOD_OPTIONS.items() if name in t)
+            raise ConfigError(f"--{name.replace('_', '-')}", None,
+                              f"applies to method {', '.join(users)}, none of which was chosen")
 
 
 @dataclass(frozen=True)
@@ -138,13 +155,26 @@ test_locations.__test__ = False  # a library function, not a pytest test
 
 def evaluate(scene: Scene, estimator: Estimator, locations: int | np.ndarray = DEFAULT_LOCATIONS,
              samples: int = DEFAULT_SAMPLES, seed: int = 0, thresholds: Sequence[float] = DEFAULT_THRESHOLDS, *,
-             progress: Progress | None = None) -> Evaluation:
+             progress: Progress | None = None, missing: float = 0.0, dead: Sequence[int] = ()) -> Evaluation:
     """Run ``estimator`` on ``samples`` seeded noisy readings of ``scene`` at each of ``locations`` (a count, drawn
-    with :func:`test_locations`, or an (N, 2) array). ``progress(fraction, message)`` is called per chunk; when
+    with :func:`test_locations`, or an (N, 2) array), each entry lost with probability ``missing``, the beacons
+    ``dead`` (layout indices) silent. ``progress(fraction, message)`` is called per chunk; when
     ``progress.cancelled()`` turns true the run stops and returns what it has (``complete=False``)."""
     progress = progress or NullProgress()
     if scene.layout is None:
         raise ConfigError("layout", None, "evaluation needs a beacon layout")
+    if not (0.0 <= float(missing) < 1.0):
+        raise ConfigError("missing", None, f"expected a probability in [0, 1), got {missing!r}")
+    dead = sorted(set(int(i) for i in dead))
+    if any(not 0 <= i < scene.layout.count for i in dead) or len(dead) >= scene.layout.count:
+        raise ConfigError("dead", None, f"dead beacons {dead} must be some, not all, of 0..{scene.layout.count - 1}")
+    partial = missing > 0 or (dead and scene.profile.kind == "log_distance")
+    if partial and not estimator.accepts_partial:
+        raise ConfigError("estimator", None, f"the {estimator.name} estimator cannot take partial readings "
+                                             "(a net trained on full readings only: retrain it)")
+    alive = np.setdiff1d(np.arange(scene.layout.count), dead)
+    source = scene if not dead else Scene(scene.plan, scene.profile, scene.layout.subset(alive))
+    loss_rng = np.random.default_rng([seed, 17])
     if isinstance(samples, bool) or int(samples) != samples or samples < 1:
         raise ConfigError("samples", None, f"expected a positive integer, got {samples!r}")
     samples = int(samples)
@@ -168,11 +198,12 @@ def evaluate(scene: Scene, estimator: Estimator, locations: int | np.ndarray = D
         if progress.cancelled():
             break
         block = points[start:start + chunk]
-        features = scene.features(block)
+        features = source.features(block)
         rows = torch.arange(len(block)).repeat_interleave(samples)  # location-major: S readings per location
-        rss = scene.model.sample(features.select(rows), scene.beacons, generator).numpy()
+        rss, mask = delivered(scene, source.model.sample(features.select(rows), source.beacons, generator).numpy(),
+                              alive, missing, loss_rng)
         t0 = time.perf_counter()
-        result = estimator.estimate(rss)
+        result = estimator.estimate(rss, mask)
         seconds += time.perf_counter() - t0
         truth = np.repeat(block, samples, axis=0)
         err = np.linalg.norm(result.position - truth, axis=1)
@@ -187,3 +218,94 @@ def evaluate(scene: Scene, estimator: Estimator, locations: int | np.ndarray = D
     return Evaluation(method=estimator.name, locations=points[:done], errors=errs, inside95=ins,
                       beacons=int(scene.layout.count), estimate_seconds=seconds, thresholds=thresholds,
                       complete=done == len(points), requested_locations=len(points))
+
+
+def delivered(scene: Scene, rss: np.ndarray, alive: np.ndarray, missing: float, rng: np.random.Generator
+              ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Readings of the live beacons ``alive`` as the estimator of ``scene`` gets them: (rss (B, K), mask or None).
+
+    Log-distance entries are beacons: the dead ones' entries are absent. Interference entries are channels, all
+    measured. Then each entry is lost with probability ``missing`` (at least one stays: the one drawn last).
+    """
+    k = scene.rss_length
+    if scene.profile.kind == "log_distance" and len(alive) < k:
+        full = np.full((len(rss), k), np.nan)
+        full[:, alive] = rss
+        mask = np.zeros((len(rss), k), dtype=bool)
+        mask[:, alive] = True
+        rss = full
+    else:
+        mask = np.ones((len(rss), k), dtype=bool)
+    if missing > 0:
+        draw = rng.random(rss.shape)
+        keep = draw >= missing
+        draw = np.where(mask, draw, -1.0)
+        keep[np.arange(len(rss)), draw.argmax(1)] = True
+        mask &= keep
+    return rss, (None if mask.all() else mask)
+
+
+@dataclass(frozen=True)
+class FailureEvaluation:
+    """Accuracy with K dead beacons, over every set of K (or a seeded sample of the sets)."""
+
+    dead: int  # K
+    sets: list[tuple[str, ...]]  # the beacon ids of each set
+    evaluations: list[Evaluation]
+    exhaustive: bool  # every set of K was run
+
+    @property
+    def rmses(self) -> np.ndarray:
+        return np.array([e.rmse for e in self.evaluations])
+
+    @property
+    def mean_rmse(self) -> float:
+        return float(np.mean(self.rmses)) if self.evaluations else float("nan")
+
+    @property
+    def worst_rmse(self) -> float:
+        return float(np.max(self.rmses)) if self.evaluations else float("nan")
+
+    @property
+    def worst_set(self) -> tuple[str, ...]:
+        return self.sets[int(np.argmax(self.rmses))] if self.evaluations else ()
+
+    def to_dict(self) -> dict:
+        return {"dead": self.dead, "sets": len(self.sets), "exhaustive": self.exhaustive,
+                "mean_rmse": self.mean_rmse, "worst_rmse": self.worst_rmse, "worst_set": list(self.worst_set),
+                "per_set": [{"dead": list(ids), "rmse": e.rmse, "worst_rmse": e.worst_rmse}
+                            for ids, e in zip(self.sets, self.evaluations)]}
+
+
+def failure_sets(count: int, k: int, max_sets: int, seed: int) -> tuple[list[tuple[int, ...]], bool]:
+    """Every k-subset of ``count`` beacons when there are at most ``max_sets``, else ``max_sets`` distinct ones drawn
+    with a seeded generator: (sets, exhaustive)."""
+    if not 1 <= k < count:
+        raise ConfigError("--dead", None, f"must be between 1 and {count - 1} for {count} beacons, got {k}")
+    total = math.comb(count, k)
+    if total <= max_sets:
+        return list(itertools.combinations(range(count), k)), True
+    rng = np.random.default_rng([seed, 23])
+    seen: set[tuple[int, ...]] = set()
+    while len(seen) < max_sets:
+        seen.add(tuple(sorted(rng.choice(count, size=k, replace=False).tolist())))
+    return sorted(seen), False
+
+
+def evaluate_failures(scene: Scene, estimator: Estimator, k: int, locations: int | np.ndarray = DEFAULT_LOCATIONS,
+                      samples: int = DEFAULT_SAMPLES, seed: int = 0, thresholds: Sequence[float] = DEFAULT_THRESHOLDS,
+                      *, max_sets: int = 64, missing: float = 0.0, progress: Progress | None = None
+                      ) -> FailureEvaluation:
+    """:func:`evaluate` with each set of ``k`` dead beacons (:func:`failure_sets`), the same locations for all."""
+    progress = progress or NullProgress()
+    sets, exhaustive = failure_sets(scene.layout.count, int(k), int(max_sets), seed)
+    points = test_locations(scene, int(locations), seed) if np.ndim(locations) == 0 else locations
+    ids = scene.layout.beacon_ids
+    results = []
+    for i, dead in enumerate(sets):
+        if progress.cancelled():
+            break
+        result = evaluate(scene, estimator, points, samples, seed, thresholds, missing=missing, dead=dead)
+        results.append(result)
+        progress((i + 1) / len(sets), f"{i + 1}/{len(sets)} sets of {k} dead", rmse=result.rmse)
+    return FailureEvaluation(int(k), [tuple(ids[j] for j in d) for d in sets[:len(results)]], results, exhaustive)

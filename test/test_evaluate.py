@@ -70,7 +70,7 @@ class FixedEstimator(Estimator):
         self.calls = 0
         self.interrupt_after = interrupt_after
 
-    def estimate(self, rss):
+    def estimate(self, rss, mask=None):
         self.calls += 1
         if self.interrupt_after is not None and self.calls == self.interrupt_after:
             os.kill(os.getpid(), signal.SIGINT)  # as a user's Ctrl-C would arrive mid-run

@@ -15,6 +15,7 @@ from beacon_cli.main import main
 from beacon_localizer.bagio import open_bag, typestore
 from beacon_localizer.base import build_estimator
 from beacon_sim.layout import Layout
+from beacon_sim.poses import UNOBSERVED_VARIANCE
 from beacon_sim.scene import load_scene
 
 from localizer_toys import single_torch_thread  # noqa: F401  (autouse: one torch thread)
@@ -78,8 +79,9 @@ def simulate(layouts: list[Layout], points: np.ndarray, switch: int | None = Non
     return out
 
 
-def write_bag(path, readings, points, layout_events=(), *, with_rss=True, storage="mcap"):
-    """``layout_events``: (index of the reading it precedes, Layout). Bag time = stamp + 2 ms."""
+def write_bag(path, readings, points, layout_events=(), *, with_rss=True, storage="mcap", bad_names=()):
+    """``layout_events``: (index of the reading it precedes, Layout). Bag time = stamp + 2 ms. Readings at the indices
+    ``bad_names`` get one name too few."""
     store = typestore()
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Writer(path, version=9, storage_plugin=plugin) as writer:
@@ -97,7 +99,10 @@ def write_bag(path, readings, points, layout_events=(), *, with_rss=True, storag
                 put("/layout", "std_msgs/msg/String", stamp + 1_000_000, T["std_msgs/msg/String"](data=events[i].to_yaml()))
             put("/ground_truth", "geometry_msgs/msg/PoseStamped", stamp + 2_000_000, truth_msg(stamp, xy))
             if with_rss:
-                put("/rss", "sensor_msgs/msg/JointState", stamp + 2_000_000, rss_msg(stamp, values))
+                msg = rss_msg(stamp, values)
+                if i in bad_names:
+                    msg.name = msg.name[:-1]
+                put("/rss", "sensor_msgs/msg/JointState", stamp + 2_000_000, msg)
     return path
 
 
@@ -161,7 +166,7 @@ def test_replay_poses_match_the_estimator_and_bag_eval_reads_them(tmp_path, caps
             assert copy.topics[name].count == topic.count and copy.topics[name].msgtype == topic.msgtype
         assert copy.topics["/pose_bayes"].count == N
         first = copy.decode(next(copy.messages(["/pose_bayes"])))
-        assert first.header.frame_id == "map" and first.pose.covariance[35] == cmd_replay.UNOBSERVED_VARIANCE
+        assert first.header.frame_id == "map" and first.pose.covariance[35] == UNOBSERVED_VARIANCE
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "low_noise.yaml", "out", "poses.csv"]
 
 
@@ -181,18 +186,33 @@ def test_layout_swap_mid_bag_uses_the_layout_in_force(tmp_path, capsys, profile)
     np.testing.assert_allclose(xy[switch:], direct_estimates("sbl", second, readings[switch:]), atol=1e-9)
 
 
-def test_malformed_readings_are_skipped_and_counted(tmp_path, capsys, profile):
+def test_partial_and_bad_readings_as_the_node_takes_them(tmp_path, capsys, profile):
+    """A named subset is localized from its entries (with the window's latest of the others, as the node does); a
+    reading whose every entry is unusable, or whose names and values disagree, is skipped and counted."""
     layout = grid_layout(profile)
     points = path_points()
     readings = simulate([layout], points)
-    readings[5] = readings[5][:-1]  # wrong length
-    readings[9] = np.full_like(readings[9], np.nan)
-    bag = write_bag(tmp_path / "in", readings, points, [(0, layout)])
+    readings[5] = readings[5][:-1]  # the last beacon missing: a partial reading, fine
+    readings[9] = np.full_like(readings[9], np.nan)  # nothing usable
+    readings[12] = readings[12].copy()
+    readings[12][3] = 42.0  # one impossible entry: dropped, the rest used
+    bag = write_bag(tmp_path / "in", readings, points, [(0, layout)], bad_names={20})
     out = tmp_path / "out"
-    assert main(["replay", str(bag), "--method", "sbl", "--out", str(out), "--quiet"]) == 0
-    assert "skipped 2 of 40 readings" in capsys.readouterr().err
+    assert main(["replay", str(bag), "--method", "sbl", "--out", str(out), "--quiet", "--window", "0"]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 2 of 40 readings" in err and "1 out of range" in err and "1 not finite" not in err
     r = bag_eval(capsys, out)["/pose_sbl"]
     assert r["count"] == N - 2 and r["dropped"] == 2
+    sbl = build_estimator("sbl", load_scene(layout=layout))
+    present = np.ones(len(readings[0]), bool)
+    present[-1] = False
+    full = np.where(present, np.r_[readings[5], 0.0], np.nan)
+    want = sbl.estimate(full[None], present[None]).position[0]
+    with open_bag(out) as replayed:
+        poses = {m.timestamp: replayed.decode(m) for m in replayed.messages(["/pose_sbl"])}
+    got = [p for p in poses.values() if p.header.stamp.sec * 10 ** 9 + p.header.stamp.nanosec == T0 + 5 * STEP]
+    assert len(got) == 1
+    np.testing.assert_allclose([got[0].pose.pose.position.x, got[0].pose.pose.position.y], want, atol=1e-9)
 
 
 def test_layout_option_when_the_bag_has_none_and_report(tmp_path, capsys, profile):
