@@ -35,7 +35,8 @@ from beacon_sim.resources import config_dir, interference_profile_for
 
 DEMO_GRAPH = "graphs/demo.yaml"
 DEMO_LAYOUT = "layouts/office_demo.yaml"
-POSE_TOPICS = {"/ground_truth": ["/pose_net", "/pose_bayes"], "/ld/ground_truth": ["/ld/pose_sbl", "/ld/pose_lse"]}
+POSE_TOPICS = {"/ground_truth": ["/pose_net", "/pose_net_tracked", "/pose_bayes"],
+               "/ld/ground_truth": ["/ld/pose_sbl", "/ld/pose_lse"]}
 RSS_TOPICS = {"/ground_truth": "/rss", "/ld/ground_truth": "/ld/rss"}
 
 

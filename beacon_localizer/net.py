@@ -46,6 +46,11 @@ class NetEstimator(Estimator):
         return None if value is None else float(value)
 
     @property
+    def sensor_model(self):
+        """The distribution of this net's estimates given the true position (None for older model files)."""
+        return self.trained.sensor
+
+    @property
     def accepts_partial(self) -> bool:
         return bool(self.trained.network.spec.masked)
 

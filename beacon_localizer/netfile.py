@@ -10,6 +10,7 @@ Layout::
         "network": NetworkSpec fields,
         "input": {transform, log_offset, mean [K], std [K]},   # copies of the standardisation, for readers
         "covariance": CovarianceTable.to_dict(),
+        "sensor": SensorModel.to_dict(),           # optional: the net as a sensor, for tracking
         "heldout": {rmse, samples, seed},
         "training": {...}}}                       # profile parameters, schedule, iterations, seconds
 """
@@ -30,6 +31,7 @@ from beacon_sim.fileio import atomic_write_bytes
 from beacon_sim.scene import Scene
 
 from .covariance_table import CovarianceTable
+from .sensor_model import SensorModel
 from .networks import Localizer, NetworkSpec
 
 FORMAT = "beacon_localization/net"
@@ -117,6 +119,7 @@ class TrainedModel:
     covariance: CovarianceTable
     heldout: dict  # {rmse, samples, seed}
     training: dict
+    sensor: SensorModel | None = None  # the distribution of its estimates given the true position (tracking)
 
     def to_payload(self) -> dict:
         net = self.network
@@ -130,6 +133,8 @@ class TrainedModel:
             "heldout": dict(self.heldout),
             "training": dict(self.training),
         }
+        if self.sensor is not None:
+            meta["sensor"] = self.sensor.to_dict()
         state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
         return {"format": FORMAT, "version": VERSION, "state_dict": state, "metadata": meta}
 
@@ -164,5 +169,6 @@ def load_model(path: str | Path, *, device: torch.device | str = "cpu") -> Train
         raise ConfigError(src, "state_dict", f"does not fit the stored architecture ({str(exc).splitlines()[0]})") \
             from None
     net.to(device).eval()
+    sensor = SensorModel.from_dict(meta["sensor"]) if meta.get("sensor") is not None else None
     return TrainedModel(net, meta["scene"], CovarianceTable.from_dict(meta["covariance"]), meta.get("heldout", {}),
-                        meta.get("training", {}))
+                        meta.get("training", {}), sensor)

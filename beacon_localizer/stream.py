@@ -12,7 +12,8 @@ Messages are (names, values, stamp): any subset of the layout's entries, in any 
   its own stamp, with the motion model (and odometry) between stamps. A likelihood estimator (bayes) takes each
   reading as it is. Any other estimator takes pose measurements, each made from a *fresh set* (readings not used
   before, the latest per entry): a set is complete when every entry in the window has reported anew, or when an
-  entry reports a second time before that (the next round has begun); so every reading counts exactly once.
+  entry reports a second time before that (the next round has begun; the first set of a stream always ends so,
+  since nothing tells how many entries a round holds); so every reading counts exactly once.
   Poses follow the updates, at most ``publish_rate`` per second of stamp time.
 
 A gap or a step back in stamps longer than ``TRACK_RESET_S`` (a replay looping, a clock reset) starts afresh: the
@@ -33,7 +34,7 @@ from beacon_sim.readings import MalformedMessage, Reading
 
 from .base import Estimate
 from .pipeline import Pipeline
-from .tracking import PoseMeasurement, ReadingMeasurement
+from .tracking import ReadingMeasurement
 
 TRACK_RESET_S = 5.0  # a gap (or a backwards step) in stamps longer than this restarts the stream
 ODOM_MATCH_S = 0.5  # odometry older than this before a stamp is not used for it
@@ -148,6 +149,7 @@ class StreamLocalizer:
         self._origin = stamp_ns
         self._next_due: int | None = None
         self._scan_odom = None
+        self._rounds = 0  # pose measurements made: the first round ends only when an entry reports again
 
     # ---- one message ------------------------------------------------------------------------------------------
     def parse(self, message: Incoming) -> Reading | None:
@@ -235,8 +237,8 @@ class StreamLocalizer:
             if (reading.mask & self.window.fresh).any():  # an entry reports again: the round before is complete
                 estimates.extend(self._pose_update())
             self.window.add(reading, stamp)
-            if not (self.window.within(self.window_ns) & ~self.window.fresh).any():
-                estimates.extend(self._pose_update())
+            if self._rounds and not (self.window.within(self.window_ns) & ~self.window.fresh).any():
+                estimates.extend(self._pose_update())  # every entry in the window has reported anew
         out = []
         for estimate, entries in estimates:
             if self._due(self.window.newest):
@@ -251,13 +253,14 @@ class StreamLocalizer:
         w.fresh[:] = False
         if not mask.any():
             return []
+        self._rounds += 1
         if not mask.all() and not self.estimator.accepts_partial:
             self.counts["partial_unsupported"] += 1
             return []
         values = np.where(mask, w.values, np.nan)
-        pose = self.estimator.estimate(values[None], None if mask.all() else mask[None])
+        measurement = self.tracker.measurement(values, None if mask.all() else mask)
         stamp = int(w.stamps[mask].max())
-        return [(self._update(PoseMeasurement(pose.position[0], pose.covariance[0]), stamp, None), int(mask.sum()))]
+        return [(self._update(measurement, stamp, None), int(mask.sum()))]
 
     def _update(self, measurement, stamp_ns: int, context) -> Estimate:
         """One filter update at ``stamp_ns``, with the odometry's motion when it starts a new scan."""

@@ -23,7 +23,9 @@ takes one measurement at its stamp:
      particles exactly as the two in one vector would: per-beacon and vector input give the same track.
    * a pose (:class:`PoseMeasurement`: an estimate and its calibrated covariance) for every other estimator
      (net, lse, sbl, knn), as a Gaussian with a floor for outliers:
-     p(v) = (1 - eps) N(v; mu, Sigma) + eps / A_free, eps = ``outlier``.
+     p(v) = (1 - eps) N(v; mu, Sigma) + eps / A_free, eps = ``outlier``; for an estimator with a sensor model (a
+     trained net: :mod:`beacon_localizer.sensor_model`) N(mu; v + b(v), Sigma(v)) in place of the Gaussian, which
+     takes the estimator's bias out of the track.
 3. Report the weighted mean and covariance.
 
 The filter starts from its first scan: particles drawn from the estimator's grid posterior of that scan (a
@@ -44,6 +46,7 @@ from beacon_sim.geometry import segments_cross_walls
 
 from .base import Estimate, Estimator
 from .grids import check_positive, weighted_moments
+from .sensor_model import SensorModel
 
 CHI2_SAFE = 1e-12  # covariance regulariser of pose measurements (floor units^2)
 
@@ -66,10 +69,13 @@ class ReadingMeasurement:
 
 @dataclass(frozen=True)
 class PoseMeasurement:
-    """A position estimate ``mean`` (2,) with its covariance (2, 2)."""
+    """A position estimate ``mean`` (2,) with its covariance (2, 2), and the estimator's sensor model when it has
+    one (:class:`~beacon_localizer.sensor_model.SensorModel`: then the likelihood of a particle at v is the density
+    of this estimate given v, bias included, instead of N(v; mean, covariance))."""
 
     mean: np.ndarray
     covariance: np.ndarray
+    sensor: SensorModel | None = None
 
     def merged(self, later: "PoseMeasurement") -> "PoseMeasurement":
         return later
@@ -134,7 +140,8 @@ class ParticleFilter:
         if self.by_likelihood:
             return ReadingMeasurement(rss, mask)
         est = self.estimator.estimate(rss[None], None if mask is None else mask[None])
-        return PoseMeasurement(est.position[0], est.covariance[0])
+        sensor = getattr(self.estimator, "sensor_model", None) if mask is None else None  # fitted on full readings
+        return PoseMeasurement(est.position[0], est.covariance[0], sensor)
 
     def step(self, rss, dt: float, odom=None, *, velocity=None, mask=None) -> Estimate:
         """A reading ``dt`` seconds after the previous one (0: the same scan) with optional ``odom`` (dx, dy,
@@ -239,11 +246,14 @@ class ParticleFilter:
         if isinstance(measurement, ReadingMeasurement):
             mask = None if measurement.mask is None else measurement.mask[None]
             return self.estimator.log_likelihood_at(measurement.rss[None], xy, mask)[0].cpu().numpy()
-        cov = 0.5 * (measurement.covariance + measurement.covariance.T) + CHI2_SAFE * np.eye(2)
-        inv = np.linalg.inv(cov)
-        d = xy - measurement.mean[None]
-        gauss = -0.5 * np.einsum("ni,ij,nj->n", d, inv, d) - math.log(2 * math.pi) - 0.5 * math.log(
-            max(np.linalg.det(cov), 1e-300))
+        if measurement.sensor is not None:
+            gauss = measurement.sensor.log_density(measurement.mean, xy)
+        else:
+            cov = 0.5 * (measurement.covariance + measurement.covariance.T) + CHI2_SAFE * np.eye(2)
+            inv = np.linalg.inv(cov)
+            d = xy - measurement.mean[None]
+            gauss = -0.5 * np.einsum("ni,ij,nj->n", d, inv, d) - math.log(2 * math.pi) - 0.5 * math.log(
+                max(np.linalg.det(cov), 1e-300))
         if self.outlier <= 0:
             return gauss
         return np.logaddexp(math.log1p(-self.outlier) + gauss, math.log(self.outlier) + self._log_uniform)

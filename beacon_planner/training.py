@@ -52,9 +52,12 @@ from typing import Callable
 import numpy as np
 import torch
 
+from beacon_localizer.base import Estimate
 from beacon_localizer.covariance_table import fit_covariance_table
+from beacon_localizer.grids import default_step
 from beacon_localizer.netfile import TrainedModel, scene_fingerprint
 from beacon_localizer.networks import Localizer, NetworkSpec, build_localizer, predict
+from beacon_localizer.sensor_model import fit_sensor_model
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, plain_data
 from beacon_sim.floorplan import FloorPlan
@@ -209,6 +212,7 @@ class TrainConfig:
     calibration_points: int = 20_000
     test_points: int = 5000
     checkpoint_seconds: float = 60.0
+    sensor_samples: int = 32  # readings per cell of the net's sensor model (tracking); 0: none
 
     def autocast_dtype(self) -> torch.dtype | None:
         """bfloat16 when asked, or with ``auto`` on hardware with fast bf16 matmuls (CPU AMX / AVX512-BF16, CUDA
@@ -733,7 +737,8 @@ def random_presence(rows: int, entries: int, fraction: float, generator: torch.G
     return mask
 
 
-PRESENCE_FRACTIONS = (0.25, 0.5, 0.75)  # shares of entries present at which a masked net's covariance is calibrated
+PRESENCE_FRACTIONS = (0.25, 0.5, 0.75)
+SENSOR_STEP = 2.0  # cells of the net's sensor model, in estimator grid steps (office: 0.6 m)  # shares of entries present at which a masked net's covariance is calibrated
 
 
 def presence_masks(rows: int, entries: int, present: int, seed: int) -> np.ndarray:
@@ -765,7 +770,11 @@ def finish_model(network: Localizer, scene: Scene, config: TrainConfig, training
     test_points, test_rss = heldout_set(scene, config.test_points, config.seed)
     heldout = {"rmse": rmse(test_points, predict(network, test_rss)), "samples": config.test_points,
                "seed": config.seed}
-    return TrainedModel(network, scene_fingerprint(scene), table, heldout, training)
+    sensor = None
+    if config.sensor_samples:
+        sensor = fit_sensor_model(lambda rss: Estimate(predict(network, rss), None), scene,
+                                  SENSOR_STEP * default_step(scene.plan), config.sensor_samples, config.seed + 3000)
+    return TrainedModel(network, scene_fingerprint(scene), table, heldout, training, sensor)
 
 
 def training_record(config: TrainConfig, trainer: Trainer) -> dict:

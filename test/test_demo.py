@@ -12,7 +12,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 # Sane bounds on the 30 m x 20 m office (a guess at the floor's centre scores ~10 m RMSE): the trained network gets
 # under a minute of training here, SBL/LSE read 10 log-distance beacons with 6 dB shadowing.
-RMSE_BOUNDS = {"/pose_net": 5.0, "/pose_bayes": 2.0, "/ld/pose_sbl": 7.0, "/ld/pose_lse": 8.0}
+RMSE_BOUNDS = {"/pose_net": 5.0, "/pose_net_tracked": 3.0, "/pose_bayes": 2.0, "/ld/pose_sbl": 7.0,
+               "/ld/pose_lse": 8.0}
 
 
 @pytest.mark.ros

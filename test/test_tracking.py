@@ -187,3 +187,47 @@ def test_a_cloud_locked_on_a_wrong_heading_recovers_by_sensor_resetting(bayes, i
         assert late_rmse < single
     else:
         assert late_rmse > 2 * single
+
+
+class Shifted:
+    """bayes with its answer moved by a constant: a point estimator with a known systematic bias."""
+
+    name = "shifted"
+    accepts_partial = True
+    OFFSET = np.array([1.0, -0.6])
+
+    def __init__(self, est):
+        self.est, self.scene, self.input_length = est, est.scene, est.input_length
+        self.sensor_model = None
+
+    def estimate(self, rss, mask=None):
+        from beacon_localizer.base import Estimate
+        out = self.est.estimate(rss, mask)
+        return Estimate(out.position + self.OFFSET, out.covariance)
+
+
+def test_a_sensor_model_takes_an_estimators_bias_out_of_the_track(bayes):
+    """The fitted bias of a shifted estimator is its shift plus the plain one's bias (same seeded readings), and a
+    filter given that sensor model tracks the robot, while one that trusts the estimates follows them off by the
+    shift."""
+    from beacon_localizer.sensor_model import fit_sensor_model
+    scene, est = bayes
+    shifted = Shifted(est)
+    plain_model = fit_sensor_model(est.estimate, scene, 1.0, 8, seed=3)
+    shifted_model = fit_sensor_model(shifted.estimate, scene, 1.0, 8, seed=3)
+    np.testing.assert_allclose(shifted_model.bias - plain_model.bias,
+                               np.broadcast_to(Shifted.OFFSET, plain_model.bias.shape) * (
+                                   np.abs(plain_model.bias).sum(-1, keepdims=True) > 0), atol=1e-9)
+    np.testing.assert_allclose(shifted_model.covariance, plain_model.covariance, atol=1e-12)
+    steps = 150
+    truth, heading = loop_track(steps)
+    rss = scene.sample_rss(truth, torch.Generator().manual_seed(9))
+    odom = odometry(truth, heading, np.random.default_rng(9))
+    errors = {}
+    for name, model in (("trusting", None), ("sensor", shifted_model)):
+        shifted.sensor_model = model
+        pf = ParticleFilter(shifted, particles=1000, seed=9)
+        pos, _ = run(pf, rss, odom)
+        errors[name] = np.sqrt(((pos[20:] - truth[20:]) ** 2).sum(1).mean())
+    assert errors["trusting"] > 0.8 * np.linalg.norm(Shifted.OFFSET), errors
+    assert errors["sensor"] < 0.5, errors

@@ -1,0 +1,86 @@
+"""A point estimator as a sensor: the distribution of its output given the true position, for tracking.
+
+A network (or any point estimator) errs systematically: at a true position v its estimates z scatter around
+v + b(v), not around v (an ambiguous reading is answered by an average of the places it could come from). A filter
+that takes z ~ N(v, Sigma(z)) then averages the bias into its track: measured on the demo office, a trained net's
+bias is about as large as half its error, and the track stays at half the net's RMSE however many readings it
+averages. Simulating the estimator on its own model at known positions gives the sensor model instead::
+
+    z | v  ~  N(v + b(c(v)), Sigma(c(v)))        c(v): the cell of a grid over the floor that v falls in
+
+fitted per cell from ``samples`` noisy readings at the cell's centre (b: the mean of z - v, Sigma: the spread of z,
+shrunk towards the floor-wide one; cells with no free centre use the floor-wide values). The particle filter weighs
+a particle at v by this density of the estimate it was given (:mod:`beacon_localizer.tracking`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .grids import position_grid
+
+SHRINK = 8.0  # pseudo-samples of the floor-wide covariance in each cell's
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    box: tuple[float, float, float, float]
+    bias: np.ndarray  # (nx, ny, 2) mean of z - v per cell
+    covariance: np.ndarray  # (nx, ny, 2, 2) covariance of z per cell
+    samples: int  # readings per cell it was fitted from
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return int(self.bias.shape[0]), int(self.bias.shape[1])
+
+    def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x0, y0, x1, y1 = self.box
+        nx, ny = self.shape
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        ix = np.clip(np.floor((p[:, 0] - x0) / (x1 - x0) * nx), 0, nx - 1).astype(int)
+        iy = np.clip(np.floor((p[:, 1] - y0) / (y1 - y0) * ny), 0, ny - 1).astype(int)
+        return ix, iy
+
+    def log_density(self, estimate: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """log N(estimate; v + b(v), Sigma(v)) at every v in ``points`` (P, 2): (P,)."""
+        ix, iy = self.cells(points)
+        cov = self.covariance[ix, iy]
+        r = np.asarray(estimate, float).reshape(1, 2) - np.asarray(points, float) - self.bias[ix, iy]
+        det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
+        inv00, inv11, inv01 = cov[:, 1, 1] / det, cov[:, 0, 0] / det, -cov[:, 0, 1] / det
+        d2 = inv00 * r[:, 0] ** 2 + 2 * inv01 * r[:, 0] * r[:, 1] + inv11 * r[:, 1] ** 2
+        return -0.5 * d2 - math.log(2 * math.pi) - 0.5 * np.log(np.maximum(det, 1e-300))
+
+    def to_dict(self) -> dict:
+        import torch
+        return {"box": [float(v) for v in self.box], "bias": torch.as_tensor(self.bias, dtype=torch.float64),
+                "covariance": torch.as_tensor(self.covariance, dtype=torch.float64), "samples": int(self.samples)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "SensorModel":
+        return cls(tuple(float(v) for v in data["box"]), np.asarray(data["bias"], dtype=float),
+                   np.asarray(data["covariance"], dtype=float), int(data["samples"]))
+
+
+def fit_sensor_model(estimate, scene, step: float, samples: int, seed: int) -> SensorModel:
+    """Fit b and Sigma per cell of a ``step`` grid over the floor from ``samples`` seeded readings at every free cell
+    centre; ``estimate`` maps readings (B, K) to an Estimate."""
+    import torch  # local: the rest of this module is numpy only
+    grid = position_grid(scene.plan, step)
+    points = np.repeat(grid.points, samples, axis=0)
+    rss = scene.sample_rss(points, torch.Generator().manual_seed(seed))
+    z = np.asarray(estimate(rss).position, float).reshape(grid.count, samples, 2)
+    bias = z.mean(1) - grid.points
+    d = z - z.mean(1, keepdims=True)
+    cov = np.einsum("gsi,gsj->gij", d, d) / max(samples - 1, 1)
+    overall = cov.mean(0) + (1e-3 * min(grid.cell)) ** 2 * np.eye(2)
+    cov = (samples * cov + SHRINK * overall) / (samples + SHRINK)
+    # Dense per-cell arrays; cells without a free centre take the floor-wide values (no bias).
+    dense_bias = np.zeros(grid.shape + (2,))
+    dense_cov = np.broadcast_to(overall, grid.shape + (2, 2)).copy()
+    ix, iy = grid.cell_index[:, 0], grid.cell_index[:, 1]
+    dense_bias[ix, iy] = bias
+    dense_cov[ix, iy] = cov
+    return SensorModel(grid.box, dense_bias, dense_cov, int(samples))

@@ -1,0 +1,141 @@
+"""Readings as scanners deliver them, across real processes over real DDS: one-beacon messages give the poses of the
+vectors they came from (with and without tracking), and beacons dying mid-run do not stop the poses."""
+from __future__ import annotations
+
+import signal
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from beacon_localizer.pipeline import EstimatorConfig, build_pipeline
+from beacon_localizer.stream import Incoming, OdometryBuffer, StreamLocalizer
+from beacon_sim.readings import entry_labels
+from beacon_sim.scene import default_layout, find_floorplan, find_profile, load_scene
+from beacon_sim.simulator import FieldSimulator, ReceptionConfig
+from beacon_sim.trajectory import TrajectoryConfig, plan_trajectory
+
+from ros_helpers import NodeProcess, ros_graph  # noqa: F401 - ros_graph is a fixture
+
+from beacon_sim.ros_interface import pose_from_msg, rss_to_msg, stream_qos
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from rclpy.time import Time
+from sensor_msgs.msg import JointState
+
+from localizer_toys import single_torch_thread  # noqa: F401 - autouse fixture
+
+
+@pytest.fixture(scope="module")
+def office(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("scanner")
+    (folder / "ld.yaml").write_text(yaml.safe_dump({"model": "log_distance", "name": "ld", "sigma_db": 3.0,
+                                                     "sensitivity_db": -95.0}))
+    plan, profile = find_floorplan("office"), find_profile(folder / "ld.yaml")
+    default_layout(plan, profile, 10).save(folder / "grid.yaml")  # 4 x 2 beacons
+    return folder
+
+
+def _stamp(msg) -> int:
+    return Time.from_msg(msg.header.stamp).nanoseconds
+
+
+def _xy(msg) -> np.ndarray:
+    p = pose_from_msg(msg)
+    return np.array([p.x, p.y])
+
+
+def _cov(msg) -> np.ndarray:
+    return np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)[:2, :2]
+
+
+@pytest.mark.timeout(150)
+def test_one_beacon_messages_give_the_poses_of_their_vectors(ros_graph, tmp_path, office):
+    """Vectors along a path, each sent as one-beacon messages (a burst sharing the vector's stamp, in shuffled
+    order): the last pose a localizer publishes for each stamp is the pose of the vector, for bayes alone and for
+    bayes inside the particle filter."""
+    layout = str(office / "grid.yaml")
+    scene = load_scene(layout=layout)
+    sim = FieldSimulator(scene, plan_trajectory(scene.plan, TrajectoryConfig(seed=4)), seed=4)
+    ticks = [sim.tick(t) for t in np.arange(0.0, 3.0, 0.1)]
+    labels = entry_labels(scene)
+    g = ros_graph
+    plain: list = []
+    tracked: list = []
+    subs = [g.node.create_subscription(PoseWithCovarianceStamped, topic, store.append, stream_qos(1000))
+            for topic, store in (("pose", plain), ("pose_tracked", tracked))]
+    rss_pub = g.publisher(JointState, "rss", stream_qos(1000))
+    base = g.node.get_clock().now().nanoseconds
+    rng = np.random.default_rng(0)
+    stamps = [base + i * 100_000_000 for i in range(len(ticks))]
+    messages = []
+    for tick, stamp in zip(ticks, stamps):
+        for e in rng.permutation(len(labels)):
+            messages.append(rss_to_msg(tick.rss[[e]], [labels[e]], Time(nanoseconds=stamp).to_msg(), "base_link"))
+    common = {"layout": layout, "seed": 5, "diagnostics_period": 0.5}
+    with NodeProcess("localizer_node", tmp_path, params=common, ros_args=["-r", "__node:=plain"], name="plain") as a, \
+            NodeProcess("localizer_node", tmp_path, params={**common, "tracking": True, "particles": 400},
+                        ros_args=["-r", "pose:=pose_tracked", "-r", "__node:=tracked"], name="tracked") as b:
+        diag = g.collect(DiagnosticArray, "/diagnostics", stream_qos(10))
+        assert g.wait_for_matched(rss_pub, 2) and all(g.wait_for_matched(s) for s in subs), a.output() + b.output()
+        assert g.spin_until(lambda: {d.status[0].name.split(":")[0] for d in diag} >= {"plain", "tracked"}), \
+            a.output() + b.output()  # both are serving (built) before the burst
+        for msg in messages:
+            rss_pub.publish(msg)
+        assert g.wait_for_messages(plain, len(messages)) and g.wait_for_messages(tracked, len(messages)), \
+            a.output() + b.output()
+        assert a.stop(signal.SIGINT) == 0 and b.stop(signal.SIGINT) == 0
+
+    def last_per_stamp(poses):
+        out = {}
+        for p in poses:
+            out[_stamp(p)] = p
+        return out
+
+    vectors = [Incoming([], t.rss, s, 0.0) for t, s in zip(ticks, stamps)]
+    bayes = StreamLocalizer(build_pipeline(scene, EstimatorConfig(seed=5))).process(vectors)
+    filtered = StreamLocalizer(build_pipeline(scene, EstimatorConfig(tracking=True, particles=400, seed=5)),
+                               OdometryBuffer()).process(vectors)
+    for got, want in ((last_per_stamp(plain), bayes), (last_per_stamp(tracked), filtered)):
+        assert sorted(got) == stamps
+        for w in want:
+            np.testing.assert_allclose(_xy(got[w.stamp_ns]), w.position, atol=1e-6)
+            np.testing.assert_allclose(_cov(got[w.stamp_ns]), w.covariance, rtol=1e-6, atol=1e-9)
+    errors = np.linalg.norm(np.array([w.position for w in filtered]) - [t.position for t in ticks], axis=1)
+    assert np.sqrt(np.mean(errors[5:] ** 2)) < 2.0, errors
+
+
+@pytest.mark.timeout(150)
+def test_beacons_dying_mid_run_do_not_stop_the_poses(ros_graph, tmp_path, office):
+    """field_node as a BLE scanner (one message per reading, 90 % detection, one beacon dead from the start, the
+    others failing at seeded times): the localizer keeps publishing honest poses after the deaths."""
+    layout = str(office / "grid.yaml")
+    scene = load_scene(layout=layout)
+    reception = ReceptionConfig(publish_mode="per_beacon", detection=0.9, dead=("b3",), failure_rate=0.08)
+    seed = next(s for s in range(100) if 1.0 < np.sort(FieldSimulator(scene, None, seed=s, reception=reception)
+                                                        .death_time)[2] < 3.0)  # two more die within 3 s
+    deaths = np.sort(FieldSimulator(scene, None, seed=seed, reception=reception).death_time)
+    g = ros_graph
+    poses = g.collect(PoseWithCovarianceStamped, "pose", stream_qos(1000))
+    truth = g.collect(PoseStamped, "ground_truth", stream_qos(1000))
+    rss = g.collect(JointState, "rss", stream_qos(1000))
+    field_params = {"layout": layout, "seed": seed, "rate": 5.0, "publish_mode": "per_beacon", "detection": 0.9,
+                    "dead_beacons": "b3", "beacon_failure_rate": 0.08}
+    with NodeProcess("localizer_node", tmp_path, params={"layout": layout, "window": 1.0, "publish_rate": 5.0}) \
+            as loc, NodeProcess("field_node", tmp_path, params=field_params) as field:
+        assert g.wait_for_messages(rss, 20), field.output()
+        start = _stamp(rss[0])
+        # Run until the third death is 3 s behind in the stream, then a little more.
+        assert g.spin_until(lambda: rss and _stamp(rss[-1]) - start > (deaths[2] + 3.0) * 1e9, 60), field.output()
+        assert loc.stop() == 0 and field.stop() == 0
+    assert all(len(m.name) == 1 for m in rss)  # one reading per message
+    heard = {m.name[0] for m in rss}
+    assert "b3" not in heard and len(heard) >= 7
+    late = [p for p in poses if _stamp(p) > start + (deaths[2] + 1.0) * 1e9]
+    assert len(late) >= 8, (len(poses), deaths[:3])  # 5 Hz for 2 s after the third death
+    by_stamp = {_stamp(t): _xy(t) for t in truth}
+    errors = np.array([np.linalg.norm(_xy(p) - by_stamp[_stamp(p)]) for p in late if _stamp(p) in by_stamp])
+    assert len(errors) >= 8 and np.sqrt(np.mean(errors ** 2)) < 6.0, errors
+    assert "stopped transmitting" in field.stderr() and "Traceback" not in loc.stderr()
+    assert torch.isfinite(torch.as_tensor(np.array([_cov(p) for p in late]))).all()
