@@ -177,6 +177,51 @@ class FaceMap:
         both = np.stack([np.minimum(a[cut], b[cut]), np.maximum(a[cut], b[cut])], 1)
         return np.unique(both, axis=0) if len(both) else np.zeros((0, 2), dtype=np.int64)
 
+    def match_partial(self, values: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The answer of ``self.subset(present_b).match(values_b)`` for every row b (its own pattern), without
+        building the subset maps: (centroid (B, 2), covariance (B, 2, 2)) of the matched subset face.
+
+        The nearest subset face's members are exactly the full faces at the smallest masked Kendall distance; of
+        those, faces joined by an adjacency whose codes agree on the present pairs form the subset faces, and the
+        largest (then the one with the first face) wins, as in :meth:`match`.
+        """
+        present = np.asarray(present, dtype=bool).reshape(-1, self.items)
+        order, known = encode_ranking(values)
+        i, j, words = _pairs(self.items)
+        pair_masks = _pack(present[:, i] & present[:, j], words)
+        dist = _kendall_words_first(self._codes_t, order, known & pair_masks)
+        fp = self.face_pairs
+        inside = np.zeros(self.face_count, dtype=bool)
+        local = np.zeros(self.face_count, dtype=np.int64)
+        centroids, covariances = np.empty((len(dist), 2)), np.empty((len(dist), 2, 2))
+        for b in range(len(dist)):
+            cand = np.flatnonzero(dist[b] == dist[b].min())
+            if len(cand) == 1:
+                centroids[b], covariances[b] = self.centroids[cand[0]], self.covariances[cand[0]]
+                continue
+            inside[cand] = True
+            edges = fp[inside[fp[:, 0]] & inside[fp[:, 1]]]
+            inside[cand] = False
+            codes = self.codes[cand] & pair_masks[b][None]
+            local[cand] = np.arange(len(cand))
+            a_, b_ = local[edges[:, 0]], local[edges[:, 1]]
+            same = (codes[a_] == codes[b_]).all(1)
+            comp = _components(len(cand), a_[same], b_[same])  # labelled by their smallest member
+            sizes = np.bincount(comp, weights=self.counts[cand], minlength=len(cand))
+            best = int(np.flatnonzero(sizes == sizes.max())[0])  # candidates ascend: ties go to the first face
+            members = cand[comp == best]
+            centroids[b], covariances[b] = self._union(members)
+        return centroids, covariances
+
+    def _union(self, members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centroid and covariance of a uniform position over the union of faces ``members``."""
+        w = self.counts[members].astype(np.float64)
+        c = (w[:, None] * self.centroids[members]).sum(0) / w.sum()
+        cell = self.grid.cell_covariance
+        d = self.centroids[members] - c
+        spread = self.covariances[members] - cell + d[:, :, None] * d[:, None, :]
+        return c, (w[:, None, None] * spread).sum(0) / w.sum() + cell
+
     def subset(self, present: np.ndarray) -> "FaceMap":
         """The face map of the present items alone (``present`` (K,) bool): faces are the connected unions of this
         map's faces whose rankings agree on every pair of present items, numbered by decreasing area again; their
@@ -265,6 +310,22 @@ class FaceMapBuilder:
         beacons = beacons.to(device="cpu", dtype=torch.float64)
         values = ranking_values(self.model, self.features(beacons.positions.numpy()), beacons)
         return faces_from_values(self.grid, self._pairs, values)
+
+
+def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Connected components of n nodes joined by edges (a, b): each node labelled by its component's smallest node
+    (label propagation with pointer jumping: a few rounds for the handful of faces a partial match ties)."""
+    label = np.arange(n)
+    if not len(a):
+        return label
+    while True:
+        new = label.copy()
+        np.minimum.at(new, a, label[b])
+        np.minimum.at(new, b, label[a])
+        new = new[new]
+        if np.array_equal(new, label):
+            return label
+        label = new
 
 
 def faces_from_values(grid: PositionGrid, pairs: np.ndarray, values: np.ndarray) -> FaceMap:

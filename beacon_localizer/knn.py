@@ -9,8 +9,10 @@ spacing's uniform-cell term plus a term calibrated on the model's own noise at c
 (:func:`~beacon_localizer.grids.calibration_covariance`; the neighbours' spread alone says nothing about noise).
 
 Partial readings: the distance runs over the present entries only, normalised by their count,
-d = sqrt(sum_{k present} (x_k - f_k)^2 / n), in a tree over those dimensions (built on first use per subset, kept);
-the calibrated term is the one fitted on readings with n entries (:class:`PresenceCalibration`).
+d = sqrt(sum_{k present} (x_k - f_k)^2 / n), by brute force over the database in matrix products
+(d^2 n = m . f^2 - 2 (m x) . f + m . x^2 with the presence mask m: no tree per subset to build, so a subset seen once
+costs what a full reading does); the calibrated term is the one fitted on readings with n entries
+(:class:`PresenceCalibration`).
 
 Survey files:
 
@@ -24,7 +26,6 @@ Survey files:
 from __future__ import annotations
 
 import io
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,11 +38,11 @@ from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, dump_yaml, 
 from beacon_sim.scene import Scene
 from beacon_sim.validate import Fields, number_array
 
-from .base import Estimate, Estimator, group_rows, presence_mask, register
+from .base import Estimate, Estimator, presence_mask, register
 from .grids import PresenceCalibration, check_positive, default_step, position_grid
 from .survey_plan import survey_plan_from_dict
 
-SUBSET_TREES = 64  # search trees of entry subsets kept
+_CHUNK = 1 << 22  # (readings x fingerprints) distances materialised at once
 
 SURVEY_FORMAT = "beacon_localization/survey"
 SURVEY_PLAN_FORMAT = "beacon_localization/survey_plan"
@@ -168,7 +169,7 @@ class FingerprintEstimator(Estimator):
         self.survey = db
         self._features = fingerprint_features(scene, db.rss)
         self.tree = cKDTree(self._features)
-        self._trees: OrderedDict[bytes, cKDTree] = OrderedDict()
+        self._squares = self._features ** 2
         if self.k > len(db.points):
             raise ConfigError("option", "k", f"k = {self.k} exceeds the {len(db.points)} fingerprints")
         samples = check_positive("calibration_samples", calibration_samples, integer=True, allow_zero=True)
@@ -179,16 +180,6 @@ class FingerprintEstimator(Estimator):
         """The calibrated term of full readings."""
         return self.calibrations.full
 
-    def _subset_tree(self, present: np.ndarray) -> cKDTree:
-        key = present.tobytes()
-        tree = self._trees.get(key)
-        if tree is None:
-            tree = self._trees[key] = cKDTree(self._features[:, present])
-            if len(self._trees) > SUBSET_TREES:
-                self._trees.popitem(last=False)
-        else:
-            self._trees.move_to_end(key)
-        return tree
 
     def _generate(self, db: Survey, samples: int, seed: int) -> Survey:
         if samples == 0:
@@ -206,11 +197,19 @@ class FingerprintEstimator(Estimator):
         if mask is None:
             dist, idx = self.tree.query(fingerprint_features(self.scene, rss), k=self.k)
             return dist.reshape(len(idx), -1) / np.sqrt(self.input_length), idx.reshape(len(idx), -1)
+        x = np.where(mask, fingerprint_features(self.scene, np.where(mask, rss, 0.0)), 0.0)
+        m = mask.astype(np.float64)
         dist, idx = np.empty((len(rss), self.k)), np.empty((len(rss), self.k), dtype=np.int64)
-        for pattern, rows in group_rows(mask):
-            d, i = self._subset_tree(pattern).query(fingerprint_features(self.scene, rss[rows][:, pattern]),
-                                                    k=self.k)
-            dist[rows], idx[rows] = d.reshape(len(rows), -1) / np.sqrt(pattern.sum()), i.reshape(len(rows), -1)
+        step = max(1, _CHUNK // max(1, len(self._features)))
+        for s in range(0, len(rss), step):
+            ms, xs = m[s:s + step], x[s:s + step]
+            d2 = ms @ self._squares.T - 2.0 * xs @ self._features.T + (xs * xs).sum(1, keepdims=True)
+            near = np.argpartition(d2, self.k - 1, axis=1)[:, :self.k] if self.k < d2.shape[1] else \
+                np.broadcast_to(np.arange(d2.shape[1]), d2.shape).copy()
+            part = np.take_along_axis(d2, near, 1)
+            order = np.argsort(part, axis=1, kind="stable")
+            idx[s:s + step] = np.take_along_axis(near, order, 1)
+            dist[s:s + step] = np.sqrt(np.maximum(np.take_along_axis(part, order, 1), 0.0) / ms.sum(1)[:, None])
         return dist, idx
 
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:

@@ -5,7 +5,8 @@ nearest in Kendall-tau distance (discordant pairs; among equally near faces the 
 :mod:`beacon_localizer.facemap` for the face map, what is ranked for each propagation model, and the matcher.
 
 A partial reading ranks its present entries only: it is matched against the faces of those entries alone
-(:meth:`FaceMap.subset`, built on first use from the full map and kept for the next reading with the same entries).
+(:meth:`FaceMap.subset`, unions of full faces; a subset that comes again and again gets its own map, kept, while a
+new one is matched directly on the full map with the same answer, :meth:`FaceMap.match_partial`).
 
 Covariance: the face's own spread (uniform over its cells) plus one calibrated term Sigma_cal, fitted at
 construction from ``calibration_samples`` seeded noisy readings at uniformly drawn positions::
@@ -28,6 +29,8 @@ from .facemap import FaceMap, FaceMapBuilder
 from .grids import PresenceCalibration, check_positive, default_step
 
 SUBSET_CACHE = 128  # face maps of entry subsets kept
+SUBSET_REPEATS = 3  # a subset gets its own face map once it has come this often
+SUBSET_ROWS = 16  # ... or this many readings at once
 
 
 @register("sbl")
@@ -43,6 +46,7 @@ class SequenceEstimator(Estimator):
         self.builder = FaceMapBuilder(scene.plan, scene.model, resolution, box)
         self.face_map: FaceMap = self.builder.build(scene.beacons)
         self._subsets: OrderedDict[bytes, FaceMap] = OrderedDict()
+        self._seen: dict[bytes, int] = {}  # how often each subset came
         samples = check_positive("calibration_samples", calibration_samples, integer=True, allow_zero=True)
         self.calibrations = PresenceCalibration(self._match, scene, samples, int(seed), self.face_map.box)
 
@@ -71,10 +75,18 @@ class SequenceEstimator(Estimator):
             face, _ = self.face_map.match(rss)
             return Estimate(self.face_map.centroids[face].copy(), self.face_map.covariances[face].copy())
         position, covariance = np.empty((len(rss), 2)), np.empty((len(rss), 2, 2))
-        for pattern, rows in group_rows(mask):
-            faces = self.subset_map(pattern)
-            face, _ = faces.match(rss[rows])
-            position[rows], covariance[rows] = faces.centroids[face], faces.covariances[face]
+        groups = [(mask[0], np.zeros(1, dtype=np.int64))] if len(rss) == 1 else group_rows(mask)
+        for pattern, rows in groups:
+            key = pattern.tobytes()
+            self._seen[key] = self._seen.get(key, 0) + 1
+            if key in self._subsets or len(rows) >= SUBSET_ROWS or self._seen[key] >= SUBSET_REPEATS:
+                faces = self.subset_map(pattern)
+                face, _ = faces.match(rss[rows])
+                position[rows], covariance[rows] = faces.centroids[face], faces.covariances[face]
+            else:  # a subset seen once or twice: the same answer, without building its map
+                position[rows], covariance[rows] = self.face_map.match_partial(rss[rows], mask[rows])
+        if len(self._seen) > 4 * SUBSET_CACHE:
+            self._seen.clear()
         return Estimate(position, covariance)
 
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:

@@ -234,3 +234,27 @@ def test_calibration_with_present_entries_draws_that_many():
     assert seen[0].shape == (50, 8) and (seen[0].sum(1) == 3).all()
     calibration_covariance(estimate, scene, 50, 0)
     assert seen[1] is None
+
+
+def test_matching_a_new_subset_on_the_full_map_equals_its_own_map():
+    """A subset seen once is matched on the full map directly (no map built for it); the answer is the one its own
+    subset map gives, for every pattern."""
+    scene = log_distance_scene(3.0)
+    sbl = build_estimator("sbl", scene, resolution=0.1, calibration_samples=0)
+    points = scene.plan.sample_free(300, np.random.default_rng(8))
+    rss = readings(scene, points, seed=8)
+    masks = np.random.default_rng(9).random(rss.shape) < 0.5
+    masks[np.arange(len(masks)), np.argmax(rss, 1)] = True
+    centroid, covariance = sbl.face_map.match_partial(rss, masks)
+    for b in range(len(rss)):
+        sub = sbl.face_map.subset(masks[b])
+        face, _ = sub.match(rss[b:b + 1])
+        np.testing.assert_allclose(centroid[b], sub.centroids[face[0]], atol=1e-9)
+        np.testing.assert_allclose(covariance[b], sub.covariances[face[0]], atol=1e-9)
+    assert len(sbl._subsets) == 0
+    sbl.estimate(rss[:1], masks[:1])
+    assert len(sbl._subsets) == 0  # once: no map; a subset that keeps coming gets one
+    for _ in range(3):
+        again = sbl.estimate(rss[:1], masks[:1])
+    assert len(sbl._subsets) == 1
+    np.testing.assert_allclose(again.position[0], centroid[0], atol=1e-9)
