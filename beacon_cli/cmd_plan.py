@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field
 
-from beacon_planner.base import PlanRequest, load_planners, run_planner
+from beacon_planner.base import PlanRequest, failure_report, load_planners, run_planner
 from beacon_sim.errors import ConfigError
 
 from .common import (ProgressBar, add_floorplan_arguments, add_propagation_argument, check_channel_count,
@@ -90,6 +90,9 @@ def register(subparsers) -> None:
                         help="channel count (default: the profile's)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (layout.yaml and artifacts)")
+    parser.add_argument("--failures", type=positive_int, default=None, metavar="K",
+                        help="then report how the layout localizes with K beacons dead (every set of K, or 64 of "
+                             "them), with the method's own localizer; recorded in the layout's metadata")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     table = MethodOptions()
@@ -134,6 +137,11 @@ def handle(args: argparse.Namespace) -> int:
     layout = result.layout
     if args.scale is not None:  # the layout must say how its NBP map was scaled to be read back the same way
         layout = layout.with_metadata(floorplan_scale=args.scale)
+        layout.save(out / "layout.yaml")
+    if args.failures and not bar.cancelled():
+        failures = failure_report(args.method, result, request, args.failures)
+        result.summary["failures"] = failures
+        layout = layout.with_metadata(failures={k: v for k, v in failures.items() if k != "worst_set"})
         layout.save(out / "layout.yaml")
     report = {"layout": str(result.artifacts["layout"]), "method": args.method, "beacons": layout.count,
               "channels": layout.beacons_per_channel(), "stopped_early": bar.cancelled(),

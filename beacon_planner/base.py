@@ -7,7 +7,7 @@ writes the same ``layout.yaml`` (atomically) into ``request.out_dir``.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -78,6 +78,33 @@ def load_planners() -> dict[str, PlannerSpec]:
     for module in ("handcrafted", "joint", "nusbl", "apec"):
         importlib.import_module(f"beacon_planner.{module}")
     return PLANNERS
+
+
+FAILURE_ESTIMATORS = {"nu-sbl": "sbl", "apec": "knn"}  # each method's own localizer (a trained net: net; else bayes)
+
+
+def failure_report(method: str, result: PlanResult, request: PlanRequest, dead: int, *, locations: int = 500,
+                   samples: int = 4, max_sets: int = 64) -> dict:
+    """How the plan's layout localizes when ``dead`` beacons die, with the method's own localizer: intact RMSE and the
+    mean and worst RMSE over the sets of dead beacons (:func:`beacon_localizer.evaluation.evaluate_failures`)."""
+    from beacon_localizer.base import build_estimator
+    from beacon_localizer.evaluation import evaluate, evaluate_failures
+    from beacon_sim.scene import Scene
+
+    layout = replace(result.layout, source=str(request.out_dir / "layout.yaml"))  # model.pt resolves next to it
+    if dead >= layout.count:
+        raise ConfigError("--failures", None, f"must leave a beacon: the layout has {layout.count}")
+    scene = Scene(request.plan, request.profile, layout)
+    estimator_name = "net" if layout.model else FAILURE_ESTIMATORS.get(method, "bayes")
+    options = {"survey": str(result.artifacts["survey"])} if estimator_name == "knn" and "survey" in \
+        result.artifacts else {}
+    estimator = build_estimator(estimator_name, scene, **options)
+    intact = evaluate(scene, estimator, locations, samples, request.seed)
+    failures = evaluate_failures(scene, estimator, dead, intact.locations, samples, request.seed, max_sets=max_sets)
+    return {"estimator": estimator_name, "dead": dead, "sets": len(failures.sets),
+            "exhaustive": failures.exhaustive, "intact_rmse": round(intact.rmse, 6),
+            "mean_rmse": round(failures.mean_rmse, 6), "worst_rmse": round(failures.worst_rmse, 6),
+            "worst_set": list(failures.worst_set), "locations": locations, "samples": samples}
 
 
 def run_planner(method: str, request: PlanRequest, progress: Progress | None = None) -> PlanResult:

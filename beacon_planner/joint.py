@@ -26,6 +26,7 @@ from beacon_sim.layout import Layout
 from beacon_sim.scene import Scene
 
 from .base import NullProgress, PlanRequest, PlanResult, Progress, register
+from .layout_search import SearchConfig
 from .nbp_text import floorplan_hash
 from .training import (PROFILES, Budget, RegSchedule, TrainConfig, Trainer, TrainingRow, finish_model, plot_training,
                        training_record, write_history_csv)
@@ -65,6 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--input-dropout", type=float, default=None, metavar="F",
         help="share of training readings with random entries absent, so that the network localizes partial "
              "readings (missed scans, dead beacons) too (default 0.5; profile paper: 0, full readings only)")
+    add("--robust", type=int, default=None, metavar="K",
+        help="place for beacons that die: the layout search scores the mean of the intact RMSE and the RMSE with "
+             "K beacons dead (every single one for K = 1), and the network trains with K beacons dead in half of "
+             "its readings after the layout is frozen (default 0: intact only)")
     add("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings)")
 
 
@@ -90,10 +95,14 @@ def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None
     if hard + search > 1.0:
         raise ConfigError("--search", None, f"--hard-fraction {hard:g} + --search {search:g} exceed the budget (1)")
     dropout = _fraction(options.get("input_dropout"), 0.0 if paper else 0.5, "--input-dropout")
+    robust = options.get("robust") or 0
+    if isinstance(robust, bool) or not isinstance(robust, int) or not 0 <= robust <= 8:
+        raise ConfigError("--robust", None, f"must be an integer from 0 to 8 (dead beacons), got {robust!r}")
     return TrainConfig(profile=PROFILES[profile_name], budget=budget, reg=RegSchedule.parse(options.get("reg") or
                                                                                              "anneal"),
                        hard_fraction=hard, search_fraction=search, max_beacons=max_beacons, seed=int(seed),
-                       device=device, precision=options.get("precision") or "auto", input_dropout=dropout)
+                       device=device, precision=options.get("precision") or "auto", input_dropout=dropout,
+                       robust=robust, search=replace(SearchConfig(), robust=robust))
 
 
 def _fraction(value, default: float, flag: str) -> float:

@@ -15,6 +15,13 @@ every channel its noise whatever the layout, so two layouts' scores differ by th
 network trained for a layout ends close to this estimator on it or below (Map 1 layouts, RMSE net / bayes: 0.0469 /
 0.0470, 0.0462 / 0.0476, 0.0368 / 0.0428), so a better score is a better planner output.
 
+With ``robust`` = K > 0 a layout must also survive beacon failures: the score is the mean of the intact RMSE and
+the RMSE with K beacons dead, the second over the sets of K (every single beacon for K = 1; one seeded set per
+group otherwise), each set on its own share of the same test readings (every n-th; together they are the whole set, so the
+failure term costs about what the intact one does). A dead beacon's signal leaves its channel's sum (the
+readings keep their common random numbers) and the posterior is that of the layout without it: the information
+the surviving beacons carry, which a localizer trained with beacon dropout approaches.
+
 Moves, each kept only when the score improves (greedy hill climbing): give one beacon another channel, move one
 beacon to a free candidate site within ``neighbour_radius`` candidate spacings, (while the layout has fewer than
 ``max_beacons``) add a beacon at a free site, or (while it has more than ``min_beacons``) remove one: a beacon whose
@@ -54,6 +61,7 @@ class SearchConfig:
     neighbour_radius: float = 2.3  # relocation radius, in candidate-grid spacings
     grid_step: float | None = None  # the scoring posterior's grid (default: 1/50 of the floor's longer side)
     batch: int = 500  # readings per likelihood block
+    robust: int = 0  # K: score the mean of the intact RMSE and the RMSE with K beacons dead (0: intact only)
 
 
 @dataclass
@@ -151,29 +159,60 @@ class LayoutScorer:
     @torch.no_grad()
     def score(self, sites: np.ndarray, channels: np.ndarray) -> float:
         """Posterior-mean RMSE of the layout (``sites`` candidate indices, 0-based ``channels``) on this round's
-        test readings."""
-        index = torch.as_tensor(np.asarray(sites, dtype=np.int64), device=self.device)
-        assignment = one_hot(torch.as_tensor(np.asarray(channels, dtype=np.int64), device=self.device),
-                             self.channels, torch.float64)
-        beacons = BeaconTensors(torch.as_tensor(self.candidates[np.asarray(sites)], dtype=torch.float64,
-                                                device=self.device),
-                                assignment, torch.zeros(len(index), dtype=torch.float64, device=self.device))
-        # Readings drawn over every candidate site (unused ones with an all-zero assignment row) from a re-seeded
-        # generator: each site keeps its random phase whatever the layout, so layouts differ by placement, not luck.
-        full = torch.zeros((len(self.candidates), self.channels), dtype=torch.float64, device=self.device)
-        full[index] = assignment
+        test readings; with ``robust`` K, the mean of that and the RMSE with K beacons dead."""
+        sites = np.asarray(sites, dtype=np.int64)
+        channels = np.asarray(channels, dtype=np.int64)
         part = self._test_slice()
+        terms, truth = self.all_terms[part], self.all_points[part]
+        intact = self._squared_errors(self._readings(terms, sites, channels), truth, sites, channels)
+        k = self.config.robust
+        if not k or len(sites) <= k:
+            return math.sqrt(intact / len(truth))
+        # One failure set per group of test readings: every single beacon for K = 1, seeded sets otherwise. The
+        # dead beacons' amplitudes are zeroed row by row, so one draw with the intact draw's random numbers gives
+        # every group its readings.
+        n = len(sites)
+        if k == 1:
+            sets = [np.array([j]) for j in range(n)]
+        else:
+            rng = np.random.default_rng([self.seed, 53, self.round])
+            sets = [rng.choice(n, size=k, replace=False) for _ in range(n)]
+        alive = torch.ones(terms.shape, dtype=terms.dtype, device=self.device)
+        for g, dead in enumerate(sets):
+            alive[g::n, torch.as_tensor(sites[dead], device=self.device)] = 0.0
+        rss = self._readings(terms * alive, sites, channels)
+        failed = 0.0
+        for g, dead in enumerate(sets):
+            keep = np.ones(n, dtype=bool)
+            keep[dead] = False
+            failed += self._squared_errors(rss[g::n], truth[g::n], sites[keep], channels[keep])
+        return 0.5 * (math.sqrt(intact / len(truth)) + math.sqrt(failed / len(truth)))
+
+    def _readings(self, terms: torch.Tensor, sites: np.ndarray, channels: np.ndarray) -> torch.Tensor:
+        """Readings of the layout at the test points from their path ``terms`` over every candidate site (unused
+        ones with an all-zero assignment row), from a re-seeded generator: each site keeps its random phase whatever
+        the layout, so layouts differ by placement, not luck."""
+        index = torch.as_tensor(sites, device=self.device)
+        full = torch.zeros((len(self.candidates), self.channels), dtype=torch.float64, device=self.device)
+        full[index] = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
         generator = torch.Generator(device=self.device)
         generator.manual_seed(self.seed * 1_000_003 + self.round)
-        rss = self.model.sample_from_terms(self.all_terms[part], full, generator)
-        truth = self.all_points[part]
+        return self.model.sample_from_terms(terms, full, generator)
+
+    def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, sites: np.ndarray, channels: np.ndarray
+                        ) -> float:
+        """Summed squared error of the posterior mean of the layout (``sites``, ``channels``) over ``rss``."""
+        index = torch.as_tensor(sites, device=self.device)
+        assignment = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
+        beacons = BeaconTensors(torch.as_tensor(self.candidates[sites], dtype=torch.float64, device=self.device),
+                                assignment, torch.zeros(len(index), dtype=torch.float64, device=self.device))
         measurement = MeasurementModel(self.model, beacons, device=self.device)
         tables = measurement.tables(self.grid_features.columns(index))
         total = 0.0
         for start in range(0, len(rss), self.config.batch):
             w = torch.softmax(measurement.log_likelihood(rss[start:start + self.config.batch], tables), dim=1)
             total += float(((w @ self.grid_points - truth[start:start + self.config.batch]) ** 2).sum())
-        return math.sqrt(total / len(rss))
+        return total
 
 
 def neighbour_table(candidates: np.ndarray, radius: float) -> list[np.ndarray]:

@@ -206,6 +206,7 @@ class TrainConfig:
     device: str = "cpu"
     precision: str = "auto"  # training matmuls: "float32", "bfloat16" (autocast) or "auto" (bf16 where it is fast)
     input_dropout: float = 0.5  # share of training readings with entries absent (0: a full-readings-only network)
+    robust: int = 0  # K > 0: after hardening, a share ROBUST_ROWS of training readings have K beacons dead
     pool_size: int | None = None  # None: the profile's
     eval_points: int = 2000  # fixed held-out set logged during training
     evaluations: int = 50  # log rows over the budget
@@ -516,6 +517,8 @@ class Trainer:
                 present = 1.0 - soft[:, 0]
                 reg = lam * (present.mean() if cfg.reg.reduction == "mean" else present.sum())
         self.network.train()
+        if cfg.robust and self.hardened and self.model.kind == "interference":
+            terms = terms * beacon_dropout(terms.shape[0], terms.shape[1], cfg.robust, ROBUST_ROWS, self.generator)
         rss = self.model.sample_from_terms(terms, assignment, self.generator)
         mask = None
         if self.network.spec.masked:
@@ -737,6 +740,20 @@ def random_presence(rows: int, entries: int, fraction: float, generator: torch.G
     return mask
 
 
+def beacon_dropout(rows: int, beacons: int, k: int, fraction: float, generator: torch.Generator) -> torch.Tensor:
+    """(rows, beacons) amplitude factors: a share ``fraction`` of the rows has ``k`` random beacons dead (0), the
+    rest all alive (1), so the network learns readings of a layout that lost beacons (the interference model: a
+    dead beacon's signal leaves its channel's sum)."""
+    device = generator.device
+    keys = torch.rand((rows, beacons), generator=generator, device=device)
+    hit = torch.rand(rows, generator=generator, device=device) < fraction
+    dead = torch.zeros((rows, beacons), dtype=torch.bool, device=device)
+    if beacons > k:
+        dead.scatter_(1, torch.topk(keys, k, dim=1).indices, True)
+    return (~(dead & hit[:, None])).to(torch.float32)
+
+
+ROBUST_ROWS = 0.5  # share of training readings with beacons dead under --robust
 PRESENCE_FRACTIONS = (0.25, 0.5, 0.75)
 SENSOR_STEP = 2.0  # cells of the net's sensor model, in estimator grid steps (office: 0.6 m)  # shares of entries present at which a masked net's covariance is calibrated
 
