@@ -17,11 +17,16 @@ accuracy means nothing, its latency is that of the real network.
 Goals (NU-SBL reports 2-3 ms SBL and 16-18 ms LSE for n = 16): single-estimate p50 <= 1 ms for sbl, lse and net,
 <= 5 ms for bayes. A miss is reported with the factor by which the goal is missed.
 
+Partial readings: every method again on readings that each keep a random half of their entries (each reading its
+own subset, the hardest case for anything cached per subset); goal: p50 within 2x of the full-reading figure.
+
 Throughput: ``localizer_node`` runs as a subprocess (square40 n=16, sbl and bayes), a publisher subprocess (this
 script with ``--blast``) sends RSS at each rate of ``--rates`` for ``--seconds``, and this process receives the
 poses: poses/s, poses missing, the node's queue (peak over the run, from /diagnostics) and drops, and the RSS-stamp
 to pose-receipt latency. "keeps up" = every reading answered, nothing dropped, and the queue peak (the largest batch
-waiting) below half its capacity: the queue drains instead of growing into the overflow.
+waiting) below half its capacity: the queue drains instead of growing into the overflow. Then the same for a
+stream of one-beacon messages (``bayes per_beacon``: each reading its own message and stamp, as a BLE scanner
+sends them, the node estimating from its 1 s window on every message) at ``--beacon-rate`` readings/s.
 
     python benchmarks/localizer_latency.py [--quick] [--no-node] [--reference DIR] [--out FILE]
 
@@ -60,6 +65,7 @@ from beacon_sim.scene import Scene, find_floorplan, find_profile  # noqa: E402
 DEFAULT_REFERENCE = ROOT.parent / "shared" / "reference"
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "localizer_latency.json"
 GOALS_MS = {"sbl": 1.0, "lse": 1.0, "net": 1.0, "bayes": 5.0}
+PARTIAL_FACTOR = 2.0  # goal: a half-subset reading's p50 within this factor of a full reading's
 DOMAIN_ID = 101  # outside the 1..100 the test fixtures hand out, so a test run alongside cannot cross-talk
 QUEUE_SIZE = 1000
 
@@ -104,39 +110,49 @@ def percentiles_ms(seconds: list[float]) -> dict:
     return {"p50": round(float(np.median(ms)), 4), "p99": round(float(np.percentile(ms, 99)), 4)}
 
 
-def time_method(name: str, scene: Scene, make, single: int, batch: int, repeats: int, seed: int) -> dict:
-    t0 = time.perf_counter()
-    estimator = make()
-    build_s = time.perf_counter() - t0
-    points, rss = readings(scene, max(single, batch), seed)
+def half_masks(rss: np.ndarray, seed: int) -> np.ndarray:
+    """Each reading keeps a random half of its entries (its own subset)."""
+    keys = np.random.default_rng([seed, 99]).random(rss.shape)
+    return np.argsort(keys, axis=1) < max(1, rss.shape[1] // 2)
+
+
+def time_method(name: str, scene: Scene, estimator, single: int, batch: int, repeats: int, seed: int, *,
+                partial: bool = False) -> dict:
+    points, rss = readings(scene, max(single, batch) + 1, seed)
+    masks = half_masks(rss, seed) if partial else None
+
+    def m(rows):
+        return None if masks is None else masks[rows]
+
     tracker = estimator if isinstance(estimator, ParticleFilter) else None
     if tracker is not None:
-        tracker.step(rss[0], 0.0)  # warm-up, and the filter's initialisation (not a steady-state step)
+        tracker.step(rss[0], 0.0, mask=m(0))  # warm-up, and the filter's initialisation (not a steady-state step)
         singles = []
-        for row in rss[1:single + 1]:
+        for i in range(1, single + 1):
             t = time.perf_counter()
-            tracker.step(row, 0.1)
+            tracker.step(rss[i], 0.1, mask=m(i))
             singles.append(time.perf_counter() - t)
         batched = singles
         rmse = None  # a random walk between unrelated points: no meaningful error
     else:
-        estimator.estimate(rss[:1])
-        estimator.estimate(rss[:batch])  # warm-up
+        estimator.estimate(rss[:1], m(slice(0, 1)))
+        estimator.estimate(rss[:batch], m(slice(0, batch)))  # warm-up
         singles = []
         for i in range(single):
             t = time.perf_counter()
-            estimator.estimate(rss[i:i + 1])
+            estimator.estimate(rss[i:i + 1], m(slice(i, i + 1)))
             singles.append(time.perf_counter() - t)
         batched = []
         for _ in range(repeats):
             t = time.perf_counter()
-            out = estimator.estimate(rss[:batch])
+            out = estimator.estimate(rss[:batch], m(slice(0, batch)))
             batched.append((time.perf_counter() - t) / batch)
         rmse = round(float(np.sqrt(np.mean(np.sum((out.position - points[:batch]) ** 2, axis=1)))), 4)
-    row = {"method": name, "build_s": round(build_s, 3), "single_ms": percentiles_ms(singles),
-           "batched_ms": percentiles_ms(batched), "batch": 1 if tracker is not None else batch, "rmse": rmse}
+    row = {"method": name + (" (half)" if partial else ""), "single_ms": percentiles_ms(singles),
+           "batched_ms": percentiles_ms(batched), "batch": 1 if tracker is not None else batch, "rmse": rmse,
+           "partial": partial}
     goal = GOALS_MS.get(name)
-    if goal is not None:
+    if goal is not None and not partial:
         p50 = row["single_ms"]["p50"]
         row["goal_ms"] = goal
         row["meets_goal"] = p50 <= goal
@@ -163,16 +179,18 @@ def ros_env(domain: int) -> dict:
     return {**os.environ, "ROS_DOMAIN_ID": str(domain), "PYTHONUNBUFFERED": "1"}
 
 
-def blast(layout_path: Path, rate: float, seconds: float, seed: int) -> int:
-    """Publisher mode: wait for a subscriber on ``rss``, publish at ``rate`` msg/s for ``seconds``, print a JSON
-    summary (sent, seconds, first/last stamp) and exit."""
-    from beacon_sim.ros_interface import rss_labels, rss_to_msg, stream_qos
+def blast(layout_path: Path, rate: float, seconds: float, seed: int, per_beacon: bool = False) -> int:
+    """Publisher mode: wait for a subscriber on ``rss``, publish at ``rate`` msg/s for ``seconds`` (with
+    ``per_beacon``, each message one beacon's reading), print a JSON summary (sent, seconds, first/last stamp)
+    and exit."""
+    from beacon_sim.readings import entry_labels
+    from beacon_sim.ros_interface import rss_to_msg, stream_qos
     import rclpy
     from sensor_msgs.msg import JointState
     layout = load_layout(layout_path)
     scene = Scene(find_floorplan(layout.floorplan), find_profile(layout.propagation), layout)
     _, values = readings(scene, 500, seed)
-    labels = rss_labels(scene.profile.kind, scene.rss_length)
+    labels = list(entry_labels(scene))
     rclpy.init()
     node = rclpy.create_node("rss_blaster")
     try:
@@ -181,7 +199,11 @@ def blast(layout_path: Path, rate: float, seconds: float, seed: int) -> int:
         while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.5)  # let the match settle on both sides
-        msgs = [rss_to_msg(v, labels, node.get_clock().now().to_msg(), "base_link") for v in values]
+        stamp0 = node.get_clock().now().to_msg()
+        if per_beacon:
+            msgs = [rss_to_msg(v[[e]], [labels[e]], stamp0, "base_link") for v in values for e in range(len(v))]
+        else:
+            msgs = [rss_to_msg(v, labels, stamp0, "base_link") for v in values]
         start = time.monotonic()
         sent, first, last = 0, None, None
         while True:
@@ -208,7 +230,7 @@ def blast(layout_path: Path, rate: float, seconds: float, seed: int) -> int:
 
 
 def node_throughput(scene: Scene, method: str, rates: list[float], seconds: float, folder: Path,
-                    domain: int) -> list[dict]:
+                    domain: int, per_beacon: bool = False) -> list[dict]:
     env = ros_env(domain)
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -242,12 +264,14 @@ def node_throughput(scene: Scene, method: str, rates: list[float], seconds: floa
             executor.spin_once(timeout_sec=0.05)
         if not diags:
             raise RuntimeError(f"localizer_node did not come up: see {log.name}")
+        time.sleep(1.0)  # the window: readings of the previous rate are out of it before the next one
         for rate in rates:
             poses.clear()
             start_diag = len(diags)
             before = dict(diags[-1])
             blaster = subprocess.Popen([sys.executable, __file__, "--blast", str(rate), "--seconds", str(seconds),
-                                        "--layout", str(layout_path)], env=env, stdout=subprocess.PIPE, cwd=ROOT)
+                                        "--layout", str(layout_path)] + (["--per-beacon"] if per_beacon else []),
+                                       env=env, stdout=subprocess.PIPE, cwd=ROOT)
             while blaster.poll() is None:
                 executor.spin_once(timeout_sec=0.01)
             summary = json.loads(blaster.stdout.read().decode().strip().splitlines()[-1])
@@ -261,7 +285,7 @@ def node_throughput(scene: Scene, method: str, rates: list[float], seconds: floa
             queue_peak = max([int(d["queue"]) for d in diags[start_diag:]] or [0])
             latency = np.array([(r - s) * 1e-6 for s, r in window])
             dropped = int(after["dropped"]) - int(before["dropped"])
-            row = {"method": method, "rate": rate, "sent": summary["sent"],
+            row = {"method": method + (" per_beacon" if per_beacon else ""), "rate": rate, "sent": summary["sent"],
                    "sent_per_s": round(summary["sent"] / summary["seconds"], 1), "poses": len(window),
                    "poses_per_s": round(len(window) / summary["seconds"], 1),
                    "missing": summary["sent"] - len(window), "node_dropped": dropped,
@@ -271,7 +295,7 @@ def node_throughput(scene: Scene, method: str, rates: list[float], seconds: floa
                    "node_batch_mean": after.get("batch_mean")}
             row["keeps_up"] = row["missing"] == 0 and dropped == 0 and queue_peak < 0.5 * QUEUE_SIZE
             results.append(row)
-            print(f"  {method:<6}{rate:>7.0f}{row['sent_per_s']:>10.1f}{row['poses_per_s']:>10.1f}"
+            print(f"  {row['method']:<16}{rate:>7.0f}{row['sent_per_s']:>10.1f}{row['poses_per_s']:>10.1f}"
                   f"{row['missing']:>9}{dropped:>9}{queue_peak:>8}"
                   f"{(row['latency_ms'] or {}).get('p50', float('nan')):>9.2f}"
                   f"{(row['latency_ms'] or {}).get('p99', float('nan')):>9.2f}  {'yes' if row['keeps_up'] else 'NO'}",
@@ -292,15 +316,19 @@ def node_throughput(scene: Scene, method: str, rates: list[float], seconds: floa
 # ---- main ------------------------------------------------------------------------------------------------------------
 def print_latency_table(scene_name: str, rows: list[dict]) -> None:
     print(f"\n{scene_name}")
-    header = (f"  {'method':<16}{'build s':>9}{'single p50':>12}{'p99':>9}{'batched p50':>13}{'p99':>9}"
+    header = (f"  {'method':<22}{'build s':>9}{'single p50':>12}{'p99':>9}{'batched p50':>13}{'p99':>9}"
               f"{'batch':>7}{'rmse':>9}  goal")
     print(header)
     for r in rows:
         goal = ""
         if "goal_ms" in r:
             goal = (f"<= {r['goal_ms']:g} ms: " + ("met" if r["meets_goal"] else f"MISSED x{r['goal_factor']}"))
+        elif "partial_factor" in r:
+            goal = (f"<= {PARTIAL_FACTOR:g}x full: " + ("met" if r["meets_partial_goal"] else "MISSED") +
+                    f" ({r['partial_factor']:.2f}x)")
         rmse = "-" if r["rmse"] is None else f"{r['rmse']:.3f}"
-        print(f"  {r['method']:<16}{r['build_s']:>9.2f}{r['single_ms']['p50']:>12.3f}{r['single_ms']['p99']:>9.3f}"
+        build = "-" if r["build_s"] is None else f"{r['build_s']:.2f}"
+        print(f"  {r['method']:<22}{build:>9}{r['single_ms']['p50']:>12.3f}{r['single_ms']['p99']:>9.3f}"
               f"{r['batched_ms']['p50']:>13.4f}{r['batched_ms']['p99']:>9.4f}{r['batch']:>7}{rmse:>9}  {goal}",
               flush=True)
 
@@ -322,12 +350,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
     ap.add_argument("--domain", type=int, default=DOMAIN_ID, help="ROS_DOMAIN_ID of the node runs")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--beacon-rate", type=float, default=2000.0, help="one-beacon messages per second into the node "
+                                                                       "(default 2000)")
     ap.add_argument("--blast", type=float, default=None, help=argparse.SUPPRESS)  # publisher mode (internal)
+    ap.add_argument("--per-beacon", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--layout", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.blast is not None:
-        return blast(args.layout, args.blast, args.seconds or 5.0, args.seed)
+        return blast(args.layout, args.blast, args.seconds or 5.0, args.seed, args.per_beacon)
     q = args.quick
     single = args.single or (100 if q else 300)
     batch = args.batch or (200 if q else 1000)
@@ -356,8 +387,17 @@ def main(argv: list[str] | None = None) -> int:
                 model = train_tiny_net(scene, folder / name.split()[0], iterations)
                 print(f"{name}: trained the net for {iterations} iterations in {time.perf_counter() - t0:.1f} s",
                       flush=True)
-            rows = [time_method(method, scene, make, single, batch, repeats, args.seed)
-                    for method, make in method_makers(scene, model).items()]
+            rows = []
+            for method, make in method_makers(scene, model).items():
+                t0 = time.perf_counter()
+                estimator = make()
+                build_s = round(time.perf_counter() - t0, 3)
+                full = {**time_method(method, scene, estimator, single, batch, repeats, args.seed), "build_s": build_s}
+                half = time_method(method, scene, estimator, single, batch, repeats, args.seed, partial=True)
+                half["build_s"] = None
+                half["partial_factor"] = round(half["single_ms"]["p50"] / full["single_ms"]["p50"], 2)
+                half["meets_partial_goal"] = half["partial_factor"] <= PARTIAL_FACTOR
+                rows += [full, half]
             print_latency_table(f"{name} ({scene.profile.name}, {scene.layout.count} beacons, "
                                 f"{scene.rss_length} RSS entries)", rows)
             result["scenes"][name] = {"floorplan": scene.plan.name, "profile": scene.profile.name,
@@ -367,13 +407,17 @@ def main(argv: list[str] | None = None) -> int:
             rates = args.rates or ([200.0, 1000.0] if q else [200.0, 500.0, 1000.0, 2000.0])
             seconds = args.seconds or (3.0 if q else 5.0)
             print(f"\nlocalizer_node throughput, square40 n=16, {seconds:g} s per rate (3 processes)")
-            print(f"  {'method':<6}{'rate':>7}{'sent/s':>10}{'poses/s':>10}{'missing':>9}{'dropped':>9}{'queue':>8}"
+            print(f"  {'method':<16}{'rate':>7}{'sent/s':>10}{'poses/s':>10}{'missing':>9}{'dropped':>9}{'queue':>8}"
                   f"{'lat p50':>9}{'lat p99':>9}  keeps up")
             for method in (["sbl"] if q else ["sbl", "bayes"]):
                 result["node"] += node_throughput(square_scene(), method, rates, seconds, folder, args.domain)
+            result["node"] += node_throughput(square_scene(), "bayes", [args.beacon_rate], seconds, folder,
+                                              args.domain, per_beacon=True)
     result["machine"]["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
     misses = [f"{scene} {r['method']}: p50 {r['single_ms']['p50']:.3f} ms vs {r['goal_ms']:g} ms (x{r['goal_factor']})"
               for scene, s in result["scenes"].items() for r in s["methods"] if r.get("meets_goal") is False]
+    misses += [f"{scene} {r['method']}: {r['partial_factor']}x the full reading's p50 (goal {PARTIAL_FACTOR:g}x)"
+               for scene, s in result["scenes"].items() for r in s["methods"] if r.get("meets_partial_goal") is False]
     slow = [f"{r['method']} at {r['rate']:g} msg/s" for r in result["node"] if not r["keeps_up"]]
     result["summary"] = {"missed_goals": misses, "node_falls_behind": slow}
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")

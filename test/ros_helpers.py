@@ -210,3 +210,23 @@ def ros_graph(ros_domain):
         yield graph
     finally:
         graph.close()
+
+
+# ---- reading messages back ---------------------------------------------------------------------------------------
+def stamp_of(msg) -> int:
+    """A stamped message's header stamp in nanoseconds."""
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def xy_of(msg):
+    """(x, y) of a PoseStamped / PoseWithCovarianceStamped / Odometry."""
+    import numpy as np
+    from beacon_sim.ros_interface import pose_from_msg
+    p = pose_from_msg(msg)
+    return np.array([p.x, p.y])
+
+
+def covariance_of(msg):
+    """The 6 x 6 covariance of a PoseWithCovarianceStamped."""
+    import numpy as np
+    return np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)

@@ -21,9 +21,10 @@ from beacon_sim.scene import Scene, default_layout, find_floorplan, find_profile
 from beacon_sim.simulator import FieldSimulator
 from beacon_sim.trajectory import TrajectoryConfig, plan_trajectory
 
-from ros_helpers import NodeProcess, ros_graph, run_to_exit  # noqa: F401 - ros_graph is a fixture
+from ros_helpers import (NodeProcess, covariance_of, ros_graph, run_to_exit, stamp_of,  # noqa: F401 - fixture
+                         xy_of)
 
-from beacon_sim.ros_interface import latched_qos, layout_to_msg, pose_from_msg, rss_from_msg, rss_to_msg, stream_qos
+from beacon_sim.ros_interface import latched_qos, layout_to_msg, rss_from_msg, rss_to_msg, stream_qos
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rclpy.parameter import Parameter
@@ -48,19 +49,6 @@ def office(tmp_path_factory):
     return folder
 
 
-def _stamp_ns(msg) -> int:
-    return Time.from_msg(msg.header.stamp).nanoseconds
-
-
-def _xy(msg) -> np.ndarray:
-    p = pose_from_msg(msg)
-    return np.array([p.x, p.y])
-
-
-def _covariance(msg) -> np.ndarray:
-    return np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)
-
-
 def _diagnostics(received: list) -> dict[str, str]:
     status = received[-1].status[0]
     return {kv.key: kv.value for kv in status.values}
@@ -74,14 +62,14 @@ def _check_against_estimator(poses, rss_by_stamp, pipeline, frame="map") -> int:
     """Every pose equals the in-process estimate of the RSS with its stamp; returns how many were checked."""
     checked = 0
     for pose in poses:
-        rss = rss_by_stamp.get(_stamp_ns(pose))
+        rss = rss_by_stamp.get(stamp_of(pose))
         if rss is None:
             continue
         expected = pipeline.estimator.estimate(rss_from_msg(rss)[None])
-        np.testing.assert_allclose(_xy(pose), expected.position[0], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(xy_of(pose), expected.position[0], rtol=0, atol=1e-6)
         full = np.diag([0.0, 0.0] + [UNOBSERVED_VARIANCE] * 4)  # x/y block from the estimator, z..yaw unobserved
         full[:2, :2] = expected.covariance[0]
-        np.testing.assert_allclose(_covariance(pose), full, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(covariance_of(pose), full, rtol=1e-6, atol=1e-9)
         assert pose.header.frame_id == frame and pose.pose.pose.orientation.w == 1.0
         checked += 1
     return checked
@@ -137,16 +125,16 @@ def test_poses_from_field_node_are_the_estimators_near_the_truth_and_method_swit
         # Discovery runs per pair of processes: the localizer may hear field_node before this test does, so wait
         # for poses whose RSS and ground truth this test received too.
         def heard_all(count: int) -> bool:
-            seen = {_stamp_ns(r) for r in rss} & {_stamp_ns(t) for t in truth}
-            return sum(_stamp_ns(p) in seen for p in poses) >= count
+            seen = {stamp_of(r) for r in rss} & {stamp_of(t) for t in truth}
+            return sum(stamp_of(p) in seen for p in poses) >= count
 
         assert g.spin_until(lambda: heard_all(25), timeout=40), loc.output() + field.output()
-        truth_by_stamp = {_stamp_ns(t): _xy(t) for t in truth}
-        rss_by_stamp = {_stamp_ns(r): r for r in rss}
+        truth_by_stamp = {stamp_of(t): xy_of(t) for t in truth}
+        rss_by_stamp = {stamp_of(r): r for r in rss}
         first = list(poses)
         assert _check_against_estimator(first, rss_by_stamp, bayes) >= 20
-        errors = np.array([np.linalg.norm(_xy(p) - truth_by_stamp[_stamp_ns(p)]) for p in first
-                           if _stamp_ns(p) in truth_by_stamp])
+        errors = np.array([np.linalg.norm(xy_of(p) - truth_by_stamp[stamp_of(p)]) for p in first
+                           if stamp_of(p) in truth_by_stamp])
         # Monte Carlo on this scene (beacon evaluate, 1 dB, 9 beacons, bayes) gives RMSE 0.44 m and max 2.3 m over
         # 600 readings: allow twice that RMSE over the few dozen trajectory points.
         assert len(errors) >= 20 and np.sqrt(np.mean(errors ** 2)) < 0.9 and errors.max() < 3.0, errors
@@ -165,7 +153,7 @@ def test_poses_from_field_node_are_the_estimators_near_the_truth_and_method_swit
         assert g.spin_until(lambda: _diag_value(diag, "method") == "knn"), loc.output()
         start = len(poses)
         assert g.wait_for_messages(poses, start + 15), loc.output()
-        rss_by_stamp = {_stamp_ns(r): r for r in rss}
+        rss_by_stamp = {stamp_of(r): r for r in rss}
         assert _check_against_estimator(poses[start + 3:], rss_by_stamp, knn) >= 8  # after the in-flight ones
         d = _diagnostics(diag)
         assert d["beacons"] == "9" and d["malformed"] == "0" and d["dropped"] == "0"
@@ -195,11 +183,11 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
         msg = rss_to_msg(vals, names, g.node.get_clock().now().to_msg(), "base_link")
         if labels is not None:
             msg.name = labels  # deliberately inconsistent with the values
-        sent[_stamp_ns(msg)] = point
+        sent[stamp_of(msg)] = point
         return msg
 
     def answered(since: int, scene) -> bool:
-        return any(len(sent.get(_stamp_ns(p), ())) and np.linalg.norm(_xy(p) - sent[_stamp_ns(p)]) < 0.5
+        return any(len(sent.get(stamp_of(p), ())) and np.linalg.norm(xy_of(p) - sent[stamp_of(p)]) < 0.5
                    for p in poses[since:]) and scene.layout.count == int(_diag_value(diag, "beacons") or 0)
 
     # window 0: each estimate from its own message's readings, so a partial message stands on its own
@@ -235,7 +223,7 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
         assert int(d["dropped_not_finite"]) >= 1 and int(d["dropped_out_of_range"]) >= 1
         assert d["dropped_unknown_name"] == "2"  # the message of two unknown names
         assert int(d["dropped_entries"]) == sum(int(d[f"dropped_{cause}"]) for cause in DROP_CAUSES)
-        assert not {_stamp_ns(m) for m in bad} & {_stamp_ns(p) for p in poses}
+        assert not {stamp_of(m) for m in bad} & {stamp_of(p) for p in poses}
         # Any named subset, in any order.
         start = len(poses)
         assert g.publish_until(rss_pub, lambda: reading(nine, points[2], keep=[7, 0, 4, 2, 5]),
@@ -245,8 +233,8 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
         burst = [reading(nine, points[i % 3]) for i in range(300)]
         for msg in burst:
             rss_pub.publish(msg)
-        stamps = {_stamp_ns(m) for m in burst}
-        assert g.spin_until(lambda: stamps <= {_stamp_ns(p) for p in poses}, 30), _diagnostics(diag)
+        stamps = {stamp_of(m) for m in burst}
+        assert g.spin_until(lambda: stamps <= {stamp_of(p) for p in poses}, 30), _diagnostics(diag)
         assert g.spin_until(lambda: int(_diagnostics(diag)["batches"]) < int(_diagnostics(diag)["published"]))
 
         # A new layout with another RSS length: picked up, 12-entry readings accepted.
@@ -289,16 +277,16 @@ def test_tracking_steps_the_seeded_particle_filter_in_stamp_order(ros_graph, tmp
             rss_pub.publish(msg)
         assert g.wait_for_messages(poses, len(msgs)), loc.output()
         assert loc.stop() == 0
-    assert [_stamp_ns(p) for p in poses] == [_stamp_ns(m) for m in msgs]
+    assert [stamp_of(p) for p in poses] == [stamp_of(m) for m in msgs]
     replay = StreamLocalizer(build_pipeline(scene, EstimatorConfig(tracking=True, particles=300, seed=5)),
                              OdometryBuffer())
-    expected = replay.process([Incoming(list(m.name), rss_from_msg(m), _stamp_ns(m), 0.0) for m in msgs])
+    expected = replay.process([Incoming(list(m.name), rss_from_msg(m), stamp_of(m), 0.0) for m in msgs])
     assert len(expected) == len(poses)
     for pose, want in zip(poses, expected):
-        assert _stamp_ns(pose) == want.stamp_ns
-        np.testing.assert_allclose(_xy(pose), want.position, rtol=0, atol=1e-6)
-        np.testing.assert_allclose(_covariance(pose)[:2, :2], want.covariance, rtol=1e-6, atol=1e-9)
-    errors = np.linalg.norm(np.array([_xy(p) for p in poses]) - [t.position for t in ticks], axis=1)
+        assert stamp_of(pose) == want.stamp_ns
+        np.testing.assert_allclose(xy_of(pose), want.position, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(covariance_of(pose)[:2, :2], want.covariance, rtol=1e-6, atol=1e-9)
+    errors = np.linalg.norm(np.array([xy_of(p) for p in poses]) - [t.position for t in ticks], axis=1)
     assert np.sqrt(np.mean(errors[5:] ** 2)) < 1.0, errors  # 1 dB readings: ~0.3-0.4 m in-process
 
 

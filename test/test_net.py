@@ -117,14 +117,17 @@ def test_missing_or_damaged_model_is_a_config_error(planned, tmp_path):
         build_estimator("net", loaded_scene(out), model_path=tmp_path / "junk.pt")
 
 
-def test_fixed_layout_training_for_log_distance(tmp_path):
-    """--train-net for a hand-made layout with the log-distance model (one RSS entry per beacon, in dBm)."""
-    plan = tiny_plan()
+def five_beacon_scene(folder) -> Scene:
+    """Five log-distance beacons on the tiny floor, the layout file (and its model.pt) in ``folder``."""
     sites = np.array([[0.1, 0.1], [0.9, 0.1], [0.1, 0.6], [0.9, 0.6], [0.5, 0.55]])
     layout = Layout(positions=sites, channel=np.zeros(5, int), tx_power_db=np.zeros(5), channels=1,
-                    floorplan="tiny", propagation="log_distance", model="model.pt",
-                    source=str(tmp_path / "layout.yaml"))
-    scene = Scene(plan, find_profile("log_distance"), layout)
+                    floorplan="tiny", propagation="log_distance", model="model.pt", source=str(folder / "layout.yaml"))
+    return Scene(tiny_plan(), find_profile("log_distance"), layout)
+
+
+def test_fixed_layout_training_for_log_distance(tmp_path):
+    """--train-net for a hand-made layout with the log-distance model (one RSS entry per beacon, in dBm)."""
+    scene = five_beacon_scene(tmp_path)
     result = train_localizer(scene, tiny_config(300), out_dir=tmp_path)
     assert (tmp_path / "model.pt").is_file() and result.complete
     estimator = build_estimator("net", scene)
@@ -185,12 +188,7 @@ def test_a_masked_net_localizes_partial_readings_with_honest_ellipses(tmp_path):
     """Trained with random presence masks, one network serves full and partial readings: with 2 of 5 beacons
     absent it is worse than with all five but far better than the centroid, and its partial-reading covariance
     factor keeps the 95 % ellipses near 95 %. A network trained on full readings only refuses partial ones."""
-    plan = tiny_plan()
-    sites = np.array([[0.1, 0.1], [0.9, 0.1], [0.1, 0.6], [0.9, 0.6], [0.5, 0.55]])
-    layout = Layout(positions=sites, channel=np.zeros(5, int), tx_power_db=np.zeros(5), channels=1,
-                    floorplan="tiny", propagation="log_distance", model="model.pt",
-                    source=str(tmp_path / "layout.yaml"))
-    scene = Scene(plan, find_profile("log_distance"), layout)
+    scene = five_beacon_scene(tmp_path)
     train_localizer(scene, tiny_config(600), out_dir=tmp_path)
     estimator = build_estimator("net", scene)
     assert estimator.trained.network.spec.masked and estimator.accepts_partial

@@ -16,9 +16,9 @@ from beacon_sim.scene import default_layout, find_floorplan, find_profile, load_
 from beacon_sim.simulator import FieldSimulator, ReceptionConfig
 from beacon_sim.trajectory import TrajectoryConfig, plan_trajectory
 
-from ros_helpers import NodeProcess, ros_graph  # noqa: F401 - ros_graph is a fixture
+from ros_helpers import NodeProcess, covariance_of, ros_graph, stamp_of, xy_of  # noqa: F401 - ros_graph: fixture
 
-from beacon_sim.ros_interface import pose_from_msg, rss_to_msg, stream_qos
+from beacon_sim.ros_interface import rss_to_msg, stream_qos
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rclpy.time import Time
@@ -37,17 +37,8 @@ def office(tmp_path_factory):
     return folder
 
 
-def _stamp(msg) -> int:
-    return Time.from_msg(msg.header.stamp).nanoseconds
-
-
-def _xy(msg) -> np.ndarray:
-    p = pose_from_msg(msg)
-    return np.array([p.x, p.y])
-
-
 def _cov(msg) -> np.ndarray:
-    return np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)[:2, :2]
+    return covariance_of(msg)[:2, :2]
 
 
 @pytest.mark.timeout(150)
@@ -87,20 +78,20 @@ def test_one_beacon_messages_give_the_poses_of_their_vectors(ros_graph, tmp_path
             a.output() + b.output()
         assert a.stop(signal.SIGINT) == 0 and b.stop(signal.SIGINT) == 0
 
-    def last_per_stamp(poses):
+    def last_perstamp_of(poses):
         out = {}
         for p in poses:
-            out[_stamp(p)] = p
+            out[stamp_of(p)] = p
         return out
 
     vectors = [Incoming([], t.rss, s, 0.0) for t, s in zip(ticks, stamps)]
     bayes = StreamLocalizer(build_pipeline(scene, EstimatorConfig(seed=5))).process(vectors)
     filtered = StreamLocalizer(build_pipeline(scene, EstimatorConfig(tracking=True, particles=400, seed=5)),
                                OdometryBuffer()).process(vectors)
-    for got, want in ((last_per_stamp(plain), bayes), (last_per_stamp(tracked), filtered)):
+    for got, want in ((last_perstamp_of(plain), bayes), (last_perstamp_of(tracked), filtered)):
         assert sorted(got) == stamps
         for w in want:
-            np.testing.assert_allclose(_xy(got[w.stamp_ns]), w.position, atol=1e-6)
+            np.testing.assert_allclose(xy_of(got[w.stamp_ns]), w.position, atol=1e-6)
             np.testing.assert_allclose(_cov(got[w.stamp_ns]), w.covariance, rtol=1e-6, atol=1e-9)
     errors = np.linalg.norm(np.array([w.position for w in filtered]) - [t.position for t in ticks], axis=1)
     assert np.sqrt(np.mean(errors[5:] ** 2)) < 2.0, errors
@@ -125,17 +116,17 @@ def test_beacons_dying_mid_run_do_not_stop_the_poses(ros_graph, tmp_path, office
     with NodeProcess("localizer_node", tmp_path, params={"layout": layout, "window": 1.0, "publish_rate": 5.0}) \
             as loc, NodeProcess("field_node", tmp_path, params=field_params) as field:
         assert g.wait_for_messages(rss, 20), field.output()
-        start = _stamp(rss[0])
+        start = stamp_of(rss[0])
         # Run until the third death is 3 s behind in the stream, then a little more.
-        assert g.spin_until(lambda: rss and _stamp(rss[-1]) - start > (deaths[2] + 3.0) * 1e9, 60), field.output()
+        assert g.spin_until(lambda: rss and stamp_of(rss[-1]) - start > (deaths[2] + 3.0) * 1e9, 60), field.output()
         assert loc.stop() == 0 and field.stop() == 0
     assert all(len(m.name) == 1 for m in rss)  # one reading per message
     heard = {m.name[0] for m in rss}
     assert "b3" not in heard and len(heard) >= 7
-    late = [p for p in poses if _stamp(p) > start + (deaths[2] + 1.0) * 1e9]
+    late = [p for p in poses if stamp_of(p) > start + (deaths[2] + 1.0) * 1e9]
     assert len(late) >= 8, (len(poses), deaths[:3])  # 5 Hz for 2 s after the third death
-    by_stamp = {_stamp(t): _xy(t) for t in truth}
-    errors = np.array([np.linalg.norm(_xy(p) - by_stamp[_stamp(p)]) for p in late if _stamp(p) in by_stamp])
+    by_stamp = {stamp_of(t): xy_of(t) for t in truth}
+    errors = np.array([np.linalg.norm(xy_of(p) - by_stamp[stamp_of(p)]) for p in late if stamp_of(p) in by_stamp])
     assert len(errors) >= 8 and np.sqrt(np.mean(errors ** 2)) < 6.0, errors
     assert "stopped transmitting" in field.stderr() and "Traceback" not in loc.stderr()
     assert torch.isfinite(torch.as_tensor(np.array([_cov(p) for p in late]))).all()
