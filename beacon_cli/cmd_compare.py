@@ -22,7 +22,7 @@ from beacon_sim.errors import ConfigError
 from beacon_sim.scene import Scene, load_scene
 
 from .common import (ProgressBar, add_localizer_options, add_monte_carlo_arguments, add_propagation_argument,
-                     interrupts, localizer_options, positive_float, print_json)
+                     add_receiver_z_argument, interrupts, localizer_options, positive_float, print_json)
 
 
 def register(subparsers) -> None:
@@ -36,6 +36,7 @@ def register(subparsers) -> None:
     p.add_argument("--methods", required=True, nargs="+", choices=methods, metavar="M",
                    help=f"localizers ({', '.join(methods)})")
     add_propagation_argument(p, None, "each layout's reference")
+    add_receiver_z_argument(p)
     add_monte_carlo_arguments(p, DEFAULT_LOCATIONS, DEFAULT_SAMPLES, list(DEFAULT_THRESHOLDS))
     p.add_argument("--out", default=None, metavar="DIR", help="report folder (JSON, Markdown, PNGs)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -183,7 +184,8 @@ def handle(args: argparse.Namespace) -> int:
     check_method_options(methods, options)
     scenes: dict[str, Scene] = {}
     for name, value in zip(layout_names(args.layouts), args.layouts):
-        scenes[name] = load_scene(args.floorplan, args.propagation, value, scale=args.scale)
+        scenes[name] = load_scene(args.floorplan, args.propagation, value, scale=args.scale,
+                                  receiver_z=args.receiver_z)
     bar = ProgressBar("compare", enabled=not args.quiet)
     total = len(scenes) * len(methods)
     started: list[str] = []

@@ -26,8 +26,8 @@ from beacon_sim.errors import ConfigError
 from beacon_sim.scene import load_scene
 
 from .common import (ProgressBar, add_localizer_options, add_monte_carlo_arguments, add_propagation_argument,
-                     format_value, interrupts, localizer_options, positive_float, positive_int, print_json,
-                     probability)
+                     add_receiver_z_argument, format_value, interrupts, localizer_options, positive_float, positive_int,
+                     print_json, probability)
 
 
 def register(subparsers) -> None:
@@ -40,6 +40,7 @@ def register(subparsers) -> None:
     p.add_argument("--scale", type=positive_float, default=None,
                    help="multiplier for NBP text map coordinates (default: the layout's, else 0.001)")
     add_propagation_argument(p, None, "the layout's reference")
+    add_receiver_z_argument(p)
     add_monte_carlo_arguments(p, DEFAULT_LOCATIONS, DEFAULT_SAMPLES, list(DEFAULT_THRESHOLDS))
     p.add_argument("--missing", type=probability, default=None, metavar="P",
                    help="also evaluate readings whose entries are each lost with probability P")
@@ -58,7 +59,7 @@ def register(subparsers) -> None:
 def handle(args: argparse.Namespace) -> int:
     if args.out:
         check_report_target(args.out)  # before the run, not after it
-    scene = load_scene(args.floorplan, args.propagation, args.layout, scale=args.scale)
+    scene = load_scene(args.floorplan, args.propagation, args.layout, scale=args.scale, receiver_z=args.receiver_z)
     options = estimator_options(args.method, strict=True, **localizer_options(args))
     estimator = build_estimator(args.method, scene, **options)
     if args.missing is not None and args.missing >= 1.0:

@@ -12,10 +12,11 @@ from dataclasses import dataclass, field
 
 from beacon_planner.base import PlanRequest, failure_report, load_planners, run_planner
 from beacon_sim.errors import ConfigError
+from beacon_sim.scene import with_receiver_z
 
-from .common import (ProgressBar, add_floorplan_arguments, add_propagation_argument, check_channel_count,
-                     check_output_dir, format_fields, interrupts, load_plan_arg, load_profile_arg, positive_int,
-                     print_json)
+from .common import (ProgressBar, add_floorplan_arguments, add_propagation_argument, add_receiver_z_argument,
+                     check_channel_count, check_output_dir, format_fields, interrupts, load_plan_arg, load_profile_arg,
+                     positive_int, print_json)
 
 @dataclass
 class MethodOption:
@@ -84,6 +85,7 @@ def register(subparsers) -> None:
     add_floorplan_arguments(parser)
     add_propagation_argument(parser, None, "the method's: " + ", ".join(
         f"{m} {planners[m].default_propagation}" for m in methods) + "; nbp_paper becomes nbp_metric on floors in metres")
+    add_receiver_z_argument(parser)
     parser.add_argument("--beacons", type=positive_int, default=None, metavar="N",
                         help="beacon budget (methods with a fixed pattern take it from the pattern)")
     parser.add_argument("--channels", type=positive_int, default=None, metavar="C",
@@ -129,6 +131,8 @@ def handle(args: argparse.Namespace) -> int:
     plan, plan_at = load_plan_arg(args.floorplan, args.scale)
     profile, profile_at = load_profile_arg(args.propagation or load_planners()[args.method].propagation_for(plan.units))
     check_channel_count(profile, args.channels)
+    if args.receiver_z is not None:
+        profile = with_receiver_z(profile, args.receiver_z)
     request = PlanRequest(plan=plan, profile=profile, floorplan_ref=plan_at.reference(out),
                           propagation_ref=profile_at.reference(out), out_dir=out, channels=args.channels,
                           beacons=args.beacons, seed=args.seed, options=options)

@@ -49,8 +49,8 @@ from beacon_sim.layout import Layout
 from beacon_sim.poses import pose_covariance
 from beacon_sim.scene import Scene, load_scene
 
-from .common import (ProgressBar, add_localizer_options, add_propagation_argument, localizer_options,
-                     non_negative_float, positive_float, positive_int)
+from .common import (ProgressBar, add_localizer_options, add_propagation_argument, add_receiver_z_argument,
+                     localizer_options, non_negative_float, positive_float, positive_int)
 
 # A stream topic as the nodes publish it: KEEP_LAST 10, RELIABLE, VOLATILE, no deadline/lifespan, automatic liveliness.
 STREAM_QOS = make_qos(history=1, depth=10, reliability=1, durability=2, deadline_ns=2 ** 63 - 1,
@@ -69,6 +69,7 @@ def register(subparsers) -> None:
     p.add_argument("--scale", type=positive_float, default=None,
                    help="multiplier for NBP text map coordinates (default: the layout's, else 0.001)")
     add_propagation_argument(p, None, "the layout's reference")
+    add_receiver_z_argument(p)
     p.add_argument("--out", default=None, metavar="BAG2", help="new bag: the input plus pose_<method> topics")
     p.add_argument("--storage", choices=sorted(STORAGES), default="mcap", help="storage of --out (default mcap)")
     p.add_argument("--csv", default=None, metavar="FILE", help="poses as CSV")
@@ -170,9 +171,10 @@ def replay_bag(args: argparse.Namespace, bag: BagReader, progress=None) -> tuple
     base = Path(bag.source).resolve()
 
     def scene_for(layout: Layout) -> Scene:
-        return load_scene(args.floorplan, args.propagation, layout, scale=args.scale)
+        return load_scene(args.floorplan, args.propagation, layout, scale=args.scale, receiver_z=args.receiver_z)
 
-    fallback = load_scene(args.floorplan, args.propagation, args.layout, scale=args.scale) if args.layout else None
+    fallback = load_scene(args.floorplan, args.propagation, args.layout, scale=args.scale,
+                          receiver_z=args.receiver_z) if args.layout else None
     scenes, index, skipped = layout_schedule(rec, str(base), scene_for, fallback)
     if rec.layouts and args.layout and len(skipped) < len(rec.layouts):
         print(f"beacon replay: using the layout recorded in the bag; --layout {args.layout} ignored",

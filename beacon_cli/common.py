@@ -76,6 +76,12 @@ def add_propagation_argument(parser: argparse.ArgumentParser, default: str | Non
                         help=f"propagation profile: shipped name or YAML file (default {default_text or default})")
 
 
+def add_receiver_z_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--receiver-z", type=non_negative_float, default=None, metavar="Z",
+                        help="receiver height above the floor, floor units (default: the profile's receiver_z); "
+                             "matters for beacons with a height")
+
+
 # ---- inputs and how output files refer to them -----------------------------------------------------------------
 @dataclass(frozen=True)
 class Located:

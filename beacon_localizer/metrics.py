@@ -135,17 +135,23 @@ def _first_index(stamps: np.ndarray) -> dict[int, int]:
     return out
 
 
+def _last_index(stamps: np.ndarray) -> dict[int, int]:
+    """stamp -> index of its last occurrence."""
+    return {int(s): i for i, s in enumerate(stamps.tolist())}
+
+
 def evaluate_localizer(poses: StampedPoses, truth_stamp: np.ndarray, truth_position: np.ndarray,
                        rss_stamp: np.ndarray | None = None, rss_received: np.ndarray | None = None,
                        thresholds: Sequence[float] = DEFAULT_THRESHOLDS) -> LocalizerReport:
     """Pair every pose with the ground truth of the same measurement (exact stamp match) and summarize.
 
     Latency is ``received(pose) - received(rss)`` for the RSS message with the pose's stamp, in ms. ``dropped``
-    counts RSS stamps that no pose on this topic carries. A repeated stamp (pose, truth or RSS) uses its first
-    message.
+    counts RSS stamps that no pose on this topic carries. A repeated truth or RSS stamp uses its first message; a
+    repeated pose stamp its last pose (a burst of one-beacon messages sharing a stamp gets a pose after each, and
+    the last one has heard the whole burst).
     """
     truth_index = _first_index(np.asarray(truth_stamp))
-    pose_index = _first_index(poses.stamp)
+    pose_index = _last_index(poses.stamp)
     pairs = [(i, truth_index[s]) for s, i in pose_index.items() if s in truth_index]
     pose_rows = np.array([p for p, _ in pairs], dtype=np.int64)
     truth_rows = np.array([t for _, t in pairs], dtype=np.int64)

@@ -5,10 +5,12 @@ field (relative to the layout file). A network trained for another floor plan, p
 beacon layout is refused with a :class:`~beacon_sim.errors.ConfigError`.
 
 Position: the network's output. Covariance: not a network output but a calibrated per-region residual table made at
-the end of training (:mod:`beacon_localizer.covariance_table`): held-out residuals are grouped by the cell of a coarse grid
-over the floor that the *predicted* position falls in, each cell stores its residual second moment (shrunk towards the
-floor-wide one), and one global factor makes the 95 % ellipses hold 95 % of the calibration residuals. An estimate's
-covariance is its cell's entry, scaled for a partial reading by the factor calibrated for its share of entries.
+the end of training (:mod:`beacon_localizer.covariance_table`): held-out residuals are grouped by the cell of a
+coarse grid over the floor that the *predicted* position falls in, each cell stores its residual second moment
+(shrunk towards the floor-wide one), and one global factor makes the 95 % ellipses hold 95 % of the calibration
+residuals. An estimate's covariance is its cell's entry, scaled for a partial reading by the factor calibrated for
+its share of entries. For tracking, the model file also holds the net's sensor model
+(:mod:`beacon_localizer.sensor_model`).
 
 Partial readings: a network trained with random presence masks (``masked`` in its architecture, the default of the
 planners) takes any subset of entries; one trained on full readings only takes full readings

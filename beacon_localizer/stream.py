@@ -21,6 +21,7 @@ window is emptied and the filter reset. A reading older than the one its entry h
 """
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 import time
@@ -62,22 +63,29 @@ class Output:
 
 
 class OdometryBuffer:
-    """Recent odometry poses (stamp ns, x, y, yaw); the motion between two stamps in the robot frame."""
+    """The latest ``size`` odometry poses (stamp ns, x, y, yaw) in stamp order; the motion between two stamps in the
+    robot frame. Look-ups bisect the stamps (a replay holds a whole bag's odometry)."""
 
     def __init__(self, size: int = 500):
-        self.poses: deque = deque(maxlen=size)
+        self.size = int(size)
+        self._stamps: list[int] = []
+        self._poses: list[tuple[float, float, float]] = []
 
     def add(self, stamp_ns: int, x: float, y: float, yaw: float) -> None:
-        self.poses.append((stamp_ns, x, y, yaw))
+        stamp_ns = int(stamp_ns)
+        i = len(self._stamps) if not self._stamps or stamp_ns >= self._stamps[-1] else \
+            bisect.bisect_right(self._stamps, stamp_ns)
+        self._stamps.insert(i, stamp_ns)
+        self._poses.insert(i, (x, y, yaw))
+        if len(self._stamps) > 2 * self.size:  # trim in bulk: amortised O(1) per pose
+            del self._stamps[:-self.size], self._poses[:-self.size]
 
     def at(self, stamp_ns: int) -> tuple[float, float, float] | None:
         """The latest pose stamped at or before ``stamp_ns`` (within ODOM_MATCH_S), else None."""
-        best = None
-        for s, x, y, yaw in reversed(list(self.poses)):
-            if s <= stamp_ns:
-                best = (x, y, yaw) if stamp_ns - s <= ODOM_MATCH_S * 1e9 else None
-                break
-        return best
+        i = bisect.bisect_right(self._stamps, stamp_ns) - 1
+        if i < 0 or i < len(self._stamps) - self.size or stamp_ns - self._stamps[i] > ODOM_MATCH_S * 1e9:
+            return None
+        return self._poses[i]
 
     @staticmethod
     def motion(before: tuple[float, float, float], after: tuple[float, float, float]) -> np.ndarray:

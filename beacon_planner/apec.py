@@ -7,8 +7,9 @@
 * ``survey.yaml`` -- the fingerprint survey plan (format below).
 * ``survey.png`` -- the floor plan with the routers, the survey spots and a circle per region sized by its count.
 
-Survey-plan format (``format: beacon_localization/survey_plan``), read by :func:`beacon_localizer.survey_plan.load_survey_plan` and used by the
-``knn`` localizer as its survey database (take fingerprints at ``points``, label them with the region)::
+Survey-plan format (``format: beacon_localization/survey_plan``), read by
+:func:`beacon_localizer.survey_plan.load_survey_plan` and used by the ``knn`` localizer as its survey database (take
+fingerprints at ``points``, label them with the region)::
 
     format: beacon_localization/survey_plan
     floorplan: apec_toy              # as in layout.yaml: shipped name or path

@@ -91,10 +91,10 @@ def test_evaluate_pairs_by_stamp_and_counts_drops_latency_unmatched():
     rss_stamp = np.array([10, 20, 30, 40, 50], dtype=np.int64)
     rss_received = np.array([100, 200, 300, 400, 500], dtype=np.int64) * 1_000_000
     poses = StampedPoses(
-        stamp=np.array([20, 10, 99, 30, 30], dtype=np.int64),  # 99: no truth; second 30: a duplicate
-        position=np.array([[2.0, 0.5], [1.0, 0.0], [0.0, 0.0], [3.0, -1.0], [9.0, 9.0]]),
+        stamp=np.array([20, 10, 99, 30, 30], dtype=np.int64),  # 99: no truth; 30 twice: the last pose counts
+        position=np.array([[2.0, 0.5], [1.0, 0.0], [0.0, 0.0], [9.0, 9.0], [3.0, -1.0]]),
         covariance=np.broadcast_to(np.eye(2) * 0.01, (5, 2, 2)).copy(),
-        received=np.array([204, 102, 990, 306, 307], dtype=np.int64) * 1_000_000)
+        received=np.array([204, 102, 990, 305, 306], dtype=np.int64) * 1_000_000)
     r = evaluate_localizer(poses, truth_stamp, truth_xy, rss_stamp, rss_received, thresholds=(0.25, 0.75))
     assert r.errors.count == 3 and r.unmatched == 1
     assert r.errors.rmse == pytest.approx(math.sqrt((0.25 + 0 + 1) / 3))
@@ -110,3 +110,14 @@ def test_evaluate_pairs_by_stamp_and_counts_drops_latency_unmatched():
 
     no_rss = evaluate_localizer(poses, truth_stamp, truth_xy)
     assert no_rss.dropped is None and no_rss.latency_median_ms is None and no_rss.to_dict()["latency_ms"] is None
+
+
+def test_a_burst_sharing_a_stamp_is_scored_by_its_last_pose():
+    """One-beacon messages of one scan share a stamp: a localizer answers each, the last answer has heard them all."""
+    stamps = np.array([10, 10, 10, 20, 20], dtype=np.int64)
+    position = np.array([[5.0, 0.0], [2.0, 0.0], [0.1, 0.0], [3.0, 0.0], [1.2, 0.0]])
+    poses = StampedPoses(stamps, position, np.tile(np.eye(2), (5, 1, 1)), stamps + 1)
+    report = evaluate_localizer(poses, np.array([10, 20]), np.array([[0.0, 0.0], [1.0, 0.0]]),
+                                np.array([10, 10, 10, 20, 20]), np.array([10, 10, 10, 20, 20]))
+    assert report.errors.count == 2 and report.unmatched == 0 and report.dropped == 0
+    assert report.errors.rmse == pytest.approx(np.sqrt((0.1 ** 2 + 0.2 ** 2) / 2))
