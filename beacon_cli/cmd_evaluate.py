@@ -64,9 +64,11 @@ def handle(args: argparse.Namespace) -> int:
     estimator = build_estimator(args.method, scene, **options)
     if args.missing is not None and args.missing >= 1.0:
         raise ConfigError("--missing", None, "must be below 1 (a reading keeps at least one entry)")
-    if (args.missing or args.dead) and not estimator.accepts_partial and (
-            args.missing or scene.profile.kind == "log_distance"):
-        raise ConfigError("--missing" if args.missing else "--dead", None,
+    # Before the intact run, not after it: missing entries, or dead log-distance beacons, make readings partial.
+    partial_flag = "--missing" if args.missing else "--dead" if args.dead and scene.profile.kind == "log_distance" \
+        else None
+    if partial_flag and not estimator.accepts_partial:
+        raise ConfigError(partial_flag, None,
                           f"{args.method} cannot take partial readings (its model was trained on full readings only)")
     if args.dead is not None and args.dead >= scene.layout.count:
         raise ConfigError("--dead", None, f"must leave a beacon: the layout has {scene.layout.count}")

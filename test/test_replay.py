@@ -268,3 +268,46 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys, profile):
     assert "exists already" in one_line_error(capsys, ["replay", str(good), "--out", str(no_rss)])
     assert "--k" in one_line_error(capsys, ["replay", str(good), "--method", "sbl", "--k", "3", "--csv", "c.csv"])
     assert not (tmp_path / "b.csv").exists()
+
+
+def test_one_beacon_messages_replay_like_the_vectors_they_came_from(tmp_path, capsys, profile):
+    """A bag of one-beacon messages (each vector sent as bursts of single readings sharing its stamp): replay gives
+    a pose per message, the last of each stamp is the vector's pose (bayes, and bayes tracked), and bag-eval scores
+    the bursts by those last poses."""
+    layout = grid_layout(profile)
+    points = path_points(12)
+    readings = simulate([layout], points)
+    store = typestore()
+    bag = tmp_path / "in"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        rss = writer.add_connection("/rss", "sensor_msgs/msg/JointState", typestore=store)
+        truth = writer.add_connection("/ground_truth", "geometry_msgs/msg/PoseStamped", typestore=store)
+        lay = writer.add_connection("/layout", "std_msgs/msg/String", typestore=store)
+        writer.write(lay, T0, store.serialize_cdr(T["std_msgs/msg/String"](data=layout.to_yaml()),
+                                                  "std_msgs/msg/String"))
+        for i, (values, xy) in enumerate(zip(readings, points)):
+            stamp = T0 + i * STEP
+            writer.write(truth, stamp + 1, store.serialize_cdr(truth_msg(stamp, xy), "geometry_msgs/msg/PoseStamped"))
+            for k, e in enumerate(np.random.default_rng(i).permutation(len(values))):
+                msg = T["sensor_msgs/msg/JointState"](header=header(stamp, "robot"), name=[f"b{e}"],
+                                                      position=values[[e]], velocity=np.zeros(0), effort=np.zeros(0))
+                writer.write(rss, stamp + 2 + k, store.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+    for extra in ([], ["--tracking", "--particles", "300"]):
+        table, out = tmp_path / f"poses{len(extra)}.csv", tmp_path / f"out{len(extra)}"
+        assert main(["replay", str(bag), "--method", "bayes", "--csv", str(table), "--out", str(out), "--quiet"]
+                    + extra) == 0
+        capsys.readouterr()
+        rows = read_csv(table)
+        assert len(rows) == len(readings) * len(readings[0])  # a pose per message
+        last = {}
+        for r in rows:
+            last[int(r["stamp"])] = np.array([float(r["x"]), float(r["y"])])
+        from beacon_localizer.pipeline import EstimatorConfig, build_pipeline
+        from beacon_localizer.stream import Incoming, OdometryBuffer, StreamLocalizer
+        config = EstimatorConfig(tracking=bool(extra), particles=300)
+        want = StreamLocalizer(build_pipeline(load_scene(layout=layout), config), OdometryBuffer()).process(
+            [Incoming([], v, T0 + i * STEP, 0) for i, v in enumerate(readings)])
+        for w in want:
+            np.testing.assert_allclose(last[w.stamp_ns], w.position, atol=1e-9)
+        report = bag_eval(capsys, out)["/pose_bayes"]
+        assert report["count"] == len(readings) and report["unmatched"] == 0

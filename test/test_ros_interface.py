@@ -223,3 +223,19 @@ def test_run_node_treats_a_publish_on_the_context_a_stop_shut_down_as_a_clean_st
     out = proc.stdout + proc.stderr
     assert "context ok after the stop: False" in out, out  # the callback did publish on the shut-down context
     assert proc.returncode == 0 and "Traceback" not in out, out
+
+
+def test_live_and_replayed_poses_carry_the_same_covariance():
+    """One convention (beacon_sim.poses): the node's message and replay's bag message of the same estimate agree."""
+    from beacon_cli.cmd_replay import pose_message_bytes
+    from beacon_localizer.bagio import typestore
+    from beacon_sim.poses import UNOBSERVED_VARIANCE
+    cov = np.array([[0.3, 0.05], [0.05, 0.2]])
+    live = pose_with_covariance(1.0, 2.0, 0.0, cov, STAMP, "map")
+    stamp = STAMP.sec * 1_000_000_000 + STAMP.nanosec
+    bag = typestore().deserialize_cdr(pose_message_bytes(stamp, 1.0, 2.0, cov, "map"),
+                                      "geometry_msgs/msg/PoseWithCovarianceStamped")
+    np.testing.assert_array_equal(np.asarray(live.pose.covariance), np.asarray(bag.pose.covariance))
+    full = np.asarray(live.pose.covariance).reshape(6, 6)
+    assert np.array_equal(full[:2, :2], cov) and np.all(np.diag(full)[2:] == UNOBSERVED_VARIANCE)
+    assert live.pose.pose.orientation.w == bag.pose.pose.orientation.w == 1.0
