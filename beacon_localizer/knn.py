@@ -11,8 +11,8 @@ spacing's uniform-cell term plus a term calibrated on the model's own noise at c
 Partial readings: the distance runs over the present entries only, normalised by their count,
 d = sqrt(sum_{k present} (x_k - f_k)^2 / n), by brute force over the database in matrix products
 (d^2 n = m . f^2 - 2 (m x) . f + m . x^2 with the presence mask m: no tree per subset to build, so a subset seen once
-costs what a full reading does); the calibrated term is the one fitted on readings with n entries
-(:class:`PresenceCalibration`).
+costs about what a full reading does), and in a tree over the present dimensions for a subset that keeps coming;
+the calibrated term is the one fitted on readings with n entries (:class:`PresenceCalibration`).
 
 Survey files:
 
@@ -26,6 +26,7 @@ Survey files:
 from __future__ import annotations
 
 import io
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,11 +39,13 @@ from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, dump_yaml, 
 from beacon_sim.scene import Scene
 from beacon_sim.validate import Fields, number_array
 
-from .base import Estimate, Estimator, presence_mask, register
+from .base import Estimate, Estimator, group_rows, presence_mask, register
 from .grids import PresenceCalibration, check_positive, default_step, position_grid
 from .survey_plan import survey_plan_from_dict
 
 _CHUNK = 1 << 22  # (readings x fingerprints) distances materialised at once
+SUBSET_TREES = 128  # search trees of subsets kept
+SUBSET_REPEATS = 16  # a subset gets its own tree once it has come this often (a build costs ~10 queries)
 
 SURVEY_FORMAT = "beacon_localization/survey"
 SURVEY_PLAN_FORMAT = "beacon_localization/survey_plan"
@@ -170,6 +173,8 @@ class FingerprintEstimator(Estimator):
         self._features = fingerprint_features(scene, db.rss)
         self.tree = cKDTree(self._features)
         self._squares = self._features ** 2
+        self._trees: OrderedDict[bytes, cKDTree] = OrderedDict()
+        self._seen: dict[bytes, int] = {}
         if self.k > len(db.points):
             raise ConfigError("option", "k", f"k = {self.k} exceeds the {len(db.points)} fingerprints")
         samples = check_positive("calibration_samples", calibration_samples, integer=True, allow_zero=True)
@@ -198,10 +203,42 @@ class FingerprintEstimator(Estimator):
             dist, idx = self.tree.query(fingerprint_features(self.scene, rss), k=self.k)
             return dist.reshape(len(idx), -1) / np.sqrt(self.input_length), idx.reshape(len(idx), -1)
         x = np.where(mask, fingerprint_features(self.scene, np.where(mask, rss, 0.0)), 0.0)
-        m = mask.astype(np.float64)
         dist, idx = np.empty((len(rss), self.k)), np.empty((len(rss), self.k), dtype=np.int64)
+        brute = np.ones(len(rss), dtype=bool)
+        for pattern, rows in ([(mask[0], np.zeros(1, dtype=np.int64))] if len(rss) == 1 else group_rows(mask)):
+            tree = self._subset_tree(pattern)
+            if tree is not None:
+                d, i = tree.query(x[rows][:, pattern], k=self.k)
+                dist[rows], idx[rows] = d.reshape(len(rows), -1) / np.sqrt(pattern.sum()), i.reshape(len(rows), -1)
+                brute[rows] = False
+        if brute.any():
+            rows = np.flatnonzero(brute)
+            dist[rows], idx[rows] = self._brute_force(x[rows], mask[rows])
+        return dist, idx
+
+    def _subset_tree(self, pattern: np.ndarray) -> cKDTree | None:
+        """The tree over the dimensions ``pattern`` once that subset has come SUBSET_REPEATS times, else None."""
+        key = pattern.tobytes()
+        tree = self._trees.get(key)
+        if tree is not None:
+            self._trees.move_to_end(key)
+            return tree
+        self._seen[key] = self._seen.get(key, 0) + 1
+        if self._seen[key] < SUBSET_REPEATS:
+            if len(self._seen) > 16 * SUBSET_TREES:
+                self._seen.clear()
+            return None
+        tree = self._trees[key] = cKDTree(self._features[:, pattern])
+        if len(self._trees) > SUBSET_TREES:
+            self._trees.popitem(last=False)
+        return tree
+
+    def _brute_force(self, x: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact k nearest over the present dimensions by matrix products: (distances, indices), each (B, k)."""
+        m = mask.astype(np.float64)
+        dist, idx = np.empty((len(x), self.k)), np.empty((len(x), self.k), dtype=np.int64)
         step = max(1, _CHUNK // max(1, len(self._features)))
-        for s in range(0, len(rss), step):
+        for s in range(0, len(x), step):
             ms, xs = m[s:s + step], x[s:s + step]
             d2 = ms @ self._squares.T - 2.0 * xs @ self._features.T + (xs * xs).sum(1, keepdims=True)
             near = np.argpartition(d2, self.k - 1, axis=1)[:, :self.k] if self.k < d2.shape[1] else \

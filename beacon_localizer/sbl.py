@@ -29,7 +29,7 @@ from .facemap import FaceMap, FaceMapBuilder
 from .grids import PresenceCalibration, check_positive, default_step
 
 SUBSET_CACHE = 128  # face maps of entry subsets kept
-SUBSET_REPEATS = 3  # a subset gets its own face map once it has come this often
+SUBSET_REPEATS = 16  # a subset gets its own face map once it has come this often (a build costs ~10 matches)
 SUBSET_ROWS = 16  # ... or this many readings at once
 
 

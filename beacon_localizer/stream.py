@@ -207,7 +207,39 @@ class StreamLocalizer:
             out.extend(self._track(message))
         return out
 
+    def _full_vectors(self, messages: Sequence[Incoming]) -> np.ndarray | None:
+        """The batch's readings (N, K) when every message is a whole, valid vector in layout order with stamps that
+        never go back: then the window after each message is that message (the common case, done in one go)."""
+        labels = self.schema._label_list
+        k = self.schema.length
+        stamps = [m.stamp_ns for m in messages]
+        newest = self.window.newest
+        if newest is not None and (stamps[0] < newest or stamps[0] - newest > TRACK_RESET_S * 1e9):
+            return None
+        if any(b < a or b - a > TRACK_RESET_S * 1e9 for a, b in zip(stamps, stamps[1:])):
+            return None
+        if any(len(m.values) != k or (len(m.names) and list(m.names) != labels) for m in messages):
+            return None
+        values = np.stack([np.asarray(m.values, dtype=np.float64) for m in messages])
+        if not (np.isfinite(values).all() and (values >= self.schema.low).all() and
+                (values <= self.schema.high).all()):
+            return None
+        return values
+
     def _estimate_windows(self, messages: Sequence[Incoming]) -> list[Output]:
+        values = self._full_vectors(messages) if messages else None
+        if values is not None:
+            if self._origin is None:
+                self._origin = messages[0].stamp_ns
+            last = Reading(values[-1], np.ones(len(values[-1]), dtype=bool))
+            self.window.add(last, messages[-1].stamp_ns)
+            due = [i for i, m in enumerate(messages) if self._due(m.stamp_ns)]
+            if not due:
+                return []
+            estimate = self.estimator.estimate(values[due])
+            k = values.shape[1]
+            return [Output(messages[i].stamp_ns, estimate.position[j], estimate.covariance[j], messages[i].received,
+                           k) for j, i in enumerate(due)]
         rows, masks, meta = [], [], []
         for message in messages:
             reading = self.parse(message)

@@ -12,6 +12,7 @@ the profile can physically produce (:meth:`reading_bounds` of the propagation mo
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Sequence
@@ -82,6 +83,10 @@ class ReadingSchema:
         k = self.length
         if not len(vals):
             raise MalformedMessage("the message has no readings")
+        if len(names) == 1 and len(vals) == 1:  # one beacon's reading, as a BLE scanner sends it: no arrays to scan
+            return self._parse_one(str(names[0]), float(vals[0]))
+        if len(names) == k and list(names) == self._label_list:
+            names = ()  # named, complete and in layout order: a full vector
         if len(names) == 0:
             if len(vals) != k:
                 raise MalformedMessage(f"an unnamed RSS vector has {len(vals)} entries, the layout needs {k} "
@@ -97,12 +102,12 @@ class ReadingSchema:
             unknown = slots < 0
             if unknown.any():
                 dropped["unknown_name"] = int(unknown.sum())
-            counts = np.bincount(slots[~unknown], minlength=k)
-            repeated = ~unknown & (counts[np.maximum(slots, 0)] > 1)
-            if repeated.any():  # two values for one beacon: neither can be trusted
-                dropped["duplicate_name"] = int(repeated.sum())
-            keep = ~unknown & ~repeated
-            slots, vals = slots[keep], vals[keep]
+            if len(set(slots.tolist())) + max(0, int(unknown.sum()) - 1) < len(slots):
+                counts = np.bincount(slots[~unknown], minlength=k)
+                repeated = ~unknown & (counts[np.maximum(slots, 0)] > 1)
+                dropped["duplicate_name"] = int(repeated.sum())  # two values for one beacon: neither can be trusted
+                unknown |= repeated
+            slots, vals = slots[~unknown], vals[~unknown]
         finite = np.isfinite(vals)
         if not finite.all():
             dropped["not_finite"] = int((~finite).sum())
@@ -114,6 +119,23 @@ class ReadingSchema:
         out[slots[inside]] = vals[inside]
         mask[slots[inside]] = True
         return Reading(out, mask, dropped)
+
+    @cached_property
+    def _label_list(self) -> list[str]:
+        return list(self.labels)
+
+    def _parse_one(self, name: str, value: float) -> Reading:
+        out = np.full(self.length, np.nan)
+        mask = np.zeros(self.length, dtype=bool)
+        slot = self.index.get(name)
+        if slot is None:
+            return Reading(out, mask, {"unknown_name": 1})
+        if not math.isfinite(value):
+            return Reading(out, mask, {"not_finite": 1})
+        if not self.low[slot] <= value <= self.high[slot]:
+            return Reading(out, mask, {"out_of_range": 1})
+        out[slot], mask[slot] = value, True
+        return Reading(out, mask, {})
 
     def describe_drops(self, dropped: dict[str, int]) -> str:
         return ", ".join(f"{n} {cause.replace('_', ' ')}" for cause, n in dropped.items())

@@ -26,7 +26,9 @@ poses: poses/s, poses missing, the node's queue (peak over the run, from /diagno
 to pose-receipt latency. "keeps up" = every reading answered, nothing dropped, and the queue peak (the largest batch
 waiting) below half its capacity: the queue drains instead of growing into the overflow. Then the same for a
 stream of one-beacon messages (``bayes per_beacon``: each reading its own message and stamp, as a BLE scanner
-sends them, the node estimating from its 1 s window on every message) at ``--beacon-rate`` readings/s.
+sends them, the node estimating from its 1 s window) at ``--beacon-rate`` readings/s, with a pose per message and
+with ``publish_rate`` 20 Hz (then "keeps up" = nothing dropped, the queue drains, the last pose has the last
+reading's stamp).
 
     python benchmarks/localizer_latency.py [--quick] [--no-node] [--reference DIR] [--out FILE]
 
@@ -230,7 +232,10 @@ def blast(layout_path: Path, rate: float, seconds: float, seed: int, per_beacon:
 
 
 def node_throughput(scene: Scene, method: str, rates: list[float], seconds: float, folder: Path,
-                    domain: int, per_beacon: bool = False) -> list[dict]:
+                    domain: int, per_beacon: bool = False, publish_rate: float = 0.0) -> list[dict]:
+    """With ``publish_rate`` > 0 the node publishes at most that many poses per second of stamp time, so "keeps up"
+    means: nothing dropped, the queue drains, and the last pose carries the last reading's stamp (every reading
+    was taken in); otherwise every reading must get its pose."""
     env = ros_env(domain)
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -241,7 +246,7 @@ def node_throughput(scene: Scene, method: str, rates: list[float], seconds: floa
     scene.layout.save(layout_path)
     params = folder / f"localizer_{method}.yaml"
     params.write_text(json.dumps({"/**": {"ros__parameters": {"layout": str(layout_path), "method": method,
-                                                              "queue_size": QUEUE_SIZE,
+                                                              "queue_size": QUEUE_SIZE, "publish_rate": publish_rate,
                                                               "diagnostics_period": 0.25}}}))
     log = open(folder / f"localizer_{method}.log", "wb")
     node_proc = subprocess.Popen([sys.executable, "-m", "beacon_localizer.localizer_node", "--ros-args",
@@ -285,17 +290,22 @@ def node_throughput(scene: Scene, method: str, rates: list[float], seconds: floa
             queue_peak = max([int(d["queue"]) for d in diags[start_diag:]] or [0])
             latency = np.array([(r - s) * 1e-6 for s, r in window])
             dropped = int(after["dropped"]) - int(before["dropped"])
-            row = {"method": method + (" per_beacon" if per_beacon else ""), "rate": rate, "sent": summary["sent"],
+            label = method + (" per_beacon" if per_beacon else "") + (f" @{publish_rate:g}Hz" if publish_rate else "")
+            row = {"method": label, "rate": rate, "sent": summary["sent"],
                    "sent_per_s": round(summary["sent"] / summary["seconds"], 1), "poses": len(window),
                    "poses_per_s": round(len(window) / summary["seconds"], 1),
                    "missing": summary["sent"] - len(window), "node_dropped": dropped,
                    "queue_peak": queue_peak, "queue_capacity": QUEUE_SIZE,
                    "latency_ms": {"p50": round(float(np.median(latency)), 2),
                                   "p99": round(float(np.percentile(latency, 99)), 2)} if len(latency) else None,
-                   "node_batch_mean": after.get("batch_mean")}
-            row["keeps_up"] = row["missing"] == 0 and dropped == 0 and queue_peak < 0.5 * QUEUE_SIZE
+                   "node_batch_mean": after.get("batch_mean"), "publish_rate": publish_rate}
+            if publish_rate > 0:  # poses at the publish rate: "missing" counts readings with no pose of their own
+                caught_up = bool(window) and window[-1][0] >= summary["last"] - 1e9 / publish_rate
+                row["keeps_up"] = caught_up and dropped == 0 and queue_peak < 0.5 * QUEUE_SIZE
+            else:
+                row["keeps_up"] = row["missing"] == 0 and dropped == 0 and queue_peak < 0.5 * QUEUE_SIZE
             results.append(row)
-            print(f"  {row['method']:<16}{rate:>7.0f}{row['sent_per_s']:>10.1f}{row['poses_per_s']:>10.1f}"
+            print(f"  {row['method']:<24}{rate:>7.0f}{row['sent_per_s']:>10.1f}{row['poses_per_s']:>10.1f}"
                   f"{row['missing']:>9}{dropped:>9}{queue_peak:>8}"
                   f"{(row['latency_ms'] or {}).get('p50', float('nan')):>9.2f}"
                   f"{(row['latency_ms'] or {}).get('p99', float('nan')):>9.2f}  {'yes' if row['keeps_up'] else 'NO'}",
@@ -407,12 +417,13 @@ def main(argv: list[str] | None = None) -> int:
             rates = args.rates or ([200.0, 1000.0] if q else [200.0, 500.0, 1000.0, 2000.0])
             seconds = args.seconds or (3.0 if q else 5.0)
             print(f"\nlocalizer_node throughput, square40 n=16, {seconds:g} s per rate (3 processes)")
-            print(f"  {'method':<16}{'rate':>7}{'sent/s':>10}{'poses/s':>10}{'missing':>9}{'dropped':>9}{'queue':>8}"
+            print(f"  {'method':<24}{'rate':>7}{'sent/s':>10}{'poses/s':>10}{'missing':>9}{'dropped':>9}{'queue':>8}"
                   f"{'lat p50':>9}{'lat p99':>9}  keeps up")
             for method in (["sbl"] if q else ["sbl", "bayes"]):
                 result["node"] += node_throughput(square_scene(), method, rates, seconds, folder, args.domain)
-            result["node"] += node_throughput(square_scene(), "bayes", [args.beacon_rate], seconds, folder,
-                                              args.domain, per_beacon=True)
+            for rate in (0.0, 20.0):  # a pose per message, and at 20 Hz as a navigation stack takes it
+                result["node"] += node_throughput(square_scene(), "bayes", [args.beacon_rate], seconds, folder,
+                                                  args.domain, per_beacon=True, publish_rate=rate)
     result["machine"]["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
     misses = [f"{scene} {r['method']}: p50 {r['single_ms']['p50']:.3f} ms vs {r['goal_ms']:g} ms (x{r['goal_factor']})"
               for scene, s in result["scenes"].items() for r in s["methods"] if r.get("meets_goal") is False]

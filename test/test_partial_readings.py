@@ -254,7 +254,23 @@ def test_matching_a_new_subset_on_the_full_map_equals_its_own_map():
     assert len(sbl._subsets) == 0
     sbl.estimate(rss[:1], masks[:1])
     assert len(sbl._subsets) == 0  # once: no map; a subset that keeps coming gets one
-    for _ in range(3):
+    from beacon_localizer.sbl import SUBSET_REPEATS
+    for _ in range(SUBSET_REPEATS):
         again = sbl.estimate(rss[:1], masks[:1])
     assert len(sbl._subsets) == 1
     np.testing.assert_allclose(again.position[0], centroid[0], atol=1e-9)
+
+
+def test_knn_answers_a_recurring_subset_from_its_own_tree_as_by_brute_force():
+    from beacon_localizer.knn import SUBSET_REPEATS
+    scene = log_distance_scene(3.0)
+    knn = build_estimator("knn", scene, survey_step=0.5, calibration_samples=0)
+    rss = readings(scene, POINTS)
+    mask = np.broadcast_to(PRESENT, rss.shape)
+    first = knn.estimate(rss, mask)  # one pattern, five readings: brute force
+    assert not knn._trees
+    for _ in range(SUBSET_REPEATS):
+        again = knn.estimate(rss, mask)
+    assert len(knn._trees) == 1
+    np.testing.assert_allclose(again.position, first.position, atol=1e-9)
+    np.testing.assert_allclose(again.covariance, first.covariance, atol=1e-9)
