@@ -22,6 +22,8 @@ import numpy as np
 from .grids import position_grid
 
 SHRINK = 8.0  # pseudo-samples of the floor-wide covariance in each cell's
+READING_BUDGET = 400_000  # readings a fit may simulate in all: fewer per cell on a large floor (at least 8)
+CHUNK_READINGS = 50_000  # readings simulated at once
 
 
 @dataclass(frozen=True)
@@ -66,15 +68,20 @@ class SensorModel:
 
 def fit_sensor_model(estimate, scene, step: float, samples: int, seed: int) -> SensorModel:
     """Fit b and Sigma per cell of a ``step`` grid over the floor from ``samples`` seeded readings at every free cell
-    centre; ``estimate`` maps readings (B, K) to an Estimate."""
+    centre (fewer where READING_BUDGET says so); ``estimate`` maps readings (B, K) to an Estimate."""
     import torch  # local: the rest of this module is numpy only
     grid = position_grid(scene.plan, step)
-    points = np.repeat(grid.points, samples, axis=0)
-    rss = scene.sample_rss(points, torch.Generator().manual_seed(seed))
-    z = np.asarray(estimate(rss).position, float).reshape(grid.count, samples, 2)
-    bias = z.mean(1) - grid.points
-    d = z - z.mean(1, keepdims=True)
-    cov = np.einsum("gsi,gsj->gij", d, d) / max(samples - 1, 1)
+    samples = int(max(8, min(samples, READING_BUDGET // max(1, grid.count))))
+    generator = torch.Generator().manual_seed(seed)
+    bias, cov = np.empty((grid.count, 2)), np.empty((grid.count, 2, 2))
+    chunk = max(1, CHUNK_READINGS // samples)
+    for start in range(0, grid.count, chunk):  # a bounded number of readings in memory at once
+        centres = grid.points[start:start + chunk]
+        rss = scene.sample_rss(np.repeat(centres, samples, axis=0), generator)
+        z = np.asarray(estimate(rss).position, float).reshape(len(centres), samples, 2)
+        bias[start:start + chunk] = z.mean(1) - centres
+        d = z - z.mean(1, keepdims=True)
+        cov[start:start + chunk] = np.einsum("gsi,gsj->gij", d, d) / max(samples - 1, 1)
     overall = cov.mean(0) + (1e-3 * min(grid.cell)) ** 2 * np.eye(2)
     cov = (samples * cov + SHRINK * overall) / (samples + SHRINK)
     # Dense per-cell arrays; cells without a free centre take the floor-wide values (no bias).

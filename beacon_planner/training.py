@@ -213,7 +213,7 @@ class TrainConfig:
     calibration_points: int = 20_000
     test_points: int = 5000
     checkpoint_seconds: float = 60.0
-    sensor_samples: int = 32  # readings per cell of the net's sensor model (tracking); 0: none
+    sensor_samples: int = 96  # readings per cell of the net's sensor model (tracking); 0: none
 
     def autocast_dtype(self) -> torch.dtype | None:
         """bfloat16 when asked, or with ``auto`` on hardware with fast bf16 matmuls (CPU AMX / AVX512-BF16, CUDA
