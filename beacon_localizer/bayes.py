@@ -49,6 +49,16 @@ class LikelihoodTables:
     constant: torch.Tensor  # terms free of s for an uncensored reading
     censored: torch.Tensor  # log-probability of a reading at the floor / clip value
 
+    def with_columns(self, columns, other: "LikelihoodTables") -> "LikelihoodTables":
+        """These tables with entries ``columns`` replaced by ``other``'s (P, len(columns))."""
+        out = []
+        for mine, theirs in zip((self.linear, self.log_term, self.constant, self.censored),
+                                (other.linear, other.log_term, other.constant, other.censored)):
+            t = mine.clone()
+            t[:, columns] = theirs
+            out.append(t)
+        return LikelihoodTables(*out)
+
     def select(self, index) -> "LikelihoodTables":
         return LikelihoodTables(self.linear[index], self.log_term[index], self.constant[index], self.censored[index])
 

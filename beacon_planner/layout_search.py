@@ -164,13 +164,14 @@ class LayoutScorer:
         channels = np.asarray(channels, dtype=np.int64)
         part = self._test_slice()
         terms, truth = self.all_terms[part], self.all_points[part]
-        intact = self._squared_errors(self._readings(terms, sites, channels), truth, sites, channels)
+        measurement, tables = self._tables(sites, channels)
+        intact = self._squared_errors(self._readings(terms, sites, channels), truth, measurement, tables)
         k = self.config.robust
         if not k or len(sites) <= k:
             return math.sqrt(intact / len(truth))
         # One failure set per group of test readings: every single beacon for K = 1, seeded sets otherwise. The
         # dead beacons' amplitudes are zeroed row by row, so one draw with the intact draw's random numbers gives
-        # every group its readings.
+        # every group its readings; a dead beacon changes only its channel's column of the likelihood tables.
         n = len(sites)
         if k == 1:
             sets = [np.array([j]) for j in range(n)]
@@ -185,8 +186,30 @@ class LayoutScorer:
         for g, dead in enumerate(sets):
             keep = np.ones(n, dtype=bool)
             keep[dead] = False
-            failed += self._squared_errors(rss[g::n], truth[g::n], sites[keep], channels[keep])
+            hit = np.unique(channels[dead])
+            survivors = keep & np.isin(channels, hit)
+            if survivors.any():
+                sub, sub_tables = self._tables(sites[survivors], channels[survivors], columns=hit)
+                failed_tables = tables.with_columns(torch.as_tensor(hit, device=self.device), sub_tables)
+            else:  # the channel lost its every beacon: it measures noise alone
+                empty = np.zeros(0, dtype=np.int64)
+                sub, sub_tables = self._tables(empty, empty, columns=hit)
+                failed_tables = tables.with_columns(torch.as_tensor(hit, device=self.device), sub_tables)
+            failed += self._squared_errors(rss[g::n], truth[g::n], measurement, failed_tables)
         return 0.5 * (math.sqrt(intact / len(truth)) + math.sqrt(failed / len(truth)))
+
+    def _tables(self, sites: np.ndarray, channels: np.ndarray, columns: np.ndarray | None = None):
+        """The measurement model of the beacons at ``sites`` on ``channels`` and its tables over the scoring grid
+        (for the channels ``columns`` only, when given)."""
+        index = torch.as_tensor(sites, device=self.device)
+        assignment = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
+        if columns is not None:
+            assignment = assignment[:, torch.as_tensor(columns, device=self.device)]
+        beacons = BeaconTensors(torch.as_tensor(self.candidates[sites].reshape(-1, 2), dtype=torch.float64,
+                                                device=self.device),
+                                assignment, torch.zeros(len(index), dtype=torch.float64, device=self.device))
+        measurement = MeasurementModel(self.model, beacons, device=self.device)
+        return measurement, measurement.tables(self.grid_features.columns(index))
 
     def _readings(self, terms: torch.Tensor, sites: np.ndarray, channels: np.ndarray) -> torch.Tensor:
         """Readings of the layout at the test points from their path ``terms`` over every candidate site (unused
@@ -199,15 +222,9 @@ class LayoutScorer:
         generator.manual_seed(self.seed * 1_000_003 + self.round)
         return self.model.sample_from_terms(terms, full, generator)
 
-    def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, sites: np.ndarray, channels: np.ndarray
-                        ) -> float:
-        """Summed squared error of the posterior mean of the layout (``sites``, ``channels``) over ``rss``."""
-        index = torch.as_tensor(sites, device=self.device)
-        assignment = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
-        beacons = BeaconTensors(torch.as_tensor(self.candidates[sites], dtype=torch.float64, device=self.device),
-                                assignment, torch.zeros(len(index), dtype=torch.float64, device=self.device))
-        measurement = MeasurementModel(self.model, beacons, device=self.device)
-        tables = measurement.tables(self.grid_features.columns(index))
+    def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, measurement: MeasurementModel,
+                        tables) -> float:
+        """Summed squared error of the posterior mean over ``rss`` under ``measurement``'s likelihood ``tables``."""
         total = 0.0
         for start in range(0, len(rss), self.config.batch):
             w = torch.softmax(measurement.log_likelihood(rss[start:start + self.config.batch], tables), dim=1)

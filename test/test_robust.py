@@ -43,22 +43,25 @@ def test_a_failure_costs_a_lean_layout_more_than_a_redundant_one(scorer):
 
 def test_the_failure_term_is_the_mean_over_single_failures(scorer):
     """With robust 1, score = (intact + failed) / 2, where failed is the RMSE over the readings of each group with
-    its one beacon dead: rebuilt here from the same pieces for a four-beacon layout."""
-    sites, channels = np.array([0, 7, 22, 29]), np.array([0, 1, 2, 3])
+    its one beacon dead: rebuilt here from the same pieces for a five-beacon layout."""
+    sites, channels = np.array([0, 7, 22, 29, 14]), np.array([0, 1, 2, 3, 1])  # b1, b4 share a channel
     part = scorer._test_slice()
     terms, truth = scorer.all_terms[part], scorer.all_points[part]
-    intact = scorer._squared_errors(scorer._readings(terms, sites, channels), truth, sites, channels)
+    intact = scorer._squared_errors(scorer._readings(terms, sites, channels), truth, *scorer._tables(sites, channels))
     failed = 0.0
-    for j in range(4):
+    n = len(sites)
+    for j in range(n):
         alive = torch.ones_like(terms)
         alive[:, sites[j]] = 0.0
         rss = scorer._readings(terms * alive, sites, channels)  # the same random numbers, beacon j silent
-        keep = np.arange(4) != j
-        failed += scorer._squared_errors(rss[j::4], truth[j::4], sites[keep], channels[keep])
-    n = len(truth)
+        keep = np.arange(n) != j
+        # the reduced layout's own tables, in full: the scorer recomputes only the dead beacon's channel
+        failed += scorer._squared_errors(rss[j::n], truth[j::n], *scorer._tables(sites[keep], channels[keep]))
+    count = len(truth)
     scorer.config = replace(scorer.config, robust=1)
     try:
-        assert scorer.score(sites, channels) == pytest.approx(0.5 * (np.sqrt(intact / n) + np.sqrt(failed / n)))
+        assert scorer.score(sites, channels) == pytest.approx(0.5 * (np.sqrt(intact / count) +
+                                                                     np.sqrt(failed / count)), rel=1e-9)
     finally:
         scorer.config = replace(scorer.config, robust=0)
 
