@@ -150,11 +150,8 @@ def evaluate_localizer(poses: StampedPoses, truth_stamp: np.ndarray, truth_posit
     repeated pose stamp its last pose (a burst of one-beacon messages sharing a stamp gets a pose after each, and
     the last one has heard the whole burst).
     """
-    truth_index = _first_index(np.asarray(truth_stamp))
     pose_index = _last_index(poses.stamp)
-    pairs = [(i, truth_index[s]) for s, i in pose_index.items() if s in truth_index]
-    pose_rows = np.array([p for p, _ in pairs], dtype=np.int64)
-    truth_rows = np.array([t for _, t in pairs], dtype=np.int64)
+    pose_rows, truth_rows = pair_by_stamp(poses.stamp, truth_stamp)
     estimated = poses.position[pose_rows].reshape(-1, 2)
     true_xy = np.asarray(truth_position, dtype=np.float64)[truth_rows].reshape(-1, 2)
     errors = position_errors(estimated, true_xy)
@@ -173,4 +170,13 @@ def evaluate_localizer(poses: StampedPoses, truth_stamp: np.ndarray, truth_posit
             latency_median = latency_p95 = float("nan")
     return LocalizerReport(errors=summarize_errors(errors, thresholds), coverage95=coverage,
                            latency_median_ms=latency_median, latency_p95_ms=latency_p95, dropped=dropped,
-                           unmatched=len(pose_index) - len(pairs))
+                           unmatched=len(pose_index) - len(pose_rows))
+
+
+def pair_by_stamp(pose_stamp: np.ndarray, truth_stamp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pose rows, truth rows) of the poses whose stamp has a ground truth: the last pose of a repeated stamp (it
+    has heard the whole burst), the first truth; in the order of the poses' stamps' first appearance."""
+    truth_index = _first_index(np.asarray(truth_stamp))
+    pairs = [(i, truth_index[s]) for s, i in _last_index(np.asarray(pose_stamp)).items() if s in truth_index]
+    return (np.array([p for p, _ in pairs], dtype=np.int64).reshape(-1),
+            np.array([t for _, t in pairs], dtype=np.int64).reshape(-1))

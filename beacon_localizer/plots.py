@@ -37,7 +37,7 @@ from beacon_sim.floorplan import FloorPlan
 from beacon_sim.layout import Layout
 
 from .facemap import FaceMap
-from .metrics import chi2_2_ppf
+from .metrics import chi2_2_ppf, pair_by_stamp
 
 DEFAULT_DPI = 100
 PANEL_SIZE = (7.0, 6.0)  # inches per panel
@@ -137,7 +137,7 @@ def draw_beacons(ax: Axes, layout: Layout, *, legend: bool = True, labels: bool 
                  ) -> dict[int, PathCollection]:
     """One marker collection per used channel (colour = channel, area by transmit power); ``channel -> collection``.
 
-    ``labels`` writes ``b<i>`` next to each beacon (readable for a few dozen beacons)."""
+    ``labels`` writes each beacon's id next to it (readable for a few dozen beacons)."""
     colors = channel_colors(layout.channels)
     areas = marker_areas(layout.tx_power_db)
     out: dict[int, PathCollection] = {}
@@ -147,8 +147,8 @@ def draw_beacons(ax: Axes, layout: Layout, *, legend: bool = True, labels: bool 
                                  color=colors[c], edgecolors="black", linewidths=0.6, zorder=5,
                                  label=f"ch{c} ({len(rows)})")
     if labels:
-        for i, (x, y) in enumerate(layout.positions):
-            ax.annotate(f"b{i}", (x, y), xytext=(4, 4), textcoords="offset points", fontsize=7, zorder=6)
+        for name, (x, y) in zip(layout.beacon_ids, layout.positions):
+            ax.annotate(name, (x, y), xytext=(4, 4), textcoords="offset points", fontsize=7, zorder=6)
     if legend and out:
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, title="channel (beacons)",
                   title_fontsize=8, markerscale=0.7, borderaxespad=0.0, ncols=1 + len(out) // 24)
@@ -359,15 +359,11 @@ def trajectory_figure(plan: FloorPlan, truth: np.ndarray | None,
 # ---- recordings ----------------------------------------------------------------------------------------------------
 def paired_errors(stamp: np.ndarray, position: np.ndarray, truth_stamp: np.ndarray, truth_position: np.ndarray
                   ) -> np.ndarray:
-    """Errors ``||p_hat - p||`` of the estimates whose stamp has a ground truth (first message of a repeated stamp,
-    as :func:`beacon_localizer.metrics.evaluate_localizer` pairs them)."""
-    stamp = np.asarray(stamp, dtype=np.int64)
-    truth_stamp = np.asarray(truth_stamp, dtype=np.int64)
-    pose_keys, pose_first = np.unique(stamp, return_index=True)
-    truth_keys, truth_first = np.unique(truth_stamp, return_index=True)
-    _, in_pose, in_truth = np.intersect1d(pose_keys, truth_keys, assume_unique=True, return_indices=True)
-    est = np.asarray(position, dtype=float).reshape(-1, 2)[pose_first[in_pose]]
-    true = np.asarray(truth_position, dtype=float).reshape(-1, 2)[truth_first[in_truth]]
+    """Errors ``||p_hat - p||`` of the estimates whose stamp has a ground truth, paired as
+    :func:`beacon_localizer.metrics.evaluate_localizer` pairs them (:func:`~beacon_localizer.metrics.pair_by_stamp`)."""
+    pose_rows, truth_rows = pair_by_stamp(stamp, truth_stamp)
+    est = np.asarray(position, dtype=float).reshape(-1, 2)[pose_rows]
+    true = np.asarray(truth_position, dtype=float).reshape(-1, 2)[truth_rows]
     return np.linalg.norm(est - true, axis=1)
 
 

@@ -153,7 +153,7 @@ def test_paired_errors_agree_with_the_bag_eval_pairing():
     truth_stamp = np.arange(20, dtype=np.int64) * 10
     truth_xy = rng.uniform(0, 5, (20, 2))
     stamp = np.array([0, 10, 10, 35, 50, 190], dtype=np.int64)  # a repeat, and a stamp without truth
-    est = truth_xy[[0, 1, 1, 0, 5, 19]] + np.array([[0.3, 0], [0, 0.4], [9, 9], [1, 1], [0, 0], [0.5, 0]])
+    est = truth_xy[[0, 1, 1, 0, 5, 19]] + np.array([[0.3, 0], [9, 9], [0, 0.4], [1, 1], [0, 0], [0.5, 0]])  # last
     errors = plots.paired_errors(stamp, est, truth_stamp, truth_xy)
     np.testing.assert_allclose(np.sort(errors), [0.0, 0.3, 0.4, 0.5])
     poses = StampedPoses(stamp, est, np.tile(np.eye(2), (6, 1, 1)), stamp)
