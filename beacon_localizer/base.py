@@ -42,25 +42,8 @@ class Estimator(ABC):
     @abstractmethod
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
         """``rss`` (B, K) and ``mask`` (B, K) bool (None: all present) -> :class:`Estimate`. Inputs are assumed
-        checked (right length, every present entry finite, at least one present per row): see :meth:`check_input`."""
-
-    def check_input(self, rss: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-        """Shape/finite check used by callers that take untrusted data: (rss (B, K), mask (B, K) or None)."""
-        arr = np.asarray(rss, dtype=np.float64)
-        if arr.ndim == 1:
-            arr = arr[None]
-        if arr.ndim != 2 or arr.shape[1] != self.input_length:
-            raise ValueError(f"RSS vector has {arr.shape[-1] if arr.ndim else 0} entries, the layout needs "
-                             f"{self.input_length}")
-        mask = presence_mask(arr, mask)
-        present = np.isfinite(arr) if mask is None else mask
-        if mask is not None and not np.all(np.isfinite(arr[mask])):
-            raise ValueError("RSS vector contains NaN or inf in a present entry")
-        if mask is None and not np.all(present):
-            raise ValueError("RSS vector contains NaN or inf")
-        if not present.any(1).all():
-            raise ValueError("RSS vector has no present entry")
-        return arr, mask
+        checked (right length, every present entry finite, at least one present per row), as
+        :class:`beacon_sim.readings.ReadingSchema` leaves them."""
 
 
 def presence_mask(rss: np.ndarray, mask) -> np.ndarray | None:

@@ -210,7 +210,7 @@ class StreamLocalizer:
     def _full_vectors(self, messages: Sequence[Incoming]) -> np.ndarray | None:
         """The batch's readings (N, K) when every message is a whole, valid vector in layout order with stamps that
         never go back: then the window after each message is that message (the common case, done in one go)."""
-        labels = self.schema._label_list
+        labels = self.schema.label_list
         k = self.schema.length
         stamps = [m.stamp_ns for m in messages]
         newest = self.window.newest

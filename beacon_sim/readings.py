@@ -85,7 +85,7 @@ class ReadingSchema:
             raise MalformedMessage("the message has no readings")
         if len(names) == 1 and len(vals) == 1:  # one beacon's reading, as a BLE scanner sends it: no arrays to scan
             return self._parse_one(str(names[0]), float(vals[0]))
-        if len(names) == k and list(names) == self._label_list:
+        if len(names) == k and list(names) == self.label_list:
             names = ()  # named, complete and in layout order: a full vector
         if len(names) == 0:
             if len(vals) != k:
@@ -121,7 +121,8 @@ class ReadingSchema:
         return Reading(out, mask, dropped)
 
     @cached_property
-    def _label_list(self) -> list[str]:
+    def label_list(self) -> list[str]:
+        """The labels as a list (a message's names compare against it)."""
         return list(self.labels)
 
     def _parse_one(self, name: str, value: float) -> Reading:
