@@ -215,12 +215,12 @@ class FaceMap:
 
     def _union(self, members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Centroid and covariance of a uniform position over the union of faces ``members``."""
-        w = self.counts[members].astype(np.float64)
-        c = (w[:, None] * self.centroids[members]).sum(0) / w.sum()
-        cell = self.grid.cell_covariance
-        d = self.centroids[members] - c
-        spread = self.covariances[members] - cell + d[:, :, None] * d[:, None, :]
-        return c, (w[:, None, None] * spread).sum(0) / w.sum() + cell
+        w = self.counts[members] / self.counts[members].sum()
+        centroids = self.centroids[members]
+        c = w @ centroids
+        d = centroids - c
+        # sum_f w_f (Sigma_f - cell + d_f d_f^T) + cell = sum_f w_f Sigma_f + sum_f w_f d_f d_f^T  (sum w_f = 1)
+        return c, np.tensordot(w, self.covariances[members], 1) + (d * w[:, None]).T @ d
 
     def subset(self, present: np.ndarray) -> "FaceMap":
         """The face map of the present items alone (``present`` (K,) bool): faces are the connected unions of this

@@ -198,6 +198,8 @@ class PresenceCalibration:
         """(rows, 2, 2): each row's term for its count of present entries (``mask`` None: all present)."""
         if mask is None:
             return np.broadcast_to(self.full, (rows, 2, 2))
+        if rows == 1:
+            return self.for_count(int(mask.sum()))[None]
         counts = mask.sum(1)
         out = np.empty((rows, 2, 2))
         for n in np.unique(counts).tolist():
