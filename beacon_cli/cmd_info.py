@@ -123,6 +123,8 @@ def _describe_layout(layout: Layout) -> dict:
             "floorplan": layout.floorplan, "propagation": layout.propagation,
             "floorplan_hash": layout.floorplan_hash, "model": layout.model,
             "tx_power_db": [float(power.min()), float(power.max())] if layout.count else None,
+            "ids": list(layout.ids) or None,
+            "heights": int(np.isfinite(layout.heights).sum()) if layout.heights is not None else 0,
             "outside_free_space": outside, "checked_against": checked, "metadata": layout.metadata}
 
 
@@ -149,6 +151,11 @@ def render(info: dict) -> str:
             if info["tx_power_db"]:
                 lo, hi = info["tx_power_db"]
                 lines.append(f"  tx power    {format_value(lo)} .. {format_value(hi)} dB")
+            if info.get("ids"):
+                shown = ", ".join(info["ids"][:6]) + (", ..." if len(info["ids"]) > 6 else "")
+                lines.append(f"  ids         {shown}")
+            if info.get("heights"):
+                lines.append(f"  heights     {info['heights']} of {info['beacons']} beacons have a z")
             if info["outside_free_space"]:
                 lines.append(f"  warning     {info['outside_free_space']} beacons lie inside obstacles")
             if info["model"]:

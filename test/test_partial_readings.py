@@ -274,3 +274,13 @@ def test_knn_answers_a_recurring_subset_from_its_own_tree_as_by_brute_force():
     assert len(knn._trees) == 1
     np.testing.assert_allclose(again.position, first.position, atol=1e-9)
     np.testing.assert_allclose(again.covariance, first.covariance, atol=1e-9)
+
+
+def test_info_shows_a_layouts_ids_and_heights(tmp_path, capsys):
+    from beacon_cli.main import main
+    path = tmp_path / "lay.yaml"
+    path.write_text("floorplan: office\npropagation: log_distance\nchannels: 1\nbeacons:\n"
+                    "  - {id: 'aa:bb', x: 2, y: 2, z: 2.5}\n  - {id: gate, x: 10, y: 5}\n")
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "ids         aa:bb, gate" in out and "heights     1 of 2 beacons have a z" in out
