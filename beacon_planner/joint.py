@@ -68,8 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "readings (missed scans, dead beacons) too (default 0.5; profile paper: 0, full readings only)")
     add("--robust", type=int, default=None, metavar="K",
         help="place for beacons that die: the layout search scores the mean of the intact RMSE and the RMSE with "
-             "K beacons dead (every single one for K = 1), and the network trains with K beacons dead in half of "
-             "its readings after the layout is frozen (default 0: intact only)")
+             "K beacons dead (every single one for K = 1), and the network trains with K beacons dead in a quarter "
+             "of its readings after the layout is frozen (default 0: intact only)")
     add("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings)")
 
 

@@ -753,9 +753,11 @@ def beacon_dropout(rows: int, beacons: int, k: int, fraction: float, generator: 
     return (~(dead & hit[:, None])).to(torch.float32)
 
 
-ROBUST_ROWS = 0.5  # share of training readings with beacons dead under --robust
-PRESENCE_FRACTIONS = (0.25, 0.5, 0.75)
-SENSOR_STEP = 2.0  # cells of the net's sensor model, in estimator grid steps (office: 0.6 m)  # shares of entries present at which a masked net's covariance is calibrated
+# Share of training readings with beacons dead under --robust. Map 1, 15 minutes: 0.25 gave intact 0.0420 and mean
+# single failure 0.0534; 0.5 gave 0.0456 / 0.0563 and 0.0412 / 0.0587 (two runs).
+ROBUST_ROWS = 0.25
+PRESENCE_FRACTIONS = (0.25, 0.5, 0.75)  # shares of entries present at which a masked net's covariance is calibrated
+SENSOR_STEP = 2.0  # cells of the net's sensor model, in estimator grid steps (office: 0.6 m)
 
 
 def presence_masks(rows: int, entries: int, present: int, seed: int) -> np.ndarray:
