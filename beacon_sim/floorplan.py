@@ -13,14 +13,22 @@ Two on-disk formats are read:
     obstacles:                                  # solid polygons: not free space, their edges attenuate
       - {polygon: [[4, 4], [5, 4], [5, 5], [4, 5]], attenuation: 1.0, name: pillar}
     candidates: {grid: [25, 20]}                # or {spacing: 1.5} or {points: [[x, y], ...]}
+    origin: [-12.5, 3.0]                        # optional (default [0, 0]): map-frame position of the corner (0, 0)
     regions:                                    # optional, for the APEC planner
       - {name: lobby, polygon: [[...]], priority: HIGH, frequency: OFTEN, neighbors: [hall]}
 
+* a Nav2 map_server map (a YAML with an ``image`` key: PGM/PNG, ``resolution``, ``origin``, thresholds), converted
+  with the default options of :func:`beacon_sim.occupancy.floorplan_from_occupancy` (``beacon import-map`` writes the
+  conversion as a floor plan YAML, with options);
 * the NBP text format of Schaff et al.'s code (``W H`` / ``NX NY`` / one ``x1 y1 x2 y2`` wall per line), read with a
   scale factor (the paper divides all coordinates by 1000).
 
 A wall's *attenuation* is its weight in "standard walls": the propagation profile turns the summed weight along a path
 into a loss (beta^weight for ``interference``, ``wall_loss_db * weight`` for ``log_distance``).
+
+Frames: all plan coordinates (walls, obstacles, candidates, layouts, published poses) are in the plan frame, whose
+corner is (0, 0). ``origin`` only records where that corner sits in the ROS ``map`` frame (a Nav2 map's
+``origin[0:2]``); the ``map`` OccupancyGrid carries it as ``info.origin``. It is not part of :attr:`content_hash`.
 """
 from __future__ import annotations
 
@@ -34,7 +42,7 @@ import numpy as np
 import shapely
 
 from .errors import ConfigError
-from .fileio import read_yaml
+from .fileio import atomic_write_text, dump_yaml, read_yaml
 from .validate import Fields, number_array
 
 PRIORITY_LEVELS = {"HIGH": 3, "MED": 2, "LOW": 1}
@@ -90,6 +98,7 @@ class FloorPlan:
     units: str = "m"
     source: str = ""
     meta: dict = field(default_factory=dict)
+    origin: tuple[float, float] = (0.0, 0.0)  # map-frame position of the plan's (0, 0) corner (see module docstring)
 
     # ---- derived geometry -------------------------------------------------------------------------------------
     @cached_property
@@ -173,13 +182,23 @@ class FloorPlan:
 
 # ---- loading ------------------------------------------------------------------------------------------------------
 def load_floorplan(path: str | Path, *, scale: float | None = None) -> FloorPlan:
-    """Load a YAML floor plan or an NBP text map (``scale`` multiplies NBP coordinates; default 1/1000)."""
+    """Load a YAML floor plan, a Nav2 map YAML (an ``image`` key: converted with the default import options) or an
+    NBP text map (``scale`` multiplies NBP coordinates; default 1/1000)."""
     path = Path(path)
     if path.suffix.lower() in (".yaml", ".yml"):
         if scale is not None:
             raise ConfigError(path, None, "a scale applies only to NBP text maps")
-        return floorplan_from_dict(read_yaml(path), str(path))
+        data = read_yaml(path)
+        if is_map_yaml(data):
+            from .occupancy import floorplan_from_occupancy, map_from_dict  # Pillow/scipy only when a map is read
+            return floorplan_from_occupancy(map_from_dict(data, path))
+        return floorplan_from_dict(data, str(path))
     return load_nbp_map(path, scale=NBP_DEFAULT_SCALE if scale is None else scale)
+
+
+def is_map_yaml(data: object) -> bool:
+    """A Nav2 map_server YAML (``image`` + ``resolution``) rather than a floor plan (``extent``)."""
+    return isinstance(data, dict) and "image" in data and "extent" not in data
 
 
 def interior_grid(width: float, height: float, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
@@ -239,9 +258,12 @@ def load_nbp_map(path: str | Path, *, scale: float = NBP_DEFAULT_SCALE) -> Floor
 
 def floorplan_from_dict(data: object, source: str) -> FloorPlan:
     f = Fields(data, source)
-    f.unknown_keys(["format", "name", "description", "units", "extent", "walls", "obstacles", "candidates", "regions"])
+    f.unknown_keys(["format", "name", "description", "units", "origin", "extent", "walls", "obstacles", "candidates",
+                    "regions"])
     name = f.string("name", Path(source).stem or "floorplan")
     units = f.string("units", "m")
+    origin = tuple(float(v) for v in number_array(f.raw("origin", [0.0, 0.0]), source, "origin", (2,)))
+    description = f.string("description", "")
     ext = f.mapping("extent")
     width = ext.number("width", minimum=0.0, exclusive_minimum=True)
     height = ext.number("height", minimum=0.0, exclusive_minimum=True)
@@ -269,7 +291,8 @@ def floorplan_from_dict(data: object, source: str) -> FloorPlan:
         obstacles.append(Obstacle(poly, of.number("attenuation", 1.0, minimum=0.0), of.string("name", f"obstacle{i}")))
 
     plan_args = dict(name=name, width=width, height=height, walls=np.array(walls, float).reshape(-1, 4),
-                     wall_attenuation=np.array(atten, float), obstacles=tuple(obstacles), units=units, source=source)
+                     wall_attenuation=np.array(atten, float), obstacles=tuple(obstacles), units=units, source=source,
+                     origin=origin, meta={"description": description} if description else {})
     # Candidates: resolved against free space, so build a provisional plan for the obstacle test.
     probe = FloorPlan(candidates=np.zeros((0, 2)), **plan_args)
     cands, grid, idx = _candidates(f, probe, source)
@@ -311,9 +334,10 @@ def _candidates(f: Fields, plan: FloorPlan, source: str):
         raise cf.error(None, "give exactly one of grid, spacing or points")
     if given[0] == "points":
         pts = number_array(cf.raw("points"), source, "candidates.points", (None, 2))
-        for i, p in enumerate(pts):
-            if not plan.is_free(p[None])[0]:
-                raise ConfigError(source, f"candidates.points[{i}]",
+        outside = np.flatnonzero(~plan.is_free(pts))  # one vectorised test: imported maps list 10^4+ sites
+        for i in outside[:1]:
+            p = pts[i]
+            raise ConfigError(source, f"candidates.points[{i}]",
                                   f"site ({p[0]:g}, {p[1]:g}) is outside the free space of the {plan.width:g} x "
                                   f"{plan.height:g} floor")
         if len(pts) == 0:
@@ -372,3 +396,50 @@ def _check_region_overlaps(regions: list[Region], source: str) -> None:
 def _polygon_edges(poly: np.ndarray) -> np.ndarray:
     return np.concatenate([poly, np.roll(poly, -1, axis=0)], axis=1)
 
+
+
+# ---- writing ------------------------------------------------------------------------------------------------------
+def floorplan_to_dict(plan: FloorPlan, *, digits: int = 9) -> dict:
+    """The YAML mapping :func:`floorplan_from_dict` reads back to the same geometry (coordinates rounded to
+    ``digits`` decimals). Candidates are written as ``grid`` when the plan has one (it reproduces the sites), else as
+    ``points``."""
+    def num(v) -> float | int:
+        v = round(float(v), digits)
+        return int(v) if v == int(v) and abs(v) < 1e15 else v
+
+    def coords(arr) -> list:
+        return [[num(x), num(y)] for x, y in np.asarray(arr).reshape(-1, 2)]
+
+    out: dict = {"name": plan.name}
+    if plan.meta.get("description"):
+        out["description"] = str(plan.meta["description"])
+    out["units"] = plan.units
+    if any(plan.origin):
+        out["origin"] = [num(v) for v in plan.origin]
+    out["extent"] = {"width": num(plan.width), "height": num(plan.height)}
+    walls = []
+    for seg, a in zip(plan.walls, plan.wall_attenuation):
+        seg = [num(v) for v in seg]
+        walls.append(seg if a == 1.0 else {"segment": seg, "attenuation": num(a)})
+    out["walls"] = walls
+    out["obstacles"] = [{"polygon": coords(o.polygon), "attenuation": num(o.attenuation), "name": o.name}
+                        for o in plan.obstacles]
+    if plan.candidate_grid is not None:
+        out["candidates"] = {"grid": [int(n) for n in plan.candidate_grid]}
+    else:
+        out["candidates"] = {"points": coords(plan.candidates)}
+    if plan.regions:
+        regions = []
+        for r in plan.regions:
+            item = {"name": r.name, "priority": r.priority, "frequency": r.frequency, "polygon": coords(r.polygon)}
+            if r.neighbors is not None:
+                item["neighbors"] = list(r.neighbors)
+            regions.append(item)
+        out["regions"] = regions
+    return out
+
+
+def write_floorplan(plan: FloorPlan, path: str | Path, *, header: str = "") -> None:
+    """Write ``plan`` as a floor plan YAML (atomically); ``header`` lines become leading comments."""
+    comment = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines())
+    atomic_write_text(path, comment + dump_yaml(floorplan_to_dict(plan)))

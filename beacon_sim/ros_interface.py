@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import numpy as np
-import shapely
 
 from .errors import ConfigError
 from .ros_env import ensure_ros_environment
@@ -41,6 +40,7 @@ from std_msgs.msg import ColorRGBA, Header, String  # noqa: E402
 from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
 from .floorplan import FloorPlan  # noqa: E402
+from .occupancy import FREE, OCCUPIED, occupancy_cells  # noqa: E402,F401 - re-exported
 from .layout import Layout, layout_from_yaml  # noqa: E402
 from .poses import UNOBSERVED_VARIANCE, pose_covariance  # noqa: E402
 
@@ -162,38 +162,19 @@ def pose_from_msg(msg: Odometry | PoseStamped | PoseWithCovarianceStamped) -> Pl
 
 
 # ---- map and markers -----------------------------------------------------------------------------------------------
-OCCUPIED, FREE = 100, 0
-
-
-def occupancy_cells(plan: FloorPlan, resolution: float) -> np.ndarray:
-    """(rows = ceil(H / res), cols = ceil(W / res)) int8 grid, row-major from the origin (0, 0): a cell is occupied
-    (100) when its centre lies within half a cell of a wall (every wall is at least one cell thick) or in an obstacle,
-    else free (0)."""
-    cols = max(1, int(math.ceil(plan.width / resolution - 1e-9)))
-    rows = max(1, int(math.ceil(plan.height / resolution - 1e-9)))
-    cx = (np.arange(cols) + 0.5) * resolution
-    cy = (np.arange(rows) + 0.5) * resolution
-    gx, gy = np.meshgrid(cx, cy)  # (rows, cols)
-    parts = [shapely.Polygon(o.polygon) for o in plan.obstacles]
-    if len(plan.walls):
-        walls = shapely.multilinestrings(plan.walls.reshape(-1, 2, 2))
-        # A hair over half a cell: a wall on a cell border marks the cells on both sides, never neither.
-        parts.append(walls.buffer(0.5 * resolution * (1 + 1e-6), cap_style="square", join_style="mitre"))
-    grid = np.full((rows, cols), FREE, dtype=np.int8)
-    if parts:
-        blocked = shapely.union_all(parts)
-        shapely.prepare(blocked)
-        grid[shapely.intersects_xy(blocked, gx, gy)] = OCCUPIED
-    return grid
+# The rasterisation is ROS-free (beacon_sim.occupancy); re-exported here for the nodes and existing callers.
 
 
 def occupancy_grid(plan: FloorPlan, resolution: float, stamp: Time, frame_id: str) -> OccupancyGrid:
+    """:func:`occupancy_cells` as an OccupancyGrid. ``info.origin`` is ``plan.origin``: the map-frame position of the
+    plan's (0, 0) corner (a Nav2 map's origin, [0, 0] for the shipped plans). Poses, markers and layouts stay in plan
+    coordinates (cell (0, 0)'s corner = (0, 0)); a consumer in the map frame adds ``plan.origin``."""
     cells = occupancy_cells(plan, resolution)
     msg = OccupancyGrid(header=Header(stamp=stamp, frame_id=frame_id))
     msg.info.map_load_time = stamp
     msg.info.resolution = float(resolution)
     msg.info.height, msg.info.width = (int(n) for n in cells.shape)
-    msg.info.origin = make_pose(0.0, 0.0)
+    msg.info.origin = make_pose(*plan.origin)
     msg.data = array.array("b", cells.tobytes())
     return msg
 
