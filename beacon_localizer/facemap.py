@@ -302,7 +302,8 @@ class FaceMapBuilder:
             cols.append(self._columns[key])
         while len(self._columns) > max(self._max_columns, len(keys)):
             self._columns.popitem(last=False)
-        features = PathFeatures(*(torch.from_numpy(np.stack([c[k] for c in cols], 1)) for k in range(3)))
+        features = PathFeatures(*(torch.from_numpy(np.stack([c[k] for c in cols], 1)) for k in range(3)),
+                                points=torch.from_numpy(np.asarray(self.grid.points, dtype=np.float64)))
         self._last = (keys, features)
         return features
 

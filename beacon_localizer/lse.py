@@ -61,14 +61,19 @@ class LeastSquaresEstimator(Estimator):
         self.iterations = check_positive("iterations", iterations, integer=True, allow_zero=True)
         self.starts = check_positive("starts", starts, integer=True)
         self.beacon_xy = np.asarray(scene.layout.positions, dtype=np.float64)
-        self._tx_power = torch.as_tensor(scene.layout.tx_power_db, dtype=torch.float64)
         self._dz2 = vertical_offsets(scene.beacons, model.receiver_z).numpy() ** 2  # (L,)
         features = scene.features(grid.points)
         self.grid_distance = np.maximum(slant_distance(features, scene.beacons, model.receiver_z).numpy(),
                                         model.d_min)  # rho_i, (G, L)
-        factor = 10.0 ** (model.wall_loss_db * features.wall_loss.numpy() / (10.0 * model.eta))
-        if not walls:
-            factor = np.ones_like(factor)
+        # A radio map's per-beacon offset and eta change the inversion; its residual R_i(x) is apparent distance
+        # like a wall: f_i = 10^((wall_loss_db walls_i(x) - R_i(x)) / (10 eta_i)).
+        offset, eta, residual = model.beacon_terms(scene.beacons, features.points, features.distance)
+        self._tx_power = torch.as_tensor(scene.layout.tx_power_db, dtype=torch.float64) + offset
+        self._eta = torch.as_tensor(eta, dtype=torch.float64)
+        apparent_db = model.wall_loss_db * features.wall_loss.numpy() if walls else np.zeros(features.distance.shape)
+        if residual is not None:
+            apparent_db = apparent_db - residual.numpy()
+        factor = 10.0 ** (apparent_db / (10.0 * self._eta.numpy()))
         self.factor_lo, self.factor_hi = _neighbourhood_range(grid, factor, scene.plan.segments)
         self.grid_range = self.grid_distance * factor  # the cell's own f_i r_i
         self._range_sq_each = self.grid_range ** 2  # (G, L)
@@ -82,7 +87,7 @@ class LeastSquaresEstimator(Estimator):
     def distances(self, rss: np.ndarray) -> np.ndarray:
         """d_i from the readings, (B, L)."""
         return self.scene.model.distance_from_rss(torch.from_numpy(np.asarray(rss, dtype=np.float64)),
-                                                  self._tx_power).numpy()
+                                                  self._tx_power, self._eta).numpy()
 
     def _floored(self, rss: np.ndarray) -> np.ndarray:
         floor = self.scene.model.sensitivity_db

@@ -40,12 +40,13 @@ machine-dependent iteration.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import math
 import signal
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Callable
 
@@ -375,8 +376,7 @@ class Trainer:
             inputs = channels
         else:
             self.site_weights = None
-            self.fixed = BeaconTensors(*(t.to(device=self.device, dtype=torch.float32)
-                                         for t in (fixed.positions, fixed.assignment, fixed.tx_power_db)))
+            self.fixed = fixed.to(device=self.device, dtype=torch.float32)  # heights and ids (a radio map) kept
             inputs = model.num_channels(self.fixed)
         site_tensors = self.fixed if self.fixed is not None else self._beacons(
             None, torch.zeros((len(self.sites), channels), device=self.device))
@@ -664,7 +664,7 @@ class Trainer:
     def fingerprint(self) -> dict:
         return {"config": plain_data(self.config.fingerprint()), "autocast": str(self.autocast),
                 "floorplan_hash": self.plan.content_hash,
-                "model": plain_data(asdict(self.model)), "channels": self.channels, "joint": self.joint,
+                "model": plain_data(_model_fields(self.model)), "channels": self.channels, "joint": self.joint,
                 "sites": round(float(self.sites.double().sum()), 6), "site_count": int(len(self.sites))}
 
     def save_checkpoint(self, path: Path) -> None:
@@ -794,6 +794,17 @@ def finish_model(network: Localizer, scene: Scene, config: TrainConfig, training
         sensor = fit_sensor_model(lambda rss: Estimate(predict(network, rss), None), scene,
                                   SENSOR_STEP * default_step(scene.plan), config.sensor_samples, config.seed + 3000)
     return TrainedModel(network, scene_fingerprint(scene), table, heldout, training, sensor)
+
+
+def _model_fields(model: PropagationModel) -> dict:
+    """The model's parameters, a radio map by its summary and a digest of its arrays (not the arrays)."""
+    out = {f.name: getattr(model, f.name) for f in fields(model)}
+    radio_map = out.get("radio_map")
+    if radio_map is not None:
+        digest = hashlib.sha256(radio_map.residual_db.tobytes() + radio_map.offset_db.tobytes()
+                                + radio_map.eta.tobytes()).hexdigest()[:16]
+        out["radio_map"] = {**radio_map.summary(), "digest": digest}
+    return out
 
 
 def training_record(config: TrainConfig, trainer: Trainer) -> dict:

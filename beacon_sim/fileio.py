@@ -100,3 +100,15 @@ def plain_data(value: Any, *, finite: bool = False) -> Any:
 
 def dump_yaml(data: Any) -> str:
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
+
+
+def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` file, read without pickle; a missing or unreadable file raises ConfigError."""
+    src = str(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        raise ConfigError(src, None, "file not found") from None
+    except (OSError, ValueError, EOFError) as exc:
+        raise ConfigError(src, None, f"cannot read NPZ ({exc})") from None

@@ -37,6 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 import torch
 
 from .floorplan import FloorPlan
@@ -48,29 +49,32 @@ _CHUNK_PAIRS = 1 << 17  # centre x other pairs per chunk: keeps the per-chunk ar
 
 @dataclass(frozen=True)
 class PathFeatures:
-    """Per (point, site) path features, each a (P, L) tensor."""
+    """Per (point, site) path features, each a (P, L) tensor, and the receiver points they were computed at."""
 
     distance: torch.Tensor  # Euclidean distance (floor-plan units)
     walls: torch.Tensor  # number of wall/obstacle-edge crossings
     wall_loss: torch.Tensor  # summed attenuation weight of the crossed segments
+    points: torch.Tensor | None = None  # (P, 2) receiver positions (a radio map's residuals are read there)
 
     def to(self, device=None, dtype=None) -> "PathFeatures":
-        return PathFeatures(*(t.to(device=device, dtype=dtype) for t in (self.distance, self.walls, self.wall_loss)))
+        return PathFeatures(*(None if t is None else t.to(device=device, dtype=dtype)
+                              for t in (self.distance, self.walls, self.wall_loss, self.points)))
 
     def select(self, index) -> "PathFeatures":
         """Rows (points) ``index``."""
-        return PathFeatures(self.distance[index], self.walls[index], self.wall_loss[index])
+        return PathFeatures(self.distance[index], self.walls[index], self.wall_loss[index],
+                            None if self.points is None else self.points[index])
 
     def columns(self, index) -> "PathFeatures":
         """Columns (sites) ``index``."""
-        return PathFeatures(self.distance[:, index], self.walls[:, index], self.wall_loss[:, index])
+        return PathFeatures(self.distance[:, index], self.walls[:, index], self.wall_loss[:, index], self.points)
 
 
 def path_features(plan: FloorPlan, points, sites, *, dtype: torch.dtype = torch.float32,
                   device: torch.device | str | None = None) -> PathFeatures:
     """Distances, wall counts and summed wall attenuation from every point (P, 2) to every site (L, 2)."""
     dist, count, loss = _path_tables(points, sites, plan.segments, plan.segment_attenuation, dtype)
-    return PathFeatures(dist, count, loss).to(device=device)
+    return PathFeatures(dist, count, loss, torch.from_numpy(_as_xy(points, 2)).to(dtype)).to(device=device)
 
 
 def crossing_matrix(points, sites, segments, weights=None, *, dtype: torch.dtype = torch.float64,
@@ -354,16 +358,33 @@ def segments_cross_walls(starts, ends, segments) -> np.ndarray:
     """For paired paths ``starts[i] -> ends[i]`` (N, 2), whether each crosses any of ``segments`` (W, 4).
 
     Used for motion: a step that would pass through a wall is rejected. Same crossing rule as
-    :func:`crossing_matrix`. Cost N*W (meant for N up to ~1e5 per call).
+    :func:`crossing_matrix`. Small problems test every pair (N*W); large ones first pair each path only with the
+    segments whose bounding boxes meet its own (a shapely STRtree), so short steps (a particle filter's motion
+    between readings) cost about N + W instead of N*W.
     """
     p = np.asarray(starts, dtype=float).reshape(-1, 2)
     q = np.asarray(ends, dtype=float).reshape(-1, 2)
     seg = np.asarray(segments, dtype=float).reshape(-1, 4)
     if len(seg) == 0 or len(p) == 0:
         return np.zeros(len(p), dtype=bool)
-    a, b = seg[None, :, :2], seg[None, :, 2:]
-    p, q = p[:, None, :], q[:, None, :]
+    if len(p) * len(seg) <= _BRUTE_PAIRS:
+        return _pairs_cross(p[:, None, :], q[:, None, :], seg[None, :, :2], seg[None, :, 2:]).any(axis=1)
+    lo, hi = np.minimum(seg[:, :2], seg[:, 2:]), np.maximum(seg[:, :2], seg[:, 2:])
+    tree = shapely.STRtree(shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]))
+    plo, phi = np.minimum(p, q), np.maximum(p, q)
+    path, wall = tree.query(shapely.box(plo[:, 0], plo[:, 1], phi[:, 0], phi[:, 1]))
+    out = np.zeros(len(p), dtype=bool)
+    if len(path):
+        hit = _pairs_cross(p[path], q[path], seg[wall, :2], seg[wall, 2:])
+        out[path[hit]] = True
+    return out
 
+
+_BRUTE_PAIRS = 20_000  # path x segment pairs below which the plain all-pairs test is faster than a tree
+
+
+def _pairs_cross(p, q, a, b) -> np.ndarray:
+    """Element-wise (broadcast): does path p -> q cross segment a -> b (strictly, the rule of crossing_matrix)."""
     def cross(o, u, v):
         return (u[..., 0] - o[..., 0]) * (v[..., 1] - o[..., 1]) - (u[..., 1] - o[..., 1]) * (v[..., 0] - o[..., 0])
 
@@ -371,4 +392,4 @@ def segments_cross_walls(starts, ends, segments) -> np.ndarray:
     d2 = np.sign(cross(a, b, q))
     d3 = np.sign(cross(p, q, a))
     d4 = np.sign(cross(p, q, b))
-    return ((d1 * d2 < 0) & (d3 * d4 <= 0) & ~((d3 == 0) & (d4 == 0))).any(axis=1)
+    return (d1 * d2 < 0) & (d3 * d4 <= 0) & ~((d3 == 0) & (d4 == 0))

@@ -79,7 +79,7 @@ class Layout:
         assign = one_hot(torch.as_tensor(self.channel, dtype=torch.long, device=device), self.channels, dtype)
         heights = torch.as_tensor(self.heights, dtype=dtype, device=device) if self.has_heights else None
         return BeaconTensors(torch.as_tensor(self.positions, dtype=dtype, device=device), assign,
-                             torch.as_tensor(self.tx_power_db, dtype=dtype, device=device), heights)
+                             torch.as_tensor(self.tx_power_db, dtype=dtype, device=device), heights, self.beacon_ids)
 
     def model_path(self) -> Path | None:
         if not self.model:

@@ -11,14 +11,16 @@ beacon"). Noise comes from an explicit ``torch.Generator`` so a seed reproduces 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Union
 
+import numpy as np
 import torch
 
 from .fileio import read_yaml
 from .geometry import PathFeatures
+from .radio_map import RadioMap, load_radio_map
 from .validate import Fields
 
 
@@ -33,6 +35,7 @@ class BeaconTensors:
     assignment: torch.Tensor  # (L, C): I_lc, one-hot (hard) or probabilities (soft)
     tx_power_db: torch.Tensor  # (L,) transmit power offset in dB
     heights: torch.Tensor | None = None  # (L,) height above the floor; NaN (or no tensor): at the receiver's height
+    ids: tuple[str, ...] | None = None  # (L,) beacon ids of a real layout (a radio map's corrections are per id)
 
     @property
     def count(self) -> int:
@@ -41,12 +44,17 @@ class BeaconTensors:
     def to(self, device=None, dtype=None) -> "BeaconTensors":
         """The same beacons on ``device`` / in ``dtype``, detached."""
         return BeaconTensors(*(None if t is None else t.detach().to(device=device, dtype=dtype)
-                               for t in (self.positions, self.assignment, self.tx_power_db, self.heights)))
+                               for t in (self.positions, self.assignment, self.tx_power_db, self.heights)),
+                             ids=self.ids)
 
     def select(self, index) -> "BeaconTensors":
         """Beacons ``index`` (a subset: the layout without its dead beacons)."""
+        ids = None
+        if self.ids is not None:
+            picked = np.arange(self.count)[index.cpu().numpy() if isinstance(index, torch.Tensor) else index]
+            ids = tuple(self.ids[i] for i in np.atleast_1d(picked))
         return BeaconTensors(self.positions[index], self.assignment[index], self.tx_power_db[index],
-                             None if self.heights is None else self.heights[index])
+                             None if self.heights is None else self.heights[index], ids)
 
 
 def slant_distance(features: PathFeatures, beacons: BeaconTensors, receiver_z: float) -> torch.Tensor:
@@ -176,6 +184,9 @@ class LogDistanceModel:
     ``P_T,l`` is the beacon's ``tx_power_db``; d is the 3-D distance sqrt(r^2 + (z_l - receiver_z)^2) to a beacon at
     height z_l (the plan distance r for a beacon without a height, :func:`slant_distance`). Readings below
     ``sensitivity_db`` (if set) are reported as that floor. The RSS vector has one entry per beacon.
+
+    With a :class:`~beacon_sim.radio_map.RadioMap` (a calibrated profile), a beacon the map knows by id gets its
+    own reference power offset and path-loss exponent and its residual map R_b(v) is added to the mean.
     """
 
     kind: str = field(default="log_distance", init=False)
@@ -189,6 +200,7 @@ class LogDistanceModel:
     d_min: float = 0.01
     tx_power_bounds_db: tuple[float, float] = (-10.0, 10.0)  # range the NU-SBL planner may choose from
     receiver_z: float = 0.0  # receiver height above the floor (matters only for beacons with heights)
+    radio_map: RadioMap | None = None  # per-beacon corrections measured by a survey (``beacon calibrate``)
 
     unit = "dBm"
 
@@ -207,8 +219,11 @@ class LogDistanceModel:
         margin (-inf without a floor: an ideal receiver hears any power).
         """
         closest = torch.clamp(vertical_offsets(beacons, self.receiver_z).to(torch.float64), min=self.d_min)
+        offset, eta = self.beacon_terms(beacons, None, closest)[:2]
         strongest = (beacons.tx_power_db.to(torch.float64) - self.p_d0_db
-                     - 10.0 * self.eta * torch.log10(closest / self.d0))
+                     - 10.0 * eta * torch.log10(closest / self.d0))
+        if self.radio_map is not None:
+            strongest = strongest + torch.as_tensor(self.radio_map.peak_db(beacons.ids), dtype=torch.float64)
         margin = self.reading_margin_db()
         low = -math.inf if self.sensitivity_db is None else self.sensitivity_db - margin
         return torch.full_like(strongest, low), strongest + margin
@@ -216,8 +231,20 @@ class LogDistanceModel:
     def mean_db(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
         """Noise-free RSS in dB, (P, L), before the sensitivity floor."""
         d = torch.clamp(slant_distance(features, beacons, self.receiver_z), min=self.d_min)
-        return (beacons.tx_power_db.to(d.dtype) - self.p_d0_db - 10.0 * self.eta * torch.log10(d / self.d0)
-                - self.wall_loss_db * features.wall_loss)
+        offset, eta, residual = self.beacon_terms(beacons, features.points, d)
+        mu = (beacons.tx_power_db.to(d.dtype) + offset - self.p_d0_db - 10.0 * eta * torch.log10(d / self.d0)
+              - self.wall_loss_db * features.wall_loss)
+        return mu if residual is None else mu + residual
+
+    def beacon_terms(self, beacons: BeaconTensors, points: torch.Tensor | None, like: torch.Tensor):
+        """(offset_db, eta, residual or None) per beacon: the radio map's where it knows the beacon, else 0, the
+        profile's eta and no residual. eta is the scalar when nothing overrides it (the plain model's exact ops)."""
+        if self.radio_map is None or beacons.ids is None:
+            return 0.0, self.eta, None
+        offset, eta, residual = self.radio_map.terms(beacons.ids, points, like)
+        if eta is not None:
+            eta = torch.nan_to_num(eta, nan=self.eta)
+        return offset, self.eta if eta is None else eta, residual
 
     def mean(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
         """The noise-free reading (mean in dB, with the sensitivity floor applied)."""
@@ -241,9 +268,11 @@ class LogDistanceModel:
     def apply_floor(self, rss: torch.Tensor) -> torch.Tensor:
         return rss if self.sensitivity_db is None else torch.clamp(rss, min=self.sensitivity_db)
 
-    def distance_from_rss(self, rss_db: torch.Tensor, tx_power_db: torch.Tensor) -> torch.Tensor:
-        """Inverse of the wall-free mean: d = d0 * 10^((P_T - P_d0 - RSS) / (10 eta)), the (slant) distance."""
-        return self.d0 * torch.pow(10.0, (tx_power_db - self.p_d0_db - rss_db) / (10.0 * self.eta))
+    def distance_from_rss(self, rss_db: torch.Tensor, tx_power_db: torch.Tensor, eta=None) -> torch.Tensor:
+        """Inverse of the wall-free mean: d = d0 * 10^((P_T - P_d0 - RSS) / (10 eta)), the (slant) distance
+        (``eta`` per beacon where a radio map gives one, else the profile's)."""
+        eta = self.eta if eta is None else eta
+        return self.d0 * torch.pow(10.0, (tx_power_db - self.p_d0_db - rss_db) / (10.0 * eta))
 
 
 PropagationModel = Union[InterferenceModel, LogDistanceModel]
@@ -264,7 +293,11 @@ class Profile:
         return self.model.kind
 
     def summary(self) -> dict:
-        params = {k: v for k, v in asdict(self.model).items() if k != "kind"}
+        params = {f.name: getattr(self.model, f.name) for f in fields(self.model) if f.name != "kind"}
+        if params.get("radio_map") is not None:
+            params["radio_map"] = params["radio_map"].summary()
+        elif "radio_map" in params:
+            del params["radio_map"]
         return {"name": self.name, "model": self.kind, **params}
 
 
@@ -295,6 +328,10 @@ def profile_from_dict(data: object, source: str, name: str | None = None) -> Pro
             kwargs[key] = f.number(key, minimum=0.0, exclusive_minimum=(key != "noise_var"))
         elif key in ("sigma_db", "wall_loss_db", "zeta", "receiver_z"):
             kwargs[key] = f.number(key, minimum=0.0)
+        elif key == "radio_map":
+            name = f.string(key)
+            path = Path(name) if Path(name).is_absolute() else Path(source).parent / name
+            kwargs[key] = load_radio_map(path)
         else:
             kwargs[key] = f.number(key)
     return Profile(name=f.string("name", name or Path(source).stem), model=cls(**kwargs), source=source,
