@@ -22,6 +22,9 @@ Survey files:
 * ``format: beacon_localization/survey_plan`` (YAML, the APEC planner's output): its per-region survey spots, one
   fingerprint per spot, readings generated from the model (:func:`beacon_localizer.survey_plan.load_survey_plan`).
 * ``.npz`` with arrays ``points`` (N, 2) and ``rss`` (N, K) (and optionally ``labels``): measured fingerprints.
+* ``format: beacon_localization/survey_histogram`` (YAML, what ``beacon calibrate`` also reads): per point and
+  beacon a histogram of readings; the fingerprint is each histogram's mean (a beacon never heard at a point: the
+  lowest bin). Its ``beacons`` list names the columns, which are matched to the layout's beacon ids.
 """
 from __future__ import annotations
 
@@ -35,7 +38,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from beacon_sim.errors import ConfigError
-from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, dump_yaml, read_yaml
+from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, dump_yaml, read_npz, read_yaml
 from beacon_sim.scene import Scene
 from beacon_sim.validate import Fields, number_array
 
@@ -49,6 +52,8 @@ SUBSET_REPEATS = 16  # a subset gets its own tree once it has come this often (a
 
 SURVEY_FORMAT = "beacon_localization/survey"
 SURVEY_PLAN_FORMAT = "beacon_localization/survey_plan"
+HISTOGRAM_FORMAT = "beacon_localization/survey_histogram"
+MAX_HISTOGRAM_VALUES = 20_000_000  # points x beacons x bins a histogram survey may hold
 
 
 @dataclass(frozen=True)
@@ -59,6 +64,19 @@ class Survey:
     rss: np.ndarray | None = None
     labels: tuple[str, ...] | None = None
     source: str = ""
+    beacons: tuple[str, ...] | None = None  # the beacon id of each rss column (None: layout order)
+
+    def in_layout_order(self, beacon_ids: tuple[str, ...]) -> "Survey":
+        """The fingerprints with their columns in layout order (named columns only; every layout beacon needed)."""
+        if self.beacons is None or self.rss is None or tuple(self.beacons) == tuple(beacon_ids):
+            return self
+        index = {b: i for i, b in enumerate(self.beacons)}
+        missing = [b for b in beacon_ids if b not in index]
+        if missing:
+            raise ConfigError(self.source, "beacons", f"the survey has no readings of layout beacon(s) "
+                              f"{', '.join(missing[:4])}")
+        rss = self.rss[:, [index[b] for b in beacon_ids]]
+        return Survey(self.points, rss, self.labels, self.source, tuple(beacon_ids))
 
 
 def load_survey(path: str | Path) -> Survey:
@@ -66,13 +84,7 @@ def load_survey(path: str | Path) -> Survey:
     path = Path(path)
     src = str(path)
     if path.suffix.lower() == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files}
-        except FileNotFoundError:
-            raise ConfigError(src, None, "file not found") from None
-        except (OSError, ValueError) as exc:
-            raise ConfigError(src, None, f"cannot read NPZ ({exc})") from None
+        arrays = read_npz(path)
         if "points" not in arrays:
             raise ConfigError(src, "points", "missing array")
         points = number_array(arrays["points"].tolist(), src, "points", (None, 2))
@@ -88,6 +100,8 @@ def survey_from_dict(data: object, source: str) -> Survey:
     if fmt == SURVEY_PLAN_FORMAT:
         plan = survey_plan_from_dict(data, source)
         return _checked(Survey(plan.points, None, tuple(plan.labels()), source))
+    if fmt == HISTOGRAM_FORMAT:
+        return _checked(_histogram_means(f, source))
     if fmt != SURVEY_FORMAT:
         raise f.error("format", f"expected {SURVEY_FORMAT!r} or {SURVEY_PLAN_FORMAT!r}, got {fmt!r}")
     f.unknown_keys(["format", "floorplan", "floorplan_hash", "propagation", "layout", "points", "rss", "labels",
@@ -101,6 +115,27 @@ def survey_from_dict(data: object, source: str) -> Survey:
             raise f.error("labels", f"expected {len(points)} strings, one per point")
         labels = tuple(raw)
     return _checked(Survey(points, rss, labels, source))
+
+
+def _histogram_means(f: Fields, source: str) -> Survey:
+    f.unknown_keys(["format", "points", "beacons", "bins", "histograms", "counts", "metadata"])
+    raw_points = f.raw("points")
+    width = len(raw_points[0]) if isinstance(raw_points, list) and raw_points and isinstance(raw_points[0], list) \
+        else 2
+    points = number_array(raw_points, source, "points", (None, width))[:, :2]
+    bins = number_array(f.raw("bins"), source, "bins", (None,))
+    names = f.sequence("beacons")
+    if not names or not all(isinstance(n, str) for n in names):
+        raise f.error("beacons", "expected the beacon ids of the histogram columns")
+    if len(points) * len(names) * len(bins) > MAX_HISTOGRAM_VALUES:
+        raise f.error("histograms", f"more than {MAX_HISTOGRAM_VALUES} values")
+    hist = number_array(f.raw("histograms"), source, "histograms", (len(points), len(names), len(bins)))
+    if (hist < 0).any():
+        raise f.error("histograms", "shares must be non-negative")
+    total = hist.sum(-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(total > 0, (hist * bins).sum(-1) / np.where(total > 0, total, 1.0), bins.min())
+    return Survey(points, mean, None, source, tuple(names))
 
 
 def _checked(survey: Survey) -> Survey:
@@ -163,6 +198,8 @@ class FingerprintEstimator(Estimator):
             self.cell_covariance = grid.cell_covariance
         else:
             db = survey if isinstance(survey, Survey) else load_survey(survey)
+            if scene.profile.kind == "log_distance":
+                db = db.in_layout_order(scene.layout.beacon_ids)
             self.cell_covariance = _spacing_covariance(db.points)
         if db.rss is None:
             db = self._generate(db, samples, int(seed))

@@ -390,3 +390,40 @@ def demo_figures(run_dir: str | os.PathLike, scene, recordings: Mapping, reports
     if errors:
         out["error_cdf"] = save_png(cdf_figure(errors, units=scene.plan.units), run_dir / "error_cdf.png")
     return out
+
+
+# ---- calibration --------------------------------------------------------------------------------------------------
+def residual_maps_figure(plan: FloorPlan, layout: Layout, radio_map, survey_points: np.ndarray,
+                         rms: Sequence[tuple[float, float]] | None = None, *, columns: int = 4) -> Figure:
+    """One panel per beacon: its residual map R_b (dB, shared colour scale), the surveyed points and the beacon."""
+    n = radio_map.count
+    cols = min(columns, n)
+    rows = -(-n // cols)
+    fig = Figure(figsize=(PANEL_SIZE[0] * cols * 0.8, PANEL_SIZE[1] * rows * 0.8), dpi=DEFAULT_DPI,
+                 layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, cols, squeeze=False).reshape(-1)
+    limit = max(1.0, float(np.abs(radio_map.residual_db).max()))
+    step = radio_map.step
+    x0, y0 = radio_map.origin
+    nx, ny = radio_map.residual_db.shape[1:]
+    extent = (x0 - step / 2, x0 + (nx - 0.5) * step, y0 - step / 2, y0 + (ny - 0.5) * step)
+    index = {b: i for i, b in enumerate(layout.beacon_ids)}
+    image = None
+    for ax, (k, bid) in zip(axes, enumerate(radio_map.ids)):
+        image = ax.imshow(radio_map.residual_db[k].T, origin="lower", extent=extent, cmap="RdBu_r", vmin=-limit,
+                          vmax=limit, zorder=1)
+        draw_floorplan(ax, plan)
+        ax.scatter(survey_points[:, 0], survey_points[:, 1], s=4, c="k", zorder=4)
+        if bid in index:
+            x, y = layout.positions[index[bid]]
+            ax.scatter([x], [y], s=80, marker="*", c="gold", edgecolors="k", zorder=5)
+        title = bid if rms is None else f"{bid}: {rms[k][0]:.1f} -> {rms[k][1]:.1f} dB"
+        ax.set_title(title, fontsize=8)
+        ax.set_xlabel("")
+        ax.set_ylabel("")
+    for ax in axes[n:]:
+        ax.set_axis_off()
+    if image is not None:
+        fig.colorbar(image, ax=list(axes[:n]), shrink=0.6, label="residual map R_b [dB]")
+    return fig
