@@ -14,6 +14,10 @@ the cell's uniform spread) are the estimate. The likelihood of a reading vector 
 Both log-likelihoods are linear in a few per-point parameter tables, so a batch (B, K) against G points is a handful
 of (B, K) x (K, G) matrix products (:class:`MeasurementModel`). :meth:`GridBayesEstimator.log_likelihood_at`
 evaluates the same model at arbitrary points (path features computed for them): the particle filter uses it.
+On a fine metric grid (cells at most ``LOOKUP_MAX_CELL`` metres) a point in a free cell takes that cell's
+likelihood instead (``particle_lookup``): the mean at a point within half a cell (<= 0.15 m) of the centre differs by
+a fraction of a dB from the centre's, except for a point across a wall passing through the cell, and path features
+for 2000 particles per reading are what made tracking on a real map cost 10-25 ms a reading (a lookup: < 1 ms).
 
 Partial readings: the entries are independent given the position, so the likelihood of a reading with entries
 absent is the product over the present ones only (an absent entry is marginalised out, never imputed):
@@ -121,7 +125,8 @@ class MeasurementModel:
             sites = np.flatnonzero((assign != 0).any(1).cpu().numpy())
             index = torch.as_tensor(sites, device=self.device)
             sub = BeaconTensors(b.positions[index], assign[index], b.tx_power_db[index],
-                                None if b.heights is None else b.heights[index])
+                                None if b.heights is None else b.heights[index],
+                                None if b.ids is None else tuple(b.ids[i] for i in sites))
         return MeasurementModel(self.model, sub, model_error_db=self._model_error_db, device=self.device), sites
 
     def censored_mask(self, rss: torch.Tensor) -> torch.Tensor:
@@ -156,6 +161,19 @@ class MeasurementModel:
         return out
 
 
+def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:
+    """(nx, ny) grid point index of every cell: its own if free, else that of the nearest free cell (a point in
+    free space can lie in a cell whose centre is not free)."""
+    from scipy.ndimage import distance_transform_edt
+
+    dense = grid.dense(np.arange(grid.count), fill=-1)
+    _, (near_x, near_y) = distance_transform_edt(dense < 0, return_indices=True)
+    return dense[near_x, near_y]
+
+
+LOOKUP_MAX_CELL = 0.3  # metres: grids this fine give particles their cell's likelihood (see the module docstring)
+
+
 @register("bayes")
 class GridBayesEstimator(Estimator):
     """Options: ``grid_step`` (default 1/100 of the longer side), ``box`` (restrict the grid), ``model_error_db``
@@ -164,7 +182,7 @@ class GridBayesEstimator(Estimator):
     batch_rows = 256
 
     def __init__(self, scene: Scene, *, grid_step: float | None = None, box=None, model_error_db: float = 0.5,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", particle_lookup: bool | None = None):
         super().__init__(scene)
         step = check_positive("grid_step", grid_step if grid_step is not None else default_step(scene.plan))
         self.grid: PositionGrid = position_grid(scene.plan, step, check_box(scene.plan, box))
@@ -178,6 +196,9 @@ class GridBayesEstimator(Estimator):
         self._outer = torch.stack([pts[:, 0] ** 2, pts[:, 0] * pts[:, 1], pts[:, 1] ** 2], 1)
         self._cell_cov = torch.as_tensor(self.grid.cell_covariance, dtype=torch.float64, device=self.device)
         self._subsets: dict[bytes, tuple[MeasurementModel, np.ndarray]] = {}  # entries -> model of them alone
+        fine = scene.plan.units == "m" and max(self.grid.cell) <= LOOKUP_MAX_CELL
+        self.particle_lookup = fine if particle_lookup is None else bool(particle_lookup)
+        self._dense_index = _nearest_cell_index(self.grid) if self.particle_lookup else None
 
     @property
     def points(self) -> np.ndarray:
@@ -195,6 +216,19 @@ class GridBayesEstimator(Estimator):
         the beacons of the present entries only when every row has the same ``mask``."""
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
+        if self.particle_lookup:
+            return self.log_likelihood(rss, self._cells_of(points), mask)
+        return self._exact_at(rss, points, mask)
+
+    def _cells_of(self, points: np.ndarray) -> np.ndarray:
+        """The grid index of the cell holding each point: its own where free, else the nearest free cell."""
+        x0, y0 = self.grid.box[:2]
+        nx, ny = self.grid.shape
+        ix = np.clip(np.floor((points[:, 0] - x0) / self.grid.cell[0]).astype(np.int64), 0, nx - 1)
+        iy = np.clip(np.floor((points[:, 1] - y0) / self.grid.cell[1]).astype(np.int64), 0, ny - 1)
+        return self._dense_index[ix, iy]
+
+    def _exact_at(self, rss: np.ndarray, points: np.ndarray, mask) -> torch.Tensor:
         if mask is not None and (mask == mask[0]).all():
             entries = np.flatnonzero(mask[0])
             sub, sites = self._subset(entries)

@@ -308,7 +308,7 @@ class StreamLocalizer:
         t = (stamp_ns - self._origin) * 1e-9
         odom = self.odometry.at(stamp_ns) if self.odometry is not None else None
         motion = None
-        if pf.state is None or t > pf.scan_stamp:
+        if pf.state is None or t > pf.scan_stamp + pf.scan_merge:
             if pf.state is not None and odom is not None and self._scan_odom is not None:
                 motion = OdometryBuffer.motion(self._scan_odom, odom)
             self._scan_odom = odom

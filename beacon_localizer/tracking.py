@@ -84,15 +84,21 @@ class PoseMeasurement:
 Measurement = ReadingMeasurement | PoseMeasurement
 
 
+SCAN_MERGE_S = 0.02  # a real advertisement reaches 10-11 receivers within ~10 ms (ble_tetam): one scan
+
+
 class ParticleFilter:
     """Options: ``particles`` (N), ``seed``, ``max_speed`` (floor units / s, random walk without odometry),
     ``trans_noise`` (floor units / sqrt(s), relative), ``rot_noise`` (rad / sqrt(s), relative), ``resample_below``
     (ESS fraction), ``inject`` (share replaced by fresh draws at a resampling), ``outlier`` (eps of a pose
-    measurement). The heading starts unknown (uniform); the rotation diffusion is what lets a wrong one die out."""
+    measurement), ``scan_merge`` (seconds: a reading this close after the current scan's stamp joins that scan,
+    as the reports of one advertisement from several receivers do, without a motion step between them). The heading
+    starts unknown (uniform); the rotation diffusion is what lets a wrong one die out."""
 
     def __init__(self, estimator: Estimator, *, particles: int = 2000, seed: int = 0, max_speed: float = 1.0,
                  trans_noise: tuple[float, float] = (0.05, 0.1), rot_noise: tuple[float, float] = (0.1, 0.1),
-                 resample_below: float = 0.5, inject: float = 0.05, outlier: float = 0.05):
+                 resample_below: float = 0.5, inject: float = 0.05, outlier: float = 0.05,
+                 scan_merge: float = SCAN_MERGE_S):
         self.estimator = estimator
         self.plan = estimator.scene.plan
         self.by_likelihood = hasattr(estimator, "log_likelihood_at")
@@ -108,6 +114,7 @@ class ParticleFilter:
         self.outlier = check_positive("outlier", outlier, allow_zero=True)
         if self.outlier >= 1.0:
             raise ConfigError("option", "outlier", f"must be below 1, got {outlier}")
+        self.scan_merge = check_positive("scan_merge", scan_merge, allow_zero=True)
         self._log_uniform = -math.log(max(self.plan.free_area, 1e-300))
         self.reset()
 
@@ -158,10 +165,10 @@ class ParticleFilter:
         scan's stamp (used when this measurement starts a new scan). ``context``: what to draw fresh particles from
         at a resampling (default: what the current scan measured)."""
         stamp = float(stamp)
-        if self.state is None or (self._first_scan and stamp <= self.scan_stamp):
+        if self.state is None or (self._first_scan and stamp <= self.scan_stamp + self.scan_merge):
             self._start(measurement, stamp)
         else:
-            if stamp > self.scan_stamp:
+            if stamp > self.scan_stamp + self.scan_merge:
                 self.resample_if_needed(context or self._scan)
                 self._predict(stamp - self.scan_stamp, None if odom is None else
                               np.asarray(odom, dtype=np.float64).reshape(3))
