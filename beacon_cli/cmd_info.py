@@ -16,7 +16,7 @@ import numpy as np
 from beacon_planner.nbp_text import read_nbp_layout
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import read_text, read_yaml
-from beacon_sim.floorplan import FloorPlan, floorplan_from_dict, load_floorplan
+from beacon_sim.floorplan import FloorPlan, floorplan_from_dict, is_map_yaml, load_floorplan
 from beacon_sim.layout import FORMAT as LAYOUT_FORMAT
 from beacon_sim.layout import Layout, layout_from_dict
 from beacon_sim.propagation import profile_from_dict
@@ -70,8 +70,10 @@ def describe(path: Path, *, scale: float | None = None) -> dict:
         return {"type": "propagation", "file": source, **profile.summary()}
     if "extent" in data:
         return _describe_plan(floorplan_from_dict(data, source))
-    raise ConfigError(source, None, "cannot tell what this is: expected a floor plan (extent), a layout (beacons) or "
-                                    "a propagation profile (model)")
+    if is_map_yaml(data):
+        return {**_describe_plan(load_floorplan(path)), "type": "floorplan", "format": "nav2_map"}
+    raise ConfigError(source, None, "cannot tell what this is: expected a floor plan (extent), a Nav2 map (image), a "
+                                    "layout (beacons) or a propagation profile (model)")
 
 
 def _describe_text(path: Path, scale: float | None) -> dict:
