@@ -1,7 +1,8 @@
 """The demo node graph for a full ROS 2 Jazzy install: ``ros2 launch beacon_localization demo.launch.py``.
 
 It describes the same graph as ``config/graphs/demo.yaml`` (what ``beacon demo`` runs without ROS installed; a test
-checks the two agree). Plan a layout first, e.g.::
+checks the two agree). With no arguments it runs the shipped office demo layout (the two net localizers exit at
+start for want of a model; the rest runs) and a regular log-distance grid. For the full demo plan a layout first, e.g.::
 
     beacon plan --method joint --floorplan office --propagation nbp_metric --minutes 3 --out plan_joint
     beacon plan --method grid --floorplan office --propagation log_distance --beacons 10 --channels 10 --out plan_ld
@@ -32,9 +33,15 @@ def generate_launch_description():
     seed = LaunchConfiguration("seed")
     return LaunchDescription([
         DeclareLaunchArgument("floorplan", default_value="office", description="floor plan (name or file)"),
-        DeclareLaunchArgument("layout", description="interference layout (the joint planner's layout.yaml)"),
-        DeclareLaunchArgument("model", description="its trained network (model.pt)"),
-        DeclareLaunchArgument("ld_layout", description="log-distance layout for sbl and lse"),
+        DeclareLaunchArgument("layout", default_value="office_demo",
+                              description="interference layout (default: the shipped office demo layout; or the "
+                                          "joint planner's layout.yaml)"),
+        DeclareLaunchArgument("model", default_value="",
+                              description="its trained network (model.pt; empty: the layout's own; without one "
+                                          "the two net localizers exit at start, saying so, and the rest runs)"),
+        DeclareLaunchArgument("ld_layout", default_value="",
+                              description="log-distance layout for sbl and lse (empty: the field node's regular "
+                                          "grid, which the localizers take from its layout topic)"),
         DeclareLaunchArgument("bag", default_value="demo_bag", description="bag directory to record"),
         DeclareLaunchArgument("seed", default_value="0", description="random seed"),
         Node(package=PACKAGE, executable="field_node", name="field",
