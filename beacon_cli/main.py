@@ -11,10 +11,18 @@ from beacon_sim.errors import ConfigError
 SUBCOMMANDS = ["info", "plan", "import_layout", "calibrate", "import_map", "import_readings", "evaluate", "replay", "play", "bag_eval", "compare", "show", "launch", "demo"]
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line (``beacon plan: error: ...``) and exits 2, without the
+    multi-line usage block (``-h`` still prints it)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; with ``argv`` naming a subcommand, only that subcommand's module is imported (each pulls in torch,
     scipy, matplotlib or rclpy as it needs: importing them all costs seconds of start-up)."""
-    parser = argparse.ArgumentParser(prog="beacon", description="Beacon placement and localization tools")
+    parser = OneLineParser(prog="beacon", description="Beacon placement and localization tools")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     wanted = argv[0].replace("-", "_") if argv and argv[0].replace("-", "_") in SUBCOMMANDS else None
     for name in [wanted] if wanted else SUBCOMMANDS:

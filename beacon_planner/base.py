@@ -19,6 +19,9 @@ from beacon_sim.propagation import Profile
 from beacon_sim.resources import interference_profile_for
 
 
+MAX_BEACONS = 10_000  # beacons a plan may ask for: the largest real installations hold hundreds
+
+
 @dataclass
 class PlanRequest:
     plan: FloorPlan
@@ -111,6 +114,9 @@ def run_planner(method: str, request: PlanRequest, progress: Progress | None = N
     planners = load_planners()
     if method not in planners:
         raise ConfigError("--method", None, f"unknown planner {method!r} (available: {', '.join(sorted(planners))})")
+    if request.beacons is not None and request.beacons > MAX_BEACONS:
+        raise ConfigError("--beacons", None, f"{request.beacons} beacons exceed the budget of {MAX_BEACONS:,} (every "
+                          "planner's tables grow with the beacon count)")
     result = planners[method].function(request, progress or NullProgress())
     request.out_dir.mkdir(parents=True, exist_ok=True)
     layout = result.layout.with_metadata(planner=method, seed=request.seed)

@@ -33,6 +33,7 @@ corner is (0, 0). ``origin`` only records where that corner sits in the ROS ``ma
 from __future__ import annotations
 
 import hashlib
+import math
 import json
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -49,6 +50,8 @@ PRIORITY_LEVELS = {"HIGH": 3, "MED": 2, "LOW": 1}
 FREQUENCY_LEVELS = {"OFTEN": 3, "SOME": 2, "SELDOM": 1}
 NBP_DEFAULT_SCALE = 1e-3
 _EPS = 1e-9
+MAX_EXTENT = 1e6  # floor units: a floor beyond 1000 km is a typo, and areas of it overflow
+MAX_CANDIDATES = 2_000_000  # candidate sites a floor plan may define (the planners' tables grow with them)
 
 
 @dataclass(frozen=True)
@@ -265,8 +268,8 @@ def floorplan_from_dict(data: object, source: str) -> FloorPlan:
     origin = tuple(float(v) for v in number_array(f.raw("origin", [0.0, 0.0]), source, "origin", (2,)))
     description = f.string("description", "")
     ext = f.mapping("extent")
-    width = ext.number("width", minimum=0.0, exclusive_minimum=True)
-    height = ext.number("height", minimum=0.0, exclusive_minimum=True)
+    width = ext.number("width", minimum=0.0, exclusive_minimum=True, maximum=MAX_EXTENT)
+    height = ext.number("height", minimum=0.0, exclusive_minimum=True, maximum=MAX_EXTENT)
 
     walls, atten = [], []
     for i, item in enumerate(f.sequence("walls", [])):
@@ -349,8 +352,15 @@ def _candidates(f: Fields, plan: FloorPlan, source: str):
                                                              for v in g)):
             raise ConfigError(source, "candidates.grid", f"expected two positive integers [nx, ny], got {g!r}")
         nx, ny = g
+        if nx * ny > MAX_CANDIDATES:
+            raise ConfigError(source, "candidates.grid", f"{nx} x {ny} sites exceed the budget of {MAX_CANDIDATES:,} "
+                              f"(~{nx * ny * 32 / 2 ** 30:.3g} GiB of coordinates and indices)")
     else:
         s = cf.number("spacing", minimum=0.0, exclusive_minimum=True)
+        cells = (plan.width / s) * (plan.height / s)
+        if not math.isfinite(cells) or cells > MAX_CANDIDATES:
+            raise ConfigError(source, "candidates.spacing", f"spacing {s:g} on a {plan.width:g} x {plan.height:g} "
+                              f"floor gives ~{cells:.3g} sites, over the budget of {MAX_CANDIDATES:,}")
         nx = max(1, int(round(plan.width / s)) - 1)
         ny = max(1, int(round(plan.height / s)) - 1)
     pts, idx = interior_grid(plan.width, plan.height, nx, ny)

@@ -146,7 +146,13 @@ def layout_from_dict(data: object, source: str) -> Layout:
     if f.has("format") and f.string("format") != FORMAT:
         raise f.error("format", f"expected {FORMAT!r}")
     channels = f.integer("channels", minimum=1, maximum=256)
+    raw_hash = f.raw("floorplan_hash", None)
+    if isinstance(raw_hash, (int, float)) and not isinstance(raw_hash, bool):
+        raise f.error("floorplan_hash", f"YAML read the hash as the number {raw_hash!r}: quote it "
+                      "(floorplan_hash: \"0123abcd...\")")
     items = f.sequence("beacons")
+    if not items:
+        raise f.error("beacons", "a layout needs at least one beacon")
     pos, chan, power, ids, heights = [], [], [], [], []
     for i, item in enumerate(items):
         bf = Fields(item, source, f"beacons[{i}]")

@@ -1,0 +1,47 @@
+"""Bad input that once got a traceback, a hang, a runaway allocation or a silent yes: exit 2 and one line naming it."""
+from __future__ import annotations
+
+import pytest
+
+from beacon_sim.fileio import atomic_write_text, dump_yaml
+
+from test_cli import assert_one_line_error, run_main
+
+PLAN = {"name": "p", "extent": {"width": 10, "height": 10}, "candidates": {"grid": [4, 4]}}
+LAYOUT = {"format": "beacon_localization/layout", "floorplan": "office", "propagation": "log_distance",
+          "channels": 1, "beacons": [{"x": 1, "y": 1}]}
+
+
+def write(tmp_path, name, data) -> str:
+    path = tmp_path / name
+    atomic_write_text(path, dump_yaml(data) if not isinstance(data, str) else data)
+    return str(path)
+
+
+CASES = [
+    # (file name, content, extra CLI args (FILE = the written file), words the one line must hold)
+    ("huge_grid.yaml", {**PLAN, "candidates": {"grid": [1000000000, 1000000000]}}, ["info", "FILE"],
+     ["candidates.grid", "budget"]),
+    ("tiny_spacing.yaml", {**PLAN, "extent": {"width": 1e300, "height": 1e300}, "candidates": {"spacing": 1e-300}},
+     ["info", "FILE"], ["width"]),
+    ("small_spacing.yaml", {**PLAN, "candidates": {"spacing": 1e-5}}, ["info", "FILE"], ["candidates.spacing"]),
+    ("huge_extent.yaml", {**PLAN, "extent": {"width": 1e308, "height": 10}}, ["info", "FILE"], ["width"]),
+    ("empty_layout.yaml", {**LAYOUT, "beacons": []}, ["info", "FILE"], ["beacons", "at least one"]),
+    ("int_hash.yaml", "format: beacon_localization/layout\nfloorplan: office\nchannels: 1\n"
+     "floorplan_hash: 0000000000000000\nbeacons: [{x: 1, y: 1}]\n", ["info", "FILE"], ["floorplan_hash", "quote"]),
+    (None, None, ["plan", "--method", "grid", "--floorplan", "office", "--beacons", "1000000000", "--out", "OUT"],
+     ["--beacons", "budget"]),
+    (None, None, ["plan", "--method", "nope", "--out", "OUT"], ["--method", "invalid choice"]),
+    (None, None, ["evaluate", "--locations", "-3"], ["--locations"]),
+]
+
+
+@pytest.mark.parametrize("name, content, args, words", CASES, ids=[c[0] or c[2][0] + ":" + c[2][2] for c in CASES])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, name, content, args, words):
+    path = write(tmp_path, name, content) if name else None
+    argv = [path if a == "FILE" else str(tmp_path / "out") if a == "OUT" else a for a in args]
+    try:
+        code, _, err = run_main(capsys, *argv)
+    except SystemExit as exc:  # argparse exits itself
+        code, err = exc.code, capsys.readouterr().err
+    assert_one_line_error(code, err, *words)
