@@ -91,6 +91,9 @@ def build_estimator(method: str, scene: Scene, **options) -> Estimator:
     if method not in estimators:
         raise ConfigError("method", None, f"unknown localizer method {method!r} "
                           f"(available: {', '.join(sorted(estimators))})")
+    if scene.layout is not None and scene.layout.count == 0:
+        raise ConfigError(scene.layout.source or "layout", "beacons", "the layout has no beacons: nothing to "
+                          "localize from")
     cls = estimators[method]
     accepted = inspect.signature(cls.__init__).parameters
     if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values()):

@@ -151,8 +151,6 @@ def layout_from_dict(data: object, source: str) -> Layout:
         raise f.error("floorplan_hash", f"YAML read the hash as the number {raw_hash!r}: quote it "
                       "(floorplan_hash: \"0123abcd...\")")
     items = f.sequence("beacons")
-    if not items:
-        raise f.error("beacons", "a layout needs at least one beacon")
     pos, chan, power, ids, heights = [], [], [], [], []
     for i, item in enumerate(items):
         bf = Fields(item, source, f"beacons[{i}]")

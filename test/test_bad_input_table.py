@@ -26,7 +26,8 @@ CASES = [
      ["info", "FILE"], ["width"]),
     ("small_spacing.yaml", {**PLAN, "candidates": {"spacing": 1e-5}}, ["info", "FILE"], ["candidates.spacing"]),
     ("huge_extent.yaml", {**PLAN, "extent": {"width": 1e308, "height": 10}}, ["info", "FILE"], ["width"]),
-    ("empty_layout.yaml", {**LAYOUT, "beacons": []}, ["info", "FILE"], ["beacons", "at least one"]),
+    ("empty_layout.yaml", {**LAYOUT, "beacons": []}, ["evaluate", "--layout", "FILE", "--method", "bayes"],
+     ["beacons", "no beacons"]),
     ("int_hash.yaml", "format: beacon_localization/layout\nfloorplan: office\nchannels: 1\n"
      "floorplan_hash: 0000000000000000\nbeacons: [{x: 1, y: 1}]\n", ["info", "FILE"], ["floorplan_hash", "quote"]),
     (None, None, ["plan", "--method", "grid", "--floorplan", "office", "--beacons", "1000000000", "--out", "OUT"],

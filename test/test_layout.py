@@ -122,7 +122,6 @@ def test_wrong_hash_from_another_plan(layout, nbp_maps):
     ("channels: 8\nbeacons: [{x: 1, y: 1, power: 3}]\n", "beacons[0]", "unknown field(s) power"),
     ("format: something/else\nchannels: 8\nbeacons: []\n", "format", "expected"),
     ("channels: 8\nbeacons: [{x: 1, y: 1}]\nmetadata: [1]\n", "metadata", "mapping"),
-    ("channels: 8\nbeacons: []\n", "beacons", "at least one"),
     ("channels: 8\nbeacons: [{x: 1, y: 1, tx_power_db: 500}]\n", "beacons[0].tx_power_db", "<= 100"),
 ])
 def test_bad_layout_yaml(tmp_path, text, field, words):
