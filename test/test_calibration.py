@@ -231,3 +231,37 @@ def test_cli_calibrate_evaluate_and_plan_on_it(office, tmp_path, capsys):
 def load_profile_named(name: str) -> Profile:
     from beacon_sim.scene import find_profile
     return find_profile(name)
+
+
+def test_calibrate_from_a_recorded_walk_with_ground_truth(office, tmp_path, capsys):
+    """A bag (CSV -> import-readings) of a simulated walk: each reading at its interpolated true position."""
+    layout = site_layout()
+    layout_path = tmp_path / "layout.yaml"
+    Layout(layout.positions, layout.channel, layout.tx_power_db, 1, floorplan="office", propagation="log_distance",
+           ids=layout.ids, heights=layout.heights).save(layout_path)
+    rng = np.random.default_rng(3)
+    pts = office.sample_free(400, rng)
+    truth = Layout(layout.positions, layout.channel, OFFSETS, 1, ids=layout.ids, heights=layout.heights)
+    model = LogDistanceModel(**TRUE, receiver_z=1.2)
+    mu = model.mean_db(path_features(office, pts, layout.positions, dtype=torch.float64),
+                       truth.tensors(dtype=torch.float64)).numpy()
+    rows = ["stamp,beacon,rssi,x,y"]
+    for i, p in enumerate(pts):  # the receiver stands at each point for one scan of all six beacons
+        for k, bid in enumerate(layout.beacon_ids):
+            value = round(float(mu[i, k] + rng.normal(0, TRUE["sigma_db"])))
+            rows.append(f"{i + 0.001 * k:.3f},{bid},{value},{p[0]:.4f},{p[1]:.4f}")
+    csv_path = tmp_path / "walk.csv"
+    csv_path.write_text("\n".join(rows) + "\n")
+    code, _, err = run_main(capsys, "import-readings", csv_path, "--layout", layout_path, "--out", tmp_path / "bag")
+    assert code == 0, err
+    out = tmp_path / "fromwalk.yaml"
+    code, text, err = run_main(capsys, "calibrate", "--layout", layout_path, "--bag", tmp_path / "bag", "--out", out,
+                               "--receiver-z", "1.2", "--no-residual-maps", "--json")
+    assert code == 0, err
+    import json
+    fit = json.loads(text)
+    assert fit["eta"] == pytest.approx(TRUE["eta"], abs=0.15)
+    assert fit["wall_loss_db"] == pytest.approx(TRUE["wall_loss_db"], abs=0.8)
+    assert fit["sigma_parametric_db"] == pytest.approx(TRUE["sigma_db"], abs=0.3)
+    code, _, err = run_main(capsys, "calibrate", "--layout", layout_path, "--bag", tmp_path / "nobag", "--out", out)
+    assert_one_line_error(code, err, "nobag")
