@@ -314,6 +314,8 @@ class BagReader:
             raise ConfigError(self.source, None, "not a rosbag2 bag (directory without metadata.yaml)")
         if self.path.is_file() and self.path.suffix not in STORAGE_SUFFIX.values():
             raise ConfigError(self.source, None, "not a rosbag2 bag (expected a bag directory, .mcap or .db3 file)")
+        if self.path.is_dir():
+            _remove_empty_staging(self.path / ".open")
         try:
             self._reader = Reader(self.path)
             self._reader.open()
@@ -372,6 +374,19 @@ class BagReader:
         except Exception as exc:  # a malformed payload is bad input, whatever rosbags raises for it
             raise ConfigError(self.source, message.topic,
                               f"cannot decode a {message.msgtype} message ({exc.__class__.__name__})") from None
+
+
+def _remove_empty_staging(staging: Path) -> None:
+    """Remove a recorder's staging folder that holds no file (what a SIGKILL between splits leaves behind). One with
+    files is a split being written (or a killed one) and stays; a read-only bag stays as it is."""
+    if not staging.is_dir():
+        return
+    try:
+        if any(f for _, _, files in os.walk(staging) for f in files):
+            return
+        shutil.rmtree(staging)
+    except OSError:
+        pass
 
 
 def open_bag(path: str | os.PathLike) -> BagReader:

@@ -192,6 +192,23 @@ def test_split_writer_on_disk_is_always_a_valid_bag(tmp_path, storage):
     assert len(writer.files) == 2 and not (bag / ".open").exists()
 
 
+def test_reading_a_killed_bag_removes_its_empty_staging_folder_only(tmp_path):
+    """A SIGKILL between splits leaves an empty .open/ (with an empty split folder): the next read removes it. A
+    staging folder with a file (a split being written) is left alone."""
+    from beacon_localizer.bagio import SplitBagWriter, open_bag
+    bag = tmp_path / "bag"
+    SplitBagWriter(bag, "mcap").open().close()
+    (bag / ".open" / "bag_1").mkdir(parents=True)
+    with open_bag(bag) as reader:
+        assert reader.topics == {}
+    assert not (bag / ".open").exists()
+    (bag / ".open" / "bag_1").mkdir(parents=True)
+    (bag / ".open" / "bag_1" / "bag_1_0.mcap").write_bytes(b"partial")
+    with open_bag(bag):
+        pass
+    assert (bag / ".open" / "bag_1" / "bag_1_0.mcap").exists()
+
+
 
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
