@@ -39,6 +39,7 @@ from beacon_sim.validate import Fields, number_array
 
 HISTOGRAM_FORMAT = "beacon_localization/survey_histogram"
 MAX_OBSERVATIONS = 20_000_000  # (point, beacon, value) triples a survey may expand to
+BAG_CELL = 0.5  # floor units: readings of a recording are pooled into survey points of this size
 MAX_GP_POINTS = 4000  # surveyed points the residual GP handles exactly (K is points x points)
 
 
@@ -171,9 +172,12 @@ def _fingerprint_observations(data: object, source: str, layout: Layout) -> Surv
 
 
 def bag_observations(bag_path: str | Path, layout: Layout, *, rss_topic: str = "rss",
-                     truth_topic: str = "ground_truth", max_gap_s: float = 1.0) -> SurveyObservations:
+                     truth_topic: str = "ground_truth", max_gap_s: float = 1.0,
+                     cell: float = BAG_CELL) -> SurveyObservations:
     """Readings of a recording with ground truth: each reading at the truth interpolated at its stamp (readings
-    farther than ``max_gap_s`` from a truth pose are left out). Every reading is its own survey point."""
+    farther than ``max_gap_s`` from a truth pose are left out). Readings are pooled into survey points by ``cell``
+    (floor units): a point is the mean true position of the readings in one cell, so an hour of walking gives a
+    survey of the cells visited, not one point per reading (the residual GP's cost grows with points cubed)."""
     from .bagio import open_bag
     from .replay import read_recording
 
@@ -202,7 +206,11 @@ def bag_observations(bag_path: str | Path, layout: Layout, *, rss_topic: str = "
                           f"{max_gap_s:g} s of a ground-truth pose")
     arr = np.array(rows, dtype=np.float64)
     n = len(arr)
-    return SurveyObservations(arr[:, :2], np.full(n, np.nan), np.arange(n), arr[:, 2].astype(np.int64), arr[:, 3],
+    keys = np.floor(arr[:, :2] / cell).astype(np.int64)
+    _, point, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    point = point.reshape(-1)
+    centres = np.stack([np.bincount(point, weights=arr[:, j]) / counts for j in (0, 1)], 1)
+    return SurveyObservations(centres, np.full(len(centres), np.nan), point, arr[:, 2].astype(np.int64), arr[:, 3],
                               np.ones(n), None, layout.count, str(bag_path))
 
 

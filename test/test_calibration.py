@@ -256,12 +256,16 @@ def test_calibrate_from_a_recorded_walk_with_ground_truth(office, tmp_path, caps
     assert code == 0, err
     out = tmp_path / "fromwalk.yaml"
     code, text, err = run_main(capsys, "calibrate", "--layout", layout_path, "--bag", tmp_path / "bag", "--out", out,
-                               "--receiver-z", "1.2", "--no-residual-maps", "--json")
+                               "--receiver-z", "1.2", "--json")
     assert code == 0, err
     import json
     fit = json.loads(text)
+    assert fit["rms_after_db"] <= fit["rms_before_db"] + 0.05  # no systematic residual here: the maps stay flat
     assert fit["eta"] == pytest.approx(TRUE["eta"], abs=0.15)
     assert fit["wall_loss_db"] == pytest.approx(TRUE["wall_loss_db"], abs=0.8)
     assert fit["sigma_parametric_db"] == pytest.approx(TRUE["sigma_db"], abs=0.3)
+    from beacon_localizer.calibration import bag_observations
+    obs = bag_observations(tmp_path / "bag", layout)
+    assert len(obs.value) == 400 * 6 and len(obs.points) < 400  # pooled into 0.5 m cells (points in one share)
     code, _, err = run_main(capsys, "calibrate", "--layout", layout_path, "--bag", tmp_path / "nobag", "--out", out)
     assert_one_line_error(code, err, "nobag")
