@@ -34,6 +34,8 @@ from .propagation import BeaconTensors, Profile, one_hot
 from .validate import Fields
 
 FORMAT = "beacon_localization/layout"
+MAX_LAYOUT_BEACONS = 10_000  # beacons a layout may hold (estimators build tables per beacon)
+MAX_LAYOUT_BYTES = 1 << 20  # YAML text of a layout: 10k beacons with MAC ids and heights take ~0.8 MB (parsing ~3 s)
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,8 @@ def layout_from_dict(data: object, source: str) -> Layout:
         raise f.error("floorplan_hash", f"YAML read the hash as the number {raw_hash!r}: quote it "
                       "(floorplan_hash: \"0123abcd...\")")
     items = f.sequence("beacons")
+    if len(items) > MAX_LAYOUT_BEACONS:
+        raise f.error("beacons", f"{len(items):,} beacons exceed the budget of {MAX_LAYOUT_BEACONS:,}")
     pos, chan, power, ids, heights = [], [], [], [], []
     for i, item in enumerate(items):
         bf = Fields(item, source, f"beacons[{i}]")
@@ -202,9 +206,17 @@ def check_ids(ids: tuple[str, ...], count: int, source: str) -> None:
 
 
 def load_layout(path: str | Path) -> Layout:
+    path = Path(path)
+    if path.is_file() and path.stat().st_size > MAX_LAYOUT_BYTES:
+        raise ConfigError(str(path), None, f"{path.stat().st_size:,} bytes exceed a layout's budget of "
+                          f"{MAX_LAYOUT_BYTES:,}")
     return layout_from_dict(read_yaml(path), str(path))
 
 
 def layout_from_yaml(text: str, source: str = "layout message") -> Layout:
+    """A layout from its YAML text (the ``layout`` topic); text over the size budget is refused before parsing."""
+    if len(text) > MAX_LAYOUT_BYTES:
+        raise ConfigError(source, None, f"{len(text):,} bytes exceed a layout's budget of {MAX_LAYOUT_BYTES:,} "
+                          f"(at most {MAX_LAYOUT_BEACONS:,} beacons)")
     return layout_from_dict(parse_yaml(text, source), source)
 

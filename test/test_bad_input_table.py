@@ -46,3 +46,27 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, name, content, args,
     except SystemExit as exc:  # argparse exits itself
         code, err = exc.code, capsys.readouterr().err
     assert_one_line_error(code, err, *words)
+
+
+def test_oversized_layouts_are_refused_before_parsing(tmp_path):
+    """A 1e5-beacon layout message (5.6 MB) once blocked a localizer for 100 s and grew it to 8 GB."""
+    import time
+
+    import pytest as _pytest
+
+    from beacon_sim.errors import ConfigError
+    from beacon_sim.layout import MAX_LAYOUT_BEACONS, layout_from_yaml, load_layout
+
+    beacons = "".join(f"- {{x: {i % 30}.5, y: {i % 20}.5}}\n" for i in range(100_000))
+    text = f"format: beacon_localization/layout\nchannels: 1\nbeacons:\n{beacons}"
+    start = time.perf_counter()
+    with _pytest.raises(ConfigError, match="budget"):
+        layout_from_yaml(text)
+    assert time.perf_counter() - start < 1.0  # refused by size, not after parsing 100k entries
+    many = "".join(f"- {{x: 1, y: 1}}\n" for _ in range(MAX_LAYOUT_BEACONS + 1))
+    with _pytest.raises(ConfigError, match="beacons"):
+        layout_from_yaml(f"channels: 1\nbeacons:\n{many}")
+    path = tmp_path / "big.yaml"
+    path.write_text(text)
+    with _pytest.raises(ConfigError, match="big.yaml"):
+        load_layout(path)
