@@ -8,10 +8,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from beacon_planner.base import check_channel_count
 from beacon_planner.nbp_text import floorplan_hash, layout_from_cells, read_nbp_layout
 from beacon_sim.errors import ConfigError
 
-from .common import (add_floorplan_arguments, add_propagation_argument, check_channel_count, load_plan_arg,
+from .common import (add_floorplan_arguments, add_propagation_argument, load_plan_arg,
                      load_profile_arg, positive_int, print_json)
 
 

@@ -10,13 +10,13 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field
 
-from beacon_planner.base import PlanRequest, failure_report, load_planners, run_planner
+from beacon_planner.base import PlanRequest, check_channel_count, failure_report, load_planners, run_planner
 from beacon_sim.errors import ConfigError
+from beacon_sim.fileio import check_output_dir
 from beacon_sim.scene import with_receiver_z
 
 from .common import (ProgressBar, add_floorplan_arguments, add_propagation_argument, add_receiver_z_argument,
-                     check_channel_count, check_output_dir, format_fields, interrupts, load_plan_arg, load_profile_arg,
-                     positive_int, print_json)
+                     format_fields, interrupts, load_plan_arg, load_profile_arg, positive_int, print_json)
 
 @dataclass
 class MethodOption:

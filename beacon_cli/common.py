@@ -5,23 +5,20 @@ import argparse
 import contextlib
 import json
 import math
-import os
 import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Callable, Iterator
 
 import numpy as np
 
-from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import plain_data
 from beacon_sim.floorplan import FloorPlan, load_floorplan
 from beacon_sim.layout import Layout, load_layout
 from beacon_sim.propagation import Profile, load_profile
-from beacon_sim.resources import DEFAULTS, KIND_DIRS, config_dir, resolve
+from beacon_sim.resources import DEFAULTS, Located, locate
 
 
 # ---- argument types ---------------------------------------------------------------------------------------------
@@ -83,34 +80,6 @@ def add_receiver_z_argument(parser: argparse.ArgumentParser) -> None:
 
 
 # ---- inputs and how output files refer to them -----------------------------------------------------------------
-@dataclass(frozen=True)
-class Located:
-    """A resolved input file; ``shipped`` is its config name when it was given by name (``office``)."""
-
-    path: Path
-    shipped: str | None = None
-
-    def reference(self, from_dir: Path) -> str:
-        """How a file in ``from_dir`` should name this input: the shipped name, else a relative path when the input
-        lies under ``from_dir`` (the pair moves together), else the absolute path."""
-        if self.shipped:
-            return self.shipped
-        target = self.path.resolve()
-        try:
-            return str(target.relative_to(Path(from_dir).resolve()))
-        except ValueError:
-            return str(target)
-
-
-def locate(value: str | os.PathLike, kind: str) -> Located:
-    """Resolve a CLI value of ``kind`` (floorplan, propagation, layout): an existing path, else a shipped name."""
-    path = resolve(value, kind)
-    text = str(value)
-    by_name = ("/" not in text and os.sep not in text and not Path(text).is_file()
-               and path.resolve().parent == (config_dir() / KIND_DIRS[kind]).resolve())
-    return Located(path, path.stem if by_name else None)
-
-
 def load_plan_arg(value: str, scale: float | None = None) -> tuple[FloorPlan, Located]:
     where = locate(value, "floorplan")
     return load_floorplan(where.path, scale=scale), where
@@ -119,14 +88,6 @@ def load_plan_arg(value: str, scale: float | None = None) -> tuple[FloorPlan, Lo
 def load_profile_arg(value: str) -> tuple[Profile, Located]:
     where = locate(value, "propagation")
     return load_profile(where.path), where
-
-
-def check_channel_count(profile: Profile, channels: int | None, flag: str = "--channels") -> None:
-    """An interference profile fixes the channel count; a different ``--channels`` is a user error, said early."""
-    fixed = getattr(profile.model, "channels", None) if profile.kind == "interference" else None
-    if channels is not None and fixed is not None and channels != fixed:
-        raise ConfigError(flag, None, f"{channels} channels, but profile {profile.name} has {fixed} (pick a profile "
-                                      f"with {channels} channels, e.g. nbp_4ch / nbp_16ch, or leave {flag} out)")
 
 
 def load_layout_arg(value: str) -> tuple[Layout, Located]:
@@ -285,13 +246,6 @@ def interrupts(progress: ProgressBar) -> Iterator[ProgressBar]:
         yield progress
     finally:
         signal.signal(signal.SIGINT, previous)
-
-
-def check_output_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(flag, None, f"{out} exists and is not a folder")
-    return out
 
 
 # ---- localizer evaluation arguments (evaluate, compare, show, replay) ---------------------------------------------

@@ -19,6 +19,14 @@ from beacon_sim.propagation import Profile
 from beacon_sim.resources import interference_profile_for
 
 
+def check_channel_count(profile: Profile, channels: int | None, flag: str = "--channels") -> None:
+    """An interference profile fixes the channel count; a different ``--channels`` is a user error, said early."""
+    fixed = getattr(profile.model, "channels", None) if profile.kind == "interference" else None
+    if channels is not None and fixed is not None and channels != fixed:
+        raise ConfigError(flag, None, f"{channels} channels, but profile {profile.name} has {fixed} (pick a profile "
+                                      f"with {channels} channels, e.g. nbp_4ch / nbp_16ch, or leave {flag} out)")
+
+
 MAX_BEACONS = 10_000  # beacons a plan may ask for: the largest real installations hold hundreds
 
 

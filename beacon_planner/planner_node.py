@@ -43,16 +43,16 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from beacon_cli.common import check_channel_count, check_output_dir, locate
 from beacon_sim.errors import ConfigError
-from beacon_sim.fileio import parse_yaml
+from beacon_sim.fileio import check_output_dir, parse_yaml
 from beacon_sim.floorplan import load_floorplan
 from beacon_sim.layout import Layout
 from beacon_sim.propagation import load_profile
+from beacon_sim.resources import locate
 from beacon_sim.ros_env import ensure_ros_environment
 from beacon_sim.ros_interface import ParamSpec, declare_parameters, latched_qos, layout_to_msg, run_node, scene_markers
 
-from .base import PlanRequest, PlanResult, load_planners, run_planner
+from .base import PlanRequest, PlanResult, check_channel_count, load_planners, run_planner
 
 from rclpy.node import Node  # noqa: E402 - after ros_interface, which prepares the ROS environment
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402

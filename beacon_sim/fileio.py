@@ -112,3 +112,10 @@ def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
         raise ConfigError(src, None, "file not found") from None
     except (OSError, ValueError, EOFError) as exc:
         raise ConfigError(src, None, f"cannot read NPZ ({exc})") from None
+
+
+def check_output_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(flag, None, f"{out} exists and is not a folder")
+    return out

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import ConfigError
@@ -57,3 +58,31 @@ def interference_profile_for(units: str) -> str:
 def shipped(kind: str) -> list[str]:
     folder = config_dir() / KIND_DIRS[kind]
     return sorted(p.stem for p in folder.glob("*.yaml")) if folder.is_dir() else []
+
+
+@dataclass(frozen=True)
+class Located:
+    """A resolved input file; ``shipped`` is its config name when it was given by name (``office``)."""
+
+    path: Path
+    shipped: str | None = None
+
+    def reference(self, from_dir: Path) -> str:
+        """How a file in ``from_dir`` should name this input: the shipped name, else a relative path when the input
+        lies under ``from_dir`` (the pair moves together), else the absolute path."""
+        if self.shipped:
+            return self.shipped
+        target = self.path.resolve()
+        try:
+            return str(target.relative_to(Path(from_dir).resolve()))
+        except ValueError:
+            return str(target)
+
+
+def locate(value: str | os.PathLike, kind: str) -> Located:
+    """Resolve a CLI value of ``kind`` (floorplan, propagation, layout): an existing path, else a shipped name."""
+    path = resolve(value, kind)
+    text = str(value)
+    by_name = ("/" not in text and os.sep not in text and not Path(text).is_file()
+               and path.resolve().parent == (config_dir() / KIND_DIRS[kind]).resolve())
+    return Located(path, path.stem if by_name else None)
