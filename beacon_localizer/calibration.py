@@ -37,7 +37,8 @@ from beacon_sim.propagation import LogDistanceModel, Profile
 from beacon_sim.radio_map import MAX_CELLS, RadioMap, save_radio_map
 from beacon_sim.validate import Fields, number_array
 
-HISTOGRAM_FORMAT = "beacon_localization/survey_histogram"
+from .knn import HISTOGRAM_FORMAT
+
 MAX_OBSERVATIONS = 20_000_000  # (point, beacon, value) triples a survey may expand to
 BAG_CELL = 0.5  # floor units: readings of a recording are pooled into survey points of this size
 MAX_GP_POINTS = 4000  # surveyed points the residual GP handles exactly (K is points x points)
@@ -517,11 +518,3 @@ def histogram_survey_dict(points: np.ndarray, beacons: list[str], bins: np.ndarr
     if metadata:
         out["metadata"] = metadata
     return out
-
-
-def read_histogram_survey(path: str | Path) -> dict:
-    """The raw mapping of a histogram survey (YAML), for tools that convert it (e.g. to fingerprint means)."""
-    data = read_yaml(path)
-    if not isinstance(data, dict) or data.get("format") != HISTOGRAM_FORMAT:
-        raise ConfigError(str(path), "format", f"expected {HISTOGRAM_FORMAT!r}")
-    return data

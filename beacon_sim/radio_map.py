@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -46,10 +47,14 @@ class RadioMap:
     def count(self) -> int:
         return len(self.ids)
 
+    @cached_property
+    def _row(self) -> dict[str, int]:
+        """Beacon id -> row of the arrays (built once: every model mean looks beacons up)."""
+        return {b: i for i, b in enumerate(self.ids)}
+
     def columns(self, ids) -> tuple[np.ndarray, np.ndarray]:
         """For beacons ``ids`` (L,): the map's row of each (-1: unknown) and a mask of the known ones."""
-        index = {b: i for i, b in enumerate(self.ids)}
-        rows = np.array([index.get(b, -1) for b in (ids or ())], dtype=np.int64)
+        rows = np.array([self._row.get(b, -1) for b in (ids or ())], dtype=np.int64)
         return rows, rows >= 0
 
     def terms(self, ids, points: torch.Tensor | None, like: torch.Tensor

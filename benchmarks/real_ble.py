@@ -83,12 +83,14 @@ def run_stream(scene, method: str, walk: dict, args, model_path: str = "") -> tu
     base, _, tracked = method.partition("+")
     config = EstimatorConfig(method=base, tracking=bool(tracked), particles=args.particles, seed=args.seed,
                              model_path=model_path, k=args.k, max_speed=args.max_speed)
-    pipeline = build_pipeline(scene, config)
-    if base == "knn":
+    if base == "knn":  # on the survey's fingerprints, which EstimatorConfig has no field for: built here, once
         from beacon_localizer.knn import FingerprintEstimator
-        pipeline = type(pipeline)(pipeline.scene, config, FingerprintEstimator(scene, k=args.k, survey=args.survey,
-                                                                               seed=args.seed),
-                                  pipeline.tracker, pipeline.schema, pipeline.build_seconds)
+        from beacon_localizer.pipeline import Pipeline
+        from beacon_sim.readings import ReadingSchema
+        estimator = FingerprintEstimator(scene, k=args.k, survey=args.survey, seed=args.seed)
+        pipeline = Pipeline(scene, config, estimator, None, ReadingSchema.for_scene(scene), 0.0)
+    else:
+        pipeline = build_pipeline(scene, config)
     stream = StreamLocalizer(pipeline, window_s=args.window, publish_rate=0.0)
     stamps, positions = [], []
     busy = 0.0
