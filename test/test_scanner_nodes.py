@@ -2,6 +2,7 @@
 vectors they came from (with and without tracking), and beacons dying mid-run do not stop the poses."""
 from __future__ import annotations
 
+import re
 import signal
 
 import numpy as np
@@ -35,6 +36,14 @@ def office(tmp_path_factory):
     plan, profile = find_floorplan("office"), find_profile(folder / "ld.yaml")
     default_layout(plan, profile, 10).save(folder / "grid.yaml")  # 4 x 2 beacons
     return folder
+
+
+def _field_start_ns(log: str) -> int:
+    """The field node's t = 0 as a stamp, from the first ``[INFO] [<wall s>] [field_node]: beacon(s) ... stopped
+    transmitting at t = <t> s`` line of its log (ROS's default console format)."""
+    match = re.search(r"\[(\d+\.\d+)\] \[[^]]*\]: beacon\(s\) .* stopped transmitting at t = ([\d.]+) s", log)
+    assert match, log
+    return int(float(match.group(1)) * 1e9 - float(match.group(2)) * 1e9)
 
 
 def _cov(msg) -> np.ndarray:
@@ -116,13 +125,24 @@ def test_beacons_dying_mid_run_do_not_stop_the_poses(ros_graph, tmp_path, office
     with NodeProcess("localizer_node", tmp_path, params={"layout": layout, "window": 1.0, "publish_rate": 5.0}) \
             as loc, NodeProcess("field_node", tmp_path, params=field_params) as field:
         assert g.wait_for_messages(rss, 20), field.output()
-        start = stamp_of(rss[0])
+        # The field's clock starts before discovery completes, so the first messages heard may come seconds in:
+        # its start, in stamps, is read back from the log line of the first death (b3, dead from the start).
+        assert g.spin_until(lambda: "stopped transmitting" in field.stderr(), 10), field.output()
+        start = _field_start_ns(field.stderr())
         # Run until the third death is 3 s behind in the stream, then a little more.
         assert g.spin_until(lambda: rss and stamp_of(rss[-1]) - start > (deaths[2] + 3.0) * 1e9, 60), field.output()
         assert loc.stop() == 0 and field.stop() == 0
     assert all(len(m.name) == 1 for m in rss)  # one reading per message
+    ids = scene.layout.beacon_ids
+    life = dict(zip(ids, FieldSimulator(scene, None, seed=seed, reception=reception).death_time))
+    # No reading from a beacon after its death (tolerance: the stamp is taken a moment after the tick's time) ...
+    for m in rss:
+        assert (stamp_of(m) - start) * 1e-9 < life[m.name[0]] + 0.05, (m.name[0], (stamp_of(m) - start) * 1e-9)
+    # ... and every beacon alive for a second after the first message heard is heard.
+    first = (stamp_of(rss[0]) - start) * 1e-9
+    must_hear = {i for i in ids if life[i] > first + 1.0}
     heard = {m.name[0] for m in rss}
-    assert "b3" not in heard and len(heard) >= 7
+    assert "b3" not in heard and must_hear <= heard and len(must_hear) >= 3, (heard, must_hear, first)
     late = [p for p in poses if stamp_of(p) > start + (deaths[2] + 1.0) * 1e9]
     assert len(late) >= 8, (len(poses), deaths[:3])  # 5 Hz for 2 s after the third death
     by_stamp = {stamp_of(t): xy_of(t) for t in truth}
