@@ -34,6 +34,9 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-pil</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <!-- The `mcap` Python library (bagio writes and recovers MCAP files with it). rosdep has no key for `mcap` itself:
+       mcap-ros2-support (pip) requires mcap>=1.6.0, so it installs mcap. -->
+  <exec_depend>mcap-ros2-support</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>

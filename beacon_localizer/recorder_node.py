@@ -7,12 +7,19 @@ Parameters (see ``config/nodes/recorder_node.yaml``):
   topic you run (e.g. ``pose_net pose_bayes``). A topic is subscribed as soon as a publisher shows up (the graph
   is polled), with that publisher's type and a QoS adapted to what the publishers offer (rosbag2's rule: reliable /
   transient-local only when every publisher offers it); the offered QoS is stored in the bag for replay.
-* ``storage`` (``mcap`` | ``sqlite3``), ``split_seconds`` (the open split is finalized this often, which bounds what
-  a SIGKILL loses), ``poll_seconds`` (graph polling period).
+* ``storage`` (``mcap`` | ``sqlite3``), ``poll_seconds`` (graph polling period).
+* ``flush_seconds`` (default 1.0): everything received is made durable this often (MCAP: the open chunk is written
+  and the file fsync'ed; sqlite3: a commit) and ``metadata.yaml`` rewritten, which bounds what a SIGKILL loses.
+* ``split_seconds`` / ``split_bytes`` (default 0 = no split: one storage file, like ``ros2 bag record``): start a
+  new storage file once the open one spans this much bag time / holds this many bytes (rosbag2's
+  ``--max-bag-duration`` / ``--max-bag-size``).
 
 Messages are written as received (raw CDR) with the middleware's reception time as the bag time (the node clock
-instead with ``use_sim_time``). SIGINT/SIGTERM finalize the bag and exit 0; SIGKILL keeps every finished split.
-Bad parameters print one line on stderr and exit 2.
+instead with ``use_sim_time``) and the publisher's source timestamp as MCAP's publish time; each topic's type hash
+is the one its publishers report, as rosbag2 records it. SIGINT/SIGTERM finalize the bag and exit 0. SIGKILL keeps
+every message received before the last flush (at most ``flush_seconds``, plus however long the executor held the
+flush timer up, is lost); the bag reads back with a warning naming the unfinished file. Bad parameters print one
+line on stderr and exit 2.
 """
 from __future__ import annotations
 
@@ -39,7 +46,9 @@ class RecorderConfig:
     output: str
     topics: tuple[str, ...]
     storage: str = "mcap"
-    split_seconds: float = 1.0
+    flush_seconds: float = 1.0
+    split_seconds: float = 0.0
+    split_bytes: int = 0
     poll_seconds: float = 0.5
 
 
@@ -66,6 +75,16 @@ def offered_qos(profile):
                     profile.liveliness_lease_duration.nanoseconds, profile.avoid_ros_namespace_conventions)
 
 
+def type_hash(infos, msgtype: str) -> str | None:
+    """The type hash every publisher of ``msgtype`` reports (rosbag2's ``type_description_hash_for_topic``): None
+    when none reports one (the bag then takes the Jazzy definition's), "" when they disagree."""
+    hashes = {str(i.topic_type_hash) for i in infos
+              if i.topic_type == msgtype and getattr(i.topic_type_hash, "version", 0) > 0}
+    if not hashes:
+        return None
+    return hashes.pop() if len(hashes) == 1 else ""
+
+
 def request_qos(offers):
     """rosbag2's ``adapt_request_to_offers``: the QoS that connects to every publisher and keeps what they give."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -77,7 +96,7 @@ def request_qos(offers):
 
 
 def _make_node_class():
-    from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterType
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
     from rclpy.node import Node
 
     from .bagio import STORAGES, SplitBagWriter
@@ -88,6 +107,7 @@ def _make_node_class():
         def __init__(self, **kwargs):
             super().__init__("recorder_node", **kwargs)
             period = FloatingPointRange(from_value=0.01, to_value=3600.0)
+            split_range = FloatingPointRange(from_value=0.0, to_value=1e9)
             self.declare_parameter("output", "", ParameterDescriptor(
                 type=ParameterType.PARAMETER_STRING, read_only=True,
                 description="bag directory to create (empty: rosbag2_<date>-<time>)"))
@@ -95,15 +115,23 @@ def _make_node_class():
                 type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True, description="topics to record"))
             self.declare_parameter("storage", "mcap", ParameterDescriptor(
                 type=ParameterType.PARAMETER_STRING, read_only=True, description="mcap or sqlite3"))
-            self.declare_parameter("split_seconds", 1.0, ParameterDescriptor(
+            self.declare_parameter("flush_seconds", 1.0, ParameterDescriptor(
                 type=ParameterType.PARAMETER_DOUBLE, read_only=True, floating_point_range=[period],
-                description="finalize the open split file this often (bounds the loss on SIGKILL)"))
+                description="make everything received durable this often (bounds the loss on SIGKILL)"))
+            self.declare_parameter("split_seconds", 0.0, ParameterDescriptor(
+                type=ParameterType.PARAMETER_DOUBLE, read_only=True, floating_point_range=[split_range],
+                description="start a new storage file after this much bag time (0: no split)"))
+            self.declare_parameter("split_bytes", 0, ParameterDescriptor(
+                type=ParameterType.PARAMETER_INTEGER, read_only=True,
+                integer_range=[IntegerRange(from_value=0, to_value=2 ** 62, step=1)],
+                description="start a new storage file at this size in bytes (0: no split)"))
             self.declare_parameter("poll_seconds", 0.5, ParameterDescriptor(
                 type=ParameterType.PARAMETER_DOUBLE, read_only=True, floating_point_range=[period],
                 description="how often the graph is polled for publishers of topics not yet recorded"))
             self.config = self._read_config()
             self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
-            self.bag = SplitBagWriter(self.config.output, self.config.storage).open()
+            self.bag = SplitBagWriter(self.config.output, self.config.storage, split_seconds=self.config.split_seconds,
+                                      split_bytes=self.config.split_bytes).open()
             self.pending = {self.resolve_topic_name(t): t for t in self.config.topics}
             self.recorded: dict[str, object] = {}
             self._ignored: set[str] = set()
@@ -111,7 +139,7 @@ def _make_node_class():
                                    f"({self.config.storage})")
             self._discover()
             self.create_timer(self.config.poll_seconds, self._discover)
-            self.create_timer(self.config.split_seconds, self.bag.flush)
+            self.create_timer(self.config.flush_seconds, self.bag.flush)
 
         def _read_config(self) -> RecorderConfig:
             get = lambda name: self.get_parameter(name).value  # noqa: E731
@@ -127,7 +155,9 @@ def _make_node_class():
                 except Exception as exc:  # rclpy raises several types for invalid names
                     raise ConfigError("topics", topic, f"invalid topic name ({exc.__class__.__name__})") from None
             return RecorderConfig(output=get("output") or default_output(), topics=topics, storage=storage,
-                                  split_seconds=float(get("split_seconds")), poll_seconds=float(get("poll_seconds")))
+                                  flush_seconds=float(get("flush_seconds")),
+                                  split_seconds=float(get("split_seconds")), split_bytes=int(get("split_bytes")),
+                                  poll_seconds=float(get("poll_seconds")))
 
         def _discover(self) -> None:
             for name in list(self.pending):
@@ -144,7 +174,7 @@ def _make_node_class():
             offers = [i.qos_profile for i in infos if i.topic_type == msgtype]
             try:
                 cls = message_class(msgtype)
-                self.bag.add_topic(name, msgtype, [offered_qos(o) for o in offers])
+                self.bag.add_topic(name, msgtype, [offered_qos(o) for o in offers], type_hash(infos, msgtype))
             except ConfigError as exc:
                 if name not in self._ignored:
                     self.get_logger().error(f"{name}: not recorded: {exc}")
@@ -159,7 +189,7 @@ def _make_node_class():
 
         def _on_message(self, topic: str, data: bytes, info: dict) -> None:
             stamp = self.get_clock().now().nanoseconds if self._use_sim_time else info["received_timestamp"]
-            self.bag.write(topic, stamp, data)
+            self.bag.write(topic, stamp, data, info.get("source_timestamp") or stamp)
 
         def close_bag(self) -> None:
             self.bag.close()

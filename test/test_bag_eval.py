@@ -136,6 +136,8 @@ def test_split_bag_from_our_writer_reads_the_same(tmp_path, capsys):
                 writer.add_topic(topic, msgtype, QOS)
             writer.write(topic, t, STORE.serialize_cdr(msg, msgtype))
             if k % 7 == 6:
+                writer.split()
+            elif k % 5 == 4:
                 writer.flush()
     assert len(writer.files) > 5
     split = run_json(capsys, bag)
@@ -173,6 +175,35 @@ def test_truncated_bag_is_a_one_line_error(tmp_path, capsys, storage, suffix):
     storage_file.write_bytes(data[: len(data) // 2])
     line = error_line(capsys, bag)
     assert str(bag) in line and "truncated or corrupt" in line
+
+
+def test_a_truncated_split_costs_only_that_split_with_one_warning(tmp_path, capsys):
+    """Four splits, the third cut short: bag-eval runs on the rest (plus what the cut file still holds) and says so
+    in one warning line naming the file."""
+    bag = tmp_path / "split"
+    messages = synthetic_messages()
+    with SplitBagWriter(bag, "mcap", chunk_size=512) as writer:
+        for k, (topic, msgtype, t, msg) in enumerate(messages):
+            if topic not in writer.topics:
+                writer.add_topic(topic, msgtype, QOS)
+            writer.write(topic, t, STORE.serialize_cdr(msg, msgtype))
+            if k % 20 == 19:
+                writer.split()
+    assert len(writer.files) == 4
+    damaged = bag / writer.files[2].path
+    data = damaged.read_bytes()
+    damaged.write_bytes(data[: len(data) * 3 // 5])
+    code = main(["bag-eval", str(bag), "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warning: ") and str(damaged) in lines[0], err
+    report = json.loads(out)
+    full = run_json(capsys, write_bag(tmp_path / "single"))
+    assert 0 < report["/pose_a"]["count"] < full["/pose_a"]["count"] == N  # the lost poses only
+    with open_bag(bag, warn=None) as reader:
+        assert reader.topics["/ground_truth"].count < N
+        assert reader.topics["/rss"].type_hash == STORE.hash_rihs01("sensor_msgs/msg/JointState")
 
 
 def test_non_bag_paths_are_one_line_errors(tmp_path, capsys):

@@ -12,6 +12,7 @@ PACKAGES = ("beacon_sim", "beacon_localizer", "beacon_planner", "beacon_cli")
 IMPORT_KEYS = {
     "numpy": "python3-numpy", "torch": "python3-torch", "shapely": "python3-shapely", "scipy": "python3-scipy",
     "yaml": "python3-yaml", "matplotlib": "python3-matplotlib", "PIL": "python3-pil", "rosbags": "python3-rosbags-pip",
+    "mcap": "mcap-ros2-support",  # no rosdep key for mcap itself; mcap-ros2-support (pip) requires mcap>=1.6.0
     "pytest": "python3-pytest",
 }
 ROS_PACKAGES = {"rclpy", "std_msgs", "geometry_msgs", "sensor_msgs", "nav_msgs", "visualization_msgs", "diagnostic_msgs",
@@ -20,8 +21,8 @@ ROS_PACKAGES = {"rclpy", "std_msgs", "geometry_msgs", "sensor_msgs", "nav_msgs",
 # Keys of ros/rosdistro rosdep/python.yaml this package uses (checked against rosdistro of 2026-08-22); a key
 # outside this list makes `rosdep install` fail, as `python3-rosbags` did.
 ROSDEP_PYTHON_KEYS = {"python3-numpy", "python3-torch", "python3-shapely", "python3-scipy", "python3-yaml",
-                      "python3-matplotlib", "python3-pil", "python3-rosbags-pip", "python3-pytest",
-                      "python3-pytest-timeout"}
+                      "python3-matplotlib", "python3-pil", "python3-rosbags-pip", "mcap-ros2-support",
+                      "python3-pytest", "python3-pytest-timeout"}
 STDLIB_EXTRA = {"__future__"}
 OPTIONAL = {"apsw"}  # rosbags' own sqlite3 dependency, imported only to catch its errors (guarded)
 
@@ -78,7 +79,7 @@ def test_test_imports_and_pytest_plugins_are_declared():
 
 def test_declared_python_keys_are_rosdep_keys():
     deps = declared()
-    keys = {k for tag in deps.values() for k in tag if k.startswith("python3-")}
+    keys = {k for tag in deps.values() for k in tag if k not in ROS_PACKAGES}  # python3-* and pip-only keys alike
     unknown = keys - ROSDEP_PYTHON_KEYS
     assert not unknown, f"not rosdep keys: {sorted(unknown)}"
     assert keys == ROSDEP_PYTHON_KEYS, f"keys in the list but not declared: {sorted(ROSDEP_PYTHON_KEYS - keys)}"

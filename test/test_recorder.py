@@ -2,19 +2,25 @@
 
 The publisher is this file run as a script (``python test_recorder.py publish ...``): it publishes rss /
 ground_truth / pose topics at a fixed rate plus a latched layout and logs every message it sent, so the tests can
-check the bag holds exactly those messages, in order, without gaps. Bags are read back with ``rosbags`` directly.
+check the bag holds exactly those messages, in order, without gaps. Complete bags are read back with ``rosbags``
+directly (an independent reader); bags a SIGKILL left unfinished with ``beacon_localizer.bagio.open_bag`` (rosbags
+refuses an MCAP file without footer, as rosbag2 would until ``ros2 bag reindex``).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import shutil
 import signal
+import sqlite3
+import struct
 import subprocess
 import sys
 import time
 import uuid
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -93,6 +99,74 @@ def read_bag(bag: Path, ns: str = "") -> tuple[dict, list[tuple[str, int, bytes]
         return conns, [(name(c.topic), t, bytes(d)) for c, t, d in reader.messages()]
 
 
+def read_killed_bag(bag: Path, ns: str = "") -> tuple[dict, list[tuple[str, int, bytes]], list[str]]:
+    """Like :func:`read_bag` through ``open_bag`` (which recovers unfinished files), plus its warning lines."""
+    from beacon_localizer.bagio import open_bag
+
+    def name(topic: str) -> str:
+        assert topic.startswith(ns + "/"), topic
+        return topic[len(ns):]
+
+    with open_bag(bag, warn=None) as reader:
+        conns = {name(t.name): SimpleNamespace(msgtype=t.msgtype, msgcount=t.count,
+                                               ext=SimpleNamespace(offered_qos_profiles=list(t.offered_qos)))
+                 for t in reader.topics.values()}
+        return conns, [(name(m.topic), m.timestamp, m.data) for m in reader.messages()], reader.warnings
+
+
+def real_type_hash(msgtype: str) -> str:
+    """The RIHS01 hash rosidl generated for ``msgtype`` (share/<pkg>/msg/<Type>.json of the installed package)."""
+    from ament_index_python.packages import get_package_share_directory
+    pkg, kind, name = msgtype.split("/")
+    info = json.loads((Path(get_package_share_directory(pkg)) / kind / f"{name}.json").read_text())
+    return next(h["hash_string"] for h in info["type_hashes"] if h["type_name"] == msgtype)
+
+
+def mcap_records(path: Path) -> list[tuple[int, bytes]]:
+    """(opcode, body) of the top-level records of an MCAP file (a plain reading of the MCAP spec, independent of
+    the code under test); stops at the end of the file or at a record cut short."""
+    data = path.read_bytes()
+    assert data[:8] == b"\x89MCAP0\r\n"
+    out, at = [], 8
+    while at + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, at)
+        if at + 9 + length > len(data):
+            break
+        out.append((opcode, data[at + 9:at + 9 + length]))
+        at += 9 + length
+    return out
+
+
+def mcap_string(body: bytes, at: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", body, at)
+    return body[at + 4:at + 4 + n].decode(), at + 4 + n
+
+
+def mcap_string_map(body: bytes, at: int) -> dict[str, str]:
+    (n,) = struct.unpack_from("<I", body, at)
+    at, end, out = at + 4, at + 4 + n, {}
+    while at < end:
+        key, at = mcap_string(body, at)
+        out[key], at = mcap_string(body, at)
+    return out
+
+
+def mcap_channels_and_metadata(path: Path) -> tuple[dict[str, dict[str, str]], list[dict]]:
+    """Channel topic -> channel metadata, and the ``rosbag2`` metadata records' serialized_metadata (parsed)."""
+    import yaml
+    channels, metadata = {}, []
+    for opcode, body in mcap_records(path):
+        if opcode == 0x04:  # Channel: id, schema id, topic, message encoding, metadata
+            topic, at = mcap_string(body, 4)
+            _, at = mcap_string(body, at)
+            channels[topic] = mcap_string_map(body, at)
+        elif opcode == 0x0C:  # Metadata: name, metadata
+            name, at = mcap_string(body, 0)
+            if name == "rosbag2":
+                metadata.append(yaml.safe_load(mcap_string_map(body, at)["serialized_metadata"]))
+    return channels, metadata
+
+
 def published(log: Path) -> list[dict]:
     path = log.with_suffix(".jsonl")
     lines = path.read_text().splitlines() if path.exists() else []
@@ -129,12 +203,13 @@ def recorded_content(topic: str, msg):
     return stamp, round(pose.position.x, 9)
 
 
-def check_bag_against_publisher(bag: Path, pub_log: Path, ns: str):
+def check_bag_against_publisher(bag: Path, pub_log: Path, ns: str, messages=None):
     """Every recorded message is one the publisher sent, per topic in order with no gap or duplicate; returns the
-    connections and, per topic, the publisher-log entries of the recorded messages."""
+    connections and, per topic, the publisher-log entries of the recorded messages. ``messages``: (connections,
+    messages) already read (default: :func:`read_bag`)."""
     from rosbags.typesys import Stores, get_typestore
     store = get_typestore(Stores.ROS2_JAZZY)
-    conns, messages = read_bag(bag, ns)
+    conns, messages = read_bag(bag, ns) if messages is None else messages
     sent: dict[str, list[dict]] = {}
     for entry in published(pub_log):
         sent.setdefault(entry["topic"], []).append(entry)
@@ -166,67 +241,126 @@ def ns() -> str:
 # ------------------------------------------------------------------------------------------------ tests
 
 
+SUFFIX = {"mcap": ".mcap", "sqlite3": ".db3"}
+
+
+def string_payloads(n: int, pad: int = 0) -> list[bytes]:
+    from beacon_localizer.bagio import typestore
+    store = typestore()
+    return [store.serialize_cdr(store.types["std_msgs/msg/String"](data=f"m{i}" + "x" * pad), TYPES["/layout"])
+            for i in range(n)]
+
+
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
-def test_split_writer_on_disk_is_always_a_valid_bag(tmp_path, storage):
-    """What a SIGKILL would leave at each point: the finished splits only, described by a valid metadata.yaml."""
+def test_writer_on_disk_is_always_a_valid_bag(tmp_path, storage):
+    """What a SIGKILL would leave at each point (a copy of the bag directory taken while the writer is open): a
+    metadata.yaml naming the one storage file, and every message written before the last flush, no more."""
+    import yaml
     from beacon_localizer.bagio import SplitBagWriter, make_qos
-    from rosbags.typesys import Stores, get_typestore
-    store = get_typestore(Stores.ROS2_JAZZY)
-    T = store.types
+    from beacon_sim.errors import ConfigError
     bag = tmp_path / "bag"
-    writer = SplitBagWriter(bag, storage).open()
-    assert read_bag(bag) == ({}, [])  # killed before anything: empty but readable
+    storage_file = f"bag_0{SUFFIX[storage]}"
+
+    def killed_copy(name: str) -> Path:
+        copy = tmp_path / name
+        shutil.copytree(bag, copy)
+        return copy
+
+    writer = SplitBagWriter(bag, storage, fsync=False).open()
+    with pytest.raises(ConfigError, match="truncated or corrupt"):  # killed before any message: nothing to read
+        read_killed_bag(killed_copy("k0"))
     writer.add_topic("/layout", TYPES["/layout"], [make_qos(3, 0, 1, 1, 2 ** 63 - 1, 2 ** 63 - 1, 1, 2 ** 63 - 1)])
-    payload = [store.serialize_cdr(T["std_msgs/msg/String"](data=f"m{i}"), TYPES["/layout"]) for i in range(7)]
+    payload = string_payloads(7)
     for i in range(3):
         writer.write("/layout", 100 + i, payload[i])
-    assert writer.flush() and not writer.flush()  # nothing new: no empty split
+    assert writer.flush() and not writer.flush()  # nothing new: nothing to do
     for i in range(3, 7):
         writer.write("/layout", 100 + i, payload[i])
-    conns, messages = read_bag(bag)  # the open split (m3..m6) is not in the bag yet
-    assert [d for _, _, d in messages] == payload[:3] and conns["/layout"].msgcount == 3
+    killed = killed_copy("k1")
+    conns, messages, warnings = read_killed_bag(killed)  # m3..m6 came after the last flush
+    assert [(t, d) for _, t, d in messages] == [(100 + i, payload[i]) for i in range(3)]
+    assert len(warnings) == 1 and str(killed / storage_file) in warnings[0] and "3 message(s)" in warnings[0]
+    meta = yaml.safe_load((killed / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["relative_file_paths"] == [storage_file] and meta["message_count"] == 3
+    assert meta["ros_distro"] == "jazzy"
+    assert writer.flush()
+    conns, messages, warnings = read_killed_bag(killed_copy("k2"))
+    assert [d for _, _, d in messages] == payload and len(warnings) == 1
     writer.close()
-    conns, messages = read_bag(bag)
+    conns, messages = read_bag(bag)  # the finished bag, read by rosbags
     assert [(t, d) for _, t, d in messages] == [(100 + i, p) for i, p in enumerate(payload)]
     assert conns["/layout"].ext.offered_qos_profiles[0].durability.name == "TRANSIENT_LOCAL"
-    assert len(writer.files) == 2 and not (bag / ".open").exists()
+    assert sorted(p.name for p in bag.iterdir()) == sorted([storage_file, "metadata.yaml"])  # no WAL left behind
+    assert read_killed_bag(bag)[2] == []  # a finished bag reads without warning
 
 
-def test_reading_a_killed_bag_removes_its_empty_staging_folder_only(tmp_path):
-    """A SIGKILL between splits leaves an empty .open/ (with an empty split folder): the next read removes it. A
-    staging folder with a file (a split being written) is left alone."""
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_truncated_split_is_read_with_one_warning_and_costs_only_itself(tmp_path, storage):
     from beacon_localizer.bagio import SplitBagWriter, open_bag
     bag = tmp_path / "bag"
-    SplitBagWriter(bag, "mcap").open().close()
-    (bag / ".open" / "bag_1").mkdir(parents=True)
-    with open_bag(bag) as reader:
-        assert reader.topics == {}
-    assert not (bag / ".open").exists()
-    (bag / ".open" / "bag_1").mkdir(parents=True)
-    (bag / ".open" / "bag_1" / "bag_1_0.mcap").write_bytes(b"partial")
-    with open_bag(bag):
-        pass
-    assert (bag / ".open" / "bag_1" / "bag_1_0.mcap").exists()
+    payload = string_payloads(180, pad=40)
+    with SplitBagWriter(bag, storage, fsync=False, chunk_size=1024) as writer:
+        writer.add_topic("/layout", TYPES["/layout"])
+        for i, p in enumerate(payload):
+            writer.write("/layout", 1000 + i, p)
+            if i % 60 == 59:
+                writer.split()
+    assert [f.path for f in writer.files] == [f"bag_{k}{SUFFIX[storage]}" for k in range(3)]
+    damaged = bag / writer.files[1].path
+    data = damaged.read_bytes()
+    damaged.write_bytes(data[: len(data) * 2 // 3])
+    lines: list[str] = []
+    with open_bag(bag, warn=lines.append) as reader:
+        got = [(m.timestamp, m.data) for m in reader.messages()]
+        got_again = [m.data for m in reader.messages()]
+    assert len(lines) == 1 and str(damaged) in lines[0], lines  # once, naming the file
+    assert [d for _, d in got] == got_again
+    first, last = [(1000 + i, p) for i, p in enumerate(payload[:60])], [(1120 + i, p) for i, p in
+                                                                      enumerate(payload[120:])]
+    assert got[:60] == first and got[-60:] == last  # the other splits: every message
+    salvaged = got[60:-60]
+    assert salvaged == [(1060 + i, p) for i, p in enumerate(payload[60:60 + len(salvaged)])]  # nothing invented
+    if storage == "mcap":
+        assert len(salvaged) >= 20, len(salvaged)  # every complete chunk before the cut
 
+
+def test_verbs_that_read_bags_exit_2_with_one_line_when_nothing_is_readable(tmp_path, capsys):
+    from beacon_cli.main import main
+    from beacon_localizer.bagio import SplitBagWriter
+    bag = tmp_path / "bag"
+    with SplitBagWriter(bag, "mcap", fsync=False) as writer:
+        writer.add_topic("/rss", TYPES["/layout"])
+        for i, p in enumerate(string_payloads(50)):
+            writer.write("/rss", 1000 + i, p)
+    storage_file = bag / "bag_0.mcap"
+    storage_file.write_bytes(storage_file.read_bytes()[:40])  # the header and no more
+    for args in (["bag-eval", str(bag)], ["play", str(bag)], ["replay", str(bag), "--csv", str(tmp_path / "p.csv")],
+                 ["bag-eval", str(storage_file)]):
+        code = main(args)
+        err = capsys.readouterr().err
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and "truncated or corrupt" in lines[0], (args, err)
+        assert "Traceback" not in err
 
 
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_records_live_run_and_stops_cleanly_on_sigint(ros_env, ns, storage):
+    """Default settings, as ``ros2 bag record``: one storage file for the whole run, rosbag2 Jazzy's metadata."""
     import yaml
     from rosbags.interfaces import QosDurability, QosReliability
     bag, rec_log, pub_log = ros_env / "run", ros_env / "recorder.log", ros_env / "publisher.log"
-    rec = recorder(ns, bag, rec_log, "-p", f"storage:={storage}", "-p", "split_seconds:=0.5")
+    rec = recorder(ns, bag, rec_log, "-p", f"storage:={storage}")
     try:
         # Topics appear only after the recorder runs: it must find them by polling the graph.
         wait_until(lambda: (bag / "metadata.yaml").exists(), 20, "the recorder to start", rec, logs=[rec_log])
     except AssertionError:
         finish(rec)
         raise
-    pub = publisher(ns, pub_log, count=30)
+    pub = publisher(ns, pub_log, count=60)  # 3 s at 20 Hz
     try:
         assert pub.wait(60) == 0, pub_log.read_text()
-        expected = 4 * 30 + 1  # rss, ground_truth, pose, pose_net + the latched layout
+        expected = 4 * 60 + 1  # rss, ground_truth, pose, pose_net + the latched layout
         wait_until(lambda: metadata_count(bag) == expected, 20, "every message in the bag's metadata", rec,
                    logs=[rec_log])
     finally:
@@ -234,22 +368,49 @@ def test_records_live_run_and_stops_cleanly_on_sigint(ros_env, ns, storage):
         finish(pub)
 
     conns, recorded = check_bag_against_publisher(bag, pub_log, ns)
-    assert {t: len(v) for t, v in recorded.items()} == {"/rss": 30, "/ground_truth": 30, "/pose": 30,
-                                                         "/pose_net": 30, "/layout": 1}
+    assert {t: len(v) for t, v in recorded.items()} == {"/rss": 60, "/ground_truth": 60, "/pose": 60,
+                                                         "/pose_net": 60, "/layout": 1}
     # Offered QoS as the publishers reported it: reliable everywhere, the layout latched.
     for topic, conn in conns.items():
         (qos,) = conn.ext.offered_qos_profiles
         assert qos.reliability == QosReliability.RELIABLE
         assert qos.durability == (QosDurability.TRANSIENT_LOCAL if topic == "/layout" else QosDurability.VOLATILE)
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    assert meta["version"] == 9 and meta["storage_identifier"] == storage
-    files = meta["relative_file_paths"]
-    assert len(files) >= 2, "the recorder should have rolled over to new split files"
-    assert [f["path"] for f in meta["files"]] == files
+    assert meta["version"] == 9 and meta["storage_identifier"] == storage and meta["ros_distro"] == "jazzy"
+    storage_file = f"run_0{SUFFIX[storage]}"
+    assert meta["relative_file_paths"] == [storage_file], "no split by default"
+    assert [f["path"] for f in meta["files"]] == [storage_file]
     assert sum(f["message_count"] for f in meta["files"]) == meta["message_count"] == expected
     assert {e["topic_metadata"]["name"]: e["message_count"] for e in meta["topics_with_message_count"]} == \
         {ns + t: len(v) for t, v in recorded.items()}
-    assert sorted(p.name for p in bag.iterdir()) == sorted(files + ["metadata.yaml"])  # staging area removed
+    hashes = {e["topic_metadata"]["name"][len(ns):]: e["topic_metadata"]["type_description_hash"]
+              for e in meta["topics_with_message_count"]}
+    assert hashes == {t: real_type_hash(TYPES[t]) for t in recorded}
+    assert sorted(p.name for p in bag.iterdir()) == sorted([storage_file, "metadata.yaml"])  # no WAL left behind
+
+    # Inside the storage file, where rosbag2 Jazzy puts them: the type hash per topic, ros_distro in the metadata.
+    if storage == "mcap":
+        from rosbags.rosbag2.storage_mcap import McapReader
+        channels, records = mcap_channels_and_metadata(bag / storage_file)
+        assert {t[len(ns):]: c["topic_type_hash"] for t, c in channels.items()} == hashes
+        assert all(yaml.safe_load(c["offered_qos_profiles"]) for c in channels.values())
+        assert len(records) == 2 and all(r["ros_distro"] == "jazzy" for r in records)  # at open and at close
+        assert records[-1]["message_count"] == expected
+        reader = McapReader(bag / storage_file)  # rosbags reads the same channel metadata from the summary
+        reader.open()
+        try:
+            found = {c.topic[len(ns):]: mcap_string_map(struct.pack("<I", len(c.metadata)) + c.metadata, 0)
+                     for c in reader.channels.values()}
+        finally:
+            reader.close()
+        assert {t: m["topic_type_hash"] for t, m in found.items()} == hashes
+    else:
+        with sqlite3.connect(bag / storage_file) as db:
+            assert db.execute("SELECT schema_version, ros_distro FROM schema").fetchall() == [(4, "jazzy")]
+            topics = dict(db.execute("SELECT name, type_description_hash FROM topics").fetchall())
+            assert {t[len(ns):]: h for t, h in topics.items()} == hashes
+            stored = [yaml.safe_load(m) for (m,) in db.execute("SELECT metadata FROM metadata ORDER BY id")]
+            assert stored[-1]["ros_distro"] == "jazzy" and stored[-1]["message_count"] == expected
 
     # The recording evaluates: the publisher's poses are off by exactly 0.3 (pose) and 0.4 (pose_net).
     from beacon_cli.cmd_bag_eval import evaluate_bag
@@ -257,7 +418,7 @@ def test_records_live_run_and_stops_cleanly_on_sigint(ros_env, ns, storage):
     assert set(reports) == {f"{ns}/pose", f"{ns}/pose_net"}
     for topic, offset in (("/pose", 0.3), ("/pose_net", 0.4)):
         r = reports[ns + topic]
-        assert r.errors.count == 30 and r.dropped == 0 and r.unmatched == 0
+        assert r.errors.count == 60 and r.dropped == 0 and r.unmatched == 0
         assert r.errors.rmse == pytest.approx(offset, abs=1e-9) and r.errors.max == pytest.approx(offset, abs=1e-9)
         assert r.coverage95 == 1.0  # sigma 0.2: d^2 = 2.25 and 4 < 5.99
         assert -1000.0 < r.latency_median_ms < 1000.0  # pose and rss leave the publisher together
@@ -266,12 +427,15 @@ def test_records_live_run_and_stops_cleanly_on_sigint(ros_env, ns, storage):
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("storage,sig", [("mcap", signal.SIGINT), ("sqlite3", signal.SIGTERM)])
 def test_interrupt_mid_write_keeps_everything_up_to_the_signal(ros_env, ns, storage, sig):
+    """With ``split_seconds`` (rosbag2's --max-bag-duration) the recording rolls over to new files."""
+    import yaml
     bag, rec_log, pub_log = ros_env / "run", ros_env / "recorder.log", ros_env / "publisher.log"
-    rec = recorder(ns, bag, rec_log, "-p", f"storage:={storage}", "-p", "split_seconds:=0.3")
+    rec = recorder(ns, bag, rec_log, "-p", f"storage:={storage}", "-p", "split_seconds:=0.3",
+                   "-p", "flush_seconds:=0.2")
     pub = publisher(ns, pub_log, count=0, rate=100.0)
     try:
-        wait_until(lambda: metadata_count(bag) > 50, 30, "a first split", rec, pub, logs=[rec_log, pub_log])
-        time.sleep(0.17)  # land between two roll-overs rather than right after one
+        wait_until(lambda: metadata_count(bag) > 50, 30, "a first flush", rec, pub, logs=[rec_log, pub_log])
+        time.sleep(0.6)
         sent_at_signal = len([e for e in published(pub_log) if e["topic"] == "/rss"])
         assert finish(rec, sig) == 0, rec_log.read_text()
     finally:
@@ -281,28 +445,42 @@ def test_interrupt_mid_write_keeps_everything_up_to_the_signal(ros_env, ns, stor
     last_index = recorded["/rss"][-1]["i"]
     # Only messages still in flight when the signal came may be missing (generous bound for a loaded machine).
     assert last_index >= sent_at_signal - 1 - 25, (last_index, sent_at_signal)
-    assert recorded["/layout"] and len(recorded["/rss"]) >= 10  # the first split alone held > 50 messages
+    assert recorded["/layout"] and len(recorded["/rss"]) >= 10
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert len(meta["relative_file_paths"]) >= 2, "split_seconds should have rolled over to new files"
+    assert sorted(p.name for p in bag.iterdir()) == sorted(meta["relative_file_paths"] + ["metadata.yaml"])
 
 
 @pytest.mark.timeout(90)
-def test_sigkill_keeps_every_finished_split(ros_env, ns):
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_sigkill_keeps_everything_up_to_the_last_flush(ros_env, ns, storage):
+    """No split (the default): the one storage file is unfinished after a SIGKILL, yet every message up to the last
+    flush reads back (one warning naming the file), gap-free, and at most about flush_seconds is lost."""
     bag, rec_log, pub_log = ros_env / "run", ros_env / "recorder.log", ros_env / "publisher.log"
-    split = 0.3
-    rec = recorder(ns, bag, rec_log, "-p", f"split_seconds:={split}")
+    flush = 0.5
+    rec = recorder(ns, bag, rec_log, "-p", f"storage:={storage}", "-p", f"flush_seconds:={flush}")
     pub = publisher(ns, pub_log, count=0, rate=100.0)
     try:
-        wait_until(lambda: metadata_count(bag) > 50, 30, "a first split", rec, pub, logs=[rec_log, pub_log])
-        time.sleep(0.5)
+        wait_until(lambda: metadata_count(bag) > 50, 30, "a first flush", rec, pub, logs=[rec_log, pub_log])
+        time.sleep(1.2)
+        flushed = metadata_count(bag)  # metadata.yaml describes the bag as of the last flush
         rec.kill()
         killed_at = time.time_ns()
         rec.wait(10)
     finally:
         finish(rec)
         finish(pub)
-    _, recorded = check_bag_against_publisher(bag, pub_log, ns)
+    storage_file = bag / f"run_0{SUFFIX[storage]}"
+    assert sorted(p.name for p in bag.iterdir() if not p.name.endswith(("-wal", "-shm"))) == \
+        sorted([storage_file.name, "metadata.yaml"])
+    conns, messages, warnings = read_killed_bag(bag, ns)
+    assert len(warnings) == 1 and str(storage_file) in warnings[0], warnings
+    _, recorded = check_bag_against_publisher(bag, pub_log, ns, messages=(conns, messages))
+    assert len(messages) >= flushed > 50, (len(messages), flushed)
+    assert recorded["/layout"]
     last = recorded["/rss"][-1]["stamp"]
-    # SIGKILL loses the open split: about split_seconds, plus scheduling slack on a loaded machine.
-    assert killed_at - last < (split + 1.5) * 1e9, (killed_at - last) / 1e9
+    # SIGKILL loses what came after the last flush: about flush_seconds, plus scheduling slack on a loaded machine.
+    assert killed_at - last < (flush + 1.5) * 1e9, (killed_at - last) / 1e9
 
 
 @pytest.mark.timeout(60)

@@ -9,7 +9,12 @@
     topics: [rss, ground_truth, pose, layout, odom]
     # mcap (rosbag2's default) or sqlite3.
     storage: mcap
-    # The open split file is finalized this often: a SIGKILL loses at most this much (SIGINT/SIGTERM lose nothing).
-    split_seconds: 1.0
+    # Everything received is made durable this often (MCAP chunk written + fsync; sqlite3 commit) and metadata.yaml
+    # rewritten: a SIGKILL loses at most about this much (SIGINT/SIGTERM lose nothing).
+    flush_seconds: 1.0
+    # Splitting, as rosbag2's --max-bag-duration / --max-bag-size: 0 (the default, like `ros2 bag record`) keeps the
+    # whole recording in one storage file; otherwise a new file starts after this much bag time / at this size.
+    split_seconds: 0.0
+    split_bytes: 0
     # How often the graph is polled for publishers of topics not yet recorded.
     poll_seconds: 0.5
