@@ -35,10 +35,10 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "field_node = beacon_sim.field_node:main",
-            "planner_node = beacon_planner.planner_node:main",
-            "localizer_node = beacon_localizer.localizer_node:main",
-            "recorder_node = beacon_localizer.recorder_node:main",
+            "field_node = beacon_sim:field_node_main",
+            "planner_node = beacon_planner:planner_node_main",
+            "localizer_node = beacon_localizer:localizer_node_main",
+            "recorder_node = beacon_localizer:recorder_node_main",
             "beacon = beacon_cli.main:main",
         ],
     },

@@ -59,7 +59,7 @@ class GraphSpec:
 def entry_points() -> dict[str, str]:
     """Console scripts of this package: name -> 'module:function'."""
     found = {ep.name: ep.value for ep in metadata.entry_points(group="console_scripts")
-             if ep.value.split(".")[0] in ("beacon_sim", "beacon_planner", "beacon_localizer", "beacon_cli")}
+             if re.split(r"[.:]", ep.value)[0] in ("beacon_sim", "beacon_planner", "beacon_localizer", "beacon_cli")}
     return found
 
 
@@ -146,18 +146,12 @@ class RunningNode:
 
 
 def node_program(module: str, func: str) -> str:
-    """The ``python -c`` program that runs node entry point ``module:func`` under the launcher.
-
-    A stop that arrives before the node has its own handling (importing its modules, before rclpy.init; slow under
-    CPU load) is a clean stop, not a traceback. During the imports SIGINT only sets a flag: a KeyboardInterrupt raised
-    inside a callback there (importlib's module-lock weakref callbacks) is printed and swallowed ("Exception ignored
-    in"), and the node ran on as if never stopped. SIGUSR1 prints every thread's stack into the log: the launcher
-    sends it to a node that ignored SIGINT for the whole grace period, before escalating."""
-    return (f"import faulthandler, signal, sys\nfaulthandler.register(signal.SIGUSR1, all_threads=True)\n"
-            f"stopped = []\nsignal.signal(signal.SIGINT, lambda *_: stopped.append(True))\n"
-            f"from {module} import {func}\n"
-            f"try:\n    signal.signal(signal.SIGINT, signal.default_int_handler)\n"
-            f"    code = 0 if stopped else {func}()\nexcept KeyboardInterrupt:\n    code = 0\nsys.exit(code)")
+    """The ``python -c`` program that runs node entry point ``module:func`` under the launcher: through
+    :func:`beacon_sim.ros_env.run_entry_point`, as the console scripts do (a stop during the imports is a clean,
+    immediate stop; SIGUSR1 prints every thread's stack into the log: the launcher sends it to a node that ignored
+    SIGINT for the whole grace period, before escalating). The first line covers the interpreter's own start."""
+    return ("import os, signal\nfor s in (signal.SIGINT, signal.SIGTERM):\n    signal.signal(s, lambda *_: os._exit(0))\n"
+            f"from beacon_sim.ros_env import run_entry_point\nrun_entry_point({module!r}, {func!r})")
 
 
 class Launcher:

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 import tempfile
 import threading
 import time
@@ -49,8 +48,9 @@ from beacon_sim.floorplan import load_floorplan
 from beacon_sim.layout import Layout
 from beacon_sim.propagation import load_profile
 from beacon_sim.resources import locate
-from beacon_sim.ros_env import ensure_ros_environment
-from beacon_sim.ros_interface import ParamSpec, declare_parameters, latched_qos, layout_to_msg, run_node, scene_markers
+from beacon_sim.ros_env import ensure_ros_environment, run_entry_point
+from beacon_sim.ros_interface import (ParamSpec, declare_parameters, latched_qos, layout_to_msg,
+                                      run_node, scene_markers)
 
 from .base import PlanRequest, PlanResult, check_channel_count, load_planners, run_planner
 
@@ -565,8 +565,20 @@ class PlannerNode(Node):
         self.diag_pub.publish(msg)
 
     # ---- shutdown ----
+    def on_stop(self) -> None:
+        """Called by run_node after the stop signal, before destroy: stop the run, then the last /diagnostics
+        (the run aborted, with its checkpoint, or finished)."""
+        self._abort_current()
+        self.publish_diagnostics()
+
     def destroy_node(self) -> None:
-        """Abort the running planner (at its next progress report) and wait up to ``shutdown_timeout`` s."""
+        self._abort_current()
+        super().destroy_node()
+
+    def _abort_current(self) -> None:
+        """Abort the running planner (at its next progress report) and wait up to ``shutdown_timeout`` s; once."""
+        if self._closing:
+            return
         self._closing = True
         run = self.current
         if run is not None:
@@ -574,7 +586,6 @@ class PlannerNode(Node):
             timeout = float(self.params["shutdown_timeout"]) if hasattr(self, "params") else 0.0
             if not run.join(timeout):
                 self.get_logger().warning(f"run {run.number} did not stop within {timeout:g} s; leaving it")
-        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:
@@ -583,4 +594,4 @@ def main(args: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_entry_point(__name__)

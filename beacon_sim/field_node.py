@@ -24,15 +24,14 @@ the ROS plumbing; the same seed and tick times give the same numbers.
 from __future__ import annotations
 
 import math
-import sys
 
 import torch
 
 from .errors import ConfigError
-from .ros_env import ensure_ros_environment
-from .ros_interface import (POSE_TYPES, ParamSpec, ThrottledWarning, declare_parameters, latched_qos,
-                            layout_from_msg, occupancy_grid, odometry_msg, pose_from_msg, pose_stamped, rss_to_msg,
-                            run_node, scene_markers, stream_qos)
+from .ros_env import ensure_ros_environment, run_entry_point
+from .ros_interface import (POSE_TYPES, ParamSpec, ThrottledWarning, declare_parameters,
+                            latched_qos, layout_from_msg, occupancy_grid, odometry_msg, pose_from_msg, pose_stamped,
+                            rss_to_msg, run_node, scene_markers, stream_qos)
 from .scene import default_layout, load_scene
 from .simulator import PUBLISH_MODES, FieldSimulator, ReceptionConfig
 from .trajectory import TrajectoryConfig, plan_trajectory
@@ -236,4 +235,4 @@ def main(args: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_entry_point(__name__)

@@ -13,7 +13,9 @@ from __future__ import annotations
 import array
 import colorsys
 import math
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
@@ -33,7 +35,8 @@ from nav_msgs.msg import OccupancyGrid, Odometry  # noqa: E402
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,  # noqa: E402
                                 SetParametersResult)
 from rclpy.exceptions import ParameterException  # noqa: E402
-from rclpy.executors import ExternalShutdownException  # noqa: E402
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
+from rclpy.signals import SignalHandlerOptions  # noqa: E402
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import ColorRGBA, Header, String  # noqa: E402
@@ -336,35 +339,83 @@ def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
 
 
 # ---- main() ----------------------------------------------------------------------------------------------------------
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+STOP_POLL_S = 0.05  # the longest wait, per round, of the main thread for a signal and of the spinner for the flag
+STOP_CALLBACK_S = 0.5  # how long a callback in progress may finish after a stop
+
+
 def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, program: str = "node") -> int:
     """Init, build the node, spin until Ctrl-C / SIGTERM / shutdown, clean up. Returns the exit status.
 
     Bad configuration (ConfigError while building, or unusable --ros-args) prints one line on stderr and returns 2,
     without a traceback; a normal stop returns 0.
+
+    The stop is ours, not rclpy's: its signal handler would shut the context down at once, so nothing could be
+    published after Ctrl-C. Here SIGINT / SIGTERM only set a flag (the executor spins on a worker thread, the main
+    thread waits for the flag); then the executor stops between callbacks (one in progress gets
+    ``STOP_CALLBACK_S``), the node's ``on_stop()`` (if it has
+    one) runs while the context is still up (last diagnostics, a final state: rmw_fastrtps publishes synchronously,
+    so a message is on the wire when ``publish`` returns; waiting for acknowledgements would take the writer's
+    heartbeat period, 3 s measured), and only then is the node destroyed
+    and the context shut down. A second signal during that cleanup is ignored; a signal while the node is still
+    being built abandons the build.
     """
     ensure_ros_environment()
     try:
-        rclpy.init(args=args)
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: BLE001 - rcl reports unusable --ros-args as RCLError/RuntimeError
         print(f"{program}: command line: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
         return 2
-    node = None
-    context = rclpy.get_default_context()
+    stop, spinning = threading.Event(), threading.Event()
+
+    def on_signal(*_) -> None:
+        stop.set()
+        if not spinning.is_set():  # still building the node: abandon the build now
+            raise KeyboardInterrupt
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}
+    node = executor = None
+    failure: list[BaseException] = []
+
+    def spin() -> None:
+        try:
+            while not stop.is_set() and rclpy.ok():
+                executor.spin_once(timeout_sec=STOP_POLL_S)
+        except ExternalShutdownException:
+            pass
+        except BaseException as exc:  # noqa: BLE001 - re-raised on the main thread
+            failure.append(exc)
+        finally:
+            stop.set()
+
     try:
         node = factory()
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spinner = threading.Thread(target=spin, name="executor", daemon=True)
+        spinner.start()
+        spinning.set()
+        while not stop.wait(STOP_POLL_S):  # short waits: a signal is handled at the next one on every platform
+            pass
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)
+        spinner.join(timeout=STOP_CALLBACK_S)  # the callback in progress finishes; the spinner sees the flag
+        if failure:
+            raise failure[0]
+        on_stop = getattr(node, "on_stop", None)
+        if on_stop is not None and rclpy.ok():
+            on_stop()
     except ConfigError as exc:
         print(f"{program}: {exc}", file=sys.stderr)
         return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except KeyboardInterrupt:
         pass
-    except Exception:
-        # rclpy's signal handling thread shuts the context down while a callback may still be running on this
-        # thread: its next publish raises "context is invalid". That is the stop arriving, not a failure.
-        if context.ok():
-            raise
     finally:
+        if executor is not None:
+            executor.shutdown(timeout_sec=0.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0

@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +25,7 @@ from builtin_interfaces.msg import Time
 from rclpy.parameter import Parameter
 from visualization_msgs.msg import Marker
 
-from ros_helpers import Graph
+from ros_helpers import Graph, ros_graph  # noqa: F401 - ros_graph: fixture
 
 STAMP = Time(sec=12, nanosec=345)
 
@@ -190,39 +192,76 @@ def test_declare_parameters_on_a_node(ros_domain):
 
 # A stop that lands while a callback runs: rclpy's signal thread shuts the context down (SIGTERM: it does only that,
 # no KeyboardInterrupt), then the callback publishes on the dead context, as field_node's timer did under CPU load.
-_STOPPED_MID_CALLBACK = '''
+_STOPPING_NODE = '''
 import os, signal, sys, time
-from beacon_sim.ros_interface import run_node
+from beacon_sim.ros_interface import exit_process, run_node
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
 class Stopping(Node):
+    """argv[1] = 'stuck': the stop arrives during a 5 s callback; 'final': on_stop publishes a last message."""
     def __init__(self):
         super().__init__("stopping")
-        self.pub = self.create_publisher(String, "chatter", 10)
-        self.create_timer(0.01, self.tick)
+        self.pub = self.create_publisher(String, "chatter", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        self.create_timer(0.05, self.tick)
+        self.ticks = 0
 
     def tick(self):
-        os.kill(os.getpid(), signal.SIGTERM)
-        deadline = time.monotonic() + 20.0
-        while self.context.ok() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        print("context ok after the stop:", self.context.ok(), flush=True)
-        self.pub.publish(String(data="late"))
+        self.ticks += 1
+        self.pub.publish(String(data=f"tick {self.ticks}"))
+        if sys.argv[1] == "stuck" and self.ticks == 5:
+            print("stuck", flush=True)
+            time.sleep(5.0)
+            self.pub.publish(String(data="late"))
 
-sys.exit(run_node(Stopping, program="stopping"))
+    def on_stop(self):
+        if sys.argv[1] == "final":
+            self.pub.publish(String(data=f"bye after {self.ticks}"))
+            print("published the last", flush=True)
+
+exit_process(run_node(Stopping, program="stopping"))
 '''
 
 
-@pytest.mark.ros
-def test_run_node_treats_a_publish_on_the_context_a_stop_shut_down_as_a_clean_stop(tmp_path, ros_domain):
+def _stopping_node(tmp_path, mode: str) -> subprocess.Popen:
     root = Path(__file__).resolve().parent.parent
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, "-c", _STOPPED_MID_CALLBACK], capture_output=True, text=True, timeout=120,
-                          cwd=tmp_path, env=env)
-    out = proc.stdout + proc.stderr
-    assert "context ok after the stop: False" in out, out  # the callback did publish on the shut-down context
+    return subprocess.Popen([sys.executable, "-c", _STOPPING_NODE, mode], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env)
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_during_a_long_callback_exits_cleanly_without_waiting_for_it(tmp_path, ros_domain, sig):
+    proc = _stopping_node(tmp_path, "stuck")
+    assert proc.stdout.readline().strip() == "stuck"
+    sent = time.monotonic()
+    proc.send_signal(sig)
+    out = proc.communicate(timeout=30)[0]
+    took = time.monotonic() - sent
+    # The callback in progress gets STOP_CALLBACK_S (0.5 s), not its 5 s; the exit itself skips the teardown.
     assert proc.returncode == 0 and "Traceback" not in out, out
+    assert took < 2.5, took
+
+
+@pytest.mark.ros
+def test_on_stop_publishes_a_last_message_that_arrives(tmp_path, ros_graph):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+    received = ros_graph.collect(String, "chatter", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    proc = _stopping_node(tmp_path, "final")
+    try:
+        assert ros_graph.wait_for_messages(received, 3), "no ticks"
+        proc.send_signal(signal.SIGINT)
+        out = proc.communicate(timeout=30)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "published the last" in out, out
+    assert ros_graph.spin_until(lambda: received[-1].data.startswith("bye"), 5), [m.data for m in received[-3:]]
+    ticks = int(received[-1].data.split()[-1])
+    assert ticks >= 3 and [m.data for m in received[-2:-1]] == [f"tick {ticks}"]  # the last tick, then the bye
 
 
 def test_live_and_replayed_poses_carry_the_same_covariance():

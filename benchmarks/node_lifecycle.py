@@ -1,0 +1,288 @@
+"""Start-up and shutdown of the nodes as real processes: first pose after process start, exit after SIGINT.
+
+Start-up (issue goal: first pose <= 3 s after process start for bayes / sbl / lse on the office floor, <= 5 s for
+net). A field node runs already (office floor: ``office_demo``, interference profile, for bayes / sbl / knn / net;
+a log-distance twin of it for lse, which needs one); each localizer is started ``--starts`` times, and the time
+from ``Popen`` to the first pose received here is recorded (imports, parameters, scene, the first build,
+discovery, the first reading). ``net`` uses a network of the ``fast`` profile trained briefly here (its latency,
+not its accuracy, matters).
+
+Shutdown (issue goal: every node exits within 1 s of SIGINT, over 20 stops, its last diagnostics flushed): each
+node (field, localizer with traffic, planner, recorder) is started and sent SIGINT at seeded random moments from
+0.2 s to 5 s after start, so stops land in the imports, the first build and the running node alike. Recorded: the
+time from the signal to the exit (p50 / p90 / max), exit codes, tracebacks, and for the localizer whether its last
+``/diagnostics`` ("stopped ...") arrived.
+
+    python benchmarks/node_lifecycle.py [--quick] [--starts N] [--stops N] [--out FILE]
+
+Prints tables and writes JSON (default ``benchmarks/results/node_lifecycle.json``). Wall-clock figures on whatever
+else the machine runs: run it alone; the JSON records the load average.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from beacon_sim.fileio import atomic_write_text  # noqa: E402
+from beacon_sim.ros_env import ensure_ros_environment  # noqa: E402
+from beacon_sim.scene import default_layout, find_floorplan, find_profile, load_scene  # noqa: E402
+
+ensure_ros_environment()
+
+import rclpy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+
+DEFAULT_OUT = ROOT / "benchmarks" / "results" / "node_lifecycle.json"
+DOMAIN_ID = 102  # outside the 1..100 the test fixtures hand out
+FIRST_POSE_GOAL_S = {"bayes": 3.0, "sbl": 3.0, "lse": 3.0, "net": 5.0}
+STOP_GOAL_S = 1.0
+
+
+def executable(name: str) -> list[str]:
+    script = Path(sys.executable).parent / name
+    return [str(script)] if script.is_file() else [sys.executable, "-c",
+                                                  f"from beacon_sim.ros_env import run_entry_point; "
+                                                  f"run_entry_point({ENTRY[name]!r})"]
+
+
+ENTRY = {"field_node": "beacon_sim.field_node", "localizer_node": "beacon_localizer.localizer_node",
+         "planner_node": "beacon_planner.planner_node", "recorder_node": "beacon_localizer.recorder_node"}
+
+
+class Listener:
+    """This process's side of the graph: collects poses and diagnostics."""
+
+    def __init__(self, domain: int):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("lifecycle_bench", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.diagnostics: list[tuple[str, str]] = []  # (status name, message)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag,
+                                      QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+
+    def _on_diag(self, msg) -> None:
+        self.diagnostics += [(s.name, s.message) for s in msg.status]
+
+    def poses(self, topic: str) -> list:
+        got: list = []
+        self.node.create_subscription(PoseWithCovarianceStamped, topic, got.append, QoSProfile(depth=100))
+        return got
+
+    def spin_until(self, condition, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.01)
+        return True
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def start(name: str, env: dict, folder: Path, tag: str, params: dict, remaps: dict | None = None) -> subprocess.Popen:
+    params_file = folder / f"{tag}.params.yaml"
+    params_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    args = executable(name) + ["--ros-args", "--params-file", str(params_file), "-r", f"__node:={tag}"]
+    for a, b in (remaps or {}).items():
+        args += ["-r", f"{a}:={b}"]
+    log = open(folder / f"{tag}.log", "wb")
+    return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env)
+
+
+def stop(proc: subprocess.Popen, timeout: float = 30.0) -> tuple[float, int]:
+    """SIGINT, wait: (seconds to exit, exit status); a process still there after ``timeout`` is killed (inf)."""
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    try:
+        code = proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return float("inf"), proc.wait()
+    return time.monotonic() - sent, code
+
+
+def summary(values: list[float]) -> dict:
+    a = np.asarray(values, dtype=float)
+    return {"n": len(a), "p50": round(float(np.percentile(a, 50)), 3), "p90": round(float(np.percentile(a, 90)), 3),
+            "max": round(float(a.max()), 3)}
+
+
+def write_ld_layout(folder: Path) -> None:
+    """office_ld.yaml: a 16-beacon grid on the office floor under the log-distance profile (for lse)."""
+    default_layout(find_floorplan("office"), find_profile("log_distance"), 16).save(folder / "office_ld.yaml")
+
+
+def train_net(folder: Path, iterations: int) -> Path:
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from localizer_latency import train_tiny_net
+    return train_tiny_net(load_scene(layout="office_demo"), folder / "net", iterations)
+
+
+def ready_after(log: Path, wall0: float) -> float:
+    """Seconds from ``wall0`` to the localizer's first INFO line (``[INFO] [<wall s>] [name]: <method> on ...``),
+    logged when its imports, scene and first build are done; nan if absent."""
+    for line in log.read_text(errors="replace").splitlines():
+        if line.startswith("[INFO] ["):
+            try:
+                return float(line.split("] [", 1)[1].split("]", 1)[0]) - wall0
+            except (IndexError, ValueError):
+                break
+    return float("nan")
+
+
+def first_poses(env: dict, folder: Path, listener: Listener, starts: int, model: Path | None, log) -> list[dict]:
+    layouts = {"bayes": "office_demo", "sbl": "office_demo", "knn": "office_demo", "lse": str(folder / "office_ld.yaml"),
+               "net": "office_demo"}
+    fields = {"office_demo": start("field_node", env, folder, "field_if", {"layout": "office_demo", "rate": 10.0},
+                                   {"rss": "rss_if", "ground_truth": "truth_if"}),
+              "ld": start("field_node", env, folder, "field_ld", {"layout": layouts["lse"], "rate": 10.0},
+                          {"rss": "rss_ld", "ground_truth": "truth_ld"})}
+    rows = []
+    try:
+        time.sleep(3.0)  # the fields are up and publishing before any localizer starts
+        for method in ("bayes", "sbl", "lse", "knn", "net"):
+            if method == "net" and model is None:
+                continue
+            times, ready = [], []
+            for i in range(starts):
+                tag = f"loc_{method}_{i}"
+                params = {"layout": layouts[method], "method": method}
+                if method == "net":
+                    params["model_path"] = str(model)
+                poses = listener.poses(f"pose_{tag}")
+                rss = "rss_ld" if method == "lse" else "rss_if"
+                t0, wall0 = time.monotonic(), time.time()
+                proc = start("localizer_node", env, folder, tag, params, {"pose": f"pose_{tag}", "rss": rss})
+                ok = listener.spin_until(lambda: poses or proc.poll() is not None, 60.0) and poses
+                times.append(time.monotonic() - t0 if ok else float("inf"))
+                stop(proc)
+                ready.append(ready_after(folder / f"{tag}.log", wall0))
+                if not ok:
+                    log(f"  {method}: no pose; log: {(folder / f'{tag}.log').read_text()[-500:]}")
+            row = {"method": method, **summary(times), "ready_p50": round(float(np.median(ready)), 3),
+                   "goal_s": FIRST_POSE_GOAL_S.get(method)}
+            row["meets_goal"] = None if row["goal_s"] is None else row["p50"] <= row["goal_s"]
+            rows.append(row)
+            goal = "" if row["goal_s"] is None else f"{row['goal_s']:>8g}"
+            meets = "" if row["meets_goal"] is None else ("  yes" if row["meets_goal"] else "  NO")
+            log(f"  {method:<8}{row['ready_p50']:>8.2f}{row['p50']:>8.2f}{row['p90']:>8.2f}{row['max']:>8.2f}{goal}{meets}")
+    finally:
+        for proc in fields.values():
+            stop(proc)
+    return rows
+
+
+def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, log) -> list[dict]:
+    rng = np.random.default_rng(seed)
+    field = start("field_node", env, folder, "traffic", {"layout": "office_demo", "rate": 10.0})
+    cases = {
+        "field_node": ("field_node", {"layout": "office_demo", "rate": 10.0}, {"rss": "rss_stop", "ground_truth":
+                                                                             "truth_stop"}),
+        "localizer_node": ("localizer_node", {"layout": "office_demo"}, {"pose": "pose_stop"}),
+        "planner_node": ("planner_node", {"floorplan": "office", "method": "grid", "output_dir": str(folder / "plans")},
+                         {"layout": "layout_stop"}),
+        "recorder_node": ("recorder_node", {"topics": ["rss", "ground_truth"]}, {}),
+    }
+    rows = []
+    try:
+        for case, (exe, params, remaps) in cases.items():
+            times, codes, tracebacks, final_diag, up_stops = [], [], 0, 0, 0
+            for i in range(count):
+                tag = f"{case.split('_')[0]}_stop_{i}"
+                p = dict(params)
+                if exe == "recorder_node":
+                    p["output"] = str(folder / "bags" / f"bag{i}")
+                delay = float(rng.uniform(0.2, 5.0))
+                listener.diagnostics.clear()
+                proc = start(exe, env, folder, tag, p, remaps)
+                listener.spin_until(lambda: False, delay)
+                up = (folder / f"{tag}.log").read_text(errors="replace")  # what it had logged when stopped
+                seconds, code = stop(proc)
+                listener.spin_until(lambda: any(m.startswith("stopped") for _, m in listener.diagnostics), 0.5)
+                out = (folder / f"{tag}.log").read_text(errors="replace")
+                times.append(seconds)
+                codes.append(code)
+                tracebacks += "Traceback" in out
+                if exe == "localizer_node" and "[INFO]" in up:  # it was running: its last diagnostics must come
+                    up_stops += 1
+                    final_diag += any(m.startswith("stopped") for _, m in listener.diagnostics)
+            row = {"node": case, **summary(times), "goal_s": STOP_GOAL_S, "exit_codes": sorted(set(codes)),
+                   "tracebacks": tracebacks}
+            row["meets_goal"] = row["max"] <= STOP_GOAL_S and row["exit_codes"] == [0] and not tracebacks
+            if case == "localizer_node":
+                row["final_diagnostics"] = f"{final_diag}/{up_stops}"
+            rows.append(row)
+            log(f"  {case:<16}{row['p50']:>8.2f}{row['p90']:>8.2f}{row['max']:>8.2f}   {row['exit_codes']}"
+                f"{row['tracebacks']:>11}  {row.get('final_diagnostics', '-'):>8}  "
+                f"{'yes' if row['meets_goal'] else 'NO'}")
+    finally:
+        stop(field)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="3 starts per method, 8 stops per node, no net")
+    ap.add_argument("--starts", type=int, default=None, help="starts per localizer method (5, quick 3)")
+    ap.add_argument("--stops", type=int, default=None, help="stops per node (20, quick 8)")
+    ap.add_argument("--net-iterations", type=int, default=None, help="training steps of the net (300; 0: no net)")
+    ap.add_argument("--domain", type=int, default=DOMAIN_ID, help="ROS_DOMAIN_ID of the runs")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the stop moments")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
+    args = ap.parse_args(argv)
+    starts = args.starts or (3 if args.quick else 5)
+    count = args.stops or (8 if args.quick else 20)
+    iterations = args.net_iterations if args.net_iterations is not None else (0 if args.quick else 300)
+    env = {**os.environ, "ROS_DOMAIN_ID": str(args.domain), "PYTHONUNBUFFERED": "1"}
+    result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                          "loadavg_1m_start": round(os.getloadavg()[0], 2)}}
+    listener = Listener(args.domain)
+    with tempfile.TemporaryDirectory(prefix="node_lifecycle_") as tmp:
+        folder = Path(tmp)
+        write_ld_layout(folder)
+        model = None
+        if iterations > 0:
+            t0 = time.perf_counter()
+            model = train_net(folder, iterations)
+            print(f"trained the net for {iterations} iterations in {time.perf_counter() - t0:.1f} s", flush=True)
+        try:
+            print(f"\nfirst pose after process start, s ({starts} starts each; a field node already publishing)")
+            print(f"  {'method':<8}{'ready':>8}{'p50':>8}{'p90':>8}{'max':>8}{'goal':>8}   (ready: p50 of the node's "
+                  f"'<method> on <floor>' log line: imports, scene and first build done)")
+            result["first_pose"] = first_poses(env, folder, listener, starts, model, lambda s: print(s, flush=True))
+            print(f"\nexit after SIGINT, s ({count} stops each, at seeded moments 0.2-5 s after start)")
+            print(f"  {'node':<16}{'p50':>8}{'p90':>8}{'max':>8}   codes  tracebacks  last diag  meets")
+            result["stop"] = stops(env, folder, listener, count, args.seed, lambda s: print(s, flush=True))
+        finally:
+            listener.close()
+    result["machine"]["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
+    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    print(f"\nwrote {args.out} (load average {result['machine']['loadavg_1m_start']} -> "
+          f"{result['machine']['loadavg_1m_end']} on {os.cpu_count()} cpus)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
