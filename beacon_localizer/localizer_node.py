@@ -21,7 +21,10 @@ impossible values) are dropped one by one, counted by cause in ``/diagnostics`` 
 rest of the message is used; ``window`` and ``publish_rate`` decide which readings make an estimate and how often
 (see that module). A new layout (topic) or a changed method / option (parameters) is built by a builder thread while
 the current estimator keeps serving, then swapped in atomically; readings that fit only the estimator being built
-(names or an RSS length of the new layout) wait for it instead of counting as malformed.
+(names or an RSS length of the new layout) wait for it instead of counting as malformed. A layout message is
+parsed and validated on the builder thread too (the executor only checks its size, ``MAX_LAYOUT_BYTES``): one that
+is too big, unparsable or invalid for the floor plan and profile is dropped, counted in ``/diagnostics``
+(``layouts_rejected_<cause>``, ``layout_error``, a WARN status) and the current estimator keeps serving.
 
 Scene: ``floorplan``, ``propagation``, ``layout``, ``receiver_z`` as :func:`beacon_sim.scene.load_scene` resolves
 them, except that an empty ``layout`` means: wait for the ``layout`` topic.
@@ -29,10 +32,9 @@ them, except that an empty ``layout`` means: wait for the ``layout`` topic.
 from __future__ import annotations
 
 import math
-import sys
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import replace
 from typing import NamedTuple
 
@@ -40,12 +42,12 @@ import numpy as np
 import torch
 
 from beacon_sim.errors import ConfigError
-from beacon_sim.layout import Layout
+from beacon_sim.layout import MAX_LAYOUT_BYTES, Layout
 from beacon_sim.readings import DROP_CAUSES, MalformedMessage, ReadingSchema
-from beacon_sim.ros_env import ensure_ros_environment
-from beacon_sim.ros_interface import (ParamSpec, ThrottledWarning, declare_parameters, latched_qos, layout_from_msg,
-                                      pose_from_msg, pose_with_covariance, rss_entries, run_node, stamp_ns,
-                                      stream_qos)
+from beacon_sim.ros_env import ensure_ros_environment, run_entry_point
+from beacon_sim.ros_interface import (ParamSpec, ThrottledWarning, declare_parameters, latched_qos,
+                                      layout_from_msg, pose_from_msg, pose_with_covariance, rss_entries, run_node,
+                                      stamp_ns, stream_qos)
 from beacon_sim.scene import Scene, load_scene
 
 from .pipeline import ESTIMATOR_FIELDS, METHODS, EstimatorConfig, Pipeline, build_pipeline, check_config
@@ -60,7 +62,9 @@ from rclpy.node import Node  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Header, String  # noqa: E402
 
-STOP_JOIN_S = 2.0  # destroy_node waits this long in all for the worker and builder threads
+LAYOUT_REJECT_CAUSES = ("oversize", "unparsable", "invalid")
+UNPARSED = object()  # the reading schema of a layout message still being parsed (any reading may fit it)
+STOP_JOIN_S = 0.5  # destroy_node waits this long in all for the worker and builder threads (a stop takes < 1 s)
 ESTIMATOR_PARAMS = ESTIMATOR_FIELDS
 STREAM_PARAMS = ("window", "publish_rate")
 
@@ -133,14 +137,18 @@ class LocalizerNode(Node):
         self.active: StreamLocalizer | None = None  # swapped whole: the worker reads it once a batch
         self._last_counts = (0, 0)  # (received, dropped) at the previous diagnostics
         self.build_error = ""
+        self.layouts_received = 0
+        self.layouts_rejected: Counter = Counter()  # by cause: oversize, unparsable, invalid
+        self.layout_error = ""  # why the newest layout message was rejected ("" once one is accepted)
         self._held: deque = deque(maxlen=p["queue_size"])  # readings waiting for the estimator being built
-        self._request: tuple[Scene, EstimatorConfig] | None = None  # latest build wanted, not yet started
-        self._building: tuple[Scene, EstimatorConfig, ReadingSchema] | None = None
+        # Latest build wanted, not yet started: a scene, or a layout message's text to parse first.
+        self._request: tuple[Scene | str, EstimatorConfig] | None = None
+        self._building: tuple[Scene | str, EstimatorConfig, ReadingSchema | object] | None = None
         self._build_cond = threading.Condition()
         check_config(scene, self.config)
-        if scene.layout is not None:
-            self._install(build_pipeline(scene, self.config))  # at start: a bad configuration exits 2
 
+        # Topics first, then the first build: discovery runs in DDS's own threads meanwhile, and readings that
+        # arrive wait in the subscription's history until the executor spins (first pose sooner after start).
         self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, "pose", stream_qos(p["queue_size"]))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", stream_qos(10))
         self.create_subscription(JointState, "rss", self.on_rss, stream_qos(p["queue_size"]))
@@ -149,6 +157,8 @@ class LocalizerNode(Node):
         self.add_on_set_parameters_callback(self.check_parameters)
         self.add_post_set_parameters_callback(self.on_parameters_set)
         self.create_timer(p["diagnostics_period"], self.publish_diagnostics)
+        if scene.layout is not None:
+            self._install(build_pipeline(scene, self.config))  # at start: a bad configuration exits 2
         for target, name in ((self._work, "localizer-worker"), (self._build_loop, "localizer-builder")):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
@@ -160,6 +170,10 @@ class LocalizerNode(Node):
                                f"{plan.units}, profile {scene.profile.name} ({scene.profile.kind}), {where}, "
                                f"window {p['window']:g} s")
 
+    def on_stop(self) -> None:
+        """Called by run_node after the stop signal, before destroy: the last /diagnostics, with the final counts."""
+        self.publish_diagnostics(final=True)
+
     def destroy_node(self):
         self._stop.set()
         if hasattr(self, "queue"):
@@ -168,8 +182,7 @@ class LocalizerNode(Node):
             with self._build_cond:
                 self._build_cond.notify_all()
         # One bound for both threads, not one each: a batch or a build in progress is abandoned (they are daemon
-        # threads and publish nothing once the context is down), and a stop under CPU load stays well inside the
-        # launcher's grace period.
+        # threads, publish nothing once the context is down, and the process exits right after).
         deadline = time.monotonic() + STOP_JOIN_S
         for thread in self._threads:
             thread.join(timeout=max(0.0, deadline - time.monotonic()))
@@ -185,16 +198,37 @@ class LocalizerNode(Node):
             self.odometry.add(stamp_ns(msg.header.stamp), pose.x, pose.y, pose.yaw)
 
     def on_layout(self, msg: String) -> None:
-        try:
-            layout: Layout = layout_from_msg(msg)
-            scene = self.base_scene.with_layout(layout)
-            check_config(scene, self.config)
-        except ConfigError as exc:
-            self.warn("layout", f"dropped a bad layout message: {exc}")
+        """Executor thread: only the size check; parsing and validation run on the builder thread (a big layout
+        must not stall the readings), the newest text replacing one not yet started."""
+        self.layouts_received += 1
+        if len(msg.data) > MAX_LAYOUT_BYTES:
+            self._reject_layout("oversize", f"{len(msg.data):,} bytes exceed a layout's budget of "
+                                            f"{MAX_LAYOUT_BYTES:,}")
             return
+        self._request_build(msg.data, self.config)
+
+    def _reject_layout(self, cause: str, reason: str) -> None:
+        self.layouts_rejected[cause] += 1
+        self.layout_error = reason
+        self.warn("layout", f"dropped a layout message ({cause}): {reason}")
+
+    def _parse_layout(self, text: str, config: EstimatorConfig) -> Scene | None:
+        """Builder thread: the scene of a layout message, or None (rejected, counted by cause)."""
+        try:
+            layout: Layout = layout_from_msg(String(data=text))
+        except ConfigError as exc:
+            self._reject_layout("unparsable", str(exc))
+            return None
+        try:
+            scene = self.base_scene.with_layout(layout)
+            check_config(scene, config)
+        except ConfigError as exc:
+            self._reject_layout("invalid", str(exc))
+            return None
+        self.layout_error = ""
         self.get_logger().info(f"new layout: {layout.count} beacons, RSS length {scene.rss_length}; building "
-                               f"{self.config.describe()}")
-        self._request_build(scene, self.config)
+                               f"{config.describe()}")
+        return scene
 
     def check_parameters(self, params) -> SetParametersResult:
         changes = {p.name: p.value for p in params if p.name in ESTIMATOR_PARAMS}
@@ -215,22 +249,29 @@ class LocalizerNode(Node):
         if not changes:
             return
         self.config = replace(self.config, **changes)
-        scene = self._current_scene()
         self.get_logger().info(f"parameters {', '.join(sorted(changes))} changed: building {self.config.describe()}")
+        with self._build_cond:  # a layout message not parsed yet is the newest layout: build that one
+            text = next((w[0] for w in (self._request, self._building) if w is not None and isinstance(w[0], str)),
+                        None)
+        if text is not None:
+            self._request_build(text, self.config)
+            return
+        scene = self._current_scene()
         if scene.layout is not None:
             self._request_build(scene, self.config)
 
     # ---- building (builder thread) ----
     def _current_scene(self) -> Scene:
-        """The scene of the newest layout: being built, else serving, else the base (no layout yet)."""
+        """The scene of the newest layout: being built, else serving, else the base (no layout yet). A layout
+        message not parsed yet does not count (its scene is not known)."""
         with self._build_cond:
-            wanted = self._request or self._building
-        if wanted is not None:
-            return wanted[0]
+            wanted = [w for w in (self._request, self._building) if w is not None and isinstance(w[0], Scene)]
+        if wanted:
+            return wanted[0][0]
         active = self.active
         return active.pipeline.scene if active is not None else self.base_scene
 
-    def _request_build(self, scene: Scene, config: EstimatorConfig) -> None:
+    def _request_build(self, scene: Scene | str, config: EstimatorConfig) -> None:
         with self._build_cond:
             self._request = (scene, config)  # replaces a request not started yet: only the newest is built
             self._build_cond.notify_all()
@@ -242,7 +283,7 @@ class LocalizerNode(Node):
         if building is not None:
             return building[2]
         if request is not None:
-            return ReadingSchema.for_scene(request[0])
+            return UNPARSED if isinstance(request[0], str) else ReadingSchema.for_scene(request[0])
         return None
 
     def _build_loop(self) -> None:
@@ -253,7 +294,19 @@ class LocalizerNode(Node):
                 if self._stop.is_set():
                     return
                 scene, config = self._request
-                self._building, self._request = (scene, config, ReadingSchema.for_scene(scene)), None
+                self._request = None
+                if isinstance(scene, str):  # a layout message's text
+                    self._building = (scene, config, UNPARSED)
+            if isinstance(scene, str):
+                scene = self._parse_layout(scene, config)
+                with self._build_cond:
+                    self._building = None if scene is None else (scene, config, ReadingSchema.for_scene(scene))
+                if scene is None:
+                    self.queue.wake()  # readings held for it go to the current estimator
+                    continue
+            else:
+                with self._build_cond:
+                    self._building = (scene, config, ReadingSchema.for_scene(scene))
             try:
                 pipeline = build_pipeline(scene, config)
             except Exception as exc:  # noqa: BLE001 - a failed build must not kill the builder: keep serving
@@ -295,9 +348,11 @@ class LocalizerNode(Node):
                 self.warn("estimate", f"estimation failed on a batch of {len(readings)}: {exc}")
 
     def _fits(self, schema: ReadingSchema | None, names, values) -> bool:
-        """The message has usable entries under ``schema``."""
+        """The message has usable entries under ``schema`` (UNPARSED: a layout being parsed, which may fit)."""
         if schema is None:
             return False
+        if schema is UNPARSED:
+            return True
         try:
             return schema.parse(names, values).present > 0
         except MalformedMessage:
@@ -345,7 +400,8 @@ class LocalizerNode(Node):
                 s.receive_ms.extend((done - o.received) * 1e3 for o in outputs)
 
     # ---- diagnostics (executor thread) ----
-    def publish_diagnostics(self) -> None:
+    def publish_diagnostics(self, final: bool = False) -> None:
+        """The periodic status; ``final``: the last one, at a stop ("stopped ...")."""
         w = self.stats.take_window()
         s = self.stats
         active = self.active
@@ -357,9 +413,13 @@ class LocalizerNode(Node):
             level, message = DiagnosticStatus.WARN, "waiting for a layout"
         elif self.build_error:
             level, message = DiagnosticStatus.WARN, f"last build failed: {self.build_error}"
+        elif self.layout_error:
+            level, message = DiagnosticStatus.WARN, f"rejected the last layout: {self.layout_error}"
         elif dropped > self._last_counts[1]:
             level, message = DiagnosticStatus.WARN, "falling behind: queue overflow dropped RSS messages"
         self._last_counts = (received, dropped)
+        if final:
+            message = f"stopped ({message})"
 
         def stat(values: list[float], fn) -> str:
             return f"{fn(values):.3f}" if values else "nan"
@@ -393,12 +453,15 @@ class LocalizerNode(Node):
             "dropped_partial_unsupported": causes.get("partial_unsupported", 0),
             "no_layout": s.no_layout, "failed": s.failed, "batches": s.batches, "queue": len(self.queue),
             "queue_peak": self.queue.peak, "held": len(self._held), "build_error": self.build_error,
+            "layouts_received": self.layouts_received, "layouts_rejected": sum(self.layouts_rejected.values()),
+            **{f"layouts_rejected_{c}": self.layouts_rejected[c] for c in LAYOUT_REJECT_CAUSES},
+            "layout_error": self.layout_error,
         }
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: localization", message=message,
                                   hardware_id=self.get_fully_qualified_name(),
                                   values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-        now = self.get_clock().now().to_msg()
-        self.diag_pub.publish(DiagnosticArray(header=Header(stamp=now), status=[status]))
+        msg = DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()), status=[status])
+        self.diag_pub.publish(msg)
 
 
 def main(args: list[str] | None = None) -> int:
@@ -408,4 +471,4 @@ def main(args: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_entry_point(__name__)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from beacon_localizer.localizer_node import PARAMS
 from beacon_localizer.pipeline import EstimatorConfig, build_pipeline, check_config
 from beacon_localizer.stream import Incoming, OdometryBuffer, PendingQueue, StreamLocalizer
 from beacon_sim.errors import ConfigError
+from beacon_sim.layout import MAX_LAYOUT_BYTES
 from beacon_sim.poses import UNOBSERVED_VARIANCE
 from beacon_sim.readings import DROP_CAUSES
 from beacon_sim.resources import config_dir
@@ -25,7 +27,7 @@ from ros_helpers import (NodeProcess, covariance_of, ros_graph, run_to_exit, sta
                          xy_of)
 
 from beacon_sim.ros_interface import latched_qos, layout_to_msg, rss_from_msg, rss_to_msg, stream_qos
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
@@ -158,7 +160,13 @@ def test_poses_from_field_node_are_the_estimators_near_the_truth_and_method_swit
         d = _diagnostics(diag)
         assert d["beacons"] == "9" and d["malformed"] == "0" and d["dropped"] == "0"
         assert float(d["latency_stamp_ms_mean"]) < 1000.0
-        assert loc.stop(signal.SIGINT) == 0 and field.stop() == 0
+        assert field.stop() == 0
+        g.spin_until(lambda: False, 0.5)  # the last poses in flight arrive
+        heard = len(poses)
+        assert loc.stop(signal.SIGINT) == 0
+    # Its last /diagnostics come after the stop, with the final counts: every pose this test heard was published.
+    assert g.spin_until(lambda: diag[-1].status[0].message.startswith("stopped"), 5), diag[-1].status[0].message
+    assert int(_diagnostics(diag)["published"]) >= heard > 0
     assert "Traceback" not in loc.stderr()
 
 
@@ -237,6 +245,32 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
         assert g.spin_until(lambda: stamps <= {stamp_of(p) for p in poses}, 30), _diagnostics(diag)
         assert g.spin_until(lambda: int(_diagnostics(diag)["batches"]) < int(_diagnostics(diag)["published"]))
 
+        # Bad layout messages: each dropped and counted by cause, the nine-beacon estimator keeps serving.
+        outside = yaml.safe_load(layout_to_msg(nine.layout).data)
+        outside["beacons"][0]["x"] = 1e4
+        for i, text in enumerate(("x" * (MAX_LAYOUT_BYTES + 1), "beacons: [", yaml.safe_dump(outside))):
+            layout_pub.publish(String(data=text))  # one at a time: the latched topic keeps only the newest
+            assert g.spin_until(lambda: _diag_value(diag, "layouts_rejected") == str(i + 1)), _diagnostics(diag)
+        d = _diagnostics(diag)
+        assert [d[f"layouts_rejected_{c}"] for c in ("oversize", "unparsable", "invalid")] == ["1", "1", "1"], d
+        assert d["rss_length"] == "9" and d["layout_error"] and diag[-1].status[0].level == DiagnosticStatus.WARN
+        start = len(poses)
+        assert g.publish_until(rss_pub, lambda: reading(nine, points[2]), lambda: answered(start, nine)), d
+        # A layout of 10,000 beacons (within the size budget; the last one off the floor) takes seconds to parse:
+        # readings sent meanwhile are answered at once, the parse runs off the executor.
+        huge = dict(outside, beacons=[dict(outside["beacons"][1], x=1.0 + i % 25, y=1.0 + (i // 25) % 15)
+                                      for i in range(9999)] + [outside["beacons"][0]])
+        layout_pub.publish(String(data=yaml.safe_dump(huge, default_flow_style=None)))
+        layout_sent = time.monotonic()
+        assert g.spin_until(lambda: _diag_value(diag, "rebuilding") == "true", 5), _diagnostics(diag)
+        start = len(poses)
+        assert g.publish_until(rss_pub, lambda: reading(nine, points[2]), lambda: answered(start, nine)), d
+        answered_after = time.monotonic() - layout_sent
+        assert g.spin_until(lambda: _diag_value(diag, "layouts_rejected") == "4", 60), _diagnostics(diag)
+        rejected_after = time.monotonic() - layout_sent
+        assert answered_after < rejected_after - 0.5, (answered_after, rejected_after)
+        assert _diag_value(diag, "layouts_rejected_invalid") == "2"
+
         # A new layout with another RSS length: picked up, 12-entry readings accepted.
         layout_pub.publish(layout_to_msg(twelve.layout))
         # The layout and the RSS come on different topics, in no guaranteed order: 12-entry readings that beat the
@@ -247,6 +281,7 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
             _diagnostics(diag)
         d = _diagnostics(diag)
         assert d["rss_length"] == "12" and d["dropped"] == "0" and d["malformed"] == "4" and d["failed"] == "0"
+        assert d["layout_error"] == "" and d["layouts_received"] == "6"
         assert loc.alive and loc.stop(signal.SIGTERM) == 0
     err = loc.stderr()
     assert "dropped RSS entries or messages" in err and "Traceback" not in err
