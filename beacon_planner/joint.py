@@ -28,8 +28,8 @@ from beacon_sim.scene import Scene
 from .base import NullProgress, PlanRequest, PlanResult, Progress, register
 from .layout_search import SearchConfig
 from .nbp_text import floorplan_hash
-from .training import (PROFILES, Budget, RegSchedule, TrainConfig, Trainer, TrainingRow, finish_model, plot_training,
-                       training_record, write_history_csv)
+from .training import (CHECKPOINT_SECONDS, PROFILES, Budget, RegSchedule, TrainConfig, Trainer, TrainingRow,
+                       finish_model, plot_training, training_record, write_history_csv)
 
 DEFAULT_MINUTES = 15.0
 
@@ -71,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "K beacons dead (every single one for K = 1), and the network trains with K beacons dead in a quarter "
              "of its readings after the layout is frozen (default 0: intact only)")
     add("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings)")
+    add("--checkpoint-seconds", type=float, default=None, metavar="S",
+        help=f"write OUT/checkpoint.pt every S seconds of training and search, from the start (default "
+             f"{CHECKPOINT_SECONDS:g}): what a kill can lose")
 
 
 def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None = None) -> TrainConfig:
@@ -95,6 +98,11 @@ def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None
     if hard + search > 1.0:
         raise ConfigError("--search", None, f"--hard-fraction {hard:g} + --search {search:g} exceed the budget (1)")
     dropout = _fraction(options.get("input_dropout"), 0.0 if paper else 0.5, "--input-dropout")
+    every = options.get("checkpoint_seconds")
+    every = CHECKPOINT_SECONDS if every is None else every
+    if isinstance(every, bool) or not isinstance(every, (int, float)) or not 0.1 <= every <= 86400:
+        raise ConfigError("--checkpoint-seconds", None, f"must be a number of seconds from 0.1 to 86400, got "
+                                                        f"{every!r}")
     robust = options.get("robust") or 0
     if isinstance(robust, bool) or not isinstance(robust, int) or not 0 <= robust <= 8:
         raise ConfigError("--robust", None, f"must be an integer from 0 to 8 (dead beacons), got {robust!r}")
@@ -102,7 +110,8 @@ def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None
                                                                                              "anneal"),
                        hard_fraction=hard, search_fraction=search, max_beacons=max_beacons, seed=int(seed),
                        device=device, precision=options.get("precision") or "auto", input_dropout=dropout,
-                       robust=robust, search=replace(SearchConfig(), robust=robust))
+                       robust=robust, search=replace(SearchConfig(), robust=robust),
+                       checkpoint_seconds=float(every))
 
 
 def _fraction(value, default: float, flag: str) -> float:

@@ -71,6 +71,11 @@ from .base import NullProgress, Progress
 from .layout_search import LayoutScorer, SearchConfig, SearchResult, SearchState, search_layout
 
 CHECKPOINT_FORMAT = "beacon_localization/training-checkpoint"
+# Seconds between checkpoints, from the start of training and again of the search: a SIGKILL loses at most this
+# much. Writing one takes 0.04 s for the fast network with its optimizer state (12 MB), 0.6 s for the paper's
+# (144 MB): the interval stretches to CHECKPOINT_COST_FACTOR times the last write, keeping writes under 5 % of a run.
+CHECKPOINT_SECONDS = 10.0
+CHECKPOINT_COST_FACTOR = 20.0
 
 
 # ---- configuration -------------------------------------------------------------------------------------------------
@@ -213,7 +218,7 @@ class TrainConfig:
     evaluations: int = 50  # log rows over the budget
     calibration_points: int = 20_000
     test_points: int = 5000
-    checkpoint_seconds: float = 60.0
+    checkpoint_seconds: float = CHECKPOINT_SECONDS
     sensor_samples: int = 96  # readings per cell of the net's sensor model (tracking); 0: none
 
     def autocast_dtype(self) -> torch.dtype | None:
@@ -403,6 +408,7 @@ class Trainer:
         self._recent: list[tuple[float, float]] = []
         self.search_result: SearchResult | None = None  # the finished search
         self.search_state: SearchState | None = None  # a search under way (checkpointed, resumed exactly)
+        self._checkpoint_cost = 0.0  # seconds the last checkpoint took to write
 
     # ---- state ---------------------------------------------------------------------------------------------------
     @property
@@ -472,7 +478,7 @@ class Trainer:
                 last_report[0] = now
                 progress(self.fraction, f"layout search: {state.evaluations} evaluations, bayes RMSE "
                                         f"{state.score:.4f}")
-            if save is not None and now - last_save[0] >= cfg.checkpoint_seconds:
+            if save is not None and self.checkpoint_due(last_save[0], now):
                 self._adopt(state)
                 save()
                 last_save[0] = time.monotonic()
@@ -627,7 +633,7 @@ class Trainer:
                         or was_hard != self.hardened or self.fraction >= 1.0):
                     last_eval_s = self.seconds
                     self._report(progress, self.log_row())
-                if checkpoint is not None and now - last_ckpt >= cfg.checkpoint_seconds:
+                if checkpoint is not None and self.checkpoint_due(last_ckpt, now):
                     self.save_checkpoint(checkpoint)
                     last_ckpt = time.monotonic()
             if self.joint and self.fraction >= 1.0:
@@ -668,9 +674,16 @@ class Trainer:
                 "sites": round(float(self.sites.double().sum()), 6), "site_count": int(len(self.sites))}
 
     def save_checkpoint(self, path: Path) -> None:
+        started = time.monotonic()
         buffer = io.BytesIO()
         torch.save(self.state_dict(), buffer)
         atomic_write_bytes(path, buffer.getvalue())
+        self._checkpoint_cost = time.monotonic() - started
+
+    def checkpoint_due(self, since: float, now: float) -> bool:
+        """A checkpoint is due ``now`` when the last was written at ``since`` (monotonic seconds)."""
+        every = max(self.config.checkpoint_seconds, CHECKPOINT_COST_FACTOR * self._checkpoint_cost)
+        return now - since >= every
 
     def load_checkpoint(self, path: Path) -> None:
         src = str(path)

@@ -1,8 +1,11 @@
 """Joint placement + inference (Schaff et al.): the soft model, the schedules, short training runs, artifacts, resume."""
 from __future__ import annotations
 
+import csv
 import os
 import signal
+import subprocess
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -281,3 +284,34 @@ def test_flags_parse_into_the_config():
     assert config.budget.iterations == 40 and config.budget.minutes is None
     assert config.profile.name == "paper" and config.seed == 3
     assert joint.config_from_options({}).budget.minutes == joint.DEFAULT_MINUTES
+
+
+def test_a_killed_joint_plan_resumes_from_its_last_checkpoint(tmp_path):
+    """SIGKILL (no chance to save) a ``beacon plan --method joint`` seconds into training: the time-based
+    checkpoint is there from the first seconds on, and ``--resume`` finishes the run from it."""
+    from beacon_cli.main import main
+    from ros_helpers import node_command
+    out = tmp_path / "joint"
+    args = ["plan", "--method", "joint", "--floorplan", "hall", "--minutes", "0.25", "--checkpoint-seconds", "1",
+            "--seed", "4", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(node_command("beacon") + args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    checkpoint = out / "checkpoint.pt"
+    deadline = time.monotonic() + 90
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if checkpoint.is_file() and torch.load(checkpoint, weights_only=True)["iteration"] > 0:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()[0].decode()[-2000:]  # still training when killed
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    saved = torch.load(checkpoint, weights_only=True)
+    assert 0 < saved["iteration"] and 0 < saved["seconds"] < 15.0
+    assert not (out / "model.pt").exists() and not [p for p in os.listdir(out) if p.endswith(".tmp")]
+    assert main(args + ["--resume"]) == 0
+    history = list(csv.DictReader((out / "training.csv").open()))
+    assert int(history[-1]["iteration"]) > saved["iteration"]
+    assert torch.load(out / "model.pt", weights_only=True)["metadata"]["training"]["complete"] is True
