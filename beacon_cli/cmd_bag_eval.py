@@ -13,7 +13,7 @@ import json
 import math
 
 from beacon_localizer.bagio import open_bag, read_localization
-from beacon_localizer.metrics import DEFAULT_THRESHOLDS, LocalizerReport, evaluate_localizer
+from beacon_localizer.metrics import DEFAULT_THRESHOLDS, LocalizerReport, evaluate_localizer, format_table
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import plain_data
 
@@ -43,27 +43,6 @@ def evaluate_bag(path: str, pose_topics: list[str] | None = None, thresholds=DEF
     return {topic: evaluate_localizer(poses, rec.truth_stamp, rec.truth_position, rec.rss_stamp,
                                       rec.rss_received, thresholds)
             for topic, poses in rec.poses.items()}
-
-
-def format_table(reports: dict[str, LocalizerReport], thresholds) -> str:
-    def num(v, digits=3):
-        return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
-
-    header = ["topic", "count", "rmse", "median", "p95", "max", *[f">{t:g}" for t in thresholds], "cov95",
-              "lat_med_ms", "lat_p95_ms", "dropped"]
-    rows = [header]
-    for topic, r in reports.items():
-        e = r.errors
-        rows.append([topic, str(e.count), num(e.rmse), num(e.median), num(e.p95), num(e.max),
-                     *[num(e.failure_rate[float(t)]) for t in thresholds], num(r.coverage95),
-                     num(r.latency_median_ms, 1), num(r.latency_p95_ms, 1),
-                     "-" if r.dropped is None else str(r.dropped)])
-    widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
-    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
-             for row in rows]
-    notes = [f"{topic}: {r.unmatched} pose(s) without ground truth ignored"
-             for topic, r in reports.items() if r.unmatched]
-    return "\n".join(lines + notes)
 
 
 def run(args) -> int:

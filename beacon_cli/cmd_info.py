@@ -20,13 +20,12 @@ from beacon_sim.floorplan import FloorPlan, floorplan_from_dict, is_map_yaml, lo
 from beacon_sim.layout import FORMAT as LAYOUT_FORMAT
 from beacon_sim.layout import Layout, layout_from_dict
 from beacon_sim.propagation import profile_from_dict
-from beacon_sim.resources import resolve
+from beacon_sim.resources import find_input
 from beacon_sim.scene import find_floorplan, find_profile
 from beacon_sim.validate import check_number
 
 from .common import format_value, positive_float, print_json
 
-KINDS = ("floorplan", "propagation", "layout")
 
 
 def register(subparsers) -> None:
@@ -37,19 +36,6 @@ def register(subparsers) -> None:
     parser.add_argument("--scale", type=positive_float, default=None,
                         help="multiplier for NBP text map coordinates (default 0.001)")
     parser.set_defaults(func=handle)
-
-
-def find_input(value: str) -> Path:
-    """An existing file, else the first shipped config of that name (floor plan, then profile, then layout)."""
-    path = Path(value).expanduser()
-    if path.is_file():
-        return path
-    for kind in KINDS:
-        try:
-            return resolve(value, kind)
-        except ConfigError:
-            continue
-    raise ConfigError(value, None, "not a file, nor a shipped floor plan, propagation profile or layout")
 
 
 def describe(path: Path, *, scale: float | None = None) -> dict:

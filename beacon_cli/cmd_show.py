@@ -18,9 +18,9 @@ from beacon_localizer import plots
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import read_yaml
 from beacon_sim.layout import FORMAT as LAYOUT_FORMAT
+from beacon_sim.resources import find_input
 from beacon_sim.scene import Scene, find_floorplan, load_scene
 
-from .cmd_info import find_input
 from .common import (ProgressBar, add_localizer_options, add_propagation_argument, interrupts, localizer_options,
                      positive_float, positive_int)
 

@@ -32,7 +32,7 @@ def evaluate_run(bag: Path, truth_topics: dict[str, list[str]], rss_topics: dict
 
 def write_demo_report(run_dir: Path, truth_topics, rss_topics, inputs: dict, opts, *, elapsed: float,
                       interrupted: bool, exit_codes: dict) -> str:
-    from beacon_cli.cmd_bag_eval import format_table
+    from beacon_localizer.metrics import format_table
     from beacon_localizer.plots import demo_figures
     from beacon_sim.layout import load_layout
     from beacon_sim.scene import load_scene

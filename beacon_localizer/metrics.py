@@ -6,6 +6,7 @@ topic. Distances are in the units of the positions (metres for metric plans, map
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -180,3 +181,25 @@ def pair_by_stamp(pose_stamp: np.ndarray, truth_stamp: np.ndarray) -> tuple[np.n
     pairs = [(i, truth_index[s]) for s, i in _last_index(np.asarray(pose_stamp)).items() if s in truth_index]
     return (np.array([p for p, _ in pairs], dtype=np.int64).reshape(-1),
             np.array([t for _, t in pairs], dtype=np.int64).reshape(-1))
+
+
+def format_table(reports: dict[str, LocalizerReport], thresholds) -> str:
+    """The per-topic table of ``beacon bag-eval`` and the demo report: one row per pose topic."""
+    def num(v, digits=3):
+        return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+
+    header = ["topic", "count", "rmse", "median", "p95", "max", *[f">{t:g}" for t in thresholds], "cov95",
+              "lat_med_ms", "lat_p95_ms", "dropped"]
+    rows = [header]
+    for topic, r in reports.items():
+        e = r.errors
+        rows.append([topic, str(e.count), num(e.rmse), num(e.median), num(e.p95), num(e.max),
+                     *[num(e.failure_rate[float(t)]) for t in thresholds], num(r.coverage95),
+                     num(r.latency_median_ms, 1), num(r.latency_p95_ms, 1),
+                     "-" if r.dropped is None else str(r.dropped)])
+    widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
+             for row in rows]
+    notes = [f"{topic}: {r.unmatched} pose(s) without ground truth ignored"
+             for topic, r in reports.items() if r.unmatched]
+    return "\n".join(lines + notes)

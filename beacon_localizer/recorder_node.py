@@ -23,7 +23,6 @@ line on stderr and exit 2.
 """
 from __future__ import annotations
 
-import importlib
 import signal
 import sys
 import threading
@@ -32,7 +31,7 @@ from dataclasses import dataclass
 from functools import partial
 
 from beacon_sim.errors import ConfigError
-from beacon_sim.ros_env import ensure_ros_environment
+from beacon_sim.ros_env import ensure_ros_environment, run_entry_point
 
 # Heavy imports (rosbags, rclpy) happen in main() after the signal handlers are up, so that a SIGINT during start-up
 # still ends in a clean exit instead of a KeyboardInterrupt traceback.
@@ -54,17 +53,6 @@ class RecorderConfig:
 
 def default_output() -> str:
     return time.strftime("rosbag2_%Y_%m_%d-%H_%M_%S")
-
-
-def message_class(msgtype: str):
-    """``pkg/msg/Type`` -> the generated Python class (raises ConfigError when its package is not installed)."""
-    parts = msgtype.split("/")
-    try:
-        if len(parts) != 3:
-            raise ImportError(msgtype)
-        return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
-    except (ImportError, AttributeError):
-        raise ConfigError(msgtype, None, "message type is not installed") from None
 
 
 def offered_qos(profile):
@@ -98,6 +86,8 @@ def request_qos(offers):
 def _make_node_class():
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
     from rclpy.node import Node
+
+    from beacon_sim.ros_interface import message_class
 
     from .bagio import STORAGES, SplitBagWriter
 
@@ -200,10 +190,7 @@ def _make_node_class():
 
 
 def main(argv: list[str] | None = None) -> int:
-    # Signals only raise a flag: the bag is finalized by the main loop, never from inside a write.
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     ensure_ros_environment()
     import rclpy
     from rclpy.exceptions import ParameterException
@@ -219,6 +206,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recorder_node: error: bad ROS arguments ({exc})".splitlines()[0], file=sys.stderr)
         return 2
     node = None
+    # From here on signals only raise a flag: the bag is finalized by the main loop, never from inside a write.
+    # (Before, as the console script runs it, a stop ends the process at once: there is no bag yet.)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     try:
         try:
             node = _make_node_class()()
@@ -241,4 +232,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_entry_point(__name__)

@@ -86,3 +86,19 @@ def locate(value: str | os.PathLike, kind: str) -> Located:
     by_name = ("/" not in text and os.sep not in text and not Path(text).is_file()
                and path.resolve().parent == (config_dir() / KIND_DIRS[kind]).resolve())
     return Located(path, path.stem if by_name else None)
+
+
+INPUT_KINDS = ("floorplan", "propagation", "layout")
+
+
+def find_input(value: str) -> Path:
+    """An existing file, else the first shipped config of that name (floor plan, then profile, then layout)."""
+    path = Path(value).expanduser()
+    if path.is_file():
+        return path
+    for kind in INPUT_KINDS:
+        try:
+            return resolve(value, kind)
+        except ConfigError:
+            continue
+    raise ConfigError(value, None, "not a file, nor a shipped floor plan, propagation profile or layout")
