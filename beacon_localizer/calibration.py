@@ -37,7 +37,7 @@ from beacon_sim.propagation import LogDistanceModel, Profile
 from beacon_sim.radio_map import MAX_CELLS, RadioMap, save_radio_map
 from beacon_sim.validate import Fields, number_array
 
-from .knn import HISTOGRAM_FORMAT
+from .knn import HISTOGRAM_FORMAT, histogram_survey_from_dict
 
 MAX_OBSERVATIONS = 20_000_000  # (point, beacon, value) triples a survey may expand to
 BAG_CELL = 0.5  # floor units: readings of a recording are pooled into survey points of this size
@@ -118,30 +118,15 @@ def _beacon_columns(f: Fields, layout: Layout, count: int) -> np.ndarray:
 
 
 def _histogram_observations(data: object, source: str, layout: Layout) -> SurveyObservations:
-    f = Fields(data, source)
-    f.unknown_keys(["format", "points", "beacons", "bins", "histograms", "counts", "metadata"])
-    points, heights = _survey_points(f, source)
-    bins = number_array(f.raw("bins"), source, "bins", (None,))
-    n, b = len(points), len(bins)
-    raw = f.raw("histograms")
-    if not isinstance(raw, list) or len(raw) != n or not raw or not isinstance(raw[0], list):
-        raise f.error("histograms", f"expected {n} rows (one per point) of per-beacon histograms")
-    k = len(raw[0])
-    if n * k * b > MAX_OBSERVATIONS:
-        raise f.error("histograms", f"{n} x {k} x {b} values exceed the budget of {MAX_OBSERVATIONS}")
-    hist = number_array(raw, source, "histograms", (n, k, b))
-    if (hist < 0).any() or (hist.sum(-1) > 1 + 1e-3).any():
-        raise f.error("histograms", "each histogram holds shares in [0, 1] that sum to at most 1")
-    total = hist.sum(-1, keepdims=True)
-    hist = np.where(total > 1, hist / np.where(total > 1, total, 1), hist)  # rounding of written shares
-    columns = _beacon_columns(f, layout, k)
-    counts = number_array(f.raw("counts"), source, "counts", (n, k)) if f.has("counts") else np.ones((n, k))
+    hist = histogram_survey_from_dict(data, source)
+    n, k = hist.shares.shape[:2]
+    columns = _beacon_columns(Fields(data, source), layout, k)
     keep = columns >= 0
-    hist, counts, columns = hist[:, keep], counts[:, keep], columns[keep]
-    i, c, j = np.nonzero(hist > 0)
+    shares, counts, columns = hist.shares[:, keep], hist.counts[:, keep], columns[keep]
+    i, c, j = np.nonzero(shares > 0)
     unheard = np.zeros((n, layout.count))
-    unheard[:, columns] = np.clip(1.0 - hist.sum(-1), 0.0, 1.0) * counts
-    return SurveyObservations(points, heights, i, columns[c], bins[j], hist[i, c, j] * counts[i, c],
+    unheard[:, columns] = np.clip(1.0 - shares.sum(-1), 0.0, 1.0) * counts
+    return SurveyObservations(hist.points, hist.heights, i, columns[c], hist.bins[j], shares[i, c, j] * counts[i, c],
                               unheard if unheard.any() else None, layout.count, source)
 
 

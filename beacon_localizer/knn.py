@@ -101,7 +101,8 @@ def survey_from_dict(data: object, source: str) -> Survey:
         plan = survey_plan_from_dict(data, source)
         return _checked(Survey(plan.points, None, tuple(plan.labels()), source))
     if fmt == HISTOGRAM_FORMAT:
-        return _checked(_histogram_means(f, source))
+        hist = histogram_survey_from_dict(data, source)
+        return _checked(Survey(hist.points, hist.means(), None, source, hist.beacons))
     if fmt != SURVEY_FORMAT:
         raise f.error("format", f"expected {SURVEY_FORMAT!r} or {SURVEY_PLAN_FORMAT!r}, got {fmt!r}")
     f.unknown_keys(["format", "floorplan", "floorplan_hash", "propagation", "layout", "points", "rss", "labels",
@@ -117,25 +118,65 @@ def survey_from_dict(data: object, source: str) -> Survey:
     return _checked(Survey(points, rss, labels, source))
 
 
-def _histogram_means(f: Fields, source: str) -> Survey:
+@dataclass(frozen=True)
+class HistogramSurvey:
+    """A histogram survey (``format: beacon_localization/survey_histogram``): at each surveyed point, for each beacon
+    column, the shares of the scans whose reading fell in each RSS bin. Shares sum to at most 1 per point and beacon:
+    the rest of the scans did not hear that beacon. ``counts`` is how many scans the shares stand for (1 if not
+    given). The one reader of the format (knn takes the means, calibration the full histograms)."""
+
+    points: np.ndarray  # (N, 2)
+    heights: np.ndarray  # (N,) receiver height of each point; NaN where the survey gives none
+    beacons: tuple[str, ...] | None  # the beacon id of each column (None: layout order)
+    bins: np.ndarray  # (B,) bin values (dBm)
+    shares: np.ndarray  # (N, K, B)
+    counts: np.ndarray  # (N, K)
+    source: str = ""
+
+    def means(self) -> np.ndarray:
+        """(N, K): the mean reading of each point and beacon over the scans that heard it; the lowest bin where
+        none did (as weak as the survey could see)."""
+        total = self.shares.sum(-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(total > 0, (self.shares * self.bins).sum(-1) / np.where(total > 0, total, 1.0),
+                            self.bins.min())
+
+
+def histogram_survey_from_dict(data: object, source: str) -> HistogramSurvey:
+    """Parse and check a histogram survey mapping (YAML, or an NPZ's arrays as lists); ConfigError names the field."""
+    f = Fields(data, source)
     f.unknown_keys(["format", "points", "beacons", "bins", "histograms", "counts", "metadata"])
-    raw_points = f.raw("points")
-    width = len(raw_points[0]) if isinstance(raw_points, list) and raw_points and isinstance(raw_points[0], list) \
-        else 2
-    points = number_array(raw_points, source, "points", (None, width))[:, :2]
+    raw = f.raw("points")
+    if not isinstance(raw, list) or not raw:
+        raise f.error("points", "expected a non-empty list of [x, y] or [x, y, z]")
+    width = len(raw[0]) if isinstance(raw[0], list) else 0
+    if width not in (2, 3):
+        raise f.error("points", "expected [x, y] or [x, y, z] per point")
+    pts = number_array(raw, source, "points", (None, width))
     bins = number_array(f.raw("bins"), source, "bins", (None,))
-    names = f.sequence("beacons")
-    if not names or not all(isinstance(n, str) for n in names):
-        raise f.error("beacons", "expected the beacon ids of the histogram columns")
-    if len(points) * len(names) * len(bins) > MAX_HISTOGRAM_VALUES:
-        raise f.error("histograms", f"more than {MAX_HISTOGRAM_VALUES} values")
-    hist = number_array(f.raw("histograms"), source, "histograms", (len(points), len(names), len(bins)))
-    if (hist < 0).any():
-        raise f.error("histograms", "shares must be non-negative")
-    total = hist.sum(-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(total > 0, (hist * bins).sum(-1) / np.where(total > 0, total, 1.0), bins.min())
-    return Survey(points, mean, None, source, tuple(names))
+    n, b = len(pts), len(bins)
+    rows = f.raw("histograms")
+    if not isinstance(rows, list) or len(rows) != n or not isinstance(rows[0], list):
+        raise f.error("histograms", f"expected {n} rows (one per point) of per-beacon histograms")
+    k = len(rows[0])
+    if n * k * b > MAX_HISTOGRAM_VALUES:  # before the values are read into an array
+        raise f.error("histograms", f"{n} x {k} x {b} values exceed the budget of {MAX_HISTOGRAM_VALUES:,}")
+    shares = number_array(rows, source, "histograms", (n, k, b))
+    if (shares < 0).any() or (shares.sum(-1) > 1 + 1e-3).any():
+        raise f.error("histograms", "each histogram holds shares in [0, 1] that sum to at most 1")
+    total = shares.sum(-1, keepdims=True)
+    shares = np.where(total > 1, shares / np.where(total > 1, total, 1), shares)  # rounding of written shares
+    beacons = None
+    if f.has("beacons"):
+        names = f.sequence("beacons")
+        if len(names) != k or not all(isinstance(v, str) for v in names):
+            raise f.error("beacons", f"expected {k} beacon ids, one per histogram column")
+        beacons = tuple(names)
+    counts = number_array(f.raw("counts"), source, "counts", (n, k)) if f.has("counts") else np.ones((n, k))
+    if (counts < 0).any():
+        raise f.error("counts", "scan counts must be non-negative")
+    heights = pts[:, 2] if width == 3 else np.full(n, np.nan)
+    return HistogramSurvey(pts[:, :2], heights, beacons, bins, shares, counts, source)
 
 
 def _checked(survey: Survey) -> Survey:

@@ -7,11 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from beacon_localizer.calibration import (CalibrationConfig, calibrate, histogram_survey_dict,
                                           load_survey_observations, save_calibration)
 from beacon_localizer.base import build_estimator
-from beacon_localizer.knn import Survey, save_survey
+from beacon_localizer.knn import Survey, load_survey, save_survey
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import atomic_write_text, dump_yaml
 from beacon_sim.geometry import path_features
@@ -269,3 +270,29 @@ def test_calibrate_from_a_recorded_walk_with_ground_truth(office, tmp_path, caps
     assert len(obs.value) == 400 * 6 and len(obs.points) < 400  # pooled into 0.5 m cells (points in one share)
     code, _, err = run_main(capsys, "calibrate", "--layout", layout_path, "--bag", tmp_path / "nobag", "--out", out)
     assert_one_line_error(code, err, "nobag")
+
+
+def test_knn_and_calibration_read_a_histogram_survey_alike(office, tmp_path):
+    """One reader of the histogram format: knn's fingerprint means are calibration's per-point means where a
+    beacon was heard, the lowest bin where it never was; a bad file is refused by both with the same field."""
+    layout = site_layout()
+    pts, rss = simulate_survey(office, layout, samples=6)
+    rss[0, :, 2] = -200.0  # beacon 2 never heard at point 0 (outside every bin)
+    path = histogram_file(tmp_path, pts, rss, layout)
+    observed = load_survey_observations(path, layout)
+    mean, weight = observed.point_means()
+    fingerprints = load_survey(path).in_layout_order(layout.beacon_ids)
+    heard = weight > 0
+    assert not heard[0, 2] and heard.sum() > 0.9 * heard.size
+    np.testing.assert_allclose(fingerprints.rss[heard], mean[heard])
+    in_bins = (rss >= -120.5) & (rss < -9.5)  # the readings the histograms' bins hold
+    by_hand = [rss[i, :, k][in_bins[i, :, k]].mean() for i, k in zip(*np.nonzero(heard))]
+    np.testing.assert_allclose(mean[heard], by_hand, rtol=1e-5)  # shares are written with 6 digits
+    assert fingerprints.rss[0, 2] == -120.0  # the lowest bin
+    data = yaml.safe_load(path.read_text())
+    data["histograms"][0][0] = [1.5] + data["histograms"][0][0][1:]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    for read in (lambda: load_survey(bad), lambda: load_survey_observations(bad, layout)):
+        with pytest.raises(ConfigError, match="histograms"):
+            read()
