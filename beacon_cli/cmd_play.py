@@ -90,7 +90,7 @@ def _play(bag: BagReader, topics: list[str], args) -> int:
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.signals import SignalHandlerOptions
 
-    from beacon_sim.ros_interface import message_class
+    from beacon_sim.ros_messages import message_class
 
     context = rclpy.Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)  # Ctrl-C: KeyboardInterrupt

@@ -87,7 +87,7 @@ def _make_node_class():
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
     from rclpy.node import Node
 
-    from beacon_sim.ros_interface import message_class
+    from beacon_sim.ros_messages import message_class
 
     from .bagio import STORAGES, SplitBagWriter
 

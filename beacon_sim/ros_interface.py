@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import array
 import colorsys
-import importlib
 import math
 import signal
 import sys
@@ -98,17 +97,6 @@ def layout_to_msg(layout: Layout) -> String:
 def layout_from_msg(msg: String, source: str = "layout message") -> Layout:
     """Parse (not validate: use ``Scene.with_layout`` / ``Layout.validate``); malformed text raises ConfigError."""
     return layout_from_yaml(msg.data, source)
-
-
-def message_class(msgtype: str):
-    """``pkg/msg/Type`` -> the generated Python class (raises ConfigError when its package is not installed)."""
-    parts = msgtype.split("/")
-    try:
-        if len(parts) != 3:
-            raise ImportError(msgtype)
-        return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
-    except (ImportError, AttributeError):
-        raise ConfigError(msgtype, None, "message type is not installed") from None
 
 
 # ---- poses ----------------------------------------------------------------------------------------------------------

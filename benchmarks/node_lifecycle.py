@@ -11,9 +11,10 @@ Shutdown (issue goal: every node exits within 1 s of SIGINT, over 20 stops, its 
 node (field, localizer with traffic, planner, recorder) is started and sent SIGINT at seeded random moments from
 0.2 s to 5 s after start, so stops land in the imports, the first build and the running node alike. Recorded: the
 time from the signal to the exit (p50 / p90 / max), exit codes, tracebacks, and for the localizer whether its last
-``/diagnostics`` ("stopped ...") arrived.
+``/diagnostics`` ("stopped ...") arrived, counted over the stops where its diagnostics had reached this process
+before the signal (a node stopped before discovery matched us cannot reach us).
 
-    python benchmarks/node_lifecycle.py [--quick] [--starts N] [--stops N] [--out FILE]
+    python benchmarks/node_lifecycle.py [--quick] [--starts N] [--stops N] [--only startup|stop] [--out FILE]
 
 Prints tables and writes JSON (default ``benchmarks/results/node_lifecycle.json``). Wall-clock figures on whatever
 else the machine runs: run it alone; the JSON records the load average.
@@ -194,13 +195,15 @@ def first_poses(env: dict, folder: Path, listener: Listener, starts: int, model:
     return rows
 
 
-def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, log) -> list[dict]:
+def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, log,
+          nodes: list[str] | None = None) -> list[dict]:
     rng = np.random.default_rng(seed)
     field = start("field_node", env, folder, "traffic", {"layout": "office_demo", "rate": 10.0})
     cases = {
         "field_node": ("field_node", {"layout": "office_demo", "rate": 10.0}, {"rss": "rss_stop", "ground_truth":
                                                                              "truth_stop"}),
-        "localizer_node": ("localizer_node", {"layout": "office_demo"}, {"pose": "pose_stop"}),
+        "localizer_node": ("localizer_node", {"layout": "office_demo", "diagnostics_period": 0.2},
+                           {"pose": "pose_stop"}),
         "planner_node": ("planner_node", {"floorplan": "office", "method": "grid", "output_dir": str(folder / "plans")},
                          {"layout": "layout_stop"}),
         "recorder_node": ("recorder_node", {"topics": ["rss", "ground_truth"]}, {}),
@@ -208,6 +211,8 @@ def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, lo
     rows = []
     try:
         for case, (exe, params, remaps) in cases.items():
+            if nodes and case not in nodes:
+                continue
             times, codes, tracebacks, final_diag, up_stops = [], [], 0, 0, 0
             for i in range(count):
                 tag = f"{case.split('_')[0]}_stop_{i}"
@@ -218,16 +223,21 @@ def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, lo
                 listener.diagnostics.clear()
                 proc = start(exe, env, folder, tag, p, remaps)
                 listener.spin_until(lambda: False, delay)
-                up = (folder / f"{tag}.log").read_text(errors="replace")  # what it had logged when stopped
+                # Its diagnostics reached us before the stop (it runs, and we are matched): the last one must come.
+                heard = any(name.startswith(f"{tag}:") for name, _ in listener.diagnostics)
                 seconds, code = stop(proc)
-                listener.spin_until(lambda: any(m.startswith("stopped") for _, m in listener.diagnostics), 0.5)
+
+                def stopped() -> bool:
+                    return any(name.startswith(f"{tag}:") and m.startswith("stopped") for name, m in listener.diagnostics)
+
+                listener.spin_until(stopped, 1.0)
                 out = (folder / f"{tag}.log").read_text(errors="replace")
                 times.append(seconds)
                 codes.append(code)
                 tracebacks += "Traceback" in out
-                if exe == "localizer_node" and "[INFO]" in up:  # it was running: its last diagnostics must come
+                if exe == "localizer_node" and heard:
                     up_stops += 1
-                    final_diag += any(m.startswith("stopped") for _, m in listener.diagnostics)
+                    final_diag += stopped()
             row = {"node": case, **summary(times), "goal_s": STOP_GOAL_S, "exit_codes": sorted(set(codes)),
                    "tracebacks": tracebacks}
             row["meets_goal"] = row["max"] <= STOP_GOAL_S and row["exit_codes"] == [0] and not tracebacks
@@ -250,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--net-iterations", type=int, default=None, help="training steps of the net (300; 0: no net)")
     ap.add_argument("--domain", type=int, default=DOMAIN_ID, help="ROS_DOMAIN_ID of the runs")
     ap.add_argument("--seed", type=int, default=0, help="seed of the stop moments")
+    ap.add_argument("--only", choices=["startup", "stop"], default=None, help="run one of the two parts")
+    ap.add_argument("--nodes", nargs="+", default=None, choices=["field_node", "localizer_node", "planner_node",
+                                                                 "recorder_node"], help="stop only these nodes")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
     args = ap.parse_args(argv)
     starts = args.starts or (3 if args.quick else 5)
@@ -263,18 +276,22 @@ def main(argv: list[str] | None = None) -> int:
         folder = Path(tmp)
         write_ld_layout(folder)
         model = None
-        if iterations > 0:
+        if iterations > 0 and args.only != "stop":
             t0 = time.perf_counter()
             model = train_net(folder, iterations)
             print(f"trained the net for {iterations} iterations in {time.perf_counter() - t0:.1f} s", flush=True)
         try:
-            print(f"\nfirst pose after process start, s ({starts} starts each; a field node already publishing)")
-            print(f"  {'method':<8}{'ready':>8}{'p50':>8}{'p90':>8}{'max':>8}{'goal':>8}   (ready: p50 of the node's "
-                  f"'<method> on <floor>' log line: imports, scene and first build done)")
-            result["first_pose"] = first_poses(env, folder, listener, starts, model, lambda s: print(s, flush=True))
-            print(f"\nexit after SIGINT, s ({count} stops each, at seeded moments 0.2-5 s after start)")
-            print(f"  {'node':<16}{'p50':>8}{'p90':>8}{'max':>8}   codes  tracebacks  last diag  meets")
-            result["stop"] = stops(env, folder, listener, count, args.seed, lambda s: print(s, flush=True))
+            if args.only != "stop":
+                print(f"\nfirst pose after process start, s ({starts} starts each; a field node already publishing)")
+                print(f"  {'method':<8}{'ready':>8}{'p50':>8}{'p90':>8}{'max':>8}{'goal':>8}   (ready: p50 of the "
+                      f"node's '<method> on <floor>' log line: imports, scene and first build done)")
+                result["first_pose"] = first_poses(env, folder, listener, starts, model,
+                                                   lambda s: print(s, flush=True))
+            if args.only != "startup":
+                print(f"\nexit after SIGINT, s ({count} stops each, at seeded moments 0.2-5 s after start)")
+                print(f"  {'node':<16}{'p50':>8}{'p90':>8}{'max':>8}   codes  tracebacks  last diag  meets")
+                result["stop"] = stops(env, folder, listener, count, args.seed, lambda s: print(s, flush=True),
+                                       args.nodes)
         finally:
             listener.close()
     result["machine"]["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
