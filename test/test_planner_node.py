@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from beacon_planner.base import PlanRequest, PlanResult
-from beacon_planner.planner_node import (PARAMS, PlanRun, build_job, default_output_dir, diagnostic_status,
-                                         method_options, node_error_text, published_layout)
+from beacon_planner.plan_run import (PlanRun, build_job, default_output_dir, method_options, node_error_text,
+                                     published_layout)
+from beacon_planner.planner_node import PARAMS, diagnostic_status
 from beacon_sim.errors import ConfigError
 from beacon_sim.scene import default_layout
 from beacon_sim.layout import Layout, layout_from_yaml, load_layout
