@@ -1,0 +1,117 @@
+"""What a run is configured with: the network, optimiser and sampling settings of a :class:`TrainingProfile` (the
+shipped ones in :data:`PROFILES`: ``fast`` and ``paper``), the whole :class:`TrainConfig` (its fingerprint is what a
+``--resume`` must match) and the checkpoint constants (file format, interval and its stretch with the cost of a write).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+
+from beacon_localizer.networks import NetworkSpec
+from beacon_sim.errors import ConfigError
+
+from ..layout_search import SearchConfig
+from .schedules import Budget, RegSchedule, TemperatureSchedule
+
+CHECKPOINT_FORMAT = "beacon_localization/training-checkpoint"
+# Seconds between checkpoints, from the start of training and again of the search: a SIGKILL loses at most this
+# much. Writing one takes 0.04 s for the fast network with its optimizer state (12 MB), 0.6 s for the paper's
+# (144 MB): the interval stretches to CHECKPOINT_COST_FACTOR times the last write, keeping writes under 5 % of a run.
+CHECKPOINT_SECONDS = 10.0
+CHECKPOINT_COST_FACTOR = 20.0
+
+
+@dataclass(frozen=True)
+class TrainingProfile:
+    """Network, optimiser and sampling settings. ``fast``: for a 2-core CPU; ``paper``: Schaff et al.'s settings."""
+
+    name: str
+    network: dict  # NetworkSpec fields except ``inputs``
+    optimizer: str  # "adam" | "sgd"
+    lr: float
+    site_lr: float  # learning rate of the site weights w
+    momentum: float = 0.9  # sgd only
+    batch_size: int = 1024
+    pool_size: int = 120_000
+    grad_clip: float | None = None  # element-wise gradient clipping (authors' code: 1.0)
+    site_init_std: float = 1e-3  # w ~ N(0, site_init_std^2)
+    lr_final: float = 1.0  # learning-rate multiplier reached at f = 1 (cosine from lr_decay_start); 1 = constant
+    lr_decay_start: float = 0.9
+
+    def network_spec(self, inputs: int, transform: str | None = None, *, masked: bool = False) -> NetworkSpec:
+        net = dict(self.network)
+        if transform is not None:
+            net["transform"] = transform
+        return NetworkSpec(inputs=inputs, masked=masked, **net)
+
+    def lr_factor(self, f: float) -> float:
+        if self.lr_final == 1.0 or f <= self.lr_decay_start:
+            return 1.0
+        u = min(1.0, (f - self.lr_decay_start) / max(1e-9, 1.0 - self.lr_decay_start))
+        return self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * u))
+
+
+PROFILES = {
+    # Cosine decay of the learning rate over the hard phase: 7 % lower RMSE for the same steps (fixed 25-beacon layout
+    # on Map 1, 1500 steps: 0.108 vs 0.116).
+    "fast": TrainingProfile(name="fast", network={"kind": "mlp", "width": 512, "depth": 4, "transform": "log"},
+                            optimizer="adam", lr=2e-3, site_lr=2e-3, batch_size=1024, pool_size=120_000,
+                            lr_final=0.05, lr_decay_start=0.9),
+    "paper": TrainingProfile(name="paper", network={"kind": "paper", "width": 1024, "blocks": 6, "layers_per_block": 2,
+                                                    "pool": 4, "transform": "identity"},
+                             optimizer="sgd", lr=0.01, site_lr=0.01, momentum=0.9, batch_size=1000,
+                             pool_size=100_000, grad_clip=1.0),
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    profile: TrainingProfile = PROFILES["fast"]
+    budget: Budget = Budget(minutes=15.0)
+    temperature: TemperatureSchedule = TemperatureSchedule()
+    reg: RegSchedule = RegSchedule()
+    hard_fraction: float = 0.3
+    search_fraction: float = 0.4  # joint: budget share of the layout search after hardening (0: none, the paper's)
+    search: SearchConfig = SearchConfig()
+    max_beacons: int | None = None  # joint: keep at most this many sites (highest beacon probability) when hardening
+    seed: int = 0
+    device: str = "cpu"
+    precision: str = "auto"  # training matmuls: "float32", "bfloat16" (autocast) or "auto" (bf16 where it is fast)
+    input_dropout: float = 0.5  # share of training readings with entries absent (0: a full-readings-only network)
+    robust: int = 0  # K > 0: after hardening, a share ROBUST_ROWS of training readings have K beacons dead
+    pool_size: int | None = None  # None: the profile's
+    eval_points: int = 2000  # fixed held-out set logged during training
+    evaluations: int = 50  # log rows over the budget
+    calibration_points: int = 20_000
+    test_points: int = 5000
+    checkpoint_seconds: float = CHECKPOINT_SECONDS
+    sensor_samples: int = 96  # readings per cell of the net's sensor model (tracking); 0: none
+
+    def autocast_dtype(self) -> torch.dtype | None:
+        """bfloat16 when asked, or with ``auto`` on hardware with fast bf16 matmuls (CPU AMX / AVX512-BF16, CUDA
+        with bf16): about 3x faster steps for the 512-wide MLP on such a CPU. Evaluation always runs in float32."""
+        if self.precision == "float32":
+            return None
+        if self.precision == "bfloat16":
+            return torch.bfloat16
+        if self.precision != "auto":
+            raise ConfigError("--precision", None, f"must be auto, float32 or bfloat16, got {self.precision!r}")
+        dev = torch.device(self.device)
+        if dev.type == "cuda":
+            return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+        fast = any(getattr(torch.cpu, name, lambda: False)() for name in ("_is_amx_tile_supported",
+                                                                          "_is_avx512_bf16_supported"))
+        return torch.bfloat16 if dev.type == "cpu" and fast else None
+
+    @property
+    def pool(self) -> int:
+        return self.pool_size if self.pool_size is not None else self.profile.pool_size
+
+    def fingerprint(self) -> dict:
+        """What must match for --resume to continue a checkpoint (everything that shapes the numbers)."""
+        out = asdict(self)
+        for key in ("device", "checkpoint_seconds", "evaluations", "calibration_points", "test_points"):
+            out.pop(key)
+        return out

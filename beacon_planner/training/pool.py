@@ -1,0 +1,106 @@
+"""What each training step draws its batch from: the :class:`SamplePool` of training locations with their noise-free
+path terms to the sites (built once by :func:`build_pool`), the soft placement :class:`SiteWeights` (softmax over "no
+beacon" and the channels per site, and its argmax layout), and the random masks of a batch's readings: entries absent
+(:func:`random_presence`) and beacons dead (:func:`beacon_dropout`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from beacon_sim.floorplan import FloorPlan
+from beacon_sim.geometry import path_features
+from beacon_sim.propagation import BeaconTensors, PropagationModel
+
+
+@dataclass(frozen=True)
+class SamplePool:
+    """Training locations (P, 2) and the noise-free part of their readings from the L sites, ``model.path_terms``
+    (P, L): amplitudes for the interference model, stored in float16 (0.05 % relative; a reading's noise is far
+    larger), or mean dB for log-distance, in float32. Per step only the random phases and noise are drawn."""
+
+    points: torch.Tensor  # (P, 2) float32
+    terms: torch.Tensor  # (P, L)
+
+    @property
+    def size(self) -> int:
+        return int(self.points.shape[0])
+
+    def batch(self, index: torch.Tensor, columns: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(points, float32 terms) of rows ``index``, restricted to sites ``columns`` (one gather)."""
+        terms = self.terms[index] if columns is None else self.terms[index[:, None], columns[None, :]]
+        return self.points[index], terms.to(dtype=torch.float32)
+
+
+def build_pool(plan: FloorPlan, model: PropagationModel, sites: BeaconTensors, count: int, seed: int, *,
+               device="cpu", chunk: int = 4096, report: Callable[[float], None] | None = None) -> SamplePool:
+    """``count`` locations uniform over the free space (numpy generator seeded by ``seed``) with their path terms to
+    ``sites`` (positions and transmit powers; the assignment plays no part)."""
+    points = plan.sample_free(count, np.random.default_rng(seed))
+    positions = sites.positions.detach().cpu().numpy()
+    storage = torch.float16 if model.kind == "interference" else torch.float32
+    parts: list[torch.Tensor] = []
+    for start in range(0, count, chunk):
+        feats = path_features(plan, points[start:start + chunk], positions, dtype=torch.float32, device=device)
+        terms = model.path_terms(feats, sites)
+        if storage == torch.float16 and float(terms.abs().max()) > 6e4:  # out of float16's range: keep float32
+            storage = torch.float32
+            parts = [p.float() for p in parts]
+        parts.append(terms.to(storage))
+        if report is not None:
+            report(min(1.0, (start + chunk) / count))
+    return SamplePool(torch.as_tensor(points, dtype=torch.float32, device=device), torch.cat(parts))
+
+
+class SiteWeights(torch.nn.Module):
+    """w (L, C+1), the soft assignment softmax(alpha * w) and its argmax layout."""
+
+    def __init__(self, sites: int, channels: int, init_std: float, generator: torch.Generator):
+        super().__init__()
+        w = torch.randn((sites, channels + 1), generator=generator, device=generator.device) * init_std
+        self.weight = torch.nn.Parameter(w)
+
+    def soft(self, alpha: float) -> torch.Tensor:
+        """I (L, C+1) = softmax(alpha * w_l) per site."""
+        return torch.softmax(alpha * self.weight, dim=1)
+
+    def hard(self, max_beacons: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(site indices, 0-based channels) of the argmax layout; with ``max_beacons`` only the sites where a channel
+        beats "no beacon" by the largest margin are kept."""
+        w = self.weight.detach()
+        best = torch.argmax(w, dim=1)
+        sites = torch.nonzero(best > 0).reshape(-1)
+        if max_beacons is not None and len(sites) > max_beacons:
+            margin = w[sites, 1:].amax(1) - w[sites, 0]
+            sites = sites[torch.argsort(margin, descending=True, stable=True)[:max_beacons]].sort().values
+        return sites, best[sites] - 1
+
+
+def random_presence(rows: int, entries: int, fraction: float, generator: torch.Generator, *,
+                    max_rate: float = 0.75) -> torch.Tensor:
+    """Presence masks (rows, entries) bool for training a masked localizer: a share ``fraction`` of the rows lose
+    each entry with a rate r ~ U(0, max_rate) drawn per row (the rest keep every entry); every row keeps at least
+    one entry (the one with the largest draw)."""
+    device = generator.device
+    partial = torch.rand(rows, generator=generator, device=device) < fraction
+    rate = torch.rand(rows, generator=generator, device=device) * max_rate * partial
+    keys = torch.rand((rows, entries), generator=generator, device=device)
+    mask = keys >= rate[:, None]
+    mask[torch.arange(rows, device=device), keys.argmax(1)] = True
+    return mask
+
+
+def beacon_dropout(rows: int, beacons: int, k: int, fraction: float, generator: torch.Generator) -> torch.Tensor:
+    """(rows, beacons) amplitude factors: a share ``fraction`` of the rows has ``k`` random beacons dead (0), the
+    rest all alive (1), so the network learns readings of a layout that lost beacons (the interference model: a
+    dead beacon's signal leaves its channel's sum)."""
+    device = generator.device
+    keys = torch.rand((rows, beacons), generator=generator, device=device)
+    hit = torch.rand(rows, generator=generator, device=device) < fraction
+    dead = torch.zeros((rows, beacons), dtype=torch.bool, device=device)
+    if beacons > k:
+        dead.scatter_(1, torch.topk(keys, k, dim=1).indices, True)
+    return (~(dead & hit[:, None])).to(torch.float32)
