@@ -23,13 +23,14 @@ import torch
 from beacon_localizer.netfile import TrainedModel
 from beacon_sim.errors import ConfigError
 from beacon_sim.layout import Layout
+from beacon_sim.machine import describe_machine, machine_facts
 from beacon_sim.scene import Scene
 
 from .base import NullProgress, PlanRequest, PlanResult, Progress, register
 from .layout_search import SearchConfig
 from .nbp_text import floorplan_hash
 from .training import (CHECKPOINT_SECONDS, PROFILES, Budget, RegSchedule, TrainConfig, Trainer, TrainingRow,
-                       finish_model, plot_training, training_record, write_history_csv)
+                       finish_model, plot_training, precision_name, training_record, write_history_csv)
 
 DEFAULT_MINUTES = 15.0
 
@@ -223,7 +224,8 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
     artifacts = _write_artifacts(out, trainer, trained, scene)
     summary = {"beacons": layout.count, "heldout_rmse": trained.heldout["rmse"], "iterations": trainer.iteration,
                "training_seconds": round(trainer.seconds, 1), "complete": complete,
-               "search": trainer.search_summary}
+               "search": trainer.search_summary, "precision": precision_name(trainer.autocast),
+               "machine": describe_machine(machine_facts(config.device))}
     layout = layout.with_metadata(heldout_rmse=round(trained.heldout["rmse"], 6), iterations=trainer.iteration,
                                   training_seconds=round(trainer.seconds, 1), complete=complete,
                                   profile=config.profile.name, reg=request.options.get("reg") or "anneal")

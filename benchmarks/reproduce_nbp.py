@@ -91,9 +91,14 @@ def format_row(r: dict) -> str:
     ref = "" if paper is None else f"  | paper RMSE {paper[0]:.4f}" + (f" worst {paper[1]:.4f}" if paper[1] else "") + \
         f" ({paper[2]} beacons)"
     bayes = (f"  knn {r['knn_rmse']:.4f}  bayes {r['bayes_rmse']:.4f}" if "bayes_rmse" in r else "")
+    summary = r.get("summary") or {}
+    search = summary.get("search") if isinstance(summary.get("search"), dict) else {}
+    steps = (f"  {summary['iterations']} it" + (f", {search['evaluations']} search evals" if "evaluations" in search
+                                                 else "") + f", {summary.get('precision', '?')}"
+             if "iterations" in summary else "")
     return (f"map {r['map']} {r['profile']} {r['method']:10s} seed {r['seed']}: {r['beacons']:4d} beacons  RMSE {r['rmse']:.4f}  "
             f"worst {r['worst_rmse']:.4f}  fail>0.1/0.2/0.5 {r['fail_0.1']:.3f}/{r['fail_0.2']:.3f}/{r['fail_0.5']:.3f}"
-            f"{bayes}  ({r['wall_s']:.0f} s){ref}")
+            f"{bayes}  ({r['wall_s']:.0f} s{steps}){ref}")
 
 
 def summary_table(rows: list[dict]) -> str:
@@ -149,9 +154,12 @@ def main(argv: list[str] | None = None) -> int:
     args.reg = REG_LINES.get(args.reg, args.reg)
     torch.set_num_threads(args.threads)
     from beacon_sim.floorplan import load_floorplan
+    from beacon_sim.machine import describe_machine, machine_facts
     from beacon_sim.scene import find_profile
 
     methods = list(dict.fromkeys(args.methods + (["grid-a", "grid-b"] if args.baselines else [])))
+    machine = machine_facts(args.device)
+    print(f"machine: {describe_machine(machine)}", flush=True)
     rows = []
     for number in args.maps:
         map_path = MAPS / f"map{number}.txt"
@@ -165,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                 cap = paper[2] if method == "joint" and args.cap and paper and profile.name == "nbp_paper" else None
                 record = run_method(method, plan, profile, str(map_path), out_dir, args, beacons=cap)
                 record.update(method=line, reg=args.reg if method == "joint" else None, map=number, seed=seed,
-                              profile=profile.name,
+                              profile=profile.name, machine=machine,
                               **evaluate(out_dir, plan, profile, args.locations, args.samples, args.test_seed))
                 if method != "joint":  # the paper's kNN line and our training-free reference for a fixed layout
                     for name in ("knn", "bayes"):
@@ -177,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     print(summary_table(rows))
     args.out.mkdir(parents=True, exist_ok=True)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    payload = json.dumps({"settings": settings, "results": rows}, indent=2)
+    payload = json.dumps({"settings": settings, "machine": machine, "results": rows}, indent=2)
     (args.out / "results.json").write_text(payload)
     results = ROOT / "benchmarks" / "results"
     results.mkdir(parents=True, exist_ok=True)

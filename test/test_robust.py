@@ -92,6 +92,8 @@ def test_joint_with_robust_and_every_planner_reports_failures(tmp_path, capsys):
     assert layout.metadata["failures"]["mean_rmse"] == failures["mean_rmse"]
     training = torch.load(out / "model.pt", weights_only=True)["metadata"]["training"]
     assert training["search"] is None or "evaluations" in training["search"]
+    assert training["precision"] in ("float32", "bfloat16") and training["machine"]["cores"] >= 1
+    assert report["summary"]["precision"] == training["precision"] and "threads" in report["summary"]["machine"]
 
     nusbl = tmp_path / "nusbl"
     assert main(["plan", "--method", "nu-sbl", "--floorplan", "square40", "--beacons", "4", "--iterations", "40",

@@ -49,8 +49,8 @@ from beacon_sim.propagation import one_hot  # re-exported: callers import it fro
 
 from .config import (CHECKPOINT_COST_FACTOR, CHECKPOINT_FORMAT, CHECKPOINT_SECONDS, PROFILES, TrainConfig,
                      TrainingProfile)
-from .outputs import (PRESENCE_FRACTIONS, SENSOR_STEP, finish_model, heldout_set, plot_training, presence_masks, rmse,
-                      training_record, write_history_csv)
+from .outputs import (PRESENCE_FRACTIONS, SENSOR_STEP, finish_model, heldout_set, plot_training, precision_name,
+                      presence_masks, rmse, training_record, write_history_csv)
 from .pool import SamplePool, SiteWeights, beacon_dropout, build_pool, random_presence
 from .schedules import Budget, RegSchedule, TemperatureSchedule
 from .trainer import ROBUST_ROWS, Trainer, TrainingRow
@@ -58,5 +58,5 @@ from .trainer import ROBUST_ROWS, Trainer, TrainingRow
 __all__ = ["CHECKPOINT_COST_FACTOR", "CHECKPOINT_FORMAT", "CHECKPOINT_SECONDS", "PRESENCE_FRACTIONS", "PROFILES",
            "ROBUST_ROWS", "SENSOR_STEP", "Budget", "RegSchedule", "SamplePool", "SiteWeights", "TemperatureSchedule",
            "TrainConfig", "Trainer", "TrainingProfile", "TrainingRow", "beacon_dropout", "build_pool", "finish_model",
-           "heldout_set", "one_hot", "plot_training", "presence_masks", "random_presence", "rmse", "training_record",
+           "heldout_set", "one_hot", "plot_training", "precision_name", "presence_masks", "random_presence", "rmse", "training_record",
            "write_history_csv"]

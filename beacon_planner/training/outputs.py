@@ -22,6 +22,7 @@ from beacon_localizer.sensor_model import fit_sensor_model
 from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, plain_data
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.layout import Layout
+from beacon_sim.machine import machine_facts
 from beacon_sim.scene import Scene
 
 from .config import TrainConfig
@@ -86,9 +87,15 @@ def training_record(config: TrainConfig, trainer: Trainer) -> dict:
                    "hard_fraction": config.hard_fraction, "search_fraction": config.search_fraction,
                    "search": trainer.search_summary,
                    "seed": config.seed, "pool_size": config.pool,
-                   "autocast": str(trainer.autocast),
+                   "autocast": str(trainer.autocast), "precision": precision_name(trainer.autocast),
+                   "machine": machine_facts(config.device),
                    "iterations": trainer.iteration, "seconds": round(trainer.seconds, 3),
                    "complete": trainer.fraction >= 1.0})
+
+
+def precision_name(autocast) -> str:
+    """``bfloat16`` (autocast) or ``float32``: the arithmetic the training steps ran in."""
+    return "bfloat16" if autocast is not None else "float32"
 
 
 def write_history_csv(path: Path, history: list[TrainingRow]) -> None:

@@ -1,0 +1,53 @@
+"""What machine a number came from: CPU model, the instruction set torch runs its kernels with, threads, device.
+
+Two planner runs of the same budget on two CPUs are not comparable (a CPU with AMX / AVX512-BF16 trains about 3x
+more steps per minute in bfloat16 than an AVX2-only one in float32), so every timed result records these facts.
+The instruction set is what torch *uses*: ``ATEN_CPU_CAPABILITY=avx2`` (with ``ONEDNN_MAX_CPU_ISA=AVX2`` and
+``MKL_ENABLE_INSTRUCTIONS=AVX2``) makes a bigger CPU behave like an AVX2-only one, and those variables are recorded.
+"""
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+import torch
+
+ISA_VARIABLES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS")
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what the platform reports."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def fast_bfloat16_cpu() -> bool:
+    """The CPU has fast bfloat16 matrix products (AMX tiles or AVX512-BF16), as torch sees it."""
+    return any(getattr(torch.cpu, name, lambda: False)() for name in ("_is_amx_tile_supported",
+                                                                      "_is_avx512_bf16_supported"))
+
+
+def machine_facts(device: str = "cpu") -> dict:
+    """Plain data for a results file: cpu, cores, torch version, the ISA torch dispatches to, fast bf16, threads,
+    the ISA environment variables that are set, and the CUDA device name when ``device`` is one."""
+    facts = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": str(torch.__version__),  # plain str: torch.load(weights_only) refuses TorchVersion
+             "torch_cpu_isa": str(torch.backends.cpu.get_cpu_capability()), "fast_bfloat16": fast_bfloat16_cpu(),
+             "threads": torch.get_num_threads(), "device": str(device),
+             "isa_environment": {k: os.environ[k] for k in ISA_VARIABLES if k in os.environ}}
+    if torch.device(device).type == "cuda" and torch.cuda.is_available():
+        facts["cuda_device"] = torch.cuda.get_device_name(torch.device(device))
+    return facts
+
+
+def describe_machine(facts: dict) -> str:
+    """One line: ``AMD EPYC 7B13, torch ISA AVX2, no fast bfloat16, 2 threads``."""
+    isa_env = ", ".join(f"{k}={v}" for k, v in facts.get("isa_environment", {}).items())
+    return (f"{facts['cpu']}, torch ISA {facts['torch_cpu_isa']}, "
+            f"{'fast' if facts['fast_bfloat16'] else 'no fast'} bfloat16, {facts['threads']} threads"
+            + (f" ({isa_env})" if isa_env else "") + (f", {facts['cuda_device']}" if "cuda_device" in facts else ""))

@@ -1,0 +1,85 @@
+"""The joint planner's training steps per budget on this CPU, natively and as an AVX2-only CPU would run it.
+
+Issue 18's reference: on a 2-core AMD EPYC (AVX2, no AVX-512, no AMX) ``beacon plan --method joint`` on Map 1 with a
+2-minute budget and 2 threads made 1,122 training iterations (1 thread: 758). This script runs the same command
+twice in fresh processes: as this CPU runs it (``--precision auto``), and emulating an AVX2-only CPU
+(``ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 --precision float32``), and prints
+iterations, search evaluations, precision and the machine facts of each, and the emulation's iterations against
+the reference (goal: within ~20 %, which makes the emulation a fair stand-in for an AVX2 machine of that class).
+
+    python benchmarks/cpu_step_rate.py [--minutes 2] [--threads 2] [--reference DIR] [--out FILE]
+
+Writes JSON (default ``benchmarks/results/cpu_step_rate.json``). Wall-clock: run it alone on idle cores.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from beacon_sim.fileio import atomic_write_text  # noqa: E402
+
+DEFAULT_REFERENCE = ROOT.parent / "shared" / "reference"
+DEFAULT_OUT = ROOT / "benchmarks" / "results" / "cpu_step_rate.json"
+AVX2 = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2"}
+REFERENCE_ITERATIONS = {1: 758, 2: 1122}  # issue 18: 2-core AMD EPYC (AVX2), Map 1, 2-minute budget
+GOAL_FACTOR = 0.2
+
+
+def run(map_path: Path, minutes: float, threads: int, precision: str, env_extra: dict, out: Path) -> dict:
+    program = ("import sys, torch; torch.set_num_threads(int(sys.argv[1])); from beacon_cli.main import main; "
+               "sys.exit(main(sys.argv[2:]))")
+    args = [sys.executable, "-c", program, str(threads), "plan", "--method", "joint", "--floorplan", str(map_path),
+            "--propagation", "nbp_paper", "--minutes", f"{minutes:g}", "--precision", precision, "--out", str(out),
+            "--quiet", "--json"]
+    done = subprocess.run(args, capture_output=True, text=True, env={**os.environ, **env_extra}, cwd=ROOT)
+    if done.returncode != 0:
+        raise SystemExit(f"plan failed ({done.returncode}): {done.stderr.strip().splitlines()[-1:]}")
+    summary = json.loads(done.stdout)["summary"]
+    search = summary.get("search") or {}
+    return {"iterations": summary["iterations"], "search_evaluations": search.get("evaluations"),
+            "precision": summary["precision"], "machine": summary["machine"],
+            "heldout_rmse": summary["heldout_rmse"], "beacons": summary["beacons"]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=2.0, help="planning budget per run (the reference: 2)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (the reference: 1 and 2)")
+    ap.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE, help="folder holding nbp_maps/")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
+    args = ap.parse_args(argv)
+    map_path = args.reference / "nbp_maps" / "map1.txt"
+    if not map_path.is_file():
+        print(f"error: {map_path} not found", file=sys.stderr)
+        return 2
+    rows = {}
+    with tempfile.TemporaryDirectory(prefix="cpu_step_rate_") as tmp:
+        for name, precision, env in (("native", "auto", {}), ("avx2 emulation", "float32", AVX2)):
+            rows[name] = run(map_path, args.minutes, args.threads, precision, env, Path(tmp) / name.split()[0])
+            r = rows[name]
+            print(f"{name:<16} {r['iterations']:>6} it  {r['search_evaluations'] or 0:>5} search evals  "
+                  f"{r['precision']:<9} RMSE {r['heldout_rmse']:.4f}  {r['beacons']} beacons  [{r['machine']}]",
+                  flush=True)
+    reference = REFERENCE_ITERATIONS.get(args.threads) if args.minutes == 2.0 else None
+    result = {"minutes": args.minutes, "threads": args.threads, "runs": rows, "reference_iterations": reference}
+    if reference:
+        ratio = rows["avx2 emulation"]["iterations"] / reference
+        result["emulation_vs_reference"] = round(ratio, 3)
+        result["meets_goal"] = abs(ratio - 1.0) <= GOAL_FACTOR
+        print(f"emulation / reference AVX2 machine ({reference} it): {ratio:.2f} "
+              f"({'within' if result['meets_goal'] else 'NOT within'} {GOAL_FACTOR:.0%})")
+    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

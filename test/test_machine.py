@@ -1,0 +1,33 @@
+"""Machine facts recorded with timed results: what torch dispatches to, and its emulation of a smaller CPU."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import torch
+
+from beacon_sim.machine import describe_machine, machine_facts
+
+ISAS = {"DEFAULT", "NO AVX", "AVX2", "AVX512", "ZVECTOR", "VSX", "SVE256", "SVE512"}  # torch's CpuCapability names
+
+
+def test_facts_are_those_of_this_process():
+    facts = machine_facts()
+    assert facts["cores"] == os.cpu_count() and facts["threads"] == torch.get_num_threads()
+    assert facts["torch_cpu_isa"] in ISAS and facts["torch"] == torch.__version__ and facts["cpu"]
+    line = describe_machine(facts)
+    assert facts["cpu"] in line and facts["torch_cpu_isa"] in line and f"{facts['threads']} threads" in line
+
+
+def test_an_avx2_emulation_is_seen_and_recorded():
+    """ATEN_CPU_CAPABILITY=avx2 makes torch dispatch to its AVX2 kernels (how an AVX2-only CPU runs); the facts
+    say so, with the variable, so a number measured that way is labelled."""
+    code = "import json; from beacon_sim.machine import machine_facts; print(json.dumps(machine_facts()))"
+    env = {**os.environ, "ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120,
+                         check=True).stdout
+    facts = json.loads(out)
+    assert facts["torch_cpu_isa"] in ("AVX2", "DEFAULT")  # DEFAULT on a CPU without AVX2 at all
+    assert facts["isa_environment"] == {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
