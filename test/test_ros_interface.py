@@ -194,7 +194,8 @@ def test_declare_parameters_on_a_node(ros_domain):
 # no KeyboardInterrupt), then the callback publishes on the dead context, as field_node's timer did under CPU load.
 _STOPPING_NODE = '''
 import os, signal, sys, time
-from beacon_sim.ros_interface import exit_process, run_node
+from beacon_sim.ros_env import exit_process
+from beacon_sim.ros_interface import run_node
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
