@@ -216,14 +216,14 @@ class LocalizerNode(Node):
         """Builder thread: the scene of a layout message, or None (rejected, counted by cause)."""
         try:
             layout: Layout = layout_from_msg(String(data=text))
-        except ConfigError as exc:
-            self._reject_layout("unparsable", str(exc))
+        except Exception as exc:  # noqa: BLE001 - ConfigError, or anything a crafted text finds: never the builder
+            self._reject_layout("unparsable", str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
             return None
         try:
             scene = self.base_scene.with_layout(layout)
             check_config(scene, config)
-        except ConfigError as exc:
-            self._reject_layout("invalid", str(exc))
+        except Exception as exc:  # noqa: BLE001 - as above
+            self._reject_layout("invalid", str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
             return None
         self.layout_error = ""
         self.get_logger().info(f"new layout: {layout.count} beacons, RSS length {scene.rss_length}; building "
