@@ -43,7 +43,7 @@ from std_msgs.msg import ColorRGBA, Header, String  # noqa: E402
 from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
 from .floorplan import FloorPlan  # noqa: E402
-from .occupancy import FREE, OCCUPIED, occupancy_cells  # noqa: E402,F401 - re-exported
+from .occupancy import occupancy_cells  # noqa: E402
 from .layout import Layout, layout_from_yaml  # noqa: E402
 from .poses import UNOBSERVED_VARIANCE, pose_covariance  # noqa: E402
 

@@ -106,8 +106,12 @@ def run_stream(scene, method: str, walk: dict, args, model_path: str = "") -> tu
     return np.array(stamps), np.array(positions).reshape(-1, 2), 1e3 * busy / n
 
 
-def strongest(layout, walk: dict, window: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """The position of the beacon with the strongest reading among the latest readings within ``window``."""
+def strongest(scene, walk: dict, window: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """The position of the beacon with the strongest reading among the latest readings within ``window``; readings
+    the calibrated profile cannot produce are dropped, as the localizer drops them (:class:`ReadingSchema`)."""
+    from beacon_sim.readings import ReadingSchema
+    layout = scene.layout
+    schema = ReadingSchema.for_scene(scene)
     index = {b: i for i, b in enumerate(layout.beacon_ids)}
     latest = np.full(layout.count, -np.inf)
     seen = np.full(layout.count, -np.inf)
@@ -115,7 +119,7 @@ def strongest(layout, walk: dict, window: float) -> tuple[np.ndarray, np.ndarray
     start = time.perf_counter()
     for s, b, v in zip(walk["stamp"], walk["beacon"], walk["rssi"]):
         i = index.get(b)
-        if i is None or not (-120 < v < 0):
+        if i is None or not (schema.low[i] <= v <= schema.high[i]):
             continue
         latest[i], seen[i] = v, s
         live = np.where(seen >= s - window, latest, -np.inf)
@@ -202,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         times = eval_times(walk)
         truth = truth_at(walk, times)
         results = {"centroid": (np.array([walk["stamp"][0]]), centroid[None], 0.0),
-                   "strongest": strongest(layout, walk, args.window)}
+                   "strongest": strongest(scene, walk, args.window)}
         for method in wanted:
             results[method] = run_stream(scene, method, walk, args, model_path)
         for method, (stamps, positions, ms) in results.items():

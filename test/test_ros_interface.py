@@ -15,8 +15,9 @@ import pytest
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import floorplan_from_dict
 from beacon_sim.layout import Layout
+from beacon_sim.occupancy import OCCUPIED
 from beacon_sim.readings import channel_labels
-from beacon_sim.ros_interface import (OCCUPIED, ParamSpec, ThrottledWarning, beacon_marker_size, channel_color,
+from beacon_sim.ros_interface import (ParamSpec, ThrottledWarning, beacon_marker_size, channel_color,
                                       declare_parameters, layout_from_msg, layout_to_msg, occupancy_cells,
                                       odometry_msg, pose_from_msg, pose_stamped, pose_with_covariance,
                                       quaternion_to_yaw, rss_entries, rss_from_msg, rss_to_msg, scene_markers,
