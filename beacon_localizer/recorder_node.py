@@ -189,6 +189,20 @@ def _make_node_class():
     return RecorderNode
 
 
+DRAIN_S = 0.5  # after a stop, messages already received by DDS are still written for at most this long
+
+
+def _drain(executor, node) -> None:
+    """Write what DDS has already received when the stop comes (a backlog after a slow flush): take messages
+    until two rounds bring none, for at most ``DRAIN_S``."""
+    deadline = time.monotonic() + DRAIN_S
+    idle = 0
+    while idle < 2 and time.monotonic() < deadline:
+        before = node.bag.message_count
+        executor.spin_once(timeout_sec=0.01)
+        idle = idle + 1 if node.bag.message_count == before else 0
+
+
 def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     ensure_ros_environment()
@@ -223,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
+        _drain(executor, node)
     finally:
         if node is not None:
             node.close_bag()

@@ -342,6 +342,9 @@ def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 STOP_POLL_S = 0.05  # the longest wait, per round, of the main thread for a signal and of the spinner for the flag
 STOP_CALLBACK_S = 0.5  # how long a callback in progress may finish after a stop
+# After on_stop, before the node goes: the middleware may still be sending its last messages (a publish returns
+# before the datagram left; destroying the writer at once lost the last message in about 1 stop in 5).
+STOP_LINGER_S = 0.2
 
 
 def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, program: str = "node") -> int:
@@ -354,9 +357,9 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
     published after Ctrl-C. Here SIGINT / SIGTERM only set a flag (the executor spins on a worker thread, the main
     thread waits for the flag); then the executor stops between callbacks (one in progress gets
     ``STOP_CALLBACK_S``), the node's ``on_stop()`` (if it has
-    one) runs while the context is still up (last diagnostics, a final state: rmw_fastrtps publishes synchronously,
-    so a message is on the wire when ``publish`` returns; waiting for acknowledgements would take the writer's
-    heartbeat period, 3 s measured), and only then is the node destroyed
+    one) runs while the context is still up (last diagnostics, a final state), the middleware gets
+    ``STOP_LINGER_S`` to send them (waiting for acknowledgements would take the writer's heartbeat period, 3 s
+    measured), and only then is the node destroyed
     and the context shut down. A second signal during that cleanup is ignored; a signal while the node is still
     being built abandons the build.
     """
@@ -405,6 +408,7 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
         on_stop = getattr(node, "on_stop", None)
         if on_stop is not None and rclpy.ok():
             on_stop()
+            time.sleep(STOP_LINGER_S)
     except ConfigError as exc:
         print(f"{program}: {exc}", file=sys.stderr)
         return 2

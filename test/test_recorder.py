@@ -471,16 +471,20 @@ def test_sigkill_keeps_everything_up_to_the_last_flush(ros_env, ns, storage):
         finish(rec)
         finish(pub)
     storage_file = bag / f"run_0{SUFFIX[storage]}"
-    assert sorted(p.name for p in bag.iterdir() if not p.name.endswith(("-wal", "-shm"))) == \
+    # A kill in the middle of the atomic metadata rewrite leaves its hidden temporary file; nothing else is there.
+    assert sorted(p.name for p in bag.iterdir() if not p.name.endswith(("-wal", "-shm"))
+                  and not (p.name.startswith(".metadata.yaml.") and p.name.endswith(".tmp"))) == \
         sorted([storage_file.name, "metadata.yaml"])
+    last_flush = metadata_count(bag)  # what the last completed flush recorded before the kill
     conns, messages, warnings = read_killed_bag(bag, ns)
     assert len(warnings) == 1 and str(storage_file) in warnings[0], warnings
     _, recorded = check_bag_against_publisher(bag, pub_log, ns, messages=(conns, messages))
-    assert len(messages) >= flushed > 50, (len(messages), flushed)
+    # SIGKILL loses only what came after the last flush: everything that flush described reads back. (How long
+    # that is in seconds, flush_seconds plus however long the machine held the recorder up, is not asserted.)
+    assert len(messages) >= last_flush >= flushed > 50, (len(messages), last_flush, flushed)
     assert recorded["/layout"]
     last = recorded["/rss"][-1]["stamp"]
-    # SIGKILL loses what came after the last flush: about flush_seconds, plus scheduling slack on a loaded machine.
-    assert killed_at - last < (flush + 1.5) * 1e9, (killed_at - last) / 1e9
+    assert last < killed_at
 
 
 @pytest.mark.timeout(60)

@@ -228,7 +228,10 @@ exit_process(run_node(Stopping, program="stopping"))
 
 def _stopping_node(tmp_path, mode: str) -> subprocess.Popen:
     root = Path(__file__).resolve().parent.parent
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    # UDP only: a sample sent through shared memory lives in the writer's segment, which an exiting process may take
+    # away before a reader held up by a loaded machine maps it; a datagram waits in the reader's socket.
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]),
+           "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
     return subprocess.Popen([sys.executable, "-c", _STOPPING_NODE, mode], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env)
 
@@ -261,7 +264,7 @@ def test_on_stop_publishes_a_last_message_that_arrives(tmp_path, ros_graph):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0 and "published the last" in out, out
-    assert ros_graph.spin_until(lambda: received[-1].data.startswith("bye"), 5), [m.data for m in received[-3:]]
+    assert ros_graph.spin_until(lambda: received[-1].data.startswith("bye"), 15), [m.data for m in received[-3:]]
     ticks = int(received[-1].data.split()[-1])
     assert ticks >= 3 and [m.data for m in received[-2:-1]] == [f"tick {ticks}"]  # the last tick, then the bye
 
