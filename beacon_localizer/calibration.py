@@ -35,9 +35,9 @@ from beacon_sim.geometry import path_features
 from beacon_sim.layout import Layout
 from beacon_sim.propagation import LogDistanceModel, Profile
 from beacon_sim.radio_map import MAX_CELLS, RadioMap, save_radio_map
-from beacon_sim.validate import Fields, number_array
+from beacon_sim.validate import Fields
 
-from .knn import HISTOGRAM_FORMAT, histogram_survey_from_dict
+from .knn import HISTOGRAM_FORMAT, histogram_survey_from_dict, survey_points
 
 MAX_OBSERVATIONS = 20_000_000  # (point, beacon, value) triples a survey may expand to
 BAG_CELL = 0.5  # floor units: readings of a recording are pooled into survey points of this size
@@ -88,17 +88,6 @@ def load_survey_observations(path: str | Path, layout: Layout) -> SurveyObservat
     return _fingerprint_observations(data, src, layout)
 
 
-def _survey_points(f: Fields, source: str) -> tuple[np.ndarray, np.ndarray]:
-    raw = f.raw("points")
-    if not isinstance(raw, list) or not raw:
-        raise f.error("points", "expected a non-empty list of [x, y] or [x, y, z]")
-    width = len(raw[0]) if isinstance(raw[0], list) else 0
-    if width not in (2, 3):
-        raise f.error("points", "expected [x, y] or [x, y, z] per point")
-    pts = number_array(raw, source, "points", (None, width))
-    return pts[:, :2], pts[:, 2] if width == 3 else np.full(len(pts), np.nan)
-
-
 def _beacon_columns(f: Fields, layout: Layout, count: int) -> np.ndarray:
     """The layout index of each survey column (-1: a beacon the layout does not have)."""
     if not f.has("beacons"):
@@ -134,7 +123,7 @@ def _fingerprint_observations(data: object, source: str, layout: Layout) -> Surv
     f = Fields(data, source)
     f.unknown_keys(["format", "floorplan", "floorplan_hash", "propagation", "layout", "points", "rss", "labels",
                     "beacons", "metadata"])
-    points, heights = _survey_points(f, source)
+    points, heights = survey_points(f, source)
     if not f.has("rss"):
         raise f.error("rss", "a survey to calibrate from needs measured readings (rss: one row per point)")
     raw = f.raw("rss")

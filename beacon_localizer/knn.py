@@ -142,10 +142,8 @@ class HistogramSurvey:
                             self.bins.min())
 
 
-def histogram_survey_from_dict(data: object, source: str) -> HistogramSurvey:
-    """Parse and check a histogram survey mapping (YAML, or an NPZ's arrays as lists); ConfigError names the field."""
-    f = Fields(data, source)
-    f.unknown_keys(["format", "points", "beacons", "bins", "histograms", "counts", "metadata"])
+def survey_points(f: Fields, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """A survey's ``points`` as (N, 2) positions and (N,) receiver heights (NaN where a point gives only x, y)."""
     raw = f.raw("points")
     if not isinstance(raw, list) or not raw:
         raise f.error("points", "expected a non-empty list of [x, y] or [x, y, z]")
@@ -153,8 +151,16 @@ def histogram_survey_from_dict(data: object, source: str) -> HistogramSurvey:
     if width not in (2, 3):
         raise f.error("points", "expected [x, y] or [x, y, z] per point")
     pts = number_array(raw, source, "points", (None, width))
+    return pts[:, :2], pts[:, 2] if width == 3 else np.full(len(pts), np.nan)
+
+
+def histogram_survey_from_dict(data: object, source: str) -> HistogramSurvey:
+    """Parse and check a histogram survey mapping (YAML, or an NPZ's arrays as lists); ConfigError names the field."""
+    f = Fields(data, source)
+    f.unknown_keys(["format", "points", "beacons", "bins", "histograms", "counts", "metadata"])
+    points, heights = survey_points(f, source)
     bins = number_array(f.raw("bins"), source, "bins", (None,))
-    n, b = len(pts), len(bins)
+    n, b = len(points), len(bins)
     rows = f.raw("histograms")
     if not isinstance(rows, list) or len(rows) != n or not isinstance(rows[0], list):
         raise f.error("histograms", f"expected {n} rows (one per point) of per-beacon histograms")
@@ -175,8 +181,7 @@ def histogram_survey_from_dict(data: object, source: str) -> HistogramSurvey:
     counts = number_array(f.raw("counts"), source, "counts", (n, k)) if f.has("counts") else np.ones((n, k))
     if (counts < 0).any():
         raise f.error("counts", "scan counts must be non-negative")
-    heights = pts[:, 2] if width == 3 else np.full(n, np.nan)
-    return HistogramSurvey(pts[:, :2], heights, beacons, bins, shares, counts, source)
+    return HistogramSurvey(points, heights, beacons, bins, shares, counts, source)
 
 
 def _checked(survey: Survey) -> Survey:
