@@ -34,6 +34,8 @@ CASES = [
      ["--beacons", "budget"]),
     (None, None, ["plan", "--method", "nope", "--out", "OUT"], ["--method", "invalid choice"]),
     (None, None, ["evaluate", "--locations", "-3"], ["--locations"]),
+    (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--checkpoint-seconds", "0", "--out", "OUT"],
+     ["--checkpoint-seconds", "0.1 to 86400"]),
 ]
 
 
