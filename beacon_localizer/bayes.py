@@ -18,6 +18,11 @@ On a fine metric grid (cells at most ``LOOKUP_MAX_CELL`` metres) a point in a fr
 likelihood instead (``particle_lookup``): the mean at a point within half a cell (<= 0.15 m) of the centre differs by
 a fraction of a dB from the centre's, except for a point across a wall passing through the cell, and path features
 for 2000 particles per reading are what made tracking on a real map cost 10-25 ms a reading (a lookup: < 1 ms).
+A tiled grid (below) always looks particles up.
+
+Large floors (``locality``): the tables are kept per tile of cells for the beacons that can matter there, and the
+posterior is found by a branch and bound over tiles, exact to a stated tolerance (:mod:`beacon_localizer.bayes_tiles`):
+on 240 m x 120 m with 288 beacons at 0.5 m, 0.4 ms an estimate instead of 19 ms, and 0.4 GB of tables instead of 3.8.
 
 Partial readings: the entries are independent given the position, so the likelihood of a reading with entries
 absent is the product over the present ones only (an absent entry is marginalised out, never imputed):
@@ -38,7 +43,8 @@ from beacon_sim.propagation import BeaconTensors, PropagationModel
 from beacon_sim.scene import Scene
 
 from .base import Estimate, Estimator, presence_mask, register
-from .grids import PositionGrid, check_box, check_device, check_positive, default_step, position_grid
+from .bayes_tiles import TiledLikelihood
+from .grids import PositionGrid, check_box, check_device, check_positive, physical_step, position_grid
 
 _LOG_TINY = -700.0  # log of a probability that underflowed (keeps every cell finite)
 _MAX_SHAPE = 1e8  # gamma shape cap: beyond it the gamma is a Gaussian to double precision anyway
@@ -172,33 +178,59 @@ def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:
 
 
 LOOKUP_MAX_CELL = 0.3  # metres: grids this fine give particles their cell's likelihood (see the module docstring)
+DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` keeps the dense tables
 
 
 @register("bayes")
 class GridBayesEstimator(Estimator):
-    """Options: ``grid_step`` (default 1/100 of the longer side), ``box`` (restrict the grid), ``model_error_db``
-    (log_distance: added to sigma_db in quadrature), ``device`` (torch device, default CPU)."""
+    """Options: ``grid_step`` (default: 1/100 of the longer side, at most 0.5 m on metre plans), ``box`` (restrict
+    the grid), ``model_error_db`` (log_distance: added to sigma_db in quadrature), ``device`` (torch device, default
+    CPU), ``locality`` (``auto``, ``true``, ``false``: tiled tables and a branch and bound over tiles instead of dense
+    cells x beacons tables, :mod:`beacon_localizer.bayes_tiles`; ``auto`` takes them for a log_distance profile with
+    a sensitivity floor once the dense tables would pass ``DENSE_PAIRS`` pairs)."""
 
     batch_rows = 256
+    tiled_batch_rows = 2048
 
     def __init__(self, scene: Scene, *, grid_step: float | None = None, box=None, model_error_db: float = 0.5,
-                 device: torch.device | str = "cpu", particle_lookup: bool | None = None):
+                 device: torch.device | str = "cpu", particle_lookup: bool | None = None, locality="auto"):
         super().__init__(scene)
-        step = check_positive("grid_step", grid_step if grid_step is not None else default_step(scene.plan))
+        step = check_positive("grid_step", grid_step if grid_step is not None else physical_step(scene.plan))
         self.grid: PositionGrid = position_grid(scene.plan, step, check_box(scene.plan, box))
         self.device = check_device(device)
         self.measurement = MeasurementModel(scene.model, scene.beacons, device=self.device,
                                             model_error_db=check_positive("model_error_db", model_error_db,
                                                                           allow_zero=True))
-        self.tables = self.measurement.tables(scene.features(self.grid.points))
+        local = self._locality(locality)
+        self.tiled: TiledLikelihood | None = None
+        self.tables: LikelihoodTables | None = None
+        if local:
+            self.tiled = TiledLikelihood(self.measurement, self.grid, scene.features)
+        else:
+            self.tables = self.measurement.tables(scene.features(self.grid.points))
         pts = torch.as_tensor(self.grid.points, dtype=torch.float64, device=self.device)
         self._points = pts
         self._outer = torch.stack([pts[:, 0] ** 2, pts[:, 0] * pts[:, 1], pts[:, 1] ** 2], 1)
         self._cell_cov = torch.as_tensor(self.grid.cell_covariance, dtype=torch.float64, device=self.device)
         self._subsets: dict[bytes, tuple[MeasurementModel, np.ndarray]] = {}  # entries -> model of them alone
-        fine = scene.plan.units == "m" and max(self.grid.cell) <= LOOKUP_MAX_CELL
+        # A tiled (large) floor looks particles up at any cell size: exact path features for 2000 particles to its
+        # hundreds of beacons would cost ~0.1 s a reading.
+        fine = scene.plan.units == "m" and (max(self.grid.cell) <= LOOKUP_MAX_CELL or self.tiled is not None)
         self.particle_lookup = fine if particle_lookup is None else bool(particle_lookup)
         self._dense_index = _nearest_cell_index(self.grid) if self.particle_lookup else None
+
+    def _locality(self, value) -> bool:
+        if value not in ("auto", True, False, "true", "false"):
+            raise ConfigError("option", "locality", f"expected auto, true or false, got {value!r}")
+        usable = self.measurement.kind == "log_distance" and self.measurement.threshold is not None
+        if value in (True, "true"):
+            if not usable:
+                raise ConfigError("option", "locality", "needs a log_distance profile with a sensitivity_db floor "
+                                                        "(the far-pair closed form is the 'not heard' reading)")
+            return True
+        if value == "auto":
+            return usable and self.grid.count * self.measurement.entries > DENSE_PAIRS
+        return False
 
     @property
     def points(self) -> np.ndarray:
@@ -207,9 +239,15 @@ class GridBayesEstimator(Estimator):
 
     def log_likelihood(self, rss, points_index=None, mask=None) -> torch.Tensor:
         """log p(rss | grid point), (B, G) over all grid points, or (B, len(points_index)) over a subset."""
+        mask = presence_mask(rss, mask)
+        if self.tiled is not None:
+            s = torch.as_tensor(np.asarray(rss, dtype=np.float64), device=self.device).reshape(-1, self.input_length)
+            present = None if mask is None else torch.as_tensor(mask, device=self.device)
+            cells = np.arange(self.grid.count) if points_index is None else np.asarray(points_index)
+            return self.tiled.log_likelihood_cells(s, present, cells)
         tables = self.tables if points_index is None else self.tables.select(
             torch.as_tensor(points_index, dtype=torch.long, device=self.device))
-        return self.measurement.log_likelihood(rss, tables, presence_mask(rss, mask))
+        return self.measurement.log_likelihood(rss, tables, mask)
 
     def log_likelihood_at(self, rss, points: np.ndarray, mask=None) -> torch.Tensor:
         """log p(rss | v) at arbitrary free-space points (P, 2): (B, P). Path features are computed for them, for
@@ -254,13 +292,18 @@ class GridBayesEstimator(Estimator):
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
-        if len(rss) > self.batch_rows:  # keep the (rows, G) tables in cache
-            parts = [self.estimate(rss[s:s + self.batch_rows], None if mask is None else mask[s:s + self.batch_rows])
-                     for s in range(0, len(rss), self.batch_rows)]
+        batch = self.tiled_batch_rows if self.tiled is not None else self.batch_rows
+        if len(rss) > batch:  # dense: keep the (rows, G) tables in cache; tiled: rows per tile amortise its loop
+            parts = [self.estimate(rss[s:s + batch], None if mask is None else mask[s:s + batch])
+                     for s in range(0, len(rss), batch)]
             return Estimate(np.concatenate([p.position for p in parts]), np.concatenate([p.covariance for p in parts]))
-        w = self.posterior(rss, mask)
-        mean = w @ self._points
-        second = w @ self._outer
+        if self.tiled is not None:
+            s = torch.as_tensor(rss, device=self.device)
+            mean, second = self.tiled.moments(s, None if mask is None else torch.as_tensor(mask, device=self.device))
+        else:
+            w = self.posterior(rss, mask)
+            mean = w @ self._points
+            second = w @ self._outer
         cxx = second[:, 0] - mean[:, 0] ** 2
         cxy = second[:, 1] - mean[:, 0] * mean[:, 1]
         cyy = second[:, 2] - mean[:, 1] ** 2

@@ -21,6 +21,16 @@ def default_step(plan: FloorPlan) -> float:
     return max(plan.width, plan.height) / 100.0
 
 
+MAX_METRIC_CELL = 0.5  # metres: the coarsest default cell of a metre plan (a 240 m floor at 1/100 had 2.4 m cells)
+
+
+def physical_step(plan: FloorPlan) -> float:
+    """The default cell of grids that scale with locality: :func:`default_step`, at most ``MAX_METRIC_CELL`` on a
+    metre plan (so accuracy does not fall apart with the building's size)."""
+    step = default_step(plan)
+    return min(step, MAX_METRIC_CELL) if plan.units == "m" else step
+
+
 def check_positive(name: str, value, *, integer: bool = False, allow_zero: bool = False):
     """An estimator option that must be a positive (or non-negative) finite number; ConfigError otherwise."""
     ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)

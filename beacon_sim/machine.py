@@ -51,3 +51,25 @@ def describe_machine(facts: dict) -> str:
     return (f"{facts['cpu']}, torch ISA {facts['torch_cpu_isa']}, "
             f"{'fast' if facts['fast_bfloat16'] else 'no fast'} bfloat16, {facts['threads']} threads"
             + (f" ({isa_env})" if isa_env else "") + (f", {facts['cuda_device']}" if "cuda_device" in facts else ""))
+
+
+def release_free_memory() -> None:
+    """Give the C heap's free pages back to the system (glibc ``malloc_trim``; a no-op elsewhere).
+
+    A build that allocates and frees many tens-of-MB arrays in turn (a large floor's tables, chunk by chunk) leaves
+    them as free heap that glibc keeps: measured on a 240 m floor, 0.3 GB of the build's peak was such garbage.
+    """
+    global _LIBC
+    if _LIBC is None:
+        import ctypes
+        import ctypes.util
+        try:
+            _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)
+
+
+_LIBC = None
