@@ -219,6 +219,12 @@ class GridBayesEstimator(Estimator):
         self.particle_lookup = fine if particle_lookup is None else bool(particle_lookup)
         self._dense_index = _nearest_cell_index(self.grid) if self.particle_lookup else None
 
+    def _tiled_inputs(self, rss, mask) -> tuple[torch.Tensor, torch.Tensor | None]:
+        rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
+        mask = presence_mask(rss, mask)
+        return (torch.as_tensor(rss, device=self.device),
+                None if mask is None else torch.as_tensor(mask, device=self.device))
+
     def _locality(self, value) -> bool:
         if value not in ("auto", True, False, "true", "false"):
             raise ConfigError("option", "locality", f"expected auto, true or false, got {value!r}")
@@ -241,10 +247,8 @@ class GridBayesEstimator(Estimator):
         """log p(rss | grid point), (B, G) over all grid points, or (B, len(points_index)) over a subset."""
         mask = presence_mask(rss, mask)
         if self.tiled is not None:
-            s = torch.as_tensor(np.asarray(rss, dtype=np.float64), device=self.device).reshape(-1, self.input_length)
-            present = None if mask is None else torch.as_tensor(mask, device=self.device)
             cells = np.arange(self.grid.count) if points_index is None else np.asarray(points_index)
-            return self.tiled.log_likelihood_cells(s, present, cells)
+            return self.tiled.log_likelihood_cells(*self._tiled_inputs(rss, mask), cells)
         tables = self.tables if points_index is None else self.tables.select(
             torch.as_tensor(points_index, dtype=torch.long, device=self.device))
         return self.measurement.log_likelihood(rss, tables, mask)
@@ -287,7 +291,16 @@ class GridBayesEstimator(Estimator):
 
     def posterior(self, rss, mask=None) -> torch.Tensor:
         """Normalised posterior weights over the grid points, (B, G)."""
+        if self.tiled is not None:
+            return self.tiled.posterior(*self._tiled_inputs(rss, mask))
         return torch.softmax(self.log_likelihood(rss, mask=mask), dim=1)
+
+    def posterior_support(self, rss, mask=None) -> tuple[np.ndarray, np.ndarray]:
+        """One reading's posterior as (grid point indices (P,), normalised weights (P,)): every point on a dense
+        grid, the unpruned ones on a tiled grid (what a particle filter draws from)."""
+        if self.tiled is not None:
+            return self.tiled.posterior_support(*self._tiled_inputs(rss, mask))
+        return np.arange(self.grid.count), self.posterior(rss, mask)[0].cpu().numpy().astype(np.float64)
 
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
@@ -298,8 +311,7 @@ class GridBayesEstimator(Estimator):
                      for s in range(0, len(rss), batch)]
             return Estimate(np.concatenate([p.position for p in parts]), np.concatenate([p.covariance for p in parts]))
         if self.tiled is not None:
-            s = torch.as_tensor(rss, device=self.device)
-            mean, second = self.tiled.moments(s, None if mask is None else torch.as_tensor(mask, device=self.device))
+            mean, second = self.tiled.moments(*self._tiled_inputs(rss, mask))
         else:
             w = self.posterior(rss, mask)
             mean = w @ self._points

@@ -205,16 +205,20 @@ class TiledLikelihood:
             best_ll[rows] = self.tile_log_likelihood(t, stacked, rows).max(1).values
         return bound >= (best_ll - self.prune_nats).unsqueeze(1)
 
+    def _open_pairs(self, s: torch.Tensor, present: torch.Tensor | None):
+        """(tile, its readings, their log-likelihoods without row constants (rows, C)) over the open tiles."""
+        s, heard, cens, stacked, _ = self.split(s, present)
+        pair_rows, pair_tiles = torch.nonzero(self.open_tiles(s, heard, cens, stacked), as_tuple=True)
+        for t, rows in _group(pair_tiles, pair_rows):
+            yield t, rows, self.tile_log_likelihood(t, stacked, rows)
+
     def moments(self, s: torch.Tensor, present: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior mean (B, 2) and second moments (B, 3: xx, xy, yy) over the grid, by branch and bound."""
-        s, heard, cens, stacked, _ = self.split(s, present)
         b = len(s)
-        pair_rows, pair_tiles = torch.nonzero(self.open_tiles(s, heard, cens, stacked), as_tuple=True)
         # Per (reading, tile): the tile's largest log-likelihood m and its sums relative to it; then each reading's
         # sums rescaled to its overall largest (a log-sum-exp across tiles, safe however loose the bounds are).
         row_parts, top_parts, sum_parts = [], [], []
-        for t, rows in _group(pair_tiles, pair_rows):
-            ll = self.tile_log_likelihood(t, stacked, rows)
+        for t, rows, ll in self._open_pairs(s, present):
             top = ll.max(1, keepdim=True).values
             w = torch.exp(ll - top)
             p = self._points[self.tiles[t].cells]
@@ -229,6 +233,21 @@ class TiledLikelihood:
         acc.index_add_(0, rows, sums * torch.exp(top - peak[rows]).unsqueeze(1))
         total = acc[:, :1]
         return acc[:, 1:3] / total, acc[:, 3:] / total
+
+    def posterior_support(self, s: torch.Tensor, present: torch.Tensor | None) -> tuple[np.ndarray, np.ndarray]:
+        """One reading's posterior where it is not pruned: grid point indices (P,) and their normalised weights."""
+        cells, parts = [], []
+        for t, _, part in self._open_pairs(s.reshape(1, -1), None if present is None else present.reshape(1, -1)):
+            cells.append(self.tiles[t].cells)
+            parts.append(part[0])
+        return torch.cat(cells).cpu().numpy(), torch.softmax(torch.cat(parts), 0).cpu().numpy()
+
+    def posterior(self, s: torch.Tensor, present: torch.Tensor | None) -> torch.Tensor:
+        """Normalised posterior weights over the grid points (B, G); 0 on the pruned tiles."""
+        ll = torch.full((len(s), self.grid.count), -math.inf, dtype=torch.float64, device=self.device)
+        for t, rows, part in self._open_pairs(s, present):
+            ll[rows[:, None], self.tiles[t].cells[None, :]] = part
+        return torch.softmax(ll, dim=1)
 
     def log_likelihood_cells(self, s: torch.Tensor, present: torch.Tensor | None, cells: np.ndarray) -> torch.Tensor:
         """log p(s | grid point) at grid point indices ``cells`` (P,): (B, P), row constants included."""

@@ -225,8 +225,13 @@ class ParticleFilter:
         else:
             grid = self.estimator.grid
             m = None if measurement.mask is None else measurement.mask[None]
-            w = self.estimator.posterior(measurement.rss[None], m)[0].cpu().numpy().astype(np.float64)
-            cells = self.rng.choice(grid.count, size=n, p=w / w.sum())
+            support = getattr(self.estimator, "posterior_support", None)
+            if support is not None:
+                where, w = support(measurement.rss[None], m)
+            else:
+                where = np.arange(grid.count)
+                w = self.estimator.posterior(measurement.rss[None], m)[0].cpu().numpy().astype(np.float64)
+            cells = where[self.rng.choice(len(where), size=n, p=w / w.sum())]
             pts = grid.points[cells] + (self.rng.random((n, 2)) - 0.5) * np.asarray(grid.cell)
             outside = ~self.plan.is_free(pts)
             pts[outside] = grid.points[cells[outside]]
@@ -284,7 +289,7 @@ class ParticleFilter:
             move = np.column_stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1]])
             new_heading = heading + dth + self.rng.normal(0.0, r_std, n)
         target = xy + move
-        ok = self.plan.is_free(target) & ~segments_cross_walls(xy, target, self.plan.segments)
+        ok = self.plan.is_free(target) & ~segments_cross_walls(xy, target, self.plan.segments, self.plan.segment_tree)
         xy = np.where(ok[:, None], target, xy)
         self.state = np.column_stack([xy, new_heading])  # a blocked particle still turns
 

@@ -111,6 +111,12 @@ class FloorPlan:
         return np.concatenate(edges, axis=0) if edges else np.zeros((0, 4))
 
     @cached_property
+    def segment_tree(self) -> shapely.STRtree:
+        """STRtree of the segments' bounding boxes (:func:`beacon_sim.geometry.segments_cross_walls`)."""
+        from .geometry import segment_box_tree  # geometry imports this module
+        return segment_box_tree(self.segments)
+
+    @cached_property
     def segment_attenuation(self) -> np.ndarray:
         parts = [self.wall_attenuation] + [np.full(len(o.polygon), o.attenuation) for o in self.obstacles]
         return np.concatenate(parts)

@@ -121,3 +121,22 @@ def test_auto_locality_and_its_errors():
 def test_physical_step_caps_metre_grids_only():
     assert physical_step(office_building(240.0, 120.0)) == 0.5  # 1/100 would be 2.4 m cells
     assert physical_step(office_building(30.0, 15.0)) == pytest.approx(0.3)  # small floors: unchanged
+
+
+def test_posterior_support_holds_the_dense_posterior_and_a_filter_tracks_on_it(pair):
+    from beacon_localizer.tracking import ParticleFilter
+    scene, dense, tiled = pair
+    _, rss = readings(scene, 1, 5)
+    cells, w = tiled.posterior_support(rss)
+    full = dense.posterior(rss)[0].numpy()
+    assert len(cells) < tiled.grid.count and abs(w.sum() - 1) < 1e-12
+    assert full[cells].sum() > 1 - 1e-9 and np.abs(full[cells] - w).max() < 1e-9
+    walk = np.stack([np.linspace(2.0, 30.0, 57), np.full(57, 7.5)], 1)  # down the first corridor (6..9 m)
+    walk_rss = scene.sample_rss(walk, torch.Generator().manual_seed(6))
+    pf = ParticleFilter(tiled, seed=1, particles=1000)
+    track = np.concatenate([pf.step(r, 0.5).position for r in walk_rss])
+    dense_pf = ParticleFilter(dense, seed=1, particles=1000)
+    dense_track = np.concatenate([dense_pf.step(r, 0.5).position for r in walk_rss])
+    rmse = np.sqrt(((track[10:] - walk[10:]) ** 2).sum(1).mean())
+    dense_rmse = np.sqrt(((dense_track[10:] - walk[10:]) ** 2).sum(1).mean())
+    assert rmse < 1.5 * dense_rmse + 0.2, (rmse, dense_rmse)
