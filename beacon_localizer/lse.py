@@ -23,6 +23,14 @@ interval pairs and floored readings), then ``iterations`` batched Gauss-Newton s
 best cells with that cell's factors, confined to one cell around it; the lowest S wins.
 Covariance (Gauss-Newton): s^2 (J^T J)^-1 at the optimum, s^2 = S / (m - 2) over the m active terms, plus the
 cell's uniform spread where the position is only known to a cell (no refinement, or wall-ambiguous factors).
+
+Large floors (``locality``): the (cells x beacons) range tables are kept per fine block for the beacons whose
+apparent distance there is below a cap of ``LOCAL_CAP`` times the beacon's floor distance d_floor,i (the d_i of a
+reading at the sensitivity floor; every heard reading has d_i < d_floor,i). Every other pair takes the cap as its
+range: a heard reading then costs at least ((LOCAL_CAP - 1) d_floor,i)^2 there (the exact cost is larger still, and
+on the 240 m test floor that is over 10^6 m^2 against a best cell's ~10^4), a floored one nothing (as exactly: the
+cell is too far to be heard). The search is the same branch and bound over the blocks, the tables built in stripes
+of grid columns: on 240 m x 120 m with 288 beacons at 0.5 m, 13 % of the pairs are kept.
 """
 from __future__ import annotations
 
@@ -33,48 +41,51 @@ import torch
 
 from beacon_sim.errors import ConfigError
 from beacon_sim.geometry import segments_cross_walls
+from beacon_sim.machine import release_free_memory
 from beacon_sim.propagation import slant_distance, vertical_offsets
 from beacon_sim.scene import Scene
 
 from .base import Estimate, Estimator, filled, presence_mask, register
-from .grids import check_positive, default_step, position_grid
+from .grids import check_positive, physical_step, position_grid
 
 _CHUNK = 1 << 22  # (batch x grid x beacons) entries materialised at once
+DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` keeps dense tables
+LOCAL_CAP = 4.0  # apparent distances capped at this many floor distances (see the module docstring)
+STRIPE_CELLS = 8192  # grid cells whose path features are held at once while building the block tables
 
 
 @register("lse")
 class LeastSquaresEstimator(Estimator):
-    """Options: ``grid_step`` (default 1/100 of the longer side), ``refine`` (Gauss-Newton below the grid step),
-    ``iterations``, ``starts`` (best cells refined), ``walls`` (wall-aware apparent distances), ``block`` (cells per
-    side of a fine branch-and-bound block; coarse blocks are 4x that)."""
+    """Options: ``grid_step`` (default 1/100 of the longer side, at most 0.5 m on metre plans), ``refine``
+    (Gauss-Newton below the grid step), ``iterations``, ``starts`` (best cells refined), ``walls`` (wall-aware
+    apparent distances), ``block`` (cells per side of a fine branch-and-bound block; coarse blocks are 4x that),
+    ``locality`` (``auto``, ``true``, ``false``: block tables of the pairs below the cap, see the module docstring;
+    ``auto`` takes them with a sensitivity floor once dense tables would pass ``DENSE_PAIRS`` pairs)."""
 
     def __init__(self, scene: Scene, *, grid_step: float | None = None, refine: bool = True, iterations: int = 8,
-                 starts: int = 4, walls: bool = True, block: int = 4):
+                 starts: int = 4, walls: bool = True, block: int = 4, locality="auto"):
         super().__init__(scene)
         model = scene.model
         if model.kind != "log_distance":
             raise ConfigError(scene.profile.source or scene.profile.name, "model",
                               f"the lse localizer needs a log_distance profile, {scene.profile.name!r} is "
                               f"{model.kind!r} (use bayes, knn or sbl)")
-        self.grid = grid = position_grid(scene.plan, check_positive("grid_step", grid_step or default_step(scene.plan)))
+        step = check_positive("grid_step", grid_step or physical_step(scene.plan))
+        self.grid = grid = position_grid(scene.plan, step)
         self.refine = bool(refine)
         self.iterations = check_positive("iterations", iterations, integer=True, allow_zero=True)
         self.starts = check_positive("starts", starts, integer=True)
+        self.walls = bool(walls)
         self.beacon_xy = np.asarray(scene.layout.positions, dtype=np.float64)
         self._dz2 = vertical_offsets(scene.beacons, model.receiver_z).numpy() ** 2  # (L,)
+        block = check_positive("block", block, integer=True)
+        self.local = self._locality(locality, grid.count * scene.rss_length)
+        if self.local:
+            self._build_blocks(block)
+            return
         features = scene.features(grid.points)
-        self.grid_distance = np.maximum(slant_distance(features, scene.beacons, model.receiver_z).numpy(),
-                                        model.d_min)  # rho_i, (G, L)
-        # A radio map's per-beacon offset and eta change the inversion; its residual R_i(x) is apparent distance
-        # like a wall: f_i = 10^((wall_loss_db walls_i(x) - R_i(x)) / (10 eta_i)).
-        offset, eta, residual = model.beacon_terms(scene.beacons, features.points, features.distance)
-        self._tx_power = torch.as_tensor(scene.layout.tx_power_db, dtype=torch.float64) + offset
-        self._eta = torch.as_tensor(eta, dtype=torch.float64)
-        apparent_db = model.wall_loss_db * features.wall_loss.numpy() if walls else np.zeros(features.distance.shape)
-        if residual is not None:
-            apparent_db = apparent_db - residual.numpy()
-        factor = 10.0 ** (apparent_db / (10.0 * self._eta.numpy()))
-        self.factor_lo, self.factor_hi = _neighbourhood_range(grid, factor, scene.plan.segments)
+        self.grid_distance, factor = self._factors(features)  # rho_i and f_i, (G, L)
+        self.factor_lo, self.factor_hi = _neighbourhood_range(factor, self._neighbours())
         self.grid_range = self.grid_distance * factor  # the cell's own f_i r_i
         self._range_sq_each = self.grid_range ** 2  # (G, L)
         self._range_sq = self._range_sq_each.sum(1)
@@ -82,7 +93,86 @@ class LeastSquaresEstimator(Estimator):
         self._cell_ambiguous = self.ambiguous.any(1)
         self._range_lo = self.factor_lo * self.grid_distance  # [f_lo r_i, f_hi r_i] per cell and beacon
         self._range_hi = self.factor_hi * self.grid_distance
-        self._blocks = _Blocks(grid, check_positive("block", block, integer=True), self._range_lo, self._range_hi)
+        self._blocks = _Blocks.of_cells(grid, block, self._range_lo, self._range_hi)
+
+    def _locality(self, value, pairs: int) -> bool:
+        if value not in ("auto", True, False, "true", "false"):
+            raise ConfigError("option", "locality", f"expected auto, true or false, got {value!r}")
+        usable = self.scene.model.sensitivity_db is not None
+        if value in (True, "true"):
+            if not usable:
+                raise ConfigError("option", "locality", "needs a profile with a sensitivity_db floor (the cap is a "
+                                                        "multiple of the floor distance)")
+            return True
+        return usable and value == "auto" and pairs > DENSE_PAIRS
+
+    def _factors(self, features) -> tuple[np.ndarray, np.ndarray]:
+        """rho_i (slant distance, at least d_min) and the wall factor f_i of ``features``' points, (P, L) each.
+
+        A radio map's per-beacon offset and eta change the inversion; its residual R_i(x) is apparent distance like a
+        wall: f_i = 10^((wall_loss_db walls_i(x) - R_i(x)) / (10 eta_i)).
+        """
+        model, scene = self.scene.model, self.scene
+        distance = np.maximum(slant_distance(features, scene.beacons, model.receiver_z).numpy(), model.d_min)
+        offset, eta, residual = model.beacon_terms(scene.beacons, features.points, features.distance)
+        self._tx_power = torch.as_tensor(scene.layout.tx_power_db, dtype=torch.float64) + offset
+        self._eta = torch.as_tensor(eta, dtype=torch.float64)
+        shape = features.distance.shape
+        apparent_db = model.wall_loss_db * features.wall_loss.numpy() if self.walls else np.zeros(shape)
+        if residual is not None:
+            apparent_db = apparent_db - residual.numpy()
+        return distance, 10.0 ** (apparent_db / (10.0 * self._eta.numpy()))
+
+    def _neighbours(self, rows: slice = slice(None), index: np.ndarray | None = None) -> np.ndarray:
+        """(n, 8): the 8-neighbours of grid points ``rows`` that are free and on the same side of every wall (-1: none
+        there). ``index``: the grid's dense point index, padded by one cell (built here if not given)."""
+        grid, plan = self.grid, self.scene.plan
+        if index is None:
+            index = np.pad(grid.dense(np.arange(grid.count), fill=-1), 1, constant_values=-1)
+        ix, iy = grid.cell_index[rows, 0] + 1, grid.cell_index[rows, 1] + 1
+        out = np.stack([index[ix + sx, iy + sy] for sx in (-1, 0, 1) for sy in (-1, 0, 1) if sx or sy], 1)
+        cell, slot = np.nonzero(out >= 0)
+        pts = grid.points
+        crossed = segments_cross_walls(pts[rows][cell], pts[out[cell, slot]], plan.segments, plan.segment_tree)
+        out[cell[crossed], slot[crossed]] = -1
+        return out
+
+    def _build_blocks(self, block: int) -> None:
+        """The block tables of :class:`_BlockRanges`, built in stripes of grid columns (each with a one-column halo,
+        which the neighbourhood ranges of its edge cells read): the memory of one stripe's features at a time."""
+        grid, scene = self.grid, self.scene
+        nx, ny = grid.shape
+        col = grid.cell_index[:, 0]
+        col_start = np.searchsorted(col, np.arange(nx + 1))  # grid points are x-major
+        big = 4 * block
+        width = big * max(1, round(STRIPE_CELLS / (big * ny)))  # stripes hold whole coarse blocks
+        index = np.pad(grid.dense(np.arange(grid.count), fill=-1), 1, constant_values=-1)
+        key = (col // block) * (-(-ny // block)) + grid.cell_index[:, 1] // block
+        store = _BlockRanges(grid.count, scene.rss_length)
+        self._cell_ambiguous = np.zeros(grid.count, dtype=bool)
+        cap = None
+        for a in range(0, nx, width):
+            b = min(a + width, nx)
+            own0, own1 = col_start[a], col_start[b]
+            ext0, ext1 = col_start[max(a - 1, 0)], col_start[min(b + 1, nx)]
+            distance, factor = self._factors(scene.features(grid.points[ext0:ext1]))
+            if cap is None:
+                floor = torch.full((scene.rss_length,), float(scene.model.sensitivity_db), dtype=torch.float64)
+                cap = LOCAL_CAP * self.scene.model.distance_from_rss(floor, self._tx_power, self._eta).numpy()
+            own = slice(own0 - ext0, own1 - ext0)
+            near = self._neighbours(slice(own0, own1), index)  # in halo coordinates below (-1: none)
+            lo, hi = _neighbourhood_range(factor, np.where(near >= 0, near - ext0, -1), own)
+            self._cell_ambiguous[own0:own1] = (lo < hi).any(1)
+            range_lo = np.minimum(lo * distance[own], cap)
+            range_hi = np.minimum(hi * distance[own], cap)
+            cells, starts = _group(key[own0:own1])[1]
+            store.add_blocks(np.split(cells + own0, starts[1:]), np.split(range_lo[cells], starts[1:]),
+                             np.split(range_hi[cells], starts[1:]), cap)
+            distance = factor = lo = hi = range_lo = range_hi = None
+            release_free_memory()
+        self._cap = cap
+        self._store = store
+        self._blocks = _Blocks(grid, block, store.cells, store.fine_lo(), store.fine_hi(), store.ranges)
 
     def distances(self, rss: np.ndarray) -> np.ndarray:
         """d_i from the readings, (B, L)."""
@@ -110,6 +200,14 @@ class LeastSquaresEstimator(Estimator):
 
     def _grid_cost(self, d: np.ndarray, floored: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
         cost = np.empty((len(d), self.grid.count))
+        if self.local:  # block by block (an inspection path: the estimate searches instead)
+            for j, cells in enumerate(self._store.cells):
+                lo, hi = self._store.ranges(j)
+                e = _interval_residual(lo[None], hi[None], d[:, None], floored[:, None])
+                if weight is not None:
+                    e = e * weight[:, None]
+                cost[:, cells] = (e * e).sum(-1)
+            return cost
         step = max(1, _CHUNK // self.grid_range.size)
         if self._cell_ambiguous.any():
             for s in range(0, len(d), step):
@@ -144,12 +242,20 @@ class LeastSquaresEstimator(Estimator):
 
     def _best_cells(self, d: np.ndarray, floored: np.ndarray, weight: np.ndarray | None, k: int) -> np.ndarray:
         k = min(k, self.grid.count)
-        if not self._cell_ambiguous.any():
+        if not self.local and not self._cell_ambiguous.any():
             cost = self._grid_cost(d, floored, weight)
             return np.argpartition(cost, k - 1, axis=1)[:, :k] if k > 1 else np.argmin(cost, axis=1)[:, None]
-        return np.stack([self._blocks.search(d[b], floored[b], k, self._range_lo, self._range_hi,
-                                             None if weight is None else weight[b])
+        return np.stack([self._blocks.search(d[b], floored[b], k, None if weight is None else weight[b])
                          for b in range(len(d))])
+
+    def _cell_factors(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[f_lo, f_hi] per beacon at grid points ``cells``, (n, L) each (capped pairs: the cap over rho_i)."""
+        if not self.local:
+            return self.factor_lo[cells], self.factor_hi[cells]
+        lo, hi = self._store.rows(cells)
+        v = self.grid.points[cells][:, None, :] - self.beacon_xy[None]
+        rho = np.maximum(np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2 + self._dz2), self.scene.model.d_min)
+        return lo / rho, hi / rho
 
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
@@ -160,7 +266,7 @@ class LeastSquaresEstimator(Estimator):
         d, floored = np.repeat(d, k, axis=0), np.repeat(floored, k, axis=0)
         if weight is not None:
             weight = np.repeat(weight, k, axis=0)
-        lo, hi = self.factor_lo[best], self.factor_hi[best]
+        lo, hi = self._cell_factors(best)
         start = self.grid.points[best]
         x = start.copy()
         e, jac, total = self._terms(x, d, floored, lo, hi, weight)
@@ -218,20 +324,42 @@ def _normal_equations(e: np.ndarray, jac: np.ndarray) -> tuple[np.ndarray, np.nd
 
 class _Blocks:
     """A two-level tree of square cell blocks (``block`` and 4 * ``block`` cells a side) with per-beacon bounds
-    [min f_lo r, max f_hi r] on the apparent distance over each block, for a best-first branch and bound."""
+    [min f_lo r, max f_hi r] on the apparent distance over each block, for a best-first branch and bound.
+    ``cells[j]``: the grid points of fine block j (in key order), ``fine_lo`` / ``fine_hi`` (fine blocks, L) its
+    bounds, ``ranges(j)``: its cells' [f_lo r, f_hi r], (n_j, L) each."""
 
-    def __init__(self, grid, block: int, range_lo: np.ndarray, range_hi: np.ndarray):
+    def __init__(self, grid, block: int, cells: list[np.ndarray], fine_lo: np.ndarray, fine_hi: np.ndarray, ranges):
         ix, iy = grid.cell_index[:, 0], grid.cell_index[:, 1]
-        self.cells, fine = _group((ix // block) * (-(-grid.shape[1] // block)) + iy // block)
-        self.fine_lo = np.minimum.reduceat(range_lo[fine[0]], fine[1], axis=0)  # (fine blocks, L)
-        self.fine_hi = np.maximum.reduceat(range_hi[fine[0]], fine[1], axis=0)
+        self.cells, self.fine_lo, self.fine_hi, self.ranges = cells, fine_lo, fine_hi, ranges
         first = np.array([c[0] for c in self.cells])  # a cell of each fine block locates its coarse block
         big = 4 * block
         self.children, coarse = _group((ix[first] // big) * (-(-grid.shape[1] // big)) + iy[first] // big)
         self.coarse_lo = np.minimum.reduceat(self.fine_lo[coarse[0]], coarse[1], axis=0)
         self.coarse_hi = np.maximum.reduceat(self.fine_hi[coarse[0]], coarse[1], axis=0)
 
-    def search(self, d, floored, k, range_lo, range_hi, weight=None) -> np.ndarray:
+    @classmethod
+    def of_cells(cls, grid, block: int, range_lo: np.ndarray, range_hi: np.ndarray) -> "_Blocks":
+        """The tree over dense (G, L) range tables."""
+        ix, iy = grid.cell_index[:, 0], grid.cell_index[:, 1]
+        cells, fine = _group((ix // block) * (-(-grid.shape[1] // block)) + iy // block)
+        fine_lo = np.minimum.reduceat(range_lo[fine[0]], fine[1], axis=0)  # (fine blocks, L)
+        fine_hi = np.maximum.reduceat(range_hi[fine[0]], fine[1], axis=0)
+        return cls(grid, block, cells, fine_lo, fine_hi, lambda j: (range_lo[cells[j]], range_hi[cells[j]]))
+
+    def search(self, d, floored, k, weight=None) -> np.ndarray:
+        # Block bounds from the heard readings only: a floored term is >= 0, so leaving it out keeps a lower bound,
+        # and the bounds then cost (blocks x heard) instead of (blocks x beacons), which grows with the building.
+        heard = ~floored if weight is None else ~floored & (weight > 0)
+        cols = np.flatnonzero(heard)
+        d_h = d[cols]
+        w_h = None if weight is None else weight[cols]
+
+        def block_bound(lo, hi):
+            e = np.maximum(lo[:, cols] - d_h, 0.0) + np.minimum(hi[:, cols] - d_h, 0.0)
+            if w_h is not None:
+                e = e * w_h
+            return (e * e).sum(1)
+
         def bound(lo, hi):
             e = _interval_residual(lo, hi, d[None], floored[None])
             if weight is not None:
@@ -239,19 +367,19 @@ class _Blocks:
             return (e * e).sum(1)
 
         best_cost, best_cell = np.full(k, np.inf), np.zeros(k, dtype=np.int64)
-        heap = [(b, 0, j) for j, b in enumerate(bound(self.coarse_lo, self.coarse_hi).tolist())]
+        heap = [(b, 0, j) for j, b in enumerate(block_bound(self.coarse_lo, self.coarse_hi).tolist())]
         heapq.heapify(heap)
         kth = np.inf
         while heap and heap[0][0] < kth:
             _, level, j = heapq.heappop(heap)
             if level == 0:
                 kids = self.children[j]
-                for b, kid in zip(bound(self.fine_lo[kids], self.fine_hi[kids]).tolist(), kids.tolist()):
+                for b, kid in zip(block_bound(self.fine_lo[kids], self.fine_hi[kids]).tolist(), kids.tolist()):
                     if b < kth:
                         heapq.heappush(heap, (b, 1, kid))
                 continue
             cells = self.cells[j]
-            cost = np.concatenate([best_cost, bound(range_lo[cells], range_hi[cells])])
+            cost = np.concatenate([best_cost, bound(*self.ranges(j))])
             cell = np.concatenate([best_cell, cells])
             keep = np.argpartition(cost, k - 1)[:k]
             best_cost, best_cell = cost[keep], cell[keep]
@@ -272,20 +400,79 @@ def _interval_residual(lo, hi, d, floored):
     return np.where(floored, np.minimum(e, 0.0), e)
 
 
-def _neighbourhood_range(grid, factor: np.ndarray, segments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Min and max of each cell's per-beacon factor over its 8 neighbours on the same side of every wall, (G, L).
+def _neighbourhood_range(factor: np.ndarray, neighbours: np.ndarray, rows: slice = slice(None)
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Min and max of each cell's per-beacon factor over itself and its 8 neighbours on the same side of every wall,
+    for the cells ``rows`` of ``factor`` (P, L); ``neighbours`` (rows, 8): their neighbours' rows of ``factor``
+    (-1: none).
 
     A neighbour across a wall is left out: it sees (nearly) every beacon through one wall more or less, and would
     make the interval tolerate anything along walls.
     """
-    pairs = grid.neighbour_pairs(diagonal=True)
-    pts = grid.points
-    pairs = pairs[~segments_cross_walls(pts[pairs[:, 0]], pts[pairs[:, 1]], segments)]
-    both = np.concatenate([pairs, pairs[:, ::-1]])
-    lo, hi = factor.copy(), factor.copy()
-    np.minimum.at(lo, both[:, 0], factor[both[:, 1]])
-    np.maximum.at(hi, both[:, 0], factor[both[:, 1]])
+    own = factor[rows]
+    lo, hi = own.copy(), own.copy()
+    for slot in range(neighbours.shape[1]):  # one direction at a time: (rows, L) temporaries, no ufunc.at
+        nb = neighbours[:, slot]
+        has = np.flatnonzero(nb >= 0)
+        other = factor[nb[has]]
+        lo[has] = np.minimum(lo[has], other)
+        hi[has] = np.maximum(hi[has], other)
     return lo, hi
+
+
+class _BlockRanges:
+    """Per fine block: its cells and, for the beacons below the cap anywhere in it, their capped [f_lo r, f_hi r]
+    (n_j, L_j); every other pair's range is the cap."""
+
+    def __init__(self, cells: int, beacons: int):
+        self.cells: list[np.ndarray] = []
+        self.beacons: list[np.ndarray] = []
+        self.lo: list[np.ndarray] = []
+        self.hi: list[np.ndarray] = []
+        self._fine_lo: list[np.ndarray] = []
+        self._fine_hi: list[np.ndarray] = []
+        self.block_of = np.zeros(cells, dtype=np.int64)
+        self.slot_of = np.zeros(cells, dtype=np.int64)
+        self.cap = np.full(beacons, np.inf)
+
+    def add_blocks(self, cells, lo, hi, cap: np.ndarray) -> None:
+        self.cap = cap
+        for c, l, h in zip(cells, lo, hi):
+            listed = np.flatnonzero((l < cap).any(0))
+            self.block_of[c] = len(self.cells)
+            self.slot_of[c] = np.arange(len(c))
+            self.cells.append(c)
+            self.beacons.append(listed)
+            self.lo.append(np.ascontiguousarray(l[:, listed]))
+            self.hi.append(np.ascontiguousarray(h[:, listed]))
+            self._fine_lo.append(l.min(0))
+            self._fine_hi.append(h.max(0))
+
+    def fine_lo(self) -> np.ndarray:
+        return np.stack(self._fine_lo)
+
+    def fine_hi(self) -> np.ndarray:
+        return np.stack(self._fine_hi)
+
+    @property
+    def stored_pairs(self) -> int:
+        return int(sum(a.size for a in self.lo))
+
+    def ranges(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        n = len(self.cells[j])
+        lo, hi = np.tile(self.cap, (n, 1)), np.tile(self.cap, (n, 1))
+        lo[:, self.beacons[j]] = self.lo[j]
+        hi[:, self.beacons[j]] = self.hi[j]
+        return lo, hi
+
+    def rows(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The ranges of arbitrary grid points, (n, L) each."""
+        lo, hi = np.tile(self.cap, (len(cells), 1)), np.tile(self.cap, (len(cells), 1))
+        for i, c in enumerate(np.asarray(cells).tolist()):
+            j, slot = self.block_of[c], self.slot_of[c]
+            lo[i, self.beacons[j]] = self.lo[j][slot]
+            hi[i, self.beacons[j]] = self.hi[j][slot]
+        return lo, hi
 
 
 def _inverse2(m: np.ndarray) -> np.ndarray:

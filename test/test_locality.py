@@ -1,8 +1,9 @@
-"""``bayes`` on large floors: the tiled tables and the branch and bound over tiles give the dense posterior.
+"""Estimators on large floors: ``bayes``'s tiled tables and branch and bound over tiles give the dense posterior,
+``lse``'s capped block tables give the dense least-squares fit.
 
 On synthetic office buildings (:mod:`beacon_sim.buildings`) with walls lossy enough that many (cell, beacon) pairs
-are far below the receiver floor, so the far-pair closed form and the pruning are both exercised, the tiled
-estimator's means, covariances, posterior weights and particle likelihoods are compared with the dense ones.
+are far below the receiver floor, so the far-pair closed forms and the pruning are all exercised, the local
+estimators' means, covariances, posterior weights and particle likelihoods are compared with the dense ones.
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import torch
 
 from beacon_localizer.bayes import DENSE_PAIRS, GridBayesEstimator
 from beacon_localizer.grids import physical_step
+from beacon_localizer.lse import LeastSquaresEstimator
 from beacon_sim.buildings import density_grid_target, office_building
 from beacon_sim.errors import ConfigError
 from beacon_sim.scene import Scene, default_layout, find_profile
@@ -140,3 +142,45 @@ def test_posterior_support_holds_the_dense_posterior_and_a_filter_tracks_on_it(p
     rmse = np.sqrt(((track[10:] - walk[10:]) ** 2).sum(1).mean())
     dense_rmse = np.sqrt(((dense_track[10:] - walk[10:]) ** 2).sum(1).mean())
     assert rmse < 1.5 * dense_rmse + 0.2, (rmse, dense_rmse)
+
+
+@pytest.fixture(scope="module")
+def lse_pair():
+    scene = building_scene(60.0, 30.0)
+    return (scene, LeastSquaresEstimator(scene, grid_step=0.5, locality=False),
+            LeastSquaresEstimator(scene, grid_step=0.5, locality=True))
+
+
+def test_lse_block_tables_give_the_dense_fit(lse_pair):
+    scene, dense, local = lse_pair
+    assert not dense.local and local.local
+    assert local._store.stored_pairs < 0.8 * local.grid.count * scene.rss_length  # capped pairs are left out
+    _, rss = readings(scene, 150, 7)
+    a, b = local.estimate(rss), dense.estimate(rss)
+    assert np.abs(a.position - b.position).max() < 1e-9
+    assert np.abs(a.covariance - b.covariance).max() < 1e-9
+    mask = np.random.default_rng(7).random(rss.shape) < 0.7
+    mask[:, 0] = True
+    a, b = local.estimate(rss, mask), dense.estimate(rss, mask)
+    assert np.abs(a.position - b.position).max() < 1e-9
+
+
+def test_lse_capped_cost_is_a_lower_bound_that_keeps_the_best_cells(lse_pair):
+    scene, dense, local = lse_pair
+    _, rss = readings(scene, 8, 8)
+    got, want = local.grid_cost(rss), dense.grid_cost(rss)
+    assert (got <= want + 1e-6).all()  # a capped range is below the true one: the cost can only drop
+    best = want.argmin(1)
+    assert np.allclose(got[np.arange(len(rss)), best], want[np.arange(len(rss)), best])
+    assert (got.argmin(1) == best).all()
+    assert all(set(x) == set(y) for x, y in zip(local.best_cells(rss, 4), dense.best_cells(rss, 4)))
+
+
+def test_lse_locality_options():
+    small = building_scene(30.0, 15.0)
+    assert not LeastSquaresEstimator(small).local
+    with pytest.raises(ConfigError, match="locality"):
+        LeastSquaresEstimator(small, locality="maybe")
+    no_floor = dataclasses.replace(small.profile, model=dataclasses.replace(small.model, sensitivity_db=None))
+    with pytest.raises(ConfigError, match="locality.*sensitivity_db"):
+        LeastSquaresEstimator(Scene(small.plan, no_floor, small.layout), locality=True)
