@@ -14,11 +14,12 @@ the cell's uniform spread) are the estimate. The likelihood of a reading vector 
 Both log-likelihoods are linear in a few per-point parameter tables, so a batch (B, K) against G points is a handful
 of (B, K) x (K, G) matrix products (:class:`MeasurementModel`). :meth:`GridBayesEstimator.log_likelihood_at`
 evaluates the same model at arbitrary points (path features computed for them): the particle filter uses it.
-On a fine metric grid (cells at most ``LOOKUP_MAX_CELL`` metres) a point in a free cell takes that cell's
-likelihood instead (``particle_lookup``): the mean at a point within half a cell (<= 0.15 m) of the centre differs by
-a fraction of a dB from the centre's, except for a point across a wall passing through the cell, and path features
-for 2000 particles per reading are what made tracking on a real map cost 10-25 ms a reading (a lookup: < 1 ms).
-A tiled grid (below) always looks particles up.
+On a fine metric grid (cells at most ``LOOKUP_MAX_CELL`` = 0.5 m, the default cell of a metre plan) a point in a
+free cell takes that cell's likelihood instead (``particle_lookup``): the mean at a point within half a cell
+(<= 0.25 m) of the centre differs from the centre's by at most ~1 dB 2 m from a beacon (10 eta log10(2.25 / 2) with
+eta = 2.2), far below indoor shadowing (4-8 dB), except for a point across a wall passing through the cell; and
+path features for 2000 particles per reading are what made tracking cost 10-25 ms a reading on a real map and
+66 ms on a 120 m floor (a lookup: < 1 ms). A tiled grid (below) always looks particles up.
 
 Large floors (``locality``): the tables are kept per tile of cells for the beacons that can matter there, and the
 posterior is found by a branch and bound over tiles, exact to a stated tolerance (:mod:`beacon_localizer.bayes_tiles`):
@@ -177,7 +178,7 @@ def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:
     return dense[near_x, near_y]
 
 
-LOOKUP_MAX_CELL = 0.3  # metres: grids this fine give particles their cell's likelihood (see the module docstring)
+LOOKUP_MAX_CELL = 0.5  # metres: grids this fine give particles their cell's likelihood (see the module docstring)
 DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` keeps the dense tables
 
 

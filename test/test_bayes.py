@@ -21,7 +21,7 @@ POINTS = np.array([[2.0, 3.0], [7.5, 2.5], [6.0, 8.0]])
 
 def test_log_distance_likelihood_is_gaussian_with_a_censored_floor():
     scene = log_distance_scene(sigma_db=4.0, sensitivity_db=-60.0)
-    est = build_estimator("bayes", scene, grid_step=0.5, model_error_db=1.0)
+    est = build_estimator("bayes", scene, grid_step=0.5, model_error_db=1.0, particle_lookup=False)
     rss = scene.sample_rss(POINTS, torch.Generator().manual_seed(0))
     floored = rss <= -60.0
     assert floored.any() and (~floored).any()
@@ -35,7 +35,7 @@ def test_log_distance_likelihood_is_gaussian_with_a_censored_floor():
 
 def test_interference_likelihood_is_the_moment_matched_gamma_with_a_censored_clip():
     scene = interference_scene(clip=0.01)
-    est = build_estimator("bayes", scene, grid_step=0.5)
+    est = build_estimator("bayes", scene, grid_step=0.5, particle_lookup=False)  # exact at arbitrary points
     rss = scene.sample_rss(POINTS, torch.Generator().manual_seed(1))
     clipped = rss >= 0.01
     assert clipped.any() and (~clipped).any()
