@@ -149,7 +149,9 @@ class MeasurementModel:
         Uncensored entries contribute  linear * s + log_term * log s + constant  (+ the Gaussian's -s^2 / (2 sigma^2)),
         censored ones the tabled log-probability, absent ones nothing: up to four (B, K) x (K, P) products.
         """
-        s = torch.as_tensor(rss, dtype=torch.float64, device=self.device).reshape(-1, tables.linear.shape[1])
+        s = torch.as_tensor(rss, dtype=torch.float64, device=self.device)
+        entries = tables.linear.shape[1]  # 0 for a layout with no beacon at all: every point equally likely
+        s = s.reshape(-1, entries) if entries or s.dim() < 2 else s.reshape(s.shape[0], 0)
         cens = self.censored_mask(s)
         if mask is None:
             keep = (~cens).to(torch.float64)

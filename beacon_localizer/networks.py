@@ -17,7 +17,7 @@ variance over present values only.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -191,6 +191,24 @@ def build_localizer(spec: NetworkSpec, width: float, height: float, *, seed: int
         torch.manual_seed(seed)
         net = Localizer(spec, (width / 2, height / 2), (width / 2, height / 2))
     return net.to(device)
+
+
+def restrict_inputs(network: Localizer, entries) -> Localizer:
+    """A copy of ``network`` that takes only its input entries ``entries`` (in that order), for a masked network
+    trained with every other entry absent: the first layer's columns of the other entries' values and presences
+    (both 0 for an absent entry) are dropped, so the copy computes exactly what ``network`` does on such readings."""
+    if not network.spec.masked:
+        raise ValueError("only a masked network can drop inputs")
+    entries = torch.as_tensor(entries, dtype=torch.long).reshape(-1).cpu()
+    n = network.spec.inputs
+    spec = replace(network.spec, inputs=int(len(entries)))
+    out = Localizer(spec, network.center.cpu(), network.half_extent.cpu())
+    state = {k: v.detach().cpu().clone() for k, v in network.state_dict().items()}
+    state["standardize.mean"] = state["standardize.mean"][entries]
+    state["standardize.var"] = state["standardize.var"][entries]
+    state["body.0.weight"] = state["body.0.weight"][:, torch.cat([entries, n + entries])]
+    out.load_state_dict(state)
+    return out.train(network.training).to(network.center.device)
 
 
 def parameter_count(module: nn.Module) -> int:

@@ -4,7 +4,10 @@ for any fixed layout (``--train-net``).
 The method (objective and schedules in :mod:`beacon_planner.training`): every candidate site holds a softmax over
 "no beacon" and the C channels; the soft interference model turns training locations into RSS vectors, a network
 regresses the location, and the squared error plus a beacon-count penalty is minimised over the network and the site
-weights together. The temperature rises until the softmax is nearly one-hot; for the last 10 % of the budget the
+weights together. On a log-distance profile (plain or calibrated) every candidate site is a potential beacon and its
+own RSS entry: the softmax is over "no beacon" and "beacon", and its beacon probability gates the site's reading
+through the masked network's presence input (value x p, presence p); at the end the network is restricted to the
+layout's sites, exactly. The temperature rises until the softmax is nearly one-hot; for the last 10 % of the budget the
 layout is frozen to its argmax and only the network trains.
 
 Artifacts in the output directory: ``layout.yaml`` (written by :func:`beacon_planner.base.run_planner`, its ``model``
@@ -200,13 +203,16 @@ def train_for_layout(request: PlanRequest, layout: Layout, progress: Progress | 
 @register("joint", "Schaff et al.: joint softmax placement + neural localizer (writes model.pt)", add_arguments)
 def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
     plan, profile = request.plan, request.profile
-    if profile.kind != "interference":
-        raise ConfigError(request.propagation_ref, "model",
-                          f"the joint planner needs an interference profile, {profile.name} is {profile.kind}")
-    channels = request.channel_count
-    if channels != profile.model.channels:
-        raise ConfigError("--channels", None, f"{channels} differs from the {profile.model.channels} channels of "
-                                              f"profile {profile.name}")
+    if profile.kind == "interference":
+        channels = request.channel_count
+        if channels != profile.model.channels:
+            raise ConfigError("--channels", None, f"{channels} differs from the {profile.model.channels} channels "
+                                                  f"of profile {profile.name}")
+    else:  # log-distance (plain or calibrated): each beacon is its own entry, on one nominal channel
+        if request.channels not in (None, 1):
+            raise ConfigError("--channels", None, f"a log_distance profile ({profile.name}) has one entry per beacon, "
+                                                  f"not channels: leave --channels out")
+        channels = 1
     config = config_from_options(request.options, request.seed, max_beacons=request.beacons)
     out = Path(request.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -216,11 +222,12 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
         trainer.load_checkpoint(checkpoint)
     complete = trainer.run(progress, checkpoint)
     sites, chans = (t.cpu().numpy() for t in trainer.current_hard_layout())
+    power = profile.model.tx_power_db if profile.kind == "log_distance" else 0.0
     layout = Layout(positions=plan.candidates[sites].reshape(-1, 2), channel=chans.astype(int),
-                    tx_power_db=np.zeros(len(sites)), channels=channels, floorplan=request.floorplan_ref,
+                    tx_power_db=np.full(len(sites), power), channels=channels, floorplan=request.floorplan_ref,
                     propagation=request.propagation_ref, floorplan_hash=floorplan_hash(plan), model="model.pt")
     scene = Scene(plan, profile, layout)
-    trained = finish_model(trainer.network, scene, config, training_record(config, trainer))
+    trained = finish_model(trainer.layout_network(), scene, config, training_record(config, trainer))
     artifacts = _write_artifacts(out, trainer, trained, scene)
     summary = {"beacons": layout.count, "heldout_rmse": trained.heldout["rmse"], "iterations": trainer.iteration,
                "training_seconds": round(trainer.seconds, 1), "complete": complete,

@@ -42,6 +42,7 @@ from scipy.spatial import cKDTree
 
 from beacon_localizer.bayes import MeasurementModel
 from beacon_localizer.grids import default_step, position_grid
+from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.geometry import path_features
 from beacon_sim.propagation import BeaconTensors, PropagationModel, one_hot
@@ -138,10 +139,15 @@ class LayoutScorer:
                                            device=self.device)
         points = plan.sample_free(config.test_points * config.rounds_of_points, np.random.default_rng([seed, 31]))
         self.all_points = torch.as_tensor(points, dtype=torch.float64, device=self.device)
+        if model.kind == "log_distance" and config.robust:
+            raise ConfigError("--robust", None, "the layout search scores dead beacons on interference profiles "
+                                                "only; use --search 0 with --robust on a log_distance profile")
+        self._power = float(model.tx_power_db) if model.kind == "log_distance" else 0.0
         everywhere = BeaconTensors(torch.as_tensor(self.candidates, dtype=torch.float64, device=self.device),
                                    torch.zeros((len(self.candidates), channels), dtype=torch.float64,
                                                device=self.device),
-                                   torch.zeros(len(self.candidates), dtype=torch.float64, device=self.device))
+                                   torch.full((len(self.candidates),), self._power, dtype=torch.float64,
+                                              device=self.device))
         self.all_terms = model.path_terms(path_features(plan, points, self.candidates, dtype=torch.float64,
                                                         device=self.device), everywhere)
         self.seed = seed
@@ -207,7 +213,8 @@ class LayoutScorer:
             assignment = assignment[:, torch.as_tensor(columns, device=self.device)]
         beacons = BeaconTensors(torch.as_tensor(self.candidates[sites].reshape(-1, 2), dtype=torch.float64,
                                                 device=self.device),
-                                assignment, torch.zeros(len(index), dtype=torch.float64, device=self.device))
+                                assignment, torch.full((len(index),), self._power, dtype=torch.float64,
+                                                       device=self.device))
         measurement = MeasurementModel(self.model, beacons, device=self.device)
         return measurement, measurement.tables(self.grid_features.columns(index))
 
@@ -220,7 +227,8 @@ class LayoutScorer:
         full[index] = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
         generator = torch.Generator(device=self.device)
         generator.manual_seed(self.seed * 1_000_003 + self.round)
-        return self.model.sample_from_terms(terms, full, generator)
+        rss = self.model.sample_from_terms(terms, full, generator)
+        return rss[:, index] if self.model.kind == "log_distance" else rss  # there: one entry per beacon
 
     def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, measurement: MeasurementModel,
                         tables) -> float:

@@ -265,8 +265,8 @@ def test_bad_requests_are_config_errors(tmp_path, tiny_profile):
     with pytest.raises(ConfigError, match="checkpoint"):
         run_planner("joint", plan_request(tmp_path / "empty", iterations=10, resume=True))
     req = plan_request(tmp_path, iterations=10)
-    with pytest.raises(ConfigError, match="interference"):
-        run_planner("joint", replace(req, profile=find_profile("log_distance")))
+    with pytest.raises(ConfigError, match="--channels.*one entry per beacon"):
+        run_planner("joint", replace(req, profile=find_profile("log_distance"), channels=4))
     with pytest.raises(ConfigError, match="channels"):
         run_planner("joint", replace(req, channels=4))
     with pytest.raises(ConfigError, match="--iterations"):

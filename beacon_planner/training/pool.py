@@ -62,16 +62,40 @@ class SiteWeights(torch.nn.Module):
         super().__init__()
         w = torch.randn((sites, channels + 1), generator=generator, device=generator.device) * init_std
         self.weight = torch.nn.Parameter(w)
+        self.presence_bias = 0.0  # a temperature-free prior logit of presence (gated one-channel training)
 
     def soft(self, alpha: float) -> torch.Tensor:
         """I (L, C+1) = softmax(alpha * w_l) per site."""
         return torch.softmax(alpha * self.weight, dim=1)
 
-    def hard(self, max_beacons: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(site indices, 0-based channels) of the argmax layout; with ``max_beacons`` only the sites where a channel
-        beats "no beacon" by the largest margin are kept."""
+    def presence_logit(self, alpha: float) -> torch.Tensor:
+        """(L,) logit of a site's presence for one channel: alpha (w_1 - w_0) + ``presence_bias``."""
+        return alpha * (self.weight[:, 1] - self.weight[:, 0]) + self.presence_bias
+
+    def presence(self, alpha: float) -> torch.Tensor:
+        """(L,) P(a beacon at the site) for one channel with the ``presence_bias`` prior."""
+        return torch.sigmoid(self.presence_logit(alpha))
+
+    def sample_presence(self, alpha: float, rows: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Presence draws m (rows, L) in {0, 1}, m_l ~ Bernoulli(p_l) with p = :meth:`presence`, and the sum over
+        sites of log P(m) per row (rows,), differentiable in w: the score-function (REINFORCE) estimator of how much a
+        site is worth, since d E[e] / d logit_l = E[(e - b)(m_l - p_l)] for a reading's error e and any baseline b.
+        (Gradients through the network's presence input instead, relaxed or straight through, measured on the office
+        a site's worth at 1 % of the count penalty's pull, and every gate closed.)"""
+        logit = self.presence_logit(alpha)
+        u = torch.rand((rows, len(logit)), generator=generator, device=logit.device)
+        m = (u < torch.sigmoid(logit).detach()).to(logit.dtype)
+        log_prob = (m * torch.nn.functional.logsigmoid(logit) + (1 - m) * torch.nn.functional.logsigmoid(-logit))
+        return m, log_prob.sum(1)
+
+    def hard(self, max_beacons: int | None = None, alpha: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """(site indices, 0-based channels) of the argmax layout (with a presence prior: the sites more likely present
+        than not at temperature ``alpha``); with ``max_beacons`` only the sites where a channel beats "no beacon" by
+        the largest margin are kept."""
         w = self.weight.detach()
         best = torch.argmax(w, dim=1)
+        if self.presence_bias:  # one channel with a presence prior: present where its logit is positive
+            best = (self.presence_logit(alpha).detach() > 0).to(torch.long)
         sites = torch.nonzero(best > 0).reshape(-1)
         if max_beacons is not None and len(sites) > max_beacons:
             margin = w[sites, 1:].amax(1) - w[sites, 0]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import math
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -14,7 +15,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from beacon_localizer.networks import Localizer, build_localizer
+from beacon_localizer.networks import Localizer, build_localizer, restrict_inputs
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import atomic_write_bytes, plain_data
 from beacon_sim.floorplan import FloorPlan
@@ -30,6 +31,12 @@ from .pool import SiteWeights, beacon_dropout, build_pool, random_presence
 # Share of training readings with beacons dead under --robust. Map 1, 15 minutes: 0.25 gave intact 0.0420 and mean
 # single failure 0.0534; 0.5 gave 0.0456 / 0.0563 and 0.0412 / 0.0587 (two runs).
 ROBUST_ROWS = 0.25
+# Gated (log-distance) joint training: a site's presence is sigmoid(alpha (w_1 - w_0) + log GATED_OPTIONS), as if it
+# chose among that many channels (an interference site with C channels has exactly this form, log C), so every site
+# starts present with probability 8 / 9 whatever the temperature. Measured on the office, 1500 steps: with no prior
+# (1 / 2) the count penalty closed every gate before the network had learnt to use a site (0 beacons); a prior put
+# into the weights instead grows with the temperature and kept all 160.
+GATED_OPTIONS = 8
 
 
 @dataclass
@@ -67,10 +74,15 @@ class Trainer:
         eval_pts = plan.sample_free(config.eval_points, np.random.default_rng([config.seed, 1]))
         self.eval_points = torch.as_tensor(eval_pts, dtype=torch.float32, device=self.device)
         self.eval_features = path_features(plan, eval_pts, site_positions, dtype=torch.float32, device=self.device)
+        # Joint placement on a log-distance profile: every candidate site is a potential beacon and its own entry;
+        # the soft placement gates each site's reading through the masked network's presence input.
+        self.gated = self.joint and model.kind == "log_distance"
         if self.joint:
             self.site_weights = SiteWeights(len(self.sites), channels, prof.site_init_std, self.generator)
+            if self.gated:
+                self.site_weights.presence_bias = math.log(GATED_OPTIONS)
             self.fixed = None
-            inputs = channels
+            inputs = len(self.sites) if self.gated else channels
         else:
             self.site_weights = None
             self.fixed = fixed.to(device=self.device, dtype=torch.float32)  # heights and ids (a radio map) kept
@@ -81,7 +93,7 @@ class Trainer:
                                report=lambda f: report(f, "computing wall crossings of the training locations"))
         # dBm readings are already logarithmic: only linear interference power gets the profile's transform.
         spec = prof.network_spec(inputs, transform or (None if model.kind == "interference" else "identity"),
-                                 masked=config.input_dropout > 0 and inputs > 1)
+                                 masked=self.gated or (config.input_dropout > 0 and inputs > 1))
         self.network: Localizer = build_localizer(spec, plan.width, plan.height, seed=config.seed, device=self.device)
         groups = [{"params": list(self.network.parameters()), "lr": prof.lr, "base_lr": prof.lr}]
         if self.joint:
@@ -131,17 +143,25 @@ class Trainer:
             return self.hard_sites, torch.argmax(self.fixed.assignment, 1)
         if self.hard_channels is not None:
             return self.hard_sites, self.hard_channels
-        return self.site_weights.hard(self.config.max_beacons)
+        return self.site_weights.hard(self.config.max_beacons, self.config.temperature.at(self.fraction))
 
     def _beacons(self, sites: torch.Tensor | None, assignment: torch.Tensor) -> BeaconTensors:
         pos = self.sites if sites is None else self.sites[sites]
-        return BeaconTensors(pos, assignment, torch.zeros(len(pos), device=self.device))
+        power = float(getattr(self.model, "tx_power_db", 0.0)) if self.model.kind == "log_distance" else 0.0
+        return BeaconTensors(pos, assignment, torch.full((len(pos),), power, device=self.device))
+
+    def _site_mask(self, sites: torch.Tensor) -> torch.Tensor:
+        """(L,) float: 1 at the candidate sites ``sites``, 0 elsewhere (a gated network's presence of a layout)."""
+        mask = torch.zeros(len(self.sites), device=self.device)
+        mask[sites] = 1.0
+        return mask
 
     def harden(self) -> None:
         """Freeze the placement to its argmax; from now on only the localizer trains."""
         if self.hardened:
             return
-        self.hard_sites, self.hard_channels = self.site_weights.hard(self.config.max_beacons)
+        self.hard_sites, self.hard_channels = self.site_weights.hard(self.config.max_beacons,
+                                                                     self.config.temperature.at(self.fraction))
         self.site_weights.weight.requires_grad_(False)
 
     def search_evaluations(self) -> int | None:
@@ -200,19 +220,24 @@ class Trainer:
         cfg, prof = self.config, self.config.profile
         index = torch.randint(self.pool.size, (prof.batch_size,), generator=self.generator, device=self.device)
         reg = torch.zeros((), device=self.device)
+        gate = None  # (L,) presence of each candidate site's reading (gated joint training)
         if not self.joint:
             truth, terms = self.pool.batch(index)
             assignment = self.fixed.assignment
         elif self.hardened:
-            truth, terms = self.pool.batch(index, self.hard_sites)
+            truth, terms = self.pool.batch(index, None if self.gated else self.hard_sites)
             assignment = one_hot(self.hard_channels, self.channels)
+            gate = self._site_mask(self.hard_sites) if self.gated else None
         else:
             truth, terms = self.pool.batch(index)
-            soft = self.site_weights.soft(cfg.temperature.at(f))
+            alpha = cfg.temperature.at(f)
+            soft = self.site_weights.soft(alpha)
             assignment = soft[:, 1:]
+            if self.gated:
+                gate, log_prob = self.site_weights.sample_presence(alpha, len(index), self.generator)
             lam = cfg.reg.at(f)
             if lam > 0:
-                present = 1.0 - soft[:, 0]
+                present = self.site_weights.presence(alpha) if self.gated else 1.0 - soft[:, 0]
                 reg = lam * (present.mean() if cfg.reg.reduction == "mean" else present.sum())
         self.network.train()
         if cfg.robust and self.hardened and self.model.kind == "interference":
@@ -221,11 +246,24 @@ class Trainer:
         mask = None
         if self.network.spec.masked:
             mask = random_presence(rss.shape[0], rss.shape[1], cfg.input_dropout, self.generator)
+        if gate is not None:
+            mask = gate * (1.0 if mask is None else mask)
+            if cfg.robust and self.hardened:  # dead beacons of the layout: their entries absent
+                dead = beacon_dropout(rss.shape[0], len(self.hard_sites), cfg.robust, ROBUST_ROWS, self.generator)
+                alive = torch.ones_like(mask)
+                alive[:, self.hard_sites] = dead
+                mask = mask * alive
         with torch.autocast(device_type=self.device.type, dtype=self.autocast or torch.bfloat16,
                             enabled=self.autocast is not None):
             predicted = self.network(rss, mask)
-        mse = ((predicted - truth) ** 2).sum(1).mean()
-        return mse / self.loss_scale ** 2 + reg, mse
+        error = ((predicted - truth) ** 2).sum(1)
+        mse = error.mean()
+        loss = mse / self.loss_scale ** 2 + reg
+        if self.gated and not self.hardened:  # the sites' worth, by the score function (zero-valued surrogate)
+            e = error.detach() / self.loss_scale ** 2
+            surrogate = ((e - e.mean()) * log_prob).mean()
+            loss = loss + surrogate - surrogate.detach()
+        return loss, mse
 
     def step(self) -> tuple[float, float]:
         """One optimiser step; returns (loss, mse)."""
@@ -261,8 +299,24 @@ class Trainer:
         gen.manual_seed(self.config.seed + 1)
         rss = self.model.sample(self.eval_features.columns(sites), beacons, gen)
         self.network.eval()
-        err = ((self.network(rss) - self.eval_points) ** 2).sum(1).mean()
+        mask = None
+        if self.gated:  # the layout's readings in their sites' entries, every other entry absent
+            full = torch.zeros((len(rss), len(self.sites)), dtype=rss.dtype, device=self.device)
+            full[:, sites] = rss
+            rss, mask = full, self._site_mask(sites).expand(len(rss), -1)
+        err = ((self.network(rss, mask) - self.eval_points) ** 2).sum(1).mean()
         return float(torch.sqrt(err)), int(len(sites))
+
+    def layout_network(self) -> Localizer:
+        """The network for the layout the run outputs: itself, or for gated training its restriction to the
+        layout's sites (exact: an absent entry's value and presence inputs are both 0, so its weights never act)."""
+        if not self.gated:
+            return self.network
+        sites, _ = self.current_hard_layout()
+        if len(sites) == 0:
+            raise ConfigError("--reg", None, "the beacon penalty removed every beacon of this log-distance plan: "
+                                             "lower it (e.g. --reg fixed:0.005, or anneal:0.05)")
+        return restrict_inputs(self.network, sites.cpu())
 
     def log_row(self) -> TrainingRow:
         f = self.fraction
@@ -271,7 +325,9 @@ class Trainer:
         self._recent = []
         if self.joint and not self.hardened:
             with torch.no_grad():
-                expected = float((1.0 - self.site_weights.soft(self.config.temperature.at(f))[:, 0]).sum())
+                alpha = self.config.temperature.at(f)
+                present = self.site_weights.presence(alpha) if self.gated else 1.0 - self.site_weights.soft(alpha)[:, 0]
+                expected = float(present.sum())
         else:
             expected = float(hard)
         row = TrainingRow(self.iteration, round(self.seconds, 3), f, self.config.temperature.at(f),
