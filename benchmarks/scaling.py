@@ -1,0 +1,217 @@
+#!/usr/bin/env python3
+"""Benchmark: cost against building size (issue 17): per-estimate latency, build time and peak memory.
+
+Buildings: the synthetic offices of :mod:`beacon_sim.buildings` (6 m rooms along 3 m corridors, 1 m doors) of
+30 x 15, 60 x 30, 120 x 60 and 240 x 120 m, the ``log_distance`` profile, a grid layout of one beacon per 100 m^2.
+Per building and estimator, in a fresh process each (so that its peak memory is its own): the build time (path
+geometry of every grid cell to every beacon, then the tables), the time per estimate over ``--readings`` seeded
+noisy readings at uniform free positions (batched), the RMSE, and the peak resident memory above the process's
+baseline after the scene and the readings. Estimators at ``--step`` (0.5 m): ``bayes`` (its default locality: the
+tiled branch and bound past 4M pairs), ``bayes-dense`` (``locality: false``, up to ``--dense-max-area``), ``lse``,
+and ``tracking`` (a particle filter of 2000 particles around bayes, fed one reading every 0.5 s along a walk down
+the first corridor: ms per step). Then the log-log slope of each cost against floor area.
+
+Goals (240 x 120 m, 288 beacons, 0.5 m): bayes <= 2 ms an estimate batched and <= 1 GB peak, RMSE no worse than the
+dense 0.5 m grid; lse <= 0.5 GB; tracking step <= 5 ms; costs at most linear in the floor area.
+
+Prints a table and writes ``benchmarks/results/scaling.json``.
+
+    .venv/bin/python benchmarks/scaling.py [--sizes 30x15,60x30,120x60,240x120] [--readings 1024]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import resource
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+SIZES = ((30, 15), (60, 30), (120, 60), (240, 120))
+ESTIMATORS = ("bayes", "bayes-dense", "lse", "tracking")
+GOALS = {"bayes_ms": 2.0, "bayes_peak_gb": 1.0, "lse_peak_gb": 0.5, "tracking_ms": 5.0}
+TRACK_STEPS = 60
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def scene_for(width: float, height: float):
+    from beacon_sim.buildings import density_grid_target, office_building
+    from beacon_sim.scene import Scene, default_layout, find_profile
+
+    profile = find_profile("log_distance")
+    plan = office_building(width, height)
+    return Scene(plan, profile, default_layout(plan, profile, density_grid_target(plan)))
+
+
+def measure(job: dict) -> dict:
+    """One (building, estimator) measurement; runs in its own process."""
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(job["threads"])
+    scene = scene_for(job["width"], job["height"])
+    rng = np.random.default_rng(job["seed"])
+    plan = scene.plan
+    pts = rng.uniform((0, 0), (plan.width, plan.height), (4 * job["readings"], 2))
+    pts = pts[plan.is_free(pts)][:job["readings"]]
+    rss = scene.sample_rss(pts, torch.Generator().manual_seed(job["seed"]))
+    base = _peak_mb()
+    name, step = job["estimator"], job["step"]
+    start = time.perf_counter()
+    if name == "lse":
+        from beacon_localizer.lse import LeastSquaresEstimator
+        est = LeastSquaresEstimator(scene, grid_step=step)
+    else:
+        from beacon_localizer.bayes import GridBayesEstimator
+        est = GridBayesEstimator(scene, grid_step=step, locality=False if name == "bayes-dense" else "auto")
+    build = time.perf_counter() - start
+    out = {"build_s": build, "cells": int(est.grid.count)}
+    if name == "tracking":
+        from beacon_localizer.tracking import ParticleFilter
+        y = 6.0 * plan.height / (15.0 * max(1, round(plan.height / 15.0))) + 0.75  # inside the first corridor
+        walk = np.stack([np.linspace(1.0, min(plan.width - 1.0, 1.0 + 0.5 * TRACK_STEPS), TRACK_STEPS),
+                         np.full(TRACK_STEPS, y)], 1)
+        walk_rss = scene.sample_rss(walk, torch.Generator().manual_seed(job["seed"] + 1))
+        pf = ParticleFilter(est, seed=job["seed"])
+        pf.step(walk_rss[0], 0.0)  # the start draws from one posterior; steps after it are what a track costs
+        start = time.perf_counter()
+        track = np.concatenate([pf.step(r, 0.5).position for r in walk_rss[1:]])
+        out["ms"] = 1e3 * (time.perf_counter() - start) / (TRACK_STEPS - 1)
+        out["rmse_m"] = float(np.sqrt(((track - walk[1:]) ** 2).sum(1).mean()))
+    else:
+        est.estimate(rss[:8])  # warm-up
+        start = time.perf_counter()
+        result = est.estimate(rss)
+        out["ms"] = 1e3 * (time.perf_counter() - start) / len(rss)
+        out["rmse_m"] = float(np.sqrt(((result.position - pts) ** 2).sum(1).mean()))
+        if getattr(est, "tiled", None) is not None:
+            out["tiled_pairs_share"] = est.tiled.stored_pairs / (est.grid.count * scene.rss_length)
+    out["peak_mb"] = _peak_mb()
+    out["above_baseline_mb"] = out["peak_mb"] - base
+    out["tiled"] = getattr(est, "tiled", None) is not None
+    return out
+
+
+def slope(xs, ys) -> float | None:
+    """Least-squares slope of log y against log x (None with fewer than two positive points)."""
+    pairs = [(math.log(x), math.log(y)) for x, y in zip(xs, ys) if x > 0 and y and y > 0]
+    if len(pairs) < 2:
+        return None
+    mx = sum(p[0] for p in pairs) / len(pairs)
+    my = sum(p[1] for p in pairs) / len(pairs)
+    den = sum((p[0] - mx) ** 2 for p in pairs)
+    return sum((p[0] - mx) * (p[1] - my) for p in pairs) / den if den else None
+
+
+def parse_sizes(text: str) -> list[tuple[float, float]]:
+    out = []
+    for part in text.split(","):
+        try:
+            w, h = (float(v) for v in part.lower().split("x"))
+        except ValueError:
+            raise SystemExit(f"scaling.py: error: --sizes: expected WxH[,WxH...] in metres, got {part!r}") from None
+        if not (0 < w <= 2000 and 0 < h <= 2000):
+            raise SystemExit(f"scaling.py: error: --sizes: {part!r} outside (0, 2000] m")
+        out.append((w, h))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES))
+    ap.add_argument("--estimators", default=",".join(ESTIMATORS))
+    ap.add_argument("--step", type=float, default=0.5, help="grid cell (m)")
+    ap.add_argument("--readings", type=int, default=1024)
+    ap.add_argument("--dense-max-area", type=float, default=30000.0,
+                    help="largest floor (m^2) bayes-dense runs on (240 x 120 m needs ~4 GB)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "scaling.json")
+    args = ap.parse_args(argv)
+    sizes = parse_sizes(args.sizes)
+    names = [n for n in args.estimators.split(",") if n]
+    if any(n not in ESTIMATORS for n in names):
+        ap.error(f"--estimators: choose from {', '.join(ESTIMATORS)}")
+    if not (0 < args.step <= 5 and 1 <= args.readings <= 100_000):
+        ap.error("--step must be in (0, 5] m and --readings in [1, 100000]")
+
+    from beacon_sim.machine import describe_machine, machine_facts
+
+    facts = machine_facts()
+    print(f"machine: {describe_machine(facts)}; one measurement at a time, each in a fresh process", flush=True)
+    ctx = multiprocessing.get_context("spawn")
+    rows = []
+    for width, height in sizes:
+        scene = scene_for(width, height)
+        row = {"size": f"{width:g} x {height:g} m", "area_m2": width * height, "walls": int(len(scene.plan.walls)),
+               "beacons": scene.rss_length}
+        for name in names:
+            if name == "bayes-dense" and width * height > args.dense_max_area:
+                continue
+            job = dict(width=width, height=height, estimator=name, step=args.step, readings=args.readings,
+                       seed=args.seed, threads=args.threads)
+            with ctx.Pool(1) as pool:
+                row[name] = pool.apply(measure, (job,))
+            r = row[name]
+            print(f"  {row['size']:>12} {name:<12} build {r['build_s']:6.1f} s  {r['ms']:7.3f} ms  RMSE "
+                  f"{r['rmse_m']:5.2f} m  peak {r['peak_mb']:6.0f} MB (+{r['above_baseline_mb']:.0f})", flush=True)
+        rows.append(row)
+
+    from beacon_localizer.report import markdown_table
+    header = ["building", "walls", "beacons"] + [f"{n} {what}" for n in names for what in ("ms", "RMSE m", "peak MB",
+                                                                                         "build s")]
+    table = []
+    for row in rows:
+        line = [row["size"], row["walls"], row["beacons"]]
+        for n in names:
+            r = row.get(n)
+            line += ["-"] * 4 if r is None else [f"{r['ms']:.3f}", f"{r['rmse_m']:.2f}", f"{r['peak_mb']:.0f}",
+                                                 f"{r['build_s']:.1f}"]
+        table.append(line)
+    print(markdown_table(header, table))
+    slopes = {}
+    areas = [row["area_m2"] for row in rows]
+    for n in names:
+        got = [(row["area_m2"], row[n]) for row in rows if n in row]
+        slopes[n] = {"ms": slope([a for a, _ in got], [r["ms"] for _, r in got]),
+                     "memory": slope([a for a, _ in got], [r["above_baseline_mb"] for _, r in got]),
+                     "build": slope([a for a, _ in got], [r["build_s"] for _, r in got])}
+        s = {k: "-" if v is None else f"{v:.2f}" for k, v in slopes[n].items()}
+        print(f"log-log slope against floor area, {n}: time per estimate {s['ms']}, memory above baseline "
+              f"{s['memory']}, build {s['build']}")
+    biggest = max(rows, key=lambda r: r["area_m2"])
+    goals = {}
+    if "bayes" in biggest:
+        b = biggest["bayes"]
+        goals["bayes_ms"] = [b["ms"], GOALS["bayes_ms"], b["ms"] <= GOALS["bayes_ms"]]
+        goals["bayes_peak_gb"] = [b["peak_mb"] / 1024, GOALS["bayes_peak_gb"], b["peak_mb"] / 1024 <= 1.0]
+    if "lse" in biggest:
+        lse = biggest["lse"]["peak_mb"] / 1024
+        goals["lse_peak_gb"] = [lse, GOALS["lse_peak_gb"], lse <= GOALS["lse_peak_gb"]]
+    if "tracking" in biggest:
+        t = biggest["tracking"]["ms"]
+        goals["tracking_ms"] = [t, GOALS["tracking_ms"], t <= GOALS["tracking_ms"]]
+    for key, (got, goal, ok) in goals.items():
+        print(f"goal on {biggest['size']}: {key} {got:.3g} (goal <= {goal:g}): {'met' if ok else 'MISSED'}")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.json.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"settings": {"sizes": [list(s) for s in sizes], "step": args.step,
+                                            "readings": args.readings, "seed": args.seed, "threads": args.threads,
+                                            "profile": "log_distance", "beacon_area_m2": 100},
+                               "machine": facts, "rows": rows, "slopes": slopes, "goals": goals,
+                               "areas": areas}, indent=1) + "\n")
+    tmp.replace(args.json)
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
