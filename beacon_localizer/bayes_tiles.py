@@ -9,7 +9,8 @@ The dense posterior costs cells x beacons per reading (240 m x 120 m at 0.5 m, 2
   0 for a censored reading, log N(s; mu_far, sigma) (an upper bound of the exact term) for a heard one. Stored per
   tile of ``tile`` x ``tile`` cells, for the beacons near any of its cells, and relative to the far value::
 
-      heard:     log N(s; mu, sigma) - log N(s; mu_far, sigma) = s (mu - mu_far) / sigma^2 - (mu^2 - mu_far^2) / (2 sigma^2)
+      heard:     log N(s; mu, sigma) - log N(s; mu_far, sigma)
+                   = s (mu - mu_far) / sigma^2 - (mu^2 - mu_far^2) / (2 sigma^2)
       censored:  log Phi((f - mu) / sigma)
 
   so log p(s | v) = sum_{k heard} log N(s_k; mu_far, sigma) + sum_{k listed in v's tile} (term of k at v): the first

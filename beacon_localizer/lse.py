@@ -133,7 +133,7 @@ class LeastSquaresEstimator(Estimator):
         out = np.stack([index[ix + sx, iy + sy] for sx in (-1, 0, 1) for sy in (-1, 0, 1) if sx or sy], 1)
         cell, slot = np.nonzero(out >= 0)
         pts = grid.points
-        crossed = segments_cross_walls(pts[rows][cell], pts[out[cell, slot]], plan.segments, plan.segment_tree)
+        crossed = segments_cross_walls(pts[rows][cell], pts[out[cell, slot]], plan.segments, plan.segment_grid)
         out[cell[crossed], slot[crossed]] = -1
         return out
 

@@ -289,7 +289,7 @@ class ParticleFilter:
             move = np.column_stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1]])
             new_heading = heading + dth + self.rng.normal(0.0, r_std, n)
         target = xy + move
-        ok = self.plan.is_free(target) & ~segments_cross_walls(xy, target, self.plan.segments, self.plan.segment_tree)
+        ok = self.plan.is_free(target) & ~segments_cross_walls(xy, target, self.plan.segments, self.plan.segment_grid)
         xy = np.where(ok[:, None], target, xy)
         self.state = np.column_stack([xy, new_heading])  # a blocked particle still turns
 

@@ -67,4 +67,3 @@ def office_building(width: float, height: float, **options) -> FloorPlan:
 def density_grid_target(plan: FloorPlan, area_per_beacon: float = 100.0) -> int:
     """Beacons of a grid layout at one beacon per ``area_per_beacon`` m^2 (at least one)."""
     return max(1, int(round(plan.width * plan.height / area_per_beacon)))
-

@@ -117,6 +117,13 @@ class FloorPlan:
         return segment_box_tree(self.segments)
 
     @cached_property
+    def segment_grid(self):
+        """The segments binned into cells (:class:`beacon_sim.geometry.SegmentGrid`) for short moves: 2 m on a metre
+        plan (moves up to 1 m use it: a robot's between two readings), else 1/64 of the longer side."""
+        from .geometry import SegmentGrid
+        return SegmentGrid(self.segments, 2.0 if self.units == "m" else max(self.width, self.height) / 64.0)
+
+    @cached_property
     def segment_attenuation(self) -> np.ndarray:
         parts = [self.wall_attenuation] + [np.full(len(o.polygon), o.attenuation) for o in self.obstacles]
         return np.concatenate(parts)

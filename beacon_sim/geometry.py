@@ -361,14 +361,60 @@ def segment_box_tree(segments) -> shapely.STRtree:
     return shapely.STRtree(shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]))
 
 
-def segments_cross_walls(starts, ends, segments, tree: shapely.STRtree | None = None) -> np.ndarray:
+class SegmentGrid:
+    """Segments binned into square cells of side ``cell``: each segment is listed in every cell whose square, grown
+    by ``cell`` / 2 on every side, meets the segment's bounding box. A path shorter than ``cell`` / 2 per axis lies
+    inside its start's grown cell, so the segments it can cross are all listed there (a conservative test: the exact
+    one follows). For a particle filter's short moves that is a few candidates per path, found with array indexing
+    (no geometry objects per path, which shapely's boxes needed: 1.1 ms of a 2000-particle step on 1291 walls)."""
+
+    def __init__(self, segments, cell: float):
+        seg = np.asarray(segments, dtype=float).reshape(-1, 4)
+        self.cell = float(cell)
+        lo, hi = np.minimum(seg[:, :2], seg[:, 2:]), np.maximum(seg[:, :2], seg[:, 2:])
+        self.origin = lo.min(0) - self.cell if len(seg) else np.zeros(2)
+        top = hi.max(0) + self.cell if len(seg) else np.ones(2)
+        self.shape = tuple(int(v) for v in np.ceil((top - self.origin) / self.cell) + 1)
+        first = np.floor((lo - 0.5 * self.cell - self.origin) / self.cell).astype(np.int64)
+        last = np.floor((hi + 0.5 * self.cell - self.origin) / self.cell).astype(np.int64)
+        first = np.clip(first, 0, np.array(self.shape) - 1)
+        last = np.clip(last, 0, np.array(self.shape) - 1)
+        span = last - first + 1
+        counts = span[:, 0] * span[:, 1]
+        wall = np.repeat(np.arange(len(seg)), counts)
+        k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        ix = first[wall, 0] + k // span[wall, 1]
+        iy = first[wall, 1] + k % span[wall, 1]
+        key = ix * self.shape[1] + iy
+        order = np.argsort(key, kind="stable")
+        self.walls = wall[order]
+        self.starts = np.searchsorted(key[order], np.arange(self.shape[0] * self.shape[1] + 1))
+
+    def candidates(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(path index, segment index) pairs to test for the short paths p -> q, and the indices of the paths too
+        long (or starting outside the grid) for this index."""
+        cell = np.floor((p - self.origin) / self.cell).astype(np.int64)
+        short = (np.abs(q - p).max(1) <= 0.5 * self.cell) & (cell >= 0).all(1) & (cell[:, 0] < self.shape[0]) \
+            & (cell[:, 1] < self.shape[1])
+        paths = np.flatnonzero(short)
+        key = cell[paths, 0] * self.shape[1] + cell[paths, 1]
+        begin, end = self.starts[key], self.starts[key + 1]
+        counts = end - begin
+        path = np.repeat(paths, counts)
+        k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        return path, self.walls[np.repeat(begin, counts) + k], np.flatnonzero(~short)
+
+
+def segments_cross_walls(starts, ends, segments, index: "shapely.STRtree | SegmentGrid | None" = None
+                         ) -> np.ndarray:
     """For paired paths ``starts[i] -> ends[i]`` (N, 2), whether each crosses any of ``segments`` (W, 4).
 
     Used for motion: a step that would pass through a wall is rejected. Same crossing rule as
     :func:`crossing_matrix`. Small problems test every pair (N*W); large ones first pair each path only with the
-    segments whose bounding boxes meet its own (a shapely STRtree: ``tree``, :func:`segment_box_tree` of these
-    segments, or built here), so short steps (a particle filter's motion between readings) cost about N + W instead
-    of N*W. A 1291-wall floor: building the tree took 1.7 ms of a 2000-particle step, so a filter passes its plan's.
+    segments that can meet it: from ``index``, a :class:`SegmentGrid` of these segments (short paths; longer ones go to
+    an STRtree) or an STRtree of their bounding boxes (:func:`segment_box_tree`, built here if not given), so short
+    steps (a particle filter's motion between readings) cost about N + W instead of N*W. A 1291-wall floor: building
+    the tree took 1.7 ms of a 2000-particle step, so a filter passes its plan's index.
     """
     p = np.asarray(starts, dtype=float).reshape(-1, 2)
     q = np.asarray(ends, dtype=float).reshape(-1, 2)
@@ -377,13 +423,23 @@ def segments_cross_walls(starts, ends, segments, tree: shapely.STRtree | None = 
         return np.zeros(len(p), dtype=bool)
     if len(p) * len(seg) <= _BRUTE_PAIRS:
         return _pairs_cross(p[:, None, :], q[:, None, :], seg[None, :, :2], seg[None, :, 2:]).any(axis=1)
-    tree = segment_box_tree(seg) if tree is None else tree
-    plo, phi = np.minimum(p, q), np.maximum(p, q)
-    path, wall = tree.query(shapely.box(plo[:, 0], plo[:, 1], phi[:, 0], phi[:, 1]))
     out = np.zeros(len(p), dtype=bool)
+    rest = np.arange(len(p))
+    if isinstance(index, SegmentGrid):
+        path, wall, rest = index.candidates(p, q)
+        if len(path):
+            hit = _pairs_cross(p[path], q[path], seg[wall, :2], seg[wall, 2:])
+            out[path[hit]] = True
+        if len(rest) == 0:
+            return out
+        index = None
+    tree = segment_box_tree(seg) if index is None else index
+    pr, qr = p[rest], q[rest]
+    plo, phi = np.minimum(pr, qr), np.maximum(pr, qr)
+    path, wall = tree.query(shapely.box(plo[:, 0], plo[:, 1], phi[:, 0], phi[:, 1]))
     if len(path):
-        hit = _pairs_cross(p[path], q[path], seg[wall, :2], seg[wall, 2:])
-        out[path[hit]] = True
+        hit = _pairs_cross(pr[path], qr[path], seg[wall, :2], seg[wall, 2:])
+        out[rest[path[hit]]] = True
     return out
 
 

@@ -189,3 +189,21 @@ def test_zero_length_segments_cross_nothing_and_warn_nothing():
         warnings.simplefilter("error")
         count, loss = crossing_matrix(np.array([[0.5, 1.0], [1.5, 1.0]]), np.array([[2.0, 1.0]]), segments, [5.0, 1.0])
     assert count[:, 0].tolist() == [1, 0] and loss[:, 0].tolist() == [1, 0]
+
+
+def test_segment_grid_finds_every_crossing_of_short_and_long_moves():
+    from beacon_sim.buildings import office_building
+    from beacon_sim.geometry import SegmentGrid, _pairs_cross, segments_cross_walls
+
+    plan = office_building(60.0, 30.0)
+    grid = plan.segment_grid
+    assert isinstance(grid, SegmentGrid) and grid.cell == 2.0
+    rng = np.random.default_rng(3)
+    p = rng.uniform((-1.0, -1.0), (plan.width + 1.0, plan.height + 1.0), (3000, 2))  # some start off the floor
+    for scale in (0.1, 0.5, 3.0):  # within the grid's reach, at its edge, and long ones (the tree's)
+        q = p + rng.normal(0.0, scale, p.shape)
+        want = _pairs_cross(p[:, None], q[:, None], plan.segments[None, :, :2], plan.segments[None, :, 2:]).any(1)
+        assert want.any() and not want.all()
+        assert np.array_equal(segments_cross_walls(p, q, plan.segments, grid), want)
+        assert np.array_equal(segments_cross_walls(p, q, plan.segments, plan.segment_tree), want)
+        assert np.array_equal(segments_cross_walls(p, q, plan.segments), want)

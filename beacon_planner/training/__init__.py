@@ -9,6 +9,15 @@ Joint objective (Schaff et al.), over training locations v sampled uniformly in 
 D is the floor's larger side: the paper's maps are 1 unit wide, so its lambda values keep their meaning on a floor
 in metres (without D, a 30 m floor's squared errors outweigh any beacon penalty by ~900x and nothing is pruned).
 
+On a log-distance profile (beyond the paper) a site is one entry of a masked network, not a channel::
+
+    p_l = sigmoid(alpha_t (w_l1 - w_l0) + log 8)        P(a beacon at site l), prior 8/9 at any temperature
+    m_rl ~ Bernoulli(p_l)                               the site's reading present in reading r
+    L   = mean ||v - f_theta(s, m)||^2 / D^2 + lambda_t mean_l p_l,  d/dw by the score function for m
+
+(:meth:`~beacon_planner.training.pool.SiteWeights.sample_presence`); after hardening the network trains on the
+layout's presence mask and is restricted to its sites for ``model.pt``.
+
 Schedules are functions of the budget fraction f in [0, 1] (iterations done / iteration budget, or seconds spent /
 time budget), so a short run follows the same course as a long one:
 

@@ -220,7 +220,7 @@ class Trainer:
         cfg, prof = self.config, self.config.profile
         index = torch.randint(self.pool.size, (prof.batch_size,), generator=self.generator, device=self.device)
         reg = torch.zeros((), device=self.device)
-        gate = None  # (L,) presence of each candidate site's reading (gated joint training)
+        gate = None  # gated joint training: the presence of each site's reading, (rows, L) draws or (L,) hard
         if not self.joint:
             truth, terms = self.pool.batch(index)
             assignment = self.fixed.assignment
