@@ -21,7 +21,8 @@
     publish_rate: 0.0      # poses per second of stamp time at most (0: one per message, or per filter update)
     k: 4                   # knn: neighbours
     grid_step: 0.0         # sbl face-map cell / lse, bayes grid / knn survey spacing, floor units
-                           # (0: the method's default, 1/100 of the longer side; sbl 1/200)
+                           # (0: the method's default, 1/100 of the longer side, for lse and bayes at most
+                           # 0.5 m on a metre plan; sbl 1/200)
     particles: 2000        # tracking: particles
     max_speed: 0.0         # tracking without odometry: top speed, floor units/s (0: 2 m/s on metre plans,
                            # 1/15 of the larger extent per second otherwise)
