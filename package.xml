@@ -38,6 +38,7 @@
        mcap-ros2-support (pip) requires mcap>=1.6.0, so it installs mcap. -->
   <exec_depend>mcap-ros2-support</exec_depend>
 
+  <test_depend>ament_flake8</test_depend>
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>
 

@@ -48,7 +48,8 @@ def evaluate_bag(path: str, pose_topics: list[str] | None = None, thresholds=DEF
 def run(args) -> int:
     reports = evaluate_bag(args.bag, args.pose_topics, args.thresholds, args.truth_topic, args.rss_topic)
     if args.json:
-        print(json.dumps({t: plain_data(r.to_dict(), finite=True) for t, r in reports.items()}, indent=2, allow_nan=False))
+        data = {t: plain_data(r.to_dict(), finite=True) for t, r in reports.items()}
+        print(json.dumps(data, indent=2, allow_nan=False))
     else:
         print(format_table(reports, args.thresholds))
     return 0

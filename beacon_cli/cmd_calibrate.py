@@ -23,7 +23,8 @@ from .common import add_propagation_argument, load_layout_arg, non_negative_floa
 def register(subparsers) -> None:
     parser = subparsers.add_parser("calibrate", help="fit the log-distance model and residual maps to a survey",
                                    description=__doc__.split("\n\n")[0])
-    parser.add_argument("--layout", required=True, metavar="LAYOUT", help="the installed beacons (ids as in the survey)")
+    parser.add_argument("--layout", required=True, metavar="LAYOUT",
+                        help="the installed beacons (ids as in the survey)")
     parser.add_argument("--floorplan", default=None, metavar="F",
                         help="floor plan YAML or Nav2 map YAML (default: the layout's)")
     source = parser.add_mutually_exclusive_group(required=True)
@@ -78,7 +79,8 @@ def handle(args: argparse.Namespace) -> int:
           f"floor {summary['sensitivity_db']:.1f} dBm   receiver_z {summary['receiver_z']:.2f}")
     if calibration.gp:
         gp = calibration.gp
-        print(f"  residual GP: signal {gp['signal_db']:.2f} dB (RMS over beacons), length {gp['length']:.2f}, noise {gp['noise_db']:.2f} dB")
+        print(f"  residual GP: signal {gp['signal_db']:.2f} dB (RMS over beacons), length {gp['length']:.2f}, "
+              f"noise {gp['noise_db']:.2f} dB")
     print(f"  {'beacon':20s} {'points':>6s} {'ref dB':>8s} {'eta':>6s} {'RMS before':>11s} {'after (LOO)':>12s}")
     for b in calibration.beacons:
         print(f"  {b.id:20s} {b.points:6d} {b.reference_db:8.2f} {b.eta:6.3f} {b.rms_before_db:11.2f} "

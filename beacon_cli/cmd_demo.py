@@ -13,7 +13,8 @@ def register(subparsers) -> None:
                                           "localizer and recorder nodes as processes on their own ROS domain, drive "
                                           "the robot, then evaluate the bag and write runs/<timestamp>/.")
     p.add_argument("--floorplan", default="office", help="floor plan: shipped name or file (default office)")
-    p.add_argument("--duration", type=positive_float, default=60.0, help="seconds to run once every localizer is publishing (default 60)")
+    p.add_argument("--duration", type=positive_float, default=60.0,
+                   help="seconds to run once every localizer is publishing (default 60)")
     p.add_argument("--startup-timeout", type=positive_float, default=180.0,
                    help="longest wait for every localizer's first pose before the run starts anyway (default 180)")
     p.add_argument("--skip-plan", action="store_true",

@@ -91,7 +91,7 @@ def summary_text(s: ImportSummary) -> str:
         lines.append(f"dropped {sum(s.dropped.values())} rows: " + _causes(s.dropped))
         if s.unknown_names:
             lines.append("unknown names: " + ", ".join(f"{name!r} x{n}" for name, n in
-                                                        list(s.unknown_names.items())[:5])
+                                                       list(s.unknown_names.items())[:5])
                          + (", ..." if len(s.unknown_names) > 5 else ""))
     if s.truth_dropped:
         lines.append(f"ground truth left out: {_causes(s.truth_dropped)} (the readings kept)")
@@ -106,4 +106,3 @@ def _causes(counts: dict[str, int]) -> str:
 
 def _listing(items: list[str], limit: int = 8) -> str:
     return ", ".join(items[:limit]) + (f", ... ({len(items)} in all)" if len(items) > limit else "")
-

@@ -27,7 +27,6 @@ from beacon_sim.validate import check_number
 from .common import format_value, positive_float, print_json
 
 
-
 def register(subparsers) -> None:
     parser = subparsers.add_parser("info", help="validate and summarise a floor plan, layout or propagation profile",
                                    description=__doc__.split("\n\n")[0])

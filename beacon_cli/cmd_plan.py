@@ -18,6 +18,7 @@ from beacon_sim.scene import with_receiver_z
 from .common import (ProgressBar, add_floorplan_arguments, add_propagation_argument, add_receiver_z_argument,
                      format_fields, interrupts, load_plan_arg, load_profile_arg, positive_int, print_json)
 
+
 @dataclass
 class MethodOption:
     dest: str
@@ -83,8 +84,9 @@ def register(subparsers) -> None:
     parser.add_argument("--method", required=True, choices=methods, metavar="M",
                         help=f"planning method ({', '.join(methods)})")
     add_floorplan_arguments(parser)
-    add_propagation_argument(parser, None, "the method's: " + ", ".join(
-        f"{m} {planners[m].default_propagation}" for m in methods) + "; nbp_paper becomes nbp_metric on floors in metres")
+    defaults = ", ".join(f"{m} {planners[m].default_propagation}" for m in methods)
+    add_propagation_argument(parser, None,
+                             f"the method's: {defaults}; nbp_paper becomes nbp_metric on floors in metres")
     add_receiver_z_argument(parser)
     parser.add_argument("--beacons", type=positive_int, default=None, metavar="N",
                         help="beacon budget (methods with a fixed pattern take it from the pattern)")

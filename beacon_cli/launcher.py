@@ -150,7 +150,8 @@ def node_program(module: str, func: str) -> str:
     :func:`beacon_sim.ros_env.run_entry_point`, as the console scripts do (a stop during the imports is a clean,
     immediate stop; SIGUSR1 prints every thread's stack into the log: the launcher sends it to a node that ignored
     SIGINT for the whole grace period, before escalating). The first line covers the interpreter's own start."""
-    return ("import os, signal\nfor s in (signal.SIGINT, signal.SIGTERM):\n    signal.signal(s, lambda *_: os._exit(0))\n"
+    return ("import os, signal\nfor s in (signal.SIGINT, signal.SIGTERM):\n"
+            "    signal.signal(s, lambda *_: os._exit(0))\n"
             f"from beacon_sim.ros_env import run_entry_point\nrun_entry_point({module!r}, {func!r})")
 
 

@@ -8,7 +8,8 @@ import sys
 from beacon_sim.errors import ConfigError
 
 # Each subcommand module defines register(subparsers) and sets func=handler(args) -> int on its parser.
-SUBCOMMANDS = ["info", "plan", "import_layout", "calibrate", "import_map", "import_readings", "evaluate", "replay", "play", "bag_eval", "compare", "show", "launch", "demo"]
+SUBCOMMANDS = ["info", "plan", "import_layout", "calibrate", "import_map", "import_readings", "evaluate", "replay",
+               "play", "bag_eval", "compare", "show", "launch", "demo"]
 
 
 class OneLineParser(argparse.ArgumentParser):

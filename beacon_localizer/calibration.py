@@ -448,7 +448,7 @@ def _gp_posterior(points: np.ndarray, y: np.ndarray, cells: np.ndarray, s: float
     x = torch.as_tensor(points, dtype=torch.float64)
     yt = torch.as_tensor(y, dtype=torch.float64)
     k = s * s * torch.exp(-0.5 * _sq_dist(x, x) / (length * length)) + noise * noise * torch.eye(len(x),
-                                                                                            dtype=torch.float64)
+                                                                                                 dtype=torch.float64)
     k_inv = torch.cholesky_inverse(torch.linalg.cholesky(k))
     alpha = k_inv @ yt
     loo = (alpha / torch.diagonal(k_inv)).numpy()

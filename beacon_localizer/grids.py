@@ -7,8 +7,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # the annotation only: the numpy helpers of this module work without torch
+    import torch
 
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import FloorPlan

@@ -268,7 +268,6 @@ class FingerprintEstimator(Estimator):
         """The calibrated term of full readings."""
         return self.calibrations.full
 
-
     def _generate(self, db: Survey, samples: int, seed: int) -> Survey:
         if samples == 0:
             return Survey(db.points, self.scene.mean_rss(db.points), db.labels, db.source)

@@ -112,7 +112,7 @@ class Queued(NamedTuple):
     received: float  # time.monotonic() at enqueue
 
 
-# ---- the node ----------------------------------------------------------------------------------------------------------
+# ---- the node --------------------------------------------------------------------------------------------------------
 class LocalizerNode(Node):
     def __init__(self):
         super().__init__("localizer_node")

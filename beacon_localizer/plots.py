@@ -171,7 +171,7 @@ def layout_title(plan: FloorPlan, layout: Layout | None) -> str:
     return f"{plan.name}: {layout.count} beacons on {layout.channels} channel{'s' * (layout.channels != 1)}"
 
 
-# ---- error heat map ----------------------------------------------------------------------------------------------------
+# ---- error heat map --------------------------------------------------------------------------------------------------
 def interpolate_errors(plan: FloorPlan, locations: np.ndarray, values: np.ndarray, step: float | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ma.MaskedArray]:
     """Per-location values onto a cell grid over the floor: (x edges (nx+1,), y edges (ny+1,), (ny, nx) masked).
@@ -234,7 +234,7 @@ def heatmap_figure(plan: FloorPlan, locations: np.ndarray, values: np.ndarray, l
     return fig
 
 
-# ---- face map ----------------------------------------------------------------------------------------------------------
+# ---- face map --------------------------------------------------------------------------------------------------------
 def draw_face_map(ax: Axes, face_map: FaceMap, *, seed: int = 0, alpha: float = 0.85):
     """Faces as an image over the map's box, each face one random colour; returns the AxesImage."""
     labels = face_map.labels.T  # (ny, nx), row = y
@@ -255,7 +255,7 @@ def face_map_figure(plan: FloorPlan, face_map: FaceMap, layout: Layout | None = 
     return fig
 
 
-# ---- error CDF ---------------------------------------------------------------------------------------------------------
+# ---- error CDF -------------------------------------------------------------------------------------------------------
 def draw_error_cdf(ax: Axes, errors: Mapping[str, np.ndarray], *, units: str = "",
                    thresholds: Sequence[float] = ()) -> dict[str, object]:
     """Empirical CDF ``F(e) = #{e_i <= e} / N`` of each named error set (one step line each, legend with the RMSE);
@@ -291,9 +291,9 @@ def cdf_figure(errors: Mapping[str, np.ndarray], *, units: str = "", thresholds:
     return fig
 
 
-# ---- trajectory --------------------------------------------------------------------------------------------------------
+# ---- trajectory ------------------------------------------------------------------------------------------------------
 def ellipse_axes(covariance: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                                        np.ndarray]:
+                                                                       np.ndarray]:
     """Full axis lengths and orientation of the ``level`` confidence ellipses of (N, 2, 2) covariances.
 
     The ellipse ``x^T S^-1 x = chi2_2(level)`` has semi-axes ``sqrt(chi2 * lambda_k)`` along the eigenvectors of S.

@@ -105,7 +105,7 @@ def _swap_into_place(staging: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-# ---- Markdown helpers -------------------------------------------------------------------------------------------------
+# ---- Markdown helpers ------------------------------------------------------------------------------------------------
 def format_number(value, digits: int = 4) -> str:
     """``-`` for missing/NaN, integers as they are, other numbers with ``digits`` significant digits."""
     if value is None:
@@ -139,7 +139,7 @@ def figure_markdown(name: str, caption: str) -> str:
     return f"![{caption}]({name}.png)"
 
 
-# ---- standard reports -------------------------------------------------------------------------------------------------
+# ---- standard reports ------------------------------------------------------------------------------------------------
 def write_evaluation_report(out_dir: str | os.PathLike, scene, result, *, flag: str = "--out") -> Path:
     """The ``beacon evaluate --out DIR`` folder of one :class:`~beacon_localizer.evaluation.Evaluation` on ``scene``:
     its ``to_dict()`` numbers with the inputs, a metrics table, and the layout, RMSE heat map and error CDF."""

@@ -47,6 +47,7 @@ from beacon_localizer.survey_plan import SURVEY_FORMAT
 from .apec_model import ApecConfig, ApecProblem, ApecSolution, build_problem, pair_probabilities, solve, survey_points
 from .base import PlanRequest, PlanResult, Progress, register
 
+
 def survey_plan_dict(problem: ApecProblem, solution: ApecSolution, points: list[np.ndarray], *, floorplan: str,
                      propagation: str, layout: str = "layout.yaml") -> dict:
     confusion = pair_probabilities(problem, solution.routers, solution.counts).sum(1)

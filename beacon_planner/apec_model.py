@@ -157,7 +157,7 @@ class ApecProblem:
     pair_site_dist2: np.ndarray = field(init=False)  # (P, M) (mu_m - mu_l)^2 / sigma^2 per site
 
     def __post_init__(self):
-        pairs = [(m, l) for m, ls in enumerate(self.neighbors) for l in ls]
+        pairs = [(m, n) for m, near in enumerate(self.neighbors) for n in near]
         true = np.array([p[0] for p in pairs], dtype=int)
         other = np.array([p[1] for p in pairs], dtype=int)
         object.__setattr__(self, "pair_true", true)
@@ -320,7 +320,8 @@ def router_dist2(problem: ApecProblem, routers) -> np.ndarray:
 
 
 def loss_from_dist2(problem: ApecProblem, dist2: np.ndarray, counts: np.ndarray, dim: int) -> np.ndarray:
-    """Eq. 11 for router sets given by their pair distances ``dist2`` (S, P) and allocations ``counts`` (A, N): (S, A)."""
+    """Eq. 11 for router sets given by their pair distances ``dist2`` (S, P) and allocations ``counts`` (A, N):
+    (S, A)."""
     counts = np.atleast_2d(counts)
     v_t, v_o = predictive_variances(counts[:, problem.pair_true], counts[:, problem.pair_other], problem.rho)
     prob = pair_error_probability(dist2[:, None, :], v_t[None], v_o[None], dim)

@@ -64,7 +64,6 @@ class PlannerSpec:
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None  # method-specific CLI flags
     default_propagation: str = "nbp_paper"  # profile used when the user names none
 
-
     def propagation_for(self, units: str) -> str:
         """The default profile on a floor in ``units``: the paper's interference settings follow the floor's units."""
         if self.default_propagation == "nbp_paper":

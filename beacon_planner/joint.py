@@ -111,7 +111,7 @@ def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None
     if isinstance(robust, bool) or not isinstance(robust, int) or not 0 <= robust <= 8:
         raise ConfigError("--robust", None, f"must be an integer from 0 to 8 (dead beacons), got {robust!r}")
     return TrainConfig(profile=PROFILES[profile_name], budget=budget, reg=RegSchedule.parse(options.get("reg") or
-                                                                                             "anneal"),
+                                                                                            "anneal"),
                        hard_fraction=hard, search_fraction=search, max_beacons=max_beacons, seed=int(seed),
                        device=device, precision=options.get("precision") or "auto", input_dropout=dropout,
                        robust=robust, search=replace(SearchConfig(), robust=robust),
@@ -194,7 +194,7 @@ def train_for_layout(request: PlanRequest, layout: Layout, progress: Progress | 
     result = train_localizer(scene, config, progress=progress, out_dir=request.out_dir,
                              resume=bool(request.options.get("resume")))
     final = replace(layout, model="model.pt").with_metadata(net_rmse=round(result.rmse, 6),
-                                                           net_complete=result.complete)
+                                                            net_complete=result.complete)
     final.save(request.out_dir / "layout.yaml")
     return PlanResult(final, {"layout": request.out_dir / "layout.yaml", **result.artifacts},
                       {"net_rmse": result.rmse, "net_complete": result.complete})

@@ -8,17 +8,18 @@ set of test readings,
     score(layout) = sqrt( mean_n || E[v | s_n; layout] - v_n ||^2 ),   s_n ~ model(v_n; layout)
 
 where the posterior lives on a grid of cells 1/50 of the floor's longer side (half the estimator's resolution: many
-readings on a coarse grid rank layouts better than few on a fine one, see SearchConfig) and uses the model's own measurement likelihood
-(:class:`beacon_localizer.bayes.MeasurementModel`); the readings come from the model's ``sample_from_terms`` over all
-candidate sites with a generator re-seeded per evaluation (common random numbers: every site keeps its phases and
-every channel its noise whatever the layout, so two layouts' scores differ by the layout, not by luck). The
+readings on a coarse grid rank layouts better than few on a fine one, see SearchConfig) and uses the model's own
+measurement likelihood (:class:`beacon_localizer.bayes.MeasurementModel`); the readings come from the model's
+``sample_from_terms`` over all candidate sites with a generator re-seeded per evaluation (common random numbers:
+every site keeps its phases and every channel its noise whatever the layout, so two layouts' scores differ by the
+layout, not by luck). The
 network trained for a layout ends close to this estimator on it or below (Map 1 layouts, RMSE net / bayes: 0.0469 /
 0.0470, 0.0462 / 0.0476, 0.0368 / 0.0428), so a better score is a better planner output.
 
 With ``robust`` = K > 0 a layout must also survive beacon failures: the score is the mean of the intact RMSE and
 the RMSE with K beacons dead, the second over the sets of K (every single beacon for K = 1; one seeded set per
-group otherwise), each set on its own share of the same test readings (every n-th; together they are the whole set, so the
-failure term costs about what the intact one does). A dead beacon's signal leaves its channel's sum (the
+group otherwise), each set on its own share of the same test readings (every n-th; together they are the whole set,
+so the failure term costs about what the intact one does). A dead beacon's signal leaves its channel's sum (the
 readings keep their common random numbers) and the posterior is that of the layout without it: the information
 the surviving beacons carry, which a localizer trained with beacon dropout approaches.
 

@@ -100,7 +100,7 @@ def method_options(method: str, text: str = "", budget: Mapping[str, Any] | None
         if dest not in actions:
             known = ", ".join(sorted(actions)) or "none"
             raise ConfigError("parameter options", str(key), f"not an option of method {method} (its options: "
-                                                              f"{known})")
+                              f"{known})")
         if dest in seen:
             raise ConfigError("parameter options", str(key), f"given twice (also as {seen[dest]!r})")
         seen[dest] = str(key)

@@ -354,15 +354,15 @@ def _candidates(f: Fields, plan: FloorPlan, source: str):
         for i in outside[:1]:
             p = pts[i]
             raise ConfigError(source, f"candidates.points[{i}]",
-                                  f"site ({p[0]:g}, {p[1]:g}) is outside the free space of the {plan.width:g} x "
-                                  f"{plan.height:g} floor")
+                              f"site ({p[0]:g}, {p[1]:g}) is outside the free space of the {plan.width:g} x "
+                              f"{plan.height:g} floor")
         if len(pts) == 0:
             raise ConfigError(source, "candidates.points", "needs at least one site")
         return pts, None, None
     if given[0] == "grid":
         g = cf.raw("grid")
         if not (isinstance(g, list) and len(g) == 2 and all(isinstance(v, int) and not isinstance(v, bool) and v > 0
-                                                             for v in g)):
+                                                            for v in g)):
             raise ConfigError(source, "candidates.grid", f"expected two positive integers [nx, ny], got {g!r}")
         nx, ny = g
         if nx * ny > MAX_CANDIDATES:
@@ -418,7 +418,6 @@ def _check_region_overlaps(regions: list[Region], source: str) -> None:
 
 def _polygon_edges(poly: np.ndarray) -> np.ndarray:
     return np.concatenate([poly, np.roll(poly, -1, axis=0)], axis=1)
-
 
 
 # ---- writing ------------------------------------------------------------------------------------------------------

@@ -107,7 +107,8 @@ class Layout:
         check_ids(self.beacon_ids, self.count, src)
         if profile is not None and profile.kind == "interference" and self.channels != profile.model.channels:
             raise ConfigError(src, "channels",
-                              f"layout has {self.channels} channels, profile {profile.name} has {profile.model.channels}")
+                              f"layout has {self.channels} channels, profile {profile.name} has "
+                              f"{profile.model.channels}")
         return self
 
     def with_metadata(self, **extra) -> "Layout":
@@ -219,4 +220,3 @@ def layout_from_yaml(text: str, source: str = "layout message") -> Layout:
         raise ConfigError(source, None, f"{len(text):,} bytes exceed a layout's budget of {MAX_LAYOUT_BYTES:,} "
                           f"(at most {MAX_LAYOUT_BEACONS:,} beacons)")
     return layout_from_dict(parse_yaml(text, source), source)
-

@@ -36,7 +36,8 @@ def fast_bfloat16_cpu() -> bool:
 def machine_facts(device: str = "cpu") -> dict:
     """Plain data for a results file: cpu, cores, torch version, the ISA torch dispatches to, fast bf16, threads,
     the ISA environment variables that are set, and the CUDA device name when ``device`` is one."""
-    facts = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": str(torch.__version__),  # plain str: torch.load(weights_only) refuses TorchVersion
+    # torch as a plain str: torch.load(weights_only=True) refuses a TorchVersion
+    facts = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": str(torch.__version__),
              "torch_cpu_isa": str(torch.backends.cpu.get_cpu_capability()), "fast_bfloat16": fast_bfloat16_cpu(),
              "threads": torch.get_num_threads(), "device": str(device),
              "isa_environment": {k: os.environ[k] for k in ISA_VARIABLES if k in os.environ}}

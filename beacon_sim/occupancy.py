@@ -488,7 +488,8 @@ def write_map_yaml(plan: FloorPlan, resolution: float, path: str | Path) -> MapF
 
 def write_cells(cells: np.ndarray, resolution: float, path: str | Path, *, origin=(0.0, 0.0)) -> MapFiles:
     """Write OccupancyGrid-order ``cells`` as map_saver does in trinary mode: 0 (black) occupied, 254 free,
-    205 unknown, thresholds 0.65 / 0.196 (ROS's classic pair: 205 reads back as unknown, which 0.25 would call free), the image ``<stem>.pgm`` beside the YAML (both written atomically)."""
+    205 unknown, thresholds 0.65 / 0.196 (ROS's classic pair: 205 reads back as unknown, which 0.25 would call
+    free), the image ``<stem>.pgm`` beside the YAML (both written atomically)."""
     from PIL import Image
 
     path = Path(path)

@@ -27,7 +27,8 @@ def config_dir() -> Path:
 
 
 def resolve(value: str | os.PathLike, kind: str, *, base: Path | None = None, source: str | None = None) -> Path:
-    """A path as given (relative to ``base`` if set), or a shipped config by name (``office`` -> floorplans/office.yaml).
+    """A path as given (relative to ``base`` if set), or a shipped config by name (``office`` ->
+    floorplans/office.yaml).
 
     ``source`` names what supplied the value (a parameter, a file field) for the error message.
     """
@@ -46,7 +47,8 @@ def resolve(value: str | os.PathLike, kind: str, *, base: Path | None = None, so
         if c.is_file():
             return c
     raise ConfigError(source or text, None,
-                      f"{kind} {text!r} not found (not a file, nor a shipped {kind} in {config_dir() / KIND_DIRS[kind]})")
+                      f"{kind} {text!r} not found (not a file, nor a shipped {kind} in "
+                      f"{config_dir() / KIND_DIRS[kind]})")
 
 
 def interference_profile_for(units: str) -> str:

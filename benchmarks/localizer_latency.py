@@ -101,7 +101,7 @@ def train_tiny_net(scene: Scene, folder: Path, iterations: int) -> Path:
     return folder / "model.pt"
 
 
-# ---- estimator latency ------------------------------------------------------------------------------------------------
+# ---- estimator latency -----------------------------------------------------------------------------------------------
 def readings(scene: Scene, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     points = scene.plan.sample_free(count, np.random.default_rng(seed))
     return points, scene.sample_rss(points, torch.Generator().manual_seed(seed))
@@ -174,7 +174,7 @@ def method_makers(scene: Scene, model_path: Path | None):
     return makers
 
 
-# ---- node throughput --------------------------------------------------------------------------------------------------
+# ---- node throughput -------------------------------------------------------------------------------------------------
 def ros_env(domain: int) -> dict:
     from beacon_sim.ros_env import ensure_ros_environment
     ensure_ros_environment()
@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=None, help="readings per batched call (1000, quick 200)")
     ap.add_argument("--repeats", type=int, default=None, help="batched calls per method (20, quick 5)")
     ap.add_argument("--rates", type=float, nargs="+", default=None, help="node input rates, msg/s "
-                                                                          "(200 500 1000 2000; quick 200 1000)")
+                    "(200 500 1000 2000; quick 200 1000)")
     ap.add_argument("--seconds", type=float, default=None, help="seconds per node rate (5, quick 3)")
     ap.add_argument("--net-iterations", type=int, default=None, help="training steps of the tiny net (300, quick "
                                                                      "100; 0: skip net)")
@@ -361,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--domain", type=int, default=DOMAIN_ID, help="ROS_DOMAIN_ID of the node runs")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--beacon-rate", type=float, default=2000.0, help="one-beacon messages per second into the node "
-                                                                       "(default 2000)")
+                    "(default 2000)")
     ap.add_argument("--blast", type=float, default=None, help=argparse.SUPPRESS)  # publisher mode (internal)
     ap.add_argument("--per-beacon", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--layout", type=Path, default=None, help=argparse.SUPPRESS)

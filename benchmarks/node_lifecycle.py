@@ -59,8 +59,8 @@ STOP_GOAL_S = 1.0
 def executable(name: str) -> list[str]:
     script = Path(sys.executable).parent / name
     return [str(script)] if script.is_file() else [sys.executable, "-c",
-                                                  f"from beacon_sim.ros_env import run_entry_point; "
-                                                  f"run_entry_point({ENTRY[name]!r})"]
+                                                   f"from beacon_sim.ros_env import run_entry_point; "
+                                                   f"run_entry_point({ENTRY[name]!r})"]
 
 
 ENTRY = {"field_node": "beacon_sim.field_node", "localizer_node": "beacon_localizer.localizer_node",
@@ -154,8 +154,8 @@ def ready_after(log: Path, wall0: float) -> float:
 
 
 def first_poses(env: dict, folder: Path, listener: Listener, starts: int, model: Path | None, log) -> list[dict]:
-    layouts = {"bayes": "office_demo", "sbl": "office_demo", "knn": "office_demo", "lse": str(folder / "office_ld.yaml"),
-               "net": "office_demo"}
+    layouts = {"bayes": "office_demo", "sbl": "office_demo", "knn": "office_demo",
+               "lse": str(folder / "office_ld.yaml"), "net": "office_demo"}
     fields = {"office_demo": start("field_node", env, folder, "field_if", {"layout": "office_demo", "rate": 10.0},
                                    {"rss": "rss_if", "ground_truth": "truth_if"}),
               "ld": start("field_node", env, folder, "field_ld", {"layout": layouts["lse"], "rate": 10.0},
@@ -188,7 +188,8 @@ def first_poses(env: dict, folder: Path, listener: Listener, starts: int, model:
             rows.append(row)
             goal = "" if row["goal_s"] is None else f"{row['goal_s']:>8g}"
             meets = "" if row["meets_goal"] is None else ("  yes" if row["meets_goal"] else "  NO")
-            log(f"  {method:<8}{row['ready_p50']:>8.2f}{row['p50']:>8.2f}{row['p90']:>8.2f}{row['max']:>8.2f}{goal}{meets}")
+            log(f"  {method:<8}{row['ready_p50']:>8.2f}{row['p50']:>8.2f}{row['p90']:>8.2f}{row['max']:>8.2f}"
+                f"{goal}{meets}")
     finally:
         for proc in fields.values():
             stop(proc)
@@ -201,7 +202,7 @@ def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, lo
     field = start("field_node", env, folder, "traffic", {"layout": "office_demo", "rate": 10.0})
     cases = {
         "field_node": ("field_node", {"layout": "office_demo", "rate": 10.0}, {"rss": "rss_stop", "ground_truth":
-                                                                             "truth_stop"}),
+                                                                               "truth_stop"}),
         "localizer_node": ("localizer_node", {"layout": "office_demo", "diagnostics_period": 0.2},
                            {"pose": "pose_stop"}),
         "planner_node": ("planner_node", {"floorplan": "office", "method": "grid", "output_dir": str(folder / "plans")},
@@ -228,7 +229,8 @@ def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, lo
                 seconds, code = stop(proc)
 
                 def stopped() -> bool:
-                    return any(name.startswith(f"{tag}:") and m.startswith("stopped") for name, m in listener.diagnostics)
+                    return any(name.startswith(f"{tag}:") and m.startswith("stopped")
+                               for name, m in listener.diagnostics)
 
                 listener.spin_until(stopped, 1.0)
                 out = (folder / f"{tag}.log").read_text(errors="replace")

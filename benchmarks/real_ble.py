@@ -235,14 +235,16 @@ def main(argv: list[str] | None = None) -> int:
         if "bayes+tracking" in candidates:
             goals["tracking_ratio"] = candidates["bayes+tracking"]["mean"] / b["mean"]
             goals["tracking_met"] = goals["tracking_ratio"] <= GOAL_TRACKING
-        print(f"\nbest: {best} (mean {b['mean']:.2f} m, goal <= {GOAL_MEAN}: {'met' if goals['mean_met'] else 'MISSED'};"
+        print(f"\nbest: {best} (mean {b['mean']:.2f} m, goal <= {GOAL_MEAN}: "
+              f"{'met' if goals['mean_met'] else 'MISSED'};"
               f" p90 {b['p90']:.2f} m, goal <= {GOAL_P90}: {'met' if goals['p90_met'] else 'MISSED'}; "
               f"{b['ms']:.2f} ms, goal <= {GOAL_MS}: {'met' if goals['ms_met'] else 'MISSED'})")
         if "tracking_ratio" in goals:
             print(f"bayes + tracking / best: {goals['tracking_ratio']:.2f}x (goal <= {GOAL_TRACKING}: "
                   f"{'met' if goals['tracking_met'] else 'MISSED'})")
     settings = {"machine": f"{platform.machine()} {os.cpu_count()} cores", "torch_threads": torch.get_num_threads(),
-                "window_s": args.window, "particles": args.particles, "max_speed": args.max_speed, "k": args.k, "seed": args.seed,
+                "window_s": args.window, "particles": args.particles, "max_speed": args.max_speed, "k": args.k,
+                "seed": args.seed,
                 "net_minutes": args.net_minutes, "residual_maps": not args.no_residual_maps,
                 "per_beacon_eta": args.per_beacon_eta,
                 "walks": list(walks), "calibration": summary, "calibration_s": cal_s}

@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     rand_loss = np.array([expected_loss(problem, s, rand_allocs[i * random_draws:(i + 1) * random_draws]).mean()
                           for i, s in enumerate(sets)])
 
-    # ---- decoupling ---------------------------------------------------------------------------------------------------
+    # ---- decoupling --------------------------------------------------------------------------------------------------
     order = np.argsort(uni_loss, kind="stable")
     best = int(np.argmin(ex_loss))
     joint_top5 = set(np.argsort(ex_loss, kind="stable")[:5].tolist())
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         growth.append({"fingerprints": total, "allocations": math.comb(total - 1, n - 1), "exhaustive_s": e.seconds,
                        "greedy_s": g.seconds, "speedup": e.seconds / g.seconds, "gap": g.loss / e.loss - 1})
 
-    # ---- objective consistency ----------------------------------------------------------------------------------------
+    # ---- objective consistency ---------------------------------------------------------------------------------------
     tests, surveys = (60, 2) if args.quick else (150, 4)
     configs = []
     picks = range(0, len(sets), 3) if args.quick else range(len(sets))
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
                                           for k in ("optimal", "uniform", "random")
                                           for m in [np.array([c["allocation"] == k for c in configs])]}}
 
-    # ---- report -------------------------------------------------------------------------------------------------------
+    # ---- report ------------------------------------------------------------------------------------------------------
     print(f"APEC toy case: M={problem.num_sites} sites, N={n} regions, K={K}, N_tot={N_TOT}, rho={RHO}, "
           f"{len(sets)} router sets, sigma={problem.sigma_db:g} dB (timings on a shared 2-core machine)")
     print(f"\nper router set (mean over {len(sets)} sets)     loss    gap vs exh   time [s]  speedup  evaluations")

@@ -3,11 +3,12 @@
 
 For each map: the joint planner (``--minutes`` of training) and, with ``--baselines``, the handcrafted layouts A and B
 (``grid-a``, ``grid-b``) with a localizer trained for them for the same time, also scored with the paper's ``knn``
-baseline and the training-free ``bayes`` estimator (the practical floor for a fixed layout). Every result is measured as the paper does, on
-``--locations`` test locations x ``--samples`` readings each (2000 x 20, seed ``--test-seed``) through the ``net``
-estimator as a user would run it: RMSE, worst-case RMSE (sqrt of the mean over locations of the largest squared error
-of its readings), failure rates at 0.1 / 0.2 / 0.5. ``--seeds`` repeats the training for a mean and spread. Prints
-each row next to the paper's and writes ``OUT/results.json`` and ``benchmarks/results/reproduce_nbp.json``.
+baseline and the training-free ``bayes`` estimator (the practical floor for a fixed layout). Every result is measured
+as the paper does, on ``--locations`` test locations x ``--samples`` readings each (2000 x 20, seed ``--test-seed``)
+through the ``net`` estimator as a user would run it: RMSE, worst-case RMSE (sqrt of the mean over locations of the
+largest squared error of its readings), failure rates at 0.1 / 0.2 / 0.5. ``--seeds`` repeats the training for a mean
+and spread. Prints each row next to the paper's and writes ``OUT/results.json`` and
+``benchmarks/results/reproduce_nbp.json``.
 
     .venv/bin/python benchmarks/reproduce_nbp.py --maps 1 --minutes 15 --out build/nbp_bench
     .venv/bin/python benchmarks/reproduce_nbp.py --maps 1 2 3 --minutes 15 --baselines --seeds 0 1 2
@@ -94,9 +95,10 @@ def format_row(r: dict) -> str:
     summary = r.get("summary") or {}
     search = summary.get("search") if isinstance(summary.get("search"), dict) else {}
     steps = (f"  {summary['iterations']} it" + (f", {search['evaluations']} search evals" if "evaluations" in search
-                                                 else "") + f", {summary.get('precision', '?')}"
+                                                else "") + f", {summary.get('precision', '?')}"
              if "iterations" in summary else "")
-    return (f"map {r['map']} {r['profile']} {r['method']:10s} seed {r['seed']}: {r['beacons']:4d} beacons  RMSE {r['rmse']:.4f}  "
+    return (f"map {r['map']} {r['profile']} {r['method']:10s} seed {r['seed']}: {r['beacons']:4d} beacons  "
+            f"RMSE {r['rmse']:.4f}  "
             f"worst {r['worst_rmse']:.4f}  fail>0.1/0.2/0.5 {r['fail_0.1']:.3f}/{r['fail_0.2']:.3f}/{r['fail_0.5']:.3f}"
             f"{bayes}  ({r['wall_s']:.0f} s{steps}){ref}")
 
@@ -112,7 +114,8 @@ def summary_table(rows: list[dict]) -> str:
         bc = np.array([r["beacons"] for r in group])
         paper = PAPER.get((key[0], key[2])) if key[1] == "nbp_paper" else None
         ref = "-" if paper is None else f"{paper[0]:.4f} / {paper[1] or '-'} / {paper[2]}"
-        out.append(f"{key[0]:3d}  {key[1]:20s} {key[2]:10s} {len(group):5d}  {bc.mean():7.1f}   {rm.mean():.4f} +- {rm.std():.4f}"
+        out.append(f"{key[0]:3d}  {key[1]:20s} {key[2]:10s} {len(group):5d}  {bc.mean():7.1f}   "
+                   f"{rm.mean():.4f} +- {rm.std():.4f}"
                    f"      {wr.mean():.4f}       {ref}")
     return "\n".join(out)
 

@@ -166,8 +166,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
 
     from beacon_localizer.report import markdown_table
-    header = ["building", "walls", "beacons"] + [f"{n} {what}" for n in names for what in ("ms", "RMSE m", "peak MB",
-                                                                                         "build s")]
+    columns = ("ms", "RMSE m", "peak MB", "build s")
+    header = ["building", "walls", "beacons"] + [f"{n} {what}" for n in names for what in columns]
     table = []
     for row in rows:
         line = [row["size"], row["walls"], row["beacons"]]

@@ -330,7 +330,7 @@ def test_bad_problems_raise_config_errors(toy, toy_yaml, log_distance):
 def test_bad_survey_plans_raise_config_errors():
     good = {"format": "beacon_localization/survey_plan", "fingerprints": 3,
             "regions": [{"name": "a", "count": 2, "points": [[0, 0], [1, 1]]}, {"name": "b", "count": 1,
-                                                                                 "points": [[2, 2]]}]}
+                                                                                "points": [[2, 2]]}]}
     plan = survey_plan_from_dict(good, "s.yaml")
     assert plan.points.shape == (3, 2) and plan.regions == ["a", "b"] and plan.counts.tolist() == [2, 1]
     assert plan.labels().tolist() == ["a", "a", "b"]

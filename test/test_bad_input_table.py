@@ -65,7 +65,7 @@ def test_oversized_layouts_are_refused_before_parsing(tmp_path):
     with _pytest.raises(ConfigError, match="budget"):
         layout_from_yaml(text)
     assert time.perf_counter() - start < 1.0  # refused by size, not after parsing 100k entries
-    many = "".join(f"- {{x: 1, y: 1}}\n" for _ in range(MAX_LAYOUT_BEACONS + 1))
+    many = "- {x: 1, y: 1}\n" * (MAX_LAYOUT_BEACONS + 1)
     with _pytest.raises(ConfigError, match="beacons"):
         layout_from_yaml(f"channels: 1\nbeacons:\n{many}")
     path = tmp_path / "big.yaml"

@@ -99,7 +99,10 @@ def test_residual_map_finds_a_systematic_bump(office, tmp_path):
     survey = load_survey_observations(histogram_file(tmp_path, pts, rss, layout), layout)
     cal = calibrate(office, layout, load_profile_named("log_distance"), survey, CalibrationConfig(map_step=0.5))
     rm = cal.radio_map
-    at = lambda xy, b: float(rm.interpolate(torch.tensor(np.array([xy], dtype=float)), np.array([b]), torch.zeros(1, dtype=torch.float64)))  # noqa: E731
+
+    def at(xy, b):
+        return float(rm.interpolate(torch.tensor(np.array([xy], dtype=float)), np.array([b]),
+                                    torch.zeros(1, dtype=torch.float64)))
     bump0 = at(centre, 0)
     # The parametric part absorbs the bump's mean, so compare the bump against the map far from it.
     assert bump0 - at([27.0, 17.0], 0) > 5.0

@@ -146,7 +146,7 @@ def test_bad_layout_is_refused_and_the_old_one_kept():
         sim.set_layout(Layout(np.array([[1.0, 1.0]]), np.array([0]), np.zeros(1), channels=4))
 
 
-# ---- the node as a subprocess -------------------------------------------------------------------------------------------
+# ---- the node as a subprocess ----------------------------------------------------------------------------------------
 @pytest.mark.timeout(90)
 def test_rss_equals_model_at_ground_truth_and_layout_swaps_live(ros_graph, tmp_path, quiet_profile):
     plan = find_floorplan("office")

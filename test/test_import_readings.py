@@ -96,7 +96,7 @@ def test_hand_written_cdr_is_what_rosbags_serializes(frame, names, values):
                                        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
     truth = T["geometry_msgs/msg/PoseStamped"](header=header, pose=pose)
     assert pose_stamped_cdr(stamp, frame, 1.5, -2.0, 0.25) == bytes(typestore().serialize_cdr(truth,
-                                                                                             truth.__msgtype__))
+                                                                                              truth.__msgtype__))
 
 
 def test_stamps_parse_exactly_in_every_unit():
@@ -254,7 +254,7 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys, layout_path):
     assert "no column 'dbm'" in error("stamp,beacon,rssi\n1,b1,-70\n", "--rssi-column", "dbm")
     assert "an x column without a y column" in error("stamp,beacon,rssi,x\n1,b1,-70,1\n")
     assert "without a header columns are 0-based positions" in error("1,b1,-70\n", "--no-header",
-                                                                      "--rssi-column", "rssi")
+                                                                     "--rssi-column", "rssi")
     # Every row bad: the file, the first bad line and its column.
     assert "input.csv: no usable reading in 2 data rows (2 bad rssi); first bad row: line 2, column rssi: not a " \
            "number ('strong')" in error("stamp,beacon,rssi\n1,b1,strong\n2,b1,weak\n")
@@ -285,7 +285,7 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys, layout_path):
 
 def test_budget_and_interruption_leave_nothing_behind(tmp_path, layout_path, monkeypatch):
     csv_path = write(tmp_path / "r.csv", "stamp,beacon,rssi,x,y\n" + "".join(f"{T0 + i},b1,-70,1,1\n"
-                                                                            for i in range(10)))
+                                                                             for i in range(10)))
     layout = load_layout(layout_path)
     with pytest.raises(ConfigError, match="over the import budget of 0.00 GB"):
         import_readings(csv_path, layout, tmp_path / "bag", ImportOptions(max_bytes=100))

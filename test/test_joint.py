@@ -1,4 +1,5 @@
-"""Joint placement + inference (Schaff et al.): the soft model, the schedules, short training runs, artifacts, resume."""
+"""Joint placement + inference (Schaff et al.): the soft model, the schedules, short training runs, artifacts,
+resume."""
 from __future__ import annotations
 
 import csv
@@ -153,7 +154,7 @@ def test_regularizer_lowers_the_expected_beacon_count():
     counts = {}
     for reg in ("none", "fixed:2.0"):
         trainer = Trainer(plan, model, plan.candidates, 8, tiny_config(150, reg=RegSchedule.parse(reg),
-                                                                        hard_fraction=1.0))
+                                                                       hard_fraction=1.0))
         trainer.run()
         counts[reg] = trainer.history[-1].expected_beacons
     assert counts["fixed:2.0"] < 0.6 * counts["none"]
@@ -164,14 +165,14 @@ def test_the_beacon_penalty_means_the_same_on_a_floor_in_metres():
     measures errors in floor widths, the unit of the paper's lambda."""
     plan = tiny_plan()
     k = 30.0
-    big = FloorPlan(name="tiny30", width=k, height=0.7 * k, walls=plan.walls * k, wall_attenuation=plan.wall_attenuation,
-                    candidates=plan.candidates * k, candidate_grid=plan.candidate_grid,
-                    candidate_index=plan.candidate_index)
+    big = FloorPlan(name="tiny30", width=k, height=0.7 * k, walls=plan.walls * k,
+                    wall_attenuation=plan.wall_attenuation, candidates=plan.candidates * k,
+                    candidate_grid=plan.candidate_grid, candidate_index=plan.candidate_index)
     model = find_profile("nbp_paper").model
     counts = {}
     for name, p, m in (("unit", plan, model), ("metres", big, replace(model, length_scale=k))):
         trainer = Trainer(p, m, p.candidates, 8, tiny_config(150, reg=RegSchedule.parse("fixed:2.0"),
-                                                               hard_fraction=1.0))
+                                                             hard_fraction=1.0))
         trainer.run()
         counts[name] = trainer.history[-1].expected_beacons
     assert counts["metres"] == pytest.approx(counts["unit"], rel=0.15)

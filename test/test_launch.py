@@ -24,11 +24,6 @@ LAUNCH_FILE = ROOT / "launch" / "demo.launch.py"
 DEMO_GRAPH = ROOT / "config" / "graphs" / "demo.yaml"
 
 
-
-
-
-
-
 # ---- the launch file, statically -------------------------------------------------------------------------------
 
 
@@ -65,7 +60,8 @@ def launch_nodes() -> list[dict]:
                     entry["params"] = {ast.literal_eval(k): value(v) if not isinstance(v, ast.List)
                                        else [value(e) for e in v.elts] for k, v in zip(p.keys, p.values)}
             if "remappings" in kw:
-                entry["remaps"] = {ast.literal_eval(t.elts[0]): ast.literal_eval(t.elts[1]) for t in kw["remappings"].elts}
+                pairs = kw["remappings"].elts
+                entry["remaps"] = {ast.literal_eval(t.elts[0]): ast.literal_eval(t.elts[1]) for t in pairs}
             nodes.append(entry)
     return nodes
 
@@ -192,8 +188,8 @@ def test_launcher_reports_a_node_that_dies(tmp_path, ros_domain):
 
 def test_nodes_sharing_a_name_across_namespaces_get_their_own_parameters(tmp_path):
     graph = load_graph(_write(tmp_path, "nodes:\n"
-                                        "  - {name: field, executable: field_node, params: {rate: 5.0}}\n"
-                                        "  - {name: field, namespace: ld, executable: field_node, params: {rate: 7.0}}\n"))
+                              "  - {name: field, executable: field_node, params: {rate: 5.0}}\n"
+                              "  - {name: field, namespace: ld, executable: field_node, params: {rate: 7.0}}\n"))
     launcher = Launcher(graph, tmp_path / "logs")
     files = [c[c.index("--params-file") + 1] for c in map(launcher.command, graph.nodes)]
     assert len(set(files)) == 2

@@ -95,7 +95,8 @@ def test_tiled_weights_and_particle_likelihoods_match_the_dense_ones(pair):
     cells = np.flatnonzero(w_dense.max(0) > 1e-6)
     assert tiled.particle_lookup  # a tiled floor looks particles up
     particles = tiled.points[cells[:50]] + 0.1
-    assert torch.allclose(tiled.log_likelihood_at(rss, particles), tiled.log_likelihood(rss, tiled._cells_of(particles)))
+    looked_up = tiled.log_likelihood(rss, tiled._cells_of(particles))
+    assert torch.allclose(tiled.log_likelihood_at(rss, particles), looked_up)
 
 
 def test_a_reading_with_nothing_heard_keeps_the_whole_unheard_region(pair):

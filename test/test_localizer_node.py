@@ -43,7 +43,7 @@ def office(tmp_path_factory):
     """The office plan with a 1 dB log-distance profile and two layouts (9 and 12 beacons) on candidate sites."""
     folder = tmp_path_factory.mktemp("office")
     (folder / "quiet1.yaml").write_text(yaml.safe_dump({"model": "log_distance", "name": "quiet1", "sigma_db": 1.0,
-                                                         "eta": 2.2, "wall_loss_db": 5.0}))
+                                                        "eta": 2.2, "wall_loss_db": 5.0}))
     plan = find_floorplan("office")
     profile = find_profile(folder / "quiet1.yaml")
     for name, count in (("nine", 8), ("twelve", 12)):
@@ -108,10 +108,10 @@ def test_incompatible_configurations_are_refused_cheaply(office):
     assert pipeline.tracker.count == 50 and pipeline.input_length == 9
 
 
-# ---- the node as a subprocess -------------------------------------------------------------------------------------------
+# ---- the node as a subprocess ----------------------------------------------------------------------------------------
 @pytest.mark.timeout(120)
 def test_poses_from_field_node_are_the_estimators_near_the_truth_and_method_switches_live(ros_graph, tmp_path,
-                                                                                         office):
+                                                                                          office):
     layout = str(office / "nine.yaml")
     scene = load_scene(layout=layout)
     bayes = build_pipeline(scene, EstimatorConfig(method="bayes"))

@@ -1,4 +1,5 @@
-"""The ``net`` estimator: loads what the joint planner / train_localizer wrote, refuses mismatches, calibrated ellipses."""
+"""The ``net`` estimator: loads what the joint planner / train_localizer wrote, refuses mismatches, calibrated
+ellipses."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -96,7 +97,8 @@ def test_mismatched_model_is_refused(planned, tmp_path):
     with pytest.raises(ConfigError, match="profile"):
         build_estimator("net", loaded_scene(out, profile="nbp_high_noise"))
     plan = tiny_plan()
-    other_plan = FloorPlan(**{**plan.__dict__, "walls": plan.walls[:-1], "wall_attenuation": plan.wall_attenuation[:-1]})
+    other_plan = FloorPlan(**{**plan.__dict__, "walls": plan.walls[:-1],
+                              "wall_attenuation": plan.wall_attenuation[:-1]})
     with pytest.raises(ConfigError, match="floor plan"):
         build_estimator("net", Scene(other_plan, find_profile("nbp_paper"), replace(layout, floorplan_hash=None)))
     fewer = replace(layout, positions=layout.positions[1:], channel=layout.channel[1:],

@@ -14,9 +14,8 @@ from beacon_localizer.base import build_estimator
 from beacon_localizer.facemap import faces_from_values, ranking_values
 from beacon_localizer.grids import calibration_covariance
 from beacon_sim.errors import ConfigError
-from beacon_sim.geometry import path_features
 from beacon_sim.layout import Layout, layout_from_yaml
-from beacon_sim.propagation import InterferenceModel, LogDistanceModel, Profile
+from beacon_sim.propagation import LogDistanceModel, Profile
 from beacon_sim.readings import MalformedMessage, ReadingSchema, entry_labels
 from beacon_sim.scene import Scene
 from localizer_toys import (BEACONS, interference_scene, log_distance_scene, mahalanobis2, room,  # noqa: F401

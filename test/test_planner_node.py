@@ -68,7 +68,7 @@ def test_method_options_are_the_method_flags_typed_and_defaulted():
     ("apec", "{max_router_sets: 5, max-router-sets: 6}", None, "max-router-sets: given twice"),
     ("grid", "", {"iterations": 5}, "parameter iterations: method grid has no iterations budget"),
     ("joint", "{iterations: 5}", {"iterations": 9}, "parameter options: iterations: iterations is also set by "
-                                                     "parameter iterations"),
+     "parameter iterations"),
     ("nope", "", None, "parameter method: unknown planner 'nope'"),
 ])
 def test_bad_options_are_one_line_config_errors(method, text, budget, expected):
@@ -78,7 +78,7 @@ def test_bad_options_are_one_line_config_errors(method, text, budget, expected):
 
 
 def test_job_refers_to_shipped_inputs_by_name_files_absolutely_and_picks_the_method_profile(tmp_path, nbp_maps,
-                                                                                               monkeypatch):
+                                                                                            monkeypatch):
     job = build_job({**DEFAULTS, "output_dir": str(tmp_path / "a")}, tmp_path / "unused")
     r = job.request
     assert (job.method, r.floorplan_ref, r.propagation_ref, r.beacons, r.channels) == (

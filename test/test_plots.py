@@ -102,7 +102,8 @@ def test_face_map_colours_each_face_once():
     rgba = image.get_array()
     labels = face_map.labels.T
     assert rgba.shape[:2] == labels.shape
-    np.testing.assert_allclose(rgba[labels >= 0][:, :3], plots.face_colors(face_map.face_count, 4)[labels[labels >= 0]][:, :3])
+    colors = plots.face_colors(face_map.face_count, 4)
+    np.testing.assert_allclose(rgba[labels >= 0][:, :3], colors[labels[labels >= 0]][:, :3])
     colours = {tuple(c) for c in rgba[labels >= 0][:, :3].round(9)}
     assert len(colours) == face_map.face_count > 20
     assert np.all(rgba[labels < 0][:, 3] == 0)

@@ -316,7 +316,7 @@ def test_a_truncated_split_is_read_with_one_warning_and_costs_only_itself(tmp_pa
     assert len(lines) == 1 and str(damaged) in lines[0], lines  # once, naming the file
     assert [d for _, d in got] == got_again
     first, last = [(1000 + i, p) for i, p in enumerate(payload[:60])], [(1120 + i, p) for i, p in
-                                                                      enumerate(payload[120:])]
+                                                                        enumerate(payload[120:])]
     assert got[:60] == first and got[-60:] == last  # the other splits: every message
     salvaged = got[60:-60]
     assert salvaged == [(1060 + i, p) for i, p in enumerate(payload[60:60 + len(salvaged)])]  # nothing invented
@@ -369,7 +369,7 @@ def test_records_live_run_and_stops_cleanly_on_sigint(ros_env, ns, storage):
 
     conns, recorded = check_bag_against_publisher(bag, pub_log, ns)
     assert {t: len(v) for t, v in recorded.items()} == {"/rss": 60, "/ground_truth": 60, "/pose": 60,
-                                                         "/pose_net": 60, "/layout": 1}
+                                                        "/pose_net": 60, "/layout": 1}
     # Offered QoS as the publishers reported it: reliable everywhere, the layout latched.
     for topic, conn in conns.items():
         (qos,) = conn.ext.offered_qos_profiles

@@ -31,8 +31,6 @@ SIGMA_DB = 1.0
 NOISE_MARGIN = 1.5
 
 
-
-
 @pytest.fixture
 def profile(tmp_path):
     path = tmp_path / "low_noise.yaml"
@@ -96,7 +94,8 @@ def write_bag(path, readings, points, layout_events=(), *, with_rss=True, storag
         for i, (values, xy) in enumerate(zip(readings, points)):
             stamp = T0 + i * STEP
             if i in events:
-                put("/layout", "std_msgs/msg/String", stamp + 1_000_000, T["std_msgs/msg/String"](data=events[i].to_yaml()))
+                put("/layout", "std_msgs/msg/String", stamp + 1_000_000,
+                    T["std_msgs/msg/String"](data=events[i].to_yaml()))
             put("/ground_truth", "geometry_msgs/msg/PoseStamped", stamp + 2_000_000, truth_msg(stamp, xy))
             if with_rss:
                 msg = rss_msg(stamp, values)

@@ -20,8 +20,6 @@ from beacon_sim.scene import load_scene
 from localizer_toys import single_torch_thread  # noqa: F401  (autouse: one torch thread)
 
 
-
-
 def png_size(path) -> tuple[int, int]:
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
@@ -39,7 +37,7 @@ def test_write_report_folder_contents(tmp_path):
     out = write_report(tmp_path / "rep", summary, {"line": small_figure, "again": small_figure()}, "# Title")
     assert sorted(p.name for p in out.iterdir()) == ["again.png", "line.png", "report.json", "report.md"]
     assert json.loads((out / "report.json").read_text()) == {"rmse": 1.5, "bad": None, "per": [0, 1, 2],
-                                                              "path": str(tmp_path)}
+                                                             "path": str(tmp_path)}
     assert (out / "report.md").read_text() == "# Title\n"
     assert png_size(out / "line.png") == (100, 50)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rep"]
@@ -82,7 +80,7 @@ def test_markdown_table():
                                   "| c | - | - |"]
 
 
-# ---- beacon compare ---------------------------------------------------------------------------------------------------
+# ---- beacon compare --------------------------------------------------------------------------------------------------
 @pytest.fixture
 def toy_layouts(tmp_path):
     """Two layouts of the 40 m square under a 2 dB log-distance profile: 4 corner beacons and a 3 x 3 grid."""
@@ -157,7 +155,7 @@ def test_compare_table_and_bad_input(tmp_path, capsys, toy_layouts):
                                    "--out", str(tmp_path / "notes"))
 
 
-# ---- beacon show --------------------------------------------------------------------------------------------------------
+# ---- beacon show -----------------------------------------------------------------------------------------------------
 def test_show_renders_panels(tmp_path, capsys, toy_layouts):
     plain = tmp_path / "plain.png"
     assert main(["show", "square40", "--out", str(plain), "--dpi", "40", "--size", "5", "4"]) == 0

@@ -205,7 +205,8 @@ class Stopping(Node):
     """argv[1] = 'stuck': the stop arrives during a 5 s callback; 'final': on_stop publishes a last message."""
     def __init__(self):
         super().__init__("stopping")
-        self.pub = self.create_publisher(String, "chatter", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub = self.create_publisher(String, "chatter", qos)
         self.create_timer(0.05, self.tick)
         self.ticks = 0
 

@@ -32,7 +32,7 @@ from localizer_toys import single_torch_thread  # noqa: F401 - autouse fixture
 def office(tmp_path_factory):
     folder = tmp_path_factory.mktemp("scanner")
     (folder / "ld.yaml").write_text(yaml.safe_dump({"model": "log_distance", "name": "ld", "sigma_db": 3.0,
-                                                     "sensitivity_db": -95.0}))
+                                                    "sensitivity_db": -95.0}))
     plan, profile = find_floorplan("office"), find_profile(folder / "ld.yaml")
     default_layout(plan, profile, 10).save(folder / "grid.yaml")  # 4 x 2 beacons
     return folder
@@ -114,7 +114,7 @@ def test_beacons_dying_mid_run_do_not_stop_the_poses(ros_graph, tmp_path, office
     scene = load_scene(layout=layout)
     reception = ReceptionConfig(publish_mode="per_beacon", detection=0.9, dead=("b3",), failure_rate=0.08)
     seed = next(s for s in range(100) if 1.0 < np.sort(FieldSimulator(scene, None, seed=s, reception=reception)
-                                                        .death_time)[2] < 3.0)  # two more die within 3 s
+                                                       .death_time)[2] < 3.0)  # two more die within 3 s
     deaths = np.sort(FieldSimulator(scene, None, seed=seed, reception=reception).death_time)
     g = ros_graph
     poses = g.collect(PoseWithCovarianceStamped, "pose", stream_qos(1000))

@@ -120,7 +120,7 @@ def polish(plan: FloorPlan, model: LogDistanceModel, state: BeaconState, optimiz
         ranking = np.argsort(-objective.values[:, cells[0]], kind="stable")
         _, d_pos, d_power = soft_face_area(plan, model, result.state, ranking, points[plan.is_free(points)], spacing)
         return len(cells) * grid.cell_area, np.concatenate(([d_pos.ravel()] if move_positions else []) +
-                                                            ([d_power] if move_power else []))
+                                                           ([d_power] if move_power else []))
 
     for step in range(config.steps):
         faces = faces_from_values(grid, objective.pairs, objective.values.T)

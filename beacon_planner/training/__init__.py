@@ -67,5 +67,6 @@ from .trainer import ROBUST_ROWS, Trainer, TrainingRow
 __all__ = ["CHECKPOINT_COST_FACTOR", "CHECKPOINT_FORMAT", "CHECKPOINT_SECONDS", "PRESENCE_FRACTIONS", "PROFILES",
            "ROBUST_ROWS", "SENSOR_STEP", "Budget", "RegSchedule", "SamplePool", "SiteWeights", "TemperatureSchedule",
            "TrainConfig", "Trainer", "TrainingProfile", "TrainingRow", "beacon_dropout", "build_pool", "finish_model",
-           "heldout_set", "one_hot", "plot_training", "precision_name", "presence_masks", "random_presence", "rmse", "training_record",
+           "heldout_set", "one_hot", "plot_training", "precision_name", "presence_masks", "random_presence", "rmse",
+           "training_record",
            "write_history_csv"]

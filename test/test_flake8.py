@@ -1,0 +1,18 @@
+"""flake8 over the package, its tests, benchmarks and launch file with the project's configuration (setup.cfg
+[flake8]), through ament_flake8 as the ament_python template's test_flake8.py runs it."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from ament_flake8.main import main_with_errors
+
+ROOT = Path(__file__).resolve().parents[1]
+PATHS = ("beacon_sim", "beacon_localizer", "beacon_planner", "beacon_cli", "test", "benchmarks", "launch", "setup.py")
+
+
+@pytest.mark.flake8
+@pytest.mark.linter
+def test_flake8():
+    rc, errors = main_with_errors(argv=["--config", str(ROOT / "setup.cfg"), *(str(ROOT / p) for p in PATHS)])
+    assert rc == 0, f"{len(errors)} code style errors / warnings:\n" + "\n".join(errors)
