@@ -16,8 +16,9 @@ MAX_BUILDING_SIDE = 2000.0  # metres: a synthetic floor beyond this is a typo, a
 
 
 def office_building_dict(width: float, height: float, *, room: float = 6.0, corridor: float = 3.0,
-                         door: float = 1.0, candidate_spacing: float = 2.0) -> dict:
-    """The floor plan dict (our YAML format) of the synthetic office building described in the module docstring."""
+                         door: float = 1.0, candidate_spacing: float = 2.0, regions: bool = False) -> dict:
+    """The floor plan dict (our YAML format) of the synthetic office building described in the module docstring;
+    with ``regions`` every room (MED priority, SOME visits) and corridor (HIGH, OFTEN) is an APEC region."""
     for name, value in (("width", width), ("height", height), ("room", room), ("corridor", corridor),
                         ("door", door), ("candidate_spacing", candidate_spacing)):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -51,11 +52,25 @@ def office_building_dict(width: float, height: float, *, room: float = 6.0, corr
             walls.append([x, y0, x, south])
             walls.append([x, north, x, y0 + depth])
     walls = [[round(float(v), 6) for v in w] for w in walls]
+    areas = []
+    if regions:
+        for m in range(modules):
+            y0 = m * depth
+            south, north, top = y0 + room * scale, y0 + (room + corridor) * scale, y0 + depth
+            areas.append({"name": f"corridor{m}", "priority": "HIGH", "frequency": "OFTEN",
+                          "polygon": [[0, south], [width, south], [width, north], [0, north]]})
+            for r in range(rooms):
+                x0, x1 = r * room_w, (r + 1) * room_w
+                for side, (ya, yb) in (("s", (y0, south)), ("n", (north, top))):
+                    areas.append({"name": f"room{m}{side}{r}", "priority": "MED", "frequency": "SOME",
+                                  "polygon": [[x0, ya], [x1, ya], [x1, yb], [x0, yb]]})
+        for a in areas:
+            a["polygon"] = [[round(float(v), 6) for v in p] for p in a["polygon"]]
     return {"name": f"office_{width:g}x{height:g}",
             "description": f"synthetic {width:g} m x {height:g} m office: {modules} corridor(s), "
                            f"{2 * modules * rooms} rooms of {room_w:.3g} m with {door:g} m doors",
             "units": "m", "extent": {"width": float(width), "height": float(height)}, "walls": walls,
-            "candidates": {"spacing": float(candidate_spacing)}}
+            "candidates": {"spacing": float(candidate_spacing)}, **({"regions": areas} if areas else {})}
 
 
 def office_building(width: float, height: float, **options) -> FloorPlan:
