@@ -184,7 +184,7 @@ def replay_bag(args: argparse.Namespace, bag: BagReader, progress=None) -> tuple
         config = EstimatorConfig(method=method, tracking=args.tracking, k=given["k"] or 4,
                                  grid_step=given["grid_step"] or 0.0, particles=args.particles,
                                  model_path=given["model_path"] or "", device=given["device"] or "cpu",
-                                 seed=args.seed)
+                                 seed=args.seed, locality=given["locality"] or "auto")
         return build_pipeline(scene, config)
 
     poses, counts = localize(rec, scenes, index, make_pipeline, methods, window_s=args.window,

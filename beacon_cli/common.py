@@ -260,12 +260,14 @@ def add_localizer_options(parser: argparse.ArgumentParser, *, model_path: bool =
     if model_path:
         group.add_argument("--model-path", default=None, metavar="PT", help="net: model.pt (default: the layout's)")
     group.add_argument("--device", default=None, metavar="D", help="bayes, net: torch device (default cpu)")
+    group.add_argument("--locality", default=None, choices=["auto", "true", "false"],
+                       help="bayes, lse: local tables on large floors (default auto: past 4M cell x beacon pairs)")
 
 
 def localizer_options(args: argparse.Namespace) -> dict:
     """The options of :func:`add_localizer_options` as keyword arguments (None = the method's default)."""
     return {"k": args.k, "grid_step": args.grid_step, "model_path": getattr(args, "model_path", None),
-            "device": args.device}
+            "device": args.device, "locality": args.locality}
 
 
 def add_monte_carlo_arguments(parser: argparse.ArgumentParser, locations: int, samples: int,

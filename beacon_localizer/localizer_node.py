@@ -50,7 +50,7 @@ from beacon_sim.ros_interface import (ParamSpec, ThrottledWarning, declare_param
                                       stamp_ns, stream_qos)
 from beacon_sim.scene import Scene, load_scene
 
-from .pipeline import ESTIMATOR_FIELDS, METHODS, EstimatorConfig, Pipeline, build_pipeline, check_config
+from .pipeline import ESTIMATOR_FIELDS, LOCALITY, METHODS, EstimatorConfig, Pipeline, build_pipeline, check_config
 from .stream import DEFAULT_WINDOW_S, Incoming, OdometryBuffer, PendingQueue, Statistics, StreamLocalizer
 
 from builtin_interfaces.msg import Time  # noqa: E402 - after ros_interface, which prepares the ROS environment
@@ -92,6 +92,8 @@ PARAMS = (
     ParamSpec("grid_step", 0.0, "sbl face-map cell, lse/bayes grid, knn survey spacing, floor units (0: the "
                                 "method's default, 1/100 of the longer side, lse/bayes at most 0.5 m on metre "
                                 "plans; sbl 1/200)", minimum=0.0),
+    ParamSpec("locality", "auto", "bayes, lse: tables of the pairs that matter, for large floors (auto: past 4M "
+                                  "cell x beacon pairs)", choices=LOCALITY),
     ParamSpec("particles", 2000, "tracking: particle count", minimum=10, maximum=1_000_000),
     ParamSpec("max_speed", 0.0, "tracking without odometry: the largest robot speed, floor units per second (0: "
                                 "2 m/s on metre plans, 1/15 of the larger extent per second otherwise)", minimum=0.0),

@@ -14,7 +14,9 @@ from .evaluation import estimator_options
 from .tracking import ParticleFilter
 
 METHODS = ("net", "sbl", "lse", "knn", "bayes")
-ESTIMATOR_FIELDS = ("method", "tracking", "k", "grid_step", "particles", "max_speed", "model_path", "device", "seed")
+ESTIMATOR_FIELDS = ("method", "tracking", "k", "grid_step", "particles", "max_speed", "model_path", "device", "seed",
+                    "locality")
+LOCALITY = ("auto", "true", "false")  # bayes, lse: local tables on large floors (see their docstrings)
 
 
 @dataclass(frozen=True)
@@ -30,6 +32,7 @@ class EstimatorConfig:
     model_path: str = ""
     device: str = "cpu"
     seed: int = 0
+    locality: str = "auto"
 
     @classmethod
     def from_params(cls, params: dict) -> "EstimatorConfig":
@@ -37,7 +40,8 @@ class EstimatorConfig:
 
     def options(self) -> dict:
         return estimator_options(self.method, k=self.k, grid_step=self.grid_step or None,
-                                 model_path=self.model_path or None, device=self.device, seed=self.seed)
+                                 model_path=self.model_path or None, device=self.device, seed=self.seed,
+                                 locality=self.locality)
 
     def describe(self) -> str:
         return f"{self.method}{' + particle filter' if self.tracking else ''}"

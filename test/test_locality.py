@@ -185,3 +185,16 @@ def test_lse_locality_options():
     no_floor = dataclasses.replace(small.profile, model=dataclasses.replace(small.model, sensitivity_db=None))
     with pytest.raises(ConfigError, match="locality.*sensitivity_db"):
         LeastSquaresEstimator(Scene(small.plan, no_floor, small.layout), locality=True)
+
+
+def test_locality_is_an_option_of_bayes_and_lse_only():
+    from beacon_localizer.evaluation import estimator_options
+    from beacon_localizer.pipeline import EstimatorConfig
+    assert estimator_options("bayes", locality="true") == {"locality": "true"}
+    assert estimator_options("lse", locality="false") == {"locality": "false"}
+    with pytest.raises(ConfigError, match="--locality.*bayes, lse"):
+        estimator_options("sbl", strict=True, locality="true")
+    assert EstimatorConfig(method="bayes", locality="true").options()["locality"] == "true"
+    scene = building_scene(30.0, 15.0)
+    assert GridBayesEstimator(scene, locality="true").tiled is not None  # as the node and the CLI pass it
+    assert not LeastSquaresEstimator(scene, locality="false").local

@@ -20,6 +20,7 @@
                            # net/lse/sbl/knn is made from
     publish_rate: 0.0      # poses per second of stamp time at most (0: one per message, or per filter update)
     k: 4                   # knn: neighbours
+    locality: auto         # bayes, lse: tables of the pairs that matter on large floors (auto, true, false)
     grid_step: 0.0         # sbl face-map cell / lse, bayes grid / knn survey spacing, floor units
                            # (0: the method's default, 1/100 of the longer side, for lse and bayes at most
                            # 0.5 m on a metre plan; sbl 1/200)
