@@ -84,7 +84,7 @@ class TiledLikelihood:
         self.tiles: list[_Tile] = []
         self.cell_tile = np.empty(grid.count, dtype=np.int64)  # tile of each grid point
         self.cell_slot = np.empty(grid.count, dtype=np.int64)  # its column in the tile's tables
-        lo_rows, hi_rows, far_rows, cens_rows = [], [], [], []
+        rows = []  # per tile: (lo, hi, any_far, cens_ub), each (K,)
         # Tiles in groups of about _FEATURE_CHUNK cells: features and tables of the group at once.
         start = 0
         while start < tx * ty:
@@ -100,44 +100,39 @@ class TiledLikelihood:
                 mu = tables.linear * var
             for t in range(start, stop):
                 a, b = bounds[t] - bounds[start], bounds[t + 1] - bounds[start]
-                if a == b:
-                    continue
-                cells = idx[a:b]
-                m = mu[a:b]  # (C, K)
-                near = m >= self.mu_far
-                listed = torch.nonzero(near.any(0)).reshape(-1)
-                near_l = near[:, listed].T  # (L, C)
-                mu_l = m[:, listed].T
-                zero = torch.zeros((), dtype=mu_l.dtype, device=mu_l.device)
-                linear = torch.where(near_l, tables.linear[a:b, listed].T - self._far_linear, zero)
-                # Readings enter as s - f (0..~100 dB), which keeps the float32 terms small: constant + f * linear.
-                constant = torch.where(near_l, tables.constant[a:b, listed].T - self._far_constant, zero) \
-                    + self.floor * linear
-                censored = torch.where(near_l, tables.censored[a:b, listed].T, zero)
-                self.cell_tile[cells] = len(self.tiles)
-                self.cell_slot[cells] = np.arange(len(cells))
-                self.tiles.append(_Tile(torch.as_tensor(cells, device=self.device), listed,
-                                        torch.cat([listed, listed + k, listed + 2 * k]),
-                                        torch.cat([linear, constant, censored]).to(TABLE_DTYPE).contiguous()))
-                inf = torch.tensor(math.inf, dtype=mu_l.dtype, device=mu_l.device)
-                lo = torch.full((k,), self.mu_far, dtype=mu_l.dtype, device=mu_l.device)
-                hi = lo.clone()
-                lo[listed] = torch.where(near_l, mu_l, inf).min(1).values
-                hi[listed] = torch.where(near_l, mu_l, -inf).max(1).values
-                any_far = torch.ones(k, dtype=torch.bool, device=mu_l.device)
-                any_far[listed] = ~near_l.all(1)
-                cens_ub = torch.zeros(k, dtype=mu_l.dtype, device=mu_l.device)
-                cens_ub[listed] = torch.where(any_far[listed], zero, censored.max(1).values)
-                lo_rows.append(lo)
-                hi_rows.append(hi)
-                far_rows.append(any_far)
-                cens_rows.append(cens_ub)
+                if a < b:
+                    rows.append(self._add_tile(idx[a:b], tables.select(slice(a, b)), mu[a:b], k))
             start = stop
-        self._lo = torch.stack(lo_rows)  # (T, K)
-        self._hi = torch.stack(hi_rows)
-        self._any_far = torch.stack(far_rows)
-        self._cens_ub = torch.stack(cens_rows)
+        self._lo, self._hi, self._any_far, self._cens_ub = (torch.stack(r) for r in zip(*rows))  # (T, K) each
         self._points = torch.as_tensor(grid.points, dtype=torch.float64, device=self.device)
+
+    def _add_tile(self, cells: np.ndarray, tables, mu: torch.Tensor, k: int):
+        """Keep the tables of one tile's near pairs (``tables`` and ``mu`` (C, K) of its cells ``cells``); return
+        its bound rows (lo, hi, any_far, cens_ub), each (K,): see the module docstring."""
+        near = mu >= self.mu_far
+        listed = torch.nonzero(near.any(0)).reshape(-1)
+        near_l = near[:, listed].T  # (L, C)
+        mu_l = mu[:, listed].T
+        zero = torch.zeros((), dtype=mu_l.dtype, device=mu_l.device)
+        linear = torch.where(near_l, tables.linear[:, listed].T - self._far_linear, zero)
+        # Readings enter as s - f (0..~100 dB), so the terms cancel less: the constant takes f * linear.
+        constant = torch.where(near_l, tables.constant[:, listed].T - self._far_constant, zero) + self.floor * linear
+        censored = torch.where(near_l, tables.censored[:, listed].T, zero)
+        self.cell_tile[cells] = len(self.tiles)
+        self.cell_slot[cells] = np.arange(len(cells))
+        self.tiles.append(_Tile(torch.as_tensor(cells, device=self.device), listed,
+                                torch.cat([listed, listed + k, listed + 2 * k]),
+                                torch.cat([linear, constant, censored]).to(TABLE_DTYPE).contiguous()))
+        inf = torch.tensor(math.inf, dtype=mu_l.dtype, device=mu_l.device)
+        lo = torch.full((k,), self.mu_far, dtype=mu_l.dtype, device=mu_l.device)
+        hi = lo.clone()
+        lo[listed] = torch.where(near_l, mu_l, inf).min(1).values
+        hi[listed] = torch.where(near_l, mu_l, -inf).max(1).values
+        any_far = torch.ones(k, dtype=torch.bool, device=mu_l.device)
+        any_far[listed] = ~near_l.all(1)
+        cens_ub = torch.zeros(k, dtype=mu_l.dtype, device=mu_l.device)
+        cens_ub[listed] = torch.where(any_far[listed], zero, censored.max(1).values)
+        return lo, hi, any_far, cens_ub
 
     @property
     def tile_count(self) -> int:
