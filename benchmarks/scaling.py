@@ -9,7 +9,9 @@ noisy readings at uniform free positions (batched), the RMSE, and the peak resid
 baseline after the scene and the readings. Estimators at ``--step`` (0.5 m): ``bayes`` (its default locality: the
 tiled branch and bound past 4M pairs), ``bayes-dense`` (``locality: false``, up to ``--dense-max-area``), ``lse``,
 and ``tracking`` (a particle filter of 2000 particles around bayes, fed one reading every 0.5 s along a walk down
-the first corridor: ms per step). Then the log-log slope of each cost against floor area.
+the first corridor: ms per step), and ``joint`` (the joint planner for ``--joint-minutes`` on floors up to
+``--joint-max-area``: "build" is its precompute, "ms" a training iteration, RMSE the bayes RMSE of its layout).
+Then the log-log slope of each cost against floor area.
 
 Goals (240 x 120 m, 288 beacons, 0.5 m): bayes <= 2 ms an estimate batched and <= 1 GB peak, RMSE no worse than the
 dense 0.5 m grid; lse <= 0.5 GB; tracking step <= 5 ms; costs at most linear in the floor area.
@@ -33,7 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 SIZES = ((30, 15), (60, 30), (120, 60), (240, 120))
-ESTIMATORS = ("bayes", "bayes-dense", "lse", "tracking")
+ESTIMATORS = ("bayes", "bayes-dense", "lse", "tracking", "joint")
 GOALS = {"bayes_ms": 2.0, "bayes_peak_gb": 1.0, "lse_peak_gb": 0.5, "tracking_ms": 5.0}
 TRACK_STEPS = 60
 
@@ -66,6 +68,8 @@ def measure(job: dict) -> dict:
     base = _peak_mb()
     name, step = job["estimator"], job["step"]
     start = time.perf_counter()
+    if name == "joint":
+        return _measure_joint(job, scene, pts, base)
     if name == "lse":
         from beacon_localizer.lse import LeastSquaresEstimator
         est = LeastSquaresEstimator(scene, grid_step=step)
@@ -100,6 +104,35 @@ def measure(job: dict) -> dict:
     return out
 
 
+def _measure_joint(job: dict, scene, pts, base: float) -> dict:
+    """The joint planner on the building for ``job['minutes']``: its precompute (everything but the training
+    budget), ms per training iteration, beacons, and the bayes RMSE of its layout on the benchmark's readings."""
+    import tempfile
+
+    import numpy as np
+    import torch
+
+    from beacon_localizer.bayes import GridBayesEstimator
+    from beacon_planner.base import PlanRequest, run_planner
+    from beacon_sim.scene import Scene
+
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        result = run_planner("joint", PlanRequest(scene.plan, scene.profile, scene.plan.name, "log_distance",
+                                                  Path(tmp), seed=job["seed"], options={"minutes": job["minutes"]}))
+    wall = time.perf_counter() - start
+    summary = result.summary
+    planned = Scene(scene.plan, scene.profile, result.layout)
+    rss = planned.sample_rss(pts, torch.Generator().manual_seed(job["seed"]))
+    est = GridBayesEstimator(planned, grid_step=job["step"]).estimate(rss)
+    return {"build_s": wall - summary["training_seconds"], "ms": 1e3 * summary["training_seconds"] /
+            max(1, summary["iterations"]), "iterations": summary["iterations"],
+            "it_per_s": summary["iterations"] / max(summary["training_seconds"], 1e-9),
+            "beacons": result.layout.count, "sites": int(len(scene.plan.candidates)),
+            "rmse_m": float(np.sqrt(((est.position - pts) ** 2).sum(1).mean())), "cells": int(len(pts)),
+            "peak_mb": _peak_mb(), "above_baseline_mb": _peak_mb() - base, "tiled": False}
+
+
 def slope(xs, ys) -> float | None:
     """Least-squares slope of log y against log x (None with fewer than two positive points)."""
     pairs = [(math.log(x), math.log(y)) for x, y in zip(xs, ys) if x > 0 and y and y > 0]
@@ -132,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--readings", type=int, default=1024)
     ap.add_argument("--dense-max-area", type=float, default=30000.0,
                     help="largest floor (m^2) bayes-dense runs on (240 x 120 m needs ~4 GB)")
+    ap.add_argument("--joint-minutes", type=float, default=1.0, help="the joint planner's training budget")
+    ap.add_argument("--joint-max-area", type=float, default=7200.0,
+                    help="largest floor (m^2) the joint planner runs on (240 x 120 m: 7200 sites, a 3.5 GB pool)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "scaling.json")
@@ -156,13 +192,18 @@ def main(argv: list[str] | None = None) -> int:
         for name in names:
             if name == "bayes-dense" and width * height > args.dense_max_area:
                 continue
+            if name == "joint" and width * height > args.joint_max_area:
+                continue
             job = dict(width=width, height=height, estimator=name, step=args.step, readings=args.readings,
-                       seed=args.seed, threads=args.threads)
+                       seed=args.seed, threads=args.threads, minutes=args.joint_minutes)
             with ctx.Pool(1) as pool:
                 row[name] = pool.apply(measure, (job,))
             r = row[name]
+            extra = (f"  ({r['iterations']} iterations, {r['it_per_s']:.1f} it/s, {r['beacons']} beacons of "
+                     f"{r['sites']} sites)" if name == "joint" else "")
             print(f"  {row['size']:>12} {name:<12} build {r['build_s']:6.1f} s  {r['ms']:7.3f} ms  RMSE "
-                  f"{r['rmse_m']:5.2f} m  peak {r['peak_mb']:6.0f} MB (+{r['above_baseline_mb']:.0f})", flush=True)
+                  f"{r['rmse_m']:5.2f} m  peak {r['peak_mb']:6.0f} MB (+{r['above_baseline_mb']:.0f}){extra}",
+                  flush=True)
         rows.append(row)
 
     from beacon_localizer.report import markdown_table
