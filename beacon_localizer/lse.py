@@ -170,7 +170,6 @@ class LeastSquaresEstimator(Estimator):
                              np.split(range_hi[cells], starts[1:]), cap)
             distance = factor = lo = hi = range_lo = range_hi = None
             release_free_memory()
-        self._cap = cap
         self._store = store
         self._blocks = _Blocks(grid, block, store.cells, store.fine_lo(), store.fine_hi(), store.ranges)
 
@@ -253,9 +252,13 @@ class LeastSquaresEstimator(Estimator):
         if not self.local:
             return self.factor_lo[cells], self.factor_hi[cells]
         lo, hi = self._store.rows(cells)
-        v = self.grid.points[cells][:, None, :] - self.beacon_xy[None]
-        rho = np.maximum(np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2 + self._dz2), self.scene.model.d_min)
+        rho = self._slant_distance(self.grid.points[cells])
         return lo / rho, hi / rho
+
+    def _slant_distance(self, x: np.ndarray) -> np.ndarray:
+        """rho_i from points x (B, 2) to every beacon, at least d_min: (B, L)."""
+        v = x[:, None, :] - self.beacon_xy[None]
+        return np.maximum(np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2 + self._dz2), self.scene.model.d_min)
 
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
@@ -308,7 +311,7 @@ class LeastSquaresEstimator(Estimator):
         """Residuals e_i (B, L), their Jacobian d e_i / dx (B, L, 2) and S (B,) at x with factor ranges lo, hi
         (absent readings, ``weight`` 0, give no residual)."""
         v = x[:, None, :] - self.beacon_xy[None]
-        dist = np.maximum(np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2 + self._dz2), self.scene.model.d_min)
+        dist = self._slant_distance(x)
         e = _interval_residual(lo * dist, hi * dist, d, floored)
         if weight is not None:
             e = e * weight
@@ -349,22 +352,16 @@ class _Blocks:
     def search(self, d, floored, k, weight=None) -> np.ndarray:
         # Block bounds from the heard readings only: a floored term is >= 0, so leaving it out keeps a lower bound,
         # and the bounds then cost (blocks x heard) instead of (blocks x beacons), which grows with the building.
-        heard = ~floored if weight is None else ~floored & (weight > 0)
-        cols = np.flatnonzero(heard)
-        d_h = d[cols]
-        w_h = None if weight is None else weight[cols]
+        cols = np.flatnonzero(~floored if weight is None else ~floored & (weight > 0))
 
-        def block_bound(lo, hi):
-            e = np.maximum(lo[:, cols] - d_h, 0.0) + np.minimum(hi[:, cols] - d_h, 0.0)
-            if w_h is not None:
-                e = e * w_h
-            return (e * e).sum(1)
-
-        def bound(lo, hi):
+        def bound(lo, hi, d=d, floored=floored, weight=weight):
             e = _interval_residual(lo, hi, d[None], floored[None])
             if weight is not None:
                 e = e * weight[None]
             return (e * e).sum(1)
+
+        def block_bound(lo, hi):
+            return bound(lo[:, cols], hi[:, cols], d[cols], floored[cols], None if weight is None else weight[cols])
 
         best_cost, best_cell = np.full(k, np.inf), np.zeros(k, dtype=np.int64)
         heap = [(b, 0, j) for j, b in enumerate(block_bound(self.coarse_lo, self.coarse_hi).tolist())]

@@ -215,7 +215,7 @@ class ParticleFilter:
     def _can_draw(self, measurement: Measurement) -> bool:
         if isinstance(measurement, PoseMeasurement):
             return True
-        return getattr(self.estimator, "posterior", None) is not None and hasattr(self.estimator, "grid")
+        return hasattr(self.estimator, "posterior_support") and hasattr(self.estimator, "grid")
 
     def _draws(self, measurement: Measurement, n: int) -> np.ndarray:
         """``n`` states drawn from what ``measurement`` says (uniform jitter in a posterior cell, or a Gaussian draw
@@ -225,12 +225,7 @@ class ParticleFilter:
         else:
             grid = self.estimator.grid
             m = None if measurement.mask is None else measurement.mask[None]
-            support = getattr(self.estimator, "posterior_support", None)
-            if support is not None:
-                where, w = support(measurement.rss[None], m)
-            else:
-                where = np.arange(grid.count)
-                w = self.estimator.posterior(measurement.rss[None], m)[0].cpu().numpy().astype(np.float64)
+            where, w = self.estimator.posterior_support(measurement.rss[None], m)
             cells = where[self.rng.choice(len(where), size=n, p=w / w.sum())]
             pts = grid.points[cells] + (self.rng.random((n, 2)) - 0.5) * np.asarray(grid.cell)
             outside = ~self.plan.is_free(pts)

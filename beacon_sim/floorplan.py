@@ -111,16 +111,10 @@ class FloorPlan:
         return np.concatenate(edges, axis=0) if edges else np.zeros((0, 4))
 
     @cached_property
-    def segment_tree(self) -> shapely.STRtree:
-        """STRtree of the segments' bounding boxes (:func:`beacon_sim.geometry.segments_cross_walls`)."""
-        from .geometry import segment_box_tree  # geometry imports this module
-        return segment_box_tree(self.segments)
-
-    @cached_property
     def segment_grid(self):
         """The segments binned into cells (:class:`beacon_sim.geometry.SegmentGrid`) for short moves: 2 m on a metre
         plan (moves up to 1 m use it: a robot's between two readings), else 1/64 of the longer side."""
-        from .geometry import SegmentGrid
+        from .geometry import SegmentGrid  # geometry imports this module
         return SegmentGrid(self.segments, 2.0 if self.units == "m" else max(self.width, self.height) / 64.0)
 
     @cached_property

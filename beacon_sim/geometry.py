@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -370,6 +371,7 @@ class SegmentGrid:
 
     def __init__(self, segments, cell: float):
         seg = np.asarray(segments, dtype=float).reshape(-1, 4)
+        self.segments = seg
         self.cell = float(cell)
         lo, hi = np.minimum(seg[:, :2], seg[:, 2:]), np.maximum(seg[:, :2], seg[:, 2:])
         self.origin = lo.min(0) - self.cell if len(seg) else np.zeros(2)
@@ -382,7 +384,7 @@ class SegmentGrid:
         span = last - first + 1
         counts = span[:, 0] * span[:, 1]
         wall = np.repeat(np.arange(len(seg)), counts)
-        k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        k = _expand(np.zeros(len(seg), np.int64), counts) if len(seg) else np.zeros(0, np.int64)
         ix = first[wall, 0] + k // span[wall, 1]
         iy = first[wall, 1] + k % span[wall, 1]
         key = ix * self.shape[1] + iy
@@ -398,11 +400,16 @@ class SegmentGrid:
             & (cell[:, 1] < self.shape[1])
         paths = np.flatnonzero(short)
         key = cell[paths, 0] * self.shape[1] + cell[paths, 1]
-        begin, end = self.starts[key], self.starts[key + 1]
-        counts = end - begin
-        path = np.repeat(paths, counts)
-        k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
-        return path, self.walls[np.repeat(begin, counts) + k], np.flatnonzero(~short)
+        begin, counts = self.starts[key], self.starts[key + 1] - self.starts[key]
+        listed = counts > 0
+        begin, counts, paths = begin[listed], counts[listed], paths[listed]
+        wall = self.walls[_expand(begin, counts)] if len(paths) else np.zeros(0, np.int64)
+        return np.repeat(paths, counts), wall, np.flatnonzero(~short)
+
+    @cached_property
+    def tree(self) -> shapely.STRtree:
+        """The STRtree (:func:`segment_box_tree`) that the paths too long for the grid are tested with."""
+        return segment_box_tree(self.segments)
 
 
 def segments_cross_walls(starts, ends, segments, index: "shapely.STRtree | SegmentGrid | None" = None
@@ -412,9 +419,9 @@ def segments_cross_walls(starts, ends, segments, index: "shapely.STRtree | Segme
     Used for motion: a step that would pass through a wall is rejected. Same crossing rule as
     :func:`crossing_matrix`. Small problems test every pair (N*W); large ones first pair each path only with the
     segments that can meet it: from ``index``, a :class:`SegmentGrid` of these segments (short paths; longer ones go to
-    an STRtree) or an STRtree of their bounding boxes (:func:`segment_box_tree`, built here if not given), so short
+    its STRtree) or an STRtree of their bounding boxes (:func:`segment_box_tree`, built here if not given), so short
     steps (a particle filter's motion between readings) cost about N + W instead of N*W. A 1291-wall floor: building
-    the tree took 1.7 ms of a 2000-particle step, so a filter passes its plan's index.
+    the tree took 1.7 ms of a 2000-particle step, so a filter passes its plan's index (``FloorPlan.segment_grid``).
     """
     p = np.asarray(starts, dtype=float).reshape(-1, 2)
     q = np.asarray(ends, dtype=float).reshape(-1, 2)
@@ -432,7 +439,7 @@ def segments_cross_walls(starts, ends, segments, index: "shapely.STRtree | Segme
             out[path[hit]] = True
         if len(rest) == 0:
             return out
-        index = None
+        index = index.tree
     tree = segment_box_tree(seg) if index is None else index
     pr, qr = p[rest], q[rest]
     plo, phi = np.minimum(pr, qr), np.maximum(pr, qr)

@@ -193,7 +193,7 @@ def test_zero_length_segments_cross_nothing_and_warn_nothing():
 
 def test_segment_grid_finds_every_crossing_of_short_and_long_moves():
     from beacon_sim.buildings import office_building
-    from beacon_sim.geometry import SegmentGrid, _pairs_cross, segments_cross_walls
+    from beacon_sim.geometry import SegmentGrid, _pairs_cross, segment_box_tree, segments_cross_walls
 
     plan = office_building(60.0, 30.0)
     grid = plan.segment_grid
@@ -205,5 +205,5 @@ def test_segment_grid_finds_every_crossing_of_short_and_long_moves():
         want = _pairs_cross(p[:, None], q[:, None], plan.segments[None, :, :2], plan.segments[None, :, 2:]).any(1)
         assert want.any() and not want.all()
         assert np.array_equal(segments_cross_walls(p, q, plan.segments, grid), want)
-        assert np.array_equal(segments_cross_walls(p, q, plan.segments, plan.segment_tree), want)
+        assert np.array_equal(segments_cross_walls(p, q, plan.segments, segment_box_tree(plan.segments)), want)
         assert np.array_equal(segments_cross_walls(p, q, plan.segments), want)
