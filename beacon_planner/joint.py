@@ -5,10 +5,10 @@ The method (objective and schedules in :mod:`beacon_planner.training`): every ca
 "no beacon" and the C channels; the soft interference model turns training locations into RSS vectors, a network
 regresses the location, and the squared error plus a beacon-count penalty is minimised over the network and the site
 weights together. On a log-distance profile (plain or calibrated) every candidate site is a potential beacon and its
-own RSS entry: the softmax is over "no beacon" and "beacon", and its beacon probability gates the site's reading
-through the masked network's presence input (value x p, presence p); at the end the network is restricted to the
-layout's sites, exactly. The temperature rises until the softmax is nearly one-hot; for the last 10 % of the budget the
-layout is frozen to its argmax and only the network trains.
+own RSS entry of a masked network: each training reading has the site present with its learnt probability (a
+Bernoulli draw whose worth reaches the placement by the score function, :mod:`beacon_planner.training`); at the end
+the network is restricted to the layout's sites, exactly. The temperature rises until the softmax is nearly
+one-hot; for the last 10 % of the budget the layout is frozen to its argmax and only the network trains.
 
 Artifacts in the output directory: ``layout.yaml`` (written by :func:`beacon_planner.base.run_planner`, its ``model``
 field pointing at ``model.pt``), ``model.pt`` (see :mod:`beacon_localizer.netfile`), ``training.csv``, ``training.png``
@@ -27,6 +27,7 @@ from beacon_localizer.netfile import TrainedModel
 from beacon_sim.errors import ConfigError
 from beacon_sim.layout import Layout
 from beacon_sim.machine import describe_machine, machine_facts
+from beacon_sim.propagation import default_tx_power_db
 from beacon_sim.scene import Scene
 
 from .base import NullProgress, PlanRequest, PlanResult, Progress, register
@@ -222,7 +223,7 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
         trainer.load_checkpoint(checkpoint)
     complete = trainer.run(progress, checkpoint)
     sites, chans = (t.cpu().numpy() for t in trainer.current_hard_layout())
-    power = profile.model.tx_power_db if profile.kind == "log_distance" else 0.0
+    power = default_tx_power_db(profile.model)
     layout = Layout(positions=plan.candidates[sites].reshape(-1, 2), channel=chans.astype(int),
                     tx_power_db=np.full(len(sites), power), channels=channels, floorplan=request.floorplan_ref,
                     propagation=request.propagation_ref, floorplan_hash=floorplan_hash(plan), model="model.pt")

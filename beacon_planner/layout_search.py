@@ -46,7 +46,7 @@ from beacon_localizer.grids import default_step, position_grid
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.geometry import path_features
-from beacon_sim.propagation import BeaconTensors, PropagationModel, one_hot
+from beacon_sim.propagation import BeaconTensors, PropagationModel, default_tx_power_db, one_hot
 
 
 @dataclass(frozen=True)
@@ -143,7 +143,7 @@ class LayoutScorer:
         if model.kind == "log_distance" and config.robust:
             raise ConfigError("--robust", None, "the layout search scores dead beacons on interference profiles "
                                                 "only; use --search 0 with --robust on a log_distance profile")
-        self._power = float(model.tx_power_db) if model.kind == "log_distance" else 0.0
+        self._power = default_tx_power_db(model)
         everywhere = BeaconTensors(torch.as_tensor(self.candidates, dtype=torch.float64, device=self.device),
                                    torch.zeros((len(self.candidates), channels), dtype=torch.float64,
                                                device=self.device),

@@ -74,6 +74,12 @@ def vertical_offsets(beacons: BeaconTensors, receiver_z: float) -> torch.Tensor:
     return torch.nan_to_num(beacons.heights - receiver_z, nan=0.0).abs()
 
 
+def default_tx_power_db(model) -> float:
+    """The transmit power offset a newly placed beacon gets: the profile's ``tx_power_db`` (log-distance), 0 dB
+    (interference, whose powers are relative)."""
+    return float(model.tx_power_db) if model.kind == "log_distance" else 0.0
+
+
 def one_hot(channels: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
     """The hard assignment I (len(channels), count) of 0-based ``channels``: one 1 per row."""
     out = torch.zeros((len(channels), count), dtype=dtype, device=channels.device)

@@ -17,7 +17,7 @@ from .errors import ConfigError
 from .floorplan import FloorPlan, interior_grid, load_floorplan
 from .geometry import PathFeatures, path_features
 from .layout import MAX_HEIGHT, Layout, load_layout
-from .propagation import Profile, load_profile
+from .propagation import Profile, default_tx_power_db, load_profile
 from .resources import DEFAULTS, interference_profile_for, resolve
 
 
@@ -139,7 +139,7 @@ def default_layout(plan: FloorPlan, profile: Profile, target: int | None = None)
             if len(members):
                 nearest[c] = np.min(np.linalg.norm(members - sites[i], axis=1))
         channel[i] = int(np.argmax(nearest))
-    power = 0.0 if interference else profile.model.tx_power_db
+    power = default_tx_power_db(profile.model)
     return Layout(positions=sites, channel=channel, tx_power_db=np.full(len(sites), power), channels=channels,
                   floorplan=plan.source or plan.name, propagation=profile.source or profile.name,
                   floorplan_hash=plan.content_hash[:16], metadata={"planner": "default_grid", "grid": [gx, gy]})

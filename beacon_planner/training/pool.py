@@ -64,17 +64,26 @@ class SiteWeights(torch.nn.Module):
         self.weight = torch.nn.Parameter(w)
         self.presence_bias = 0.0  # a temperature-free prior logit of presence (gated one-channel training)
 
+    def scores(self, alpha: float) -> torch.Tensor:
+        """(L, C+1) alpha * w_l, with ``presence_bias`` added to every channel option (a prior that the temperature
+        does not scale; an interference site with C channels has log C of it by counting, and no bias)."""
+        s = alpha * self.weight
+        if self.presence_bias:
+            s = s + torch.cat([s.new_zeros(1), s.new_full((s.shape[1] - 1,), self.presence_bias)])
+        return s
+
     def soft(self, alpha: float) -> torch.Tensor:
-        """I (L, C+1) = softmax(alpha * w_l) per site."""
-        return torch.softmax(alpha * self.weight, dim=1)
+        """I (L, C+1) = softmax(:meth:`scores`) per site: option 0 is "no beacon"."""
+        return torch.softmax(self.scores(alpha), dim=1)
 
     def presence_logit(self, alpha: float) -> torch.Tensor:
         """(L,) logit of a site's presence for one channel: alpha (w_1 - w_0) + ``presence_bias``."""
-        return alpha * (self.weight[:, 1] - self.weight[:, 0]) + self.presence_bias
+        s = self.scores(alpha)
+        return s[:, 1] - s[:, 0]
 
     def presence(self, alpha: float) -> torch.Tensor:
-        """(L,) P(a beacon at the site) for one channel with the ``presence_bias`` prior."""
-        return torch.sigmoid(self.presence_logit(alpha))
+        """(L,) P(a beacon at the site) = 1 - I_l0."""
+        return 1.0 - self.soft(alpha)[:, 0]
 
     def sample_presence(self, alpha: float, rows: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """Presence draws m (rows, L) in {0, 1}, m_l ~ Bernoulli(p_l) with p = :meth:`presence`, and the sum over
@@ -93,9 +102,7 @@ class SiteWeights(torch.nn.Module):
         than not at temperature ``alpha``); with ``max_beacons`` only the sites where a channel beats "no beacon" by
         the largest margin are kept."""
         w = self.weight.detach()
-        best = torch.argmax(w, dim=1)
-        if self.presence_bias:  # one channel with a presence prior: present where its logit is positive
-            best = (self.presence_logit(alpha).detach() > 0).to(torch.long)
+        best = torch.argmax(self.scores(alpha).detach() if self.presence_bias else w, dim=1)
         sites = torch.nonzero(best > 0).reshape(-1)
         if max_beacons is not None and len(sites) > max_beacons:
             margin = w[sites, 1:].amax(1) - w[sites, 0]

@@ -20,7 +20,7 @@ from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import atomic_write_bytes, plain_data
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.geometry import path_features
-from beacon_sim.propagation import BeaconTensors, PropagationModel, one_hot
+from beacon_sim.propagation import BeaconTensors, PropagationModel, default_tx_power_db, one_hot
 
 from ..base import NullProgress, Progress
 from ..layout_search import LayoutScorer, SearchResult, SearchState, search_layout
@@ -74,8 +74,8 @@ class Trainer:
         eval_pts = plan.sample_free(config.eval_points, np.random.default_rng([config.seed, 1]))
         self.eval_points = torch.as_tensor(eval_pts, dtype=torch.float32, device=self.device)
         self.eval_features = path_features(plan, eval_pts, site_positions, dtype=torch.float32, device=self.device)
-        # Joint placement on a log-distance profile: every candidate site is a potential beacon and its own entry;
-        # the soft placement gates each site's reading through the masked network's presence input.
+        # Joint placement on a log-distance profile: every candidate site is a potential beacon and its own entry of
+        # a masked network, present in each training reading with the site's probability (see batch_loss).
         self.gated = self.joint and model.kind == "log_distance"
         if self.joint:
             self.site_weights = SiteWeights(len(self.sites), channels, prof.site_init_std, self.generator)
@@ -147,8 +147,8 @@ class Trainer:
 
     def _beacons(self, sites: torch.Tensor | None, assignment: torch.Tensor) -> BeaconTensors:
         pos = self.sites if sites is None else self.sites[sites]
-        power = float(getattr(self.model, "tx_power_db", 0.0)) if self.model.kind == "log_distance" else 0.0
-        return BeaconTensors(pos, assignment, torch.full((len(pos),), power, device=self.device))
+        return BeaconTensors(pos, assignment, torch.full((len(pos),), default_tx_power_db(self.model),
+                                                         device=self.device))
 
     def _site_mask(self, sites: torch.Tensor) -> torch.Tensor:
         """(L,) float: 1 at the candidate sites ``sites``, 0 elsewhere (a gated network's presence of a layout)."""
@@ -237,7 +237,7 @@ class Trainer:
                 gate, log_prob = self.site_weights.sample_presence(alpha, len(index), self.generator)
             lam = cfg.reg.at(f)
             if lam > 0:
-                present = self.site_weights.presence(alpha) if self.gated else 1.0 - soft[:, 0]
+                present = 1.0 - soft[:, 0]
                 reg = lam * (present.mean() if cfg.reg.reduction == "mean" else present.sum())
         self.network.train()
         if cfg.robust and self.hardened and self.model.kind == "interference":
@@ -325,9 +325,7 @@ class Trainer:
         self._recent = []
         if self.joint and not self.hardened:
             with torch.no_grad():
-                alpha = self.config.temperature.at(f)
-                present = self.site_weights.presence(alpha) if self.gated else 1.0 - self.site_weights.soft(alpha)[:, 0]
-                expected = float(present.sum())
+                expected = float(self.site_weights.presence(self.config.temperature.at(f)).sum())
         else:
             expected = float(hard)
         row = TrainingRow(self.iteration, round(self.seconds, 3), f, self.config.temperature.at(f),
