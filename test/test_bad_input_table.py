@@ -36,6 +36,12 @@ CASES = [
     (None, None, ["evaluate", "--locations", "-3"], ["--locations"]),
     (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--checkpoint-seconds", "0", "--out", "OUT"],
      ["--checkpoint-seconds", "0.1 to 86400"]),
+    (None, None, ["evaluate", "--layout", "office_demo", "--method", "bayes", "--locality", "sometimes"],
+     ["--locality", "invalid choice"]),
+    (None, None, ["evaluate", "--layout", "office_demo", "--method", "sbl", "--locality", "true"],
+     ["--locality", "bayes, lse"]),
+    (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--propagation", "log_distance",
+                  "--channels", "4", "--iterations", "10", "--out", "OUT"], ["--channels", "one entry per beacon"]),
 ]
 
 
