@@ -54,9 +54,10 @@ def handle(args: argparse.Namespace) -> int:
     layout, _ = load_layout_arg(args.layout)
     scene = load_scene(args.floorplan, args.propagation, layout,
                        sources=("--floorplan", "--propagation", "--layout"))
+    layout = scene.layout  # in the plan's frame, as the survey points below
     start = time.perf_counter()
-    observations = (load_survey_observations(args.survey, layout) if args.survey
-                    else bag_observations(args.bag, layout))
+    observations = (load_survey_observations(args.survey, layout, scene.plan) if args.survey
+                    else bag_observations(args.bag, layout, scene.plan))
     config = CalibrationConfig(per_beacon_eta=args.per_beacon_eta, residual_maps=not args.no_residual_maps,
                                map_step=args.map_step, receiver_z=args.receiver_z)
     calibration = calibrate(scene.plan, layout, scene.profile, observations, config)

@@ -90,8 +90,7 @@ def _describe_layout(layout: Layout) -> dict:
         if scale is not None:
             scale = check_number(scale, layout.source, "metadata.floorplan_scale", minimum=0.0, exclusive_minimum=True)
         plan = find_floorplan(layout.floorplan, base=base, source=f"{layout.source}: floorplan", scale=scale)
-        layout.validate(plan)
-        outside = int((~plan.is_free(layout.positions)).sum()) if layout.count else 0
+        outside = int((~plan.is_free(layout.validate(plan).positions)).sum()) if layout.count else 0
         checked.append("floorplan")
     else:
         outside = None

@@ -45,7 +45,7 @@ from beacon_sim.scene import Scene
 
 from .base import Estimate, Estimator, presence_mask, register
 from .bayes_tiles import TiledLikelihood
-from .grids import PositionGrid, check_box, check_device, check_positive, physical_step, position_grid
+from .grids import PositionGrid, box_from_map, check_device, check_positive, physical_step, position_grid
 
 _LOG_TINY = -700.0  # log of a probability that underflowed (keeps every cell finite)
 _MAX_SHAPE = 1e8  # gamma shape cap: beyond it the gamma is a Gaussian to double precision anyway
@@ -187,7 +187,7 @@ DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` kee
 @register("bayes")
 class GridBayesEstimator(Estimator):
     """Options: ``grid_step`` (default: 1/100 of the longer side, at most 0.5 m on metre plans), ``box`` (restrict
-    the grid), ``model_error_db`` (log_distance: added to sigma_db in quadrature), ``device`` (torch device, default
+    the grid; map frame), ``model_error_db`` (log_distance: added to sigma_db in quadrature), ``device`` (torch device, default
     CPU), ``locality`` (``auto``, ``true``, ``false``: tiled tables and a branch and bound over tiles instead of dense
     cells x beacons tables, :mod:`beacon_localizer.bayes_tiles`; ``auto`` takes them for a log_distance profile with
     a sensitivity floor once the dense tables would pass ``DENSE_PAIRS`` pairs)."""
@@ -199,7 +199,7 @@ class GridBayesEstimator(Estimator):
                  device: torch.device | str = "cpu", particle_lookup: bool | None = None, locality="auto"):
         super().__init__(scene)
         step = check_positive("grid_step", grid_step if grid_step is not None else physical_step(scene.plan))
-        self.grid: PositionGrid = position_grid(scene.plan, step, check_box(scene.plan, box))
+        self.grid: PositionGrid = position_grid(scene.plan, step, box_from_map(scene.plan, box))
         self.device = check_device(device)
         self.measurement = MeasurementModel(scene.model, scene.beacons, device=self.device,
                                             model_error_db=check_positive("model_error_db", model_error_db,

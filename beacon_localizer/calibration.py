@@ -60,6 +60,10 @@ class SurveyObservations:
     beacons: int
     source: str = ""
 
+    def in_plan_frame(self, plan: FloorPlan | None) -> "SurveyObservations":
+        """The observations with their points moved from the map frame into ``plan``'s (None: unchanged)."""
+        return replace(self, points=plan.from_map(self.points)) if plan is not None and any(plan.origin) else self
+
     def point_means(self) -> tuple[np.ndarray, np.ndarray]:
         """(mean reading (N, K), weight of the readings (N, K)); NaN where a beacon was never heard at a point."""
         n, k = len(self.points), self.beacons
@@ -72,20 +76,21 @@ class SurveyObservations:
 
 
 # ---- reading surveys ----------------------------------------------------------------------------------------------
-def load_survey_observations(path: str | Path, layout: Layout) -> SurveyObservations:
+def load_survey_observations(path: str | Path, layout: Layout, plan: FloorPlan | None = None
+                             ) -> SurveyObservations:
     """A histogram survey (``format: beacon_localization/survey_histogram``, YAML or NPZ) or a fingerprint survey
-    (the knn survey file: one reading per point and beacon, NaN for unheard) as observations."""
+    (the knn survey file: one reading per point and beacon, NaN for unheard) as observations. The file's points are
+    in the map frame; with ``plan`` they are returned in its frame."""
     path = Path(path)
     src = str(path)
     if path.suffix.lower() == ".npz":
-        arrays = read_npz(path)
-        if "histograms" in arrays:
-            return _histogram_observations({k: v.tolist() for k, v in arrays.items()}, src, layout)
-        return _fingerprint_observations({k: v.tolist() for k, v in arrays.items()}, src, layout)
-    data = read_yaml(path)
-    if isinstance(data, dict) and data.get("format") == HISTOGRAM_FORMAT:
-        return _histogram_observations(data, src, layout)
-    return _fingerprint_observations(data, src, layout)
+        arrays = {k: v.tolist() for k, v in read_npz(path).items()}
+        read = _histogram_observations if "histograms" in arrays else _fingerprint_observations
+    else:
+        arrays = read_yaml(path)
+        read = _histogram_observations if isinstance(arrays, dict) and arrays.get("format") == HISTOGRAM_FORMAT \
+            else _fingerprint_observations
+    return read(arrays, src, layout).in_plan_frame(plan)
 
 
 def _beacon_columns(f: Fields, layout: Layout, count: int) -> np.ndarray:
@@ -146,13 +151,14 @@ def _fingerprint_observations(data: object, source: str, layout: Layout) -> Surv
     return SurveyObservations(points, heights, i, columns[c], rss[i, c], np.ones(len(i)), None, layout.count, source)
 
 
-def bag_observations(bag_path: str | Path, layout: Layout, *, rss_topic: str = "rss",
+def bag_observations(bag_path: str | Path, layout: Layout, plan: FloorPlan | None = None, *, rss_topic: str = "rss",
                      truth_topic: str = "ground_truth", max_gap_s: float = 1.0,
                      cell: float = BAG_CELL) -> SurveyObservations:
     """Readings of a recording with ground truth: each reading at the truth interpolated at its stamp (readings
     farther than ``max_gap_s`` from a truth pose are left out). Readings are pooled into survey points by ``cell``
     (floor units): a point is the mean true position of the readings in one cell, so an hour of walking gives a
-    survey of the cells visited, not one point per reading (the residual GP's cost grows with points cubed)."""
+    survey of the cells visited, not one point per reading (the residual GP's cost grows with points cubed). The
+    bag's poses are in the map frame; with ``plan`` the points are returned in its frame."""
     from .bagio import open_bag
     from .replay import read_recording
 
@@ -186,7 +192,7 @@ def bag_observations(bag_path: str | Path, layout: Layout, *, rss_topic: str = "
     point = point.reshape(-1)
     centres = np.stack([np.bincount(point, weights=arr[:, j]) / counts for j in (0, 1)], 1)
     return SurveyObservations(centres, np.full(len(centres), np.nan), point, arr[:, 2].astype(np.int64), arr[:, 3],
-                              np.ones(n), None, layout.count, str(bag_path))
+                              np.ones(n), None, layout.count, str(bag_path)).in_plan_frame(plan)
 
 
 # ---- the fit ------------------------------------------------------------------------------------------------------
@@ -233,7 +239,9 @@ class Calibration:
 
 def calibrate(plan: FloorPlan, layout: Layout, base: Profile, survey: SurveyObservations,
               config: CalibrationConfig = CalibrationConfig()) -> Calibration:
-    """Fit the log-distance model and (optionally) the residual maps to ``survey`` (see the module docstring)."""
+    """Fit the log-distance model and (optionally) the residual maps to ``survey`` (see the module docstring).
+    ``survey`` is in the plan's frame (:meth:`SurveyObservations.in_plan_frame`); the radio map comes out in it."""
+    layout = layout.in_plan_frame(plan)
     if base.kind != "log_distance":
         raise ConfigError(base.source or base.name, "model", "calibration fits a log_distance profile; "
                           f"{base.name!r} is {base.kind!r}")

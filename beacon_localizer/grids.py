@@ -78,6 +78,25 @@ def check_box(plan: FloorPlan, box, name: str = "box") -> Box | None:
     return (x0, y0, x1, y1)
 
 
+def box_from_map(plan: FloorPlan, box, name: str = "box") -> Box | None:
+    """A box a user gave ([xmin, ymin, xmax, ymax] in the map frame, or None) checked and moved into the plan frame:
+    (xmin, ymin, xmax, ymax) - (ox, oy, ox, oy). Boxes the code makes itself are plan-frame already: check_box."""
+    if box is None or not any(plan.origin):
+        return check_box(plan, box, name)
+    try:
+        vals = [float(v) for v in box]
+    except (TypeError, ValueError):
+        return check_box(plan, box, name)  # its error names the field
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals) or not (vals[2] > vals[0] and vals[3] > vals[1]):
+        return check_box(plan, vals, name)  # malformed whatever the frame: its error says how
+    ox, oy = plan.origin
+    try:
+        return check_box(plan, [vals[0] - ox, vals[1] - oy, vals[2] - ox, vals[3] - oy], name)
+    except ConfigError:
+        raise ConfigError("option", name, f"box {vals} (map frame) leaves {plan.name}'s {plan.extent_text()}") \
+            from None
+
+
 @dataclass(frozen=True)
 class PositionGrid:
     """Free-space cell centres of a regular ``nx`` x ``ny`` grid over ``box`` (x-major order)."""

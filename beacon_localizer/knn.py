@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import io
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +65,10 @@ class Survey:
     labels: tuple[str, ...] | None = None
     source: str = ""
     beacons: tuple[str, ...] | None = None  # the beacon id of each rss column (None: layout order)
+
+    def in_plan_frame(self, plan) -> "Survey":
+        """The survey with its points moved from the map frame (as files give them) into ``plan``'s frame."""
+        return replace(self, points=plan.from_map(self.points)) if any(plan.origin) else self
 
     def in_layout_order(self, beacon_ids: tuple[str, ...]) -> "Survey":
         """The fingerprints with their columns in layout order (named columns only; every layout beacon needed)."""
@@ -106,16 +110,22 @@ def survey_from_dict(data: object, source: str) -> Survey:
     if fmt != SURVEY_FORMAT:
         raise f.error("format", f"expected {SURVEY_FORMAT!r} or {SURVEY_PLAN_FORMAT!r}, got {fmt!r}")
     f.unknown_keys(["format", "floorplan", "floorplan_hash", "propagation", "layout", "points", "rss", "labels",
-                    "metadata"])
+                    "beacons", "metadata"])
     points = number_array(f.raw("points"), source, "points", (None, 2))
     rss = number_array(f.raw("rss"), source, "rss", (len(points), None)) if f.has("rss") else None
+    beacons = None
+    if f.has("beacons"):  # the beacon id of each rss column (as calibration reads the same file)
+        raw = f.sequence("beacons")
+        if rss is None or len(raw) != rss.shape[1] or not all(isinstance(v, str) for v in raw):
+            raise f.error("beacons", f"expected one beacon id per rss column ({0 if rss is None else rss.shape[1]})")
+        beacons = tuple(raw)
     labels = None
     if f.has("labels"):
         raw = f.sequence("labels")
         if len(raw) != len(points) or not all(isinstance(v, str) for v in raw):
             raise f.error("labels", f"expected {len(points)} strings, one per point")
         labels = tuple(raw)
-    return _checked(Survey(points, rss, labels, source))
+    return _checked(Survey(points, rss, labels, source, beacons))
 
 
 @dataclass(frozen=True)
@@ -243,7 +253,8 @@ class FingerprintEstimator(Estimator):
             db = Survey(grid.points, source="model grid")
             self.cell_covariance = grid.cell_covariance
         else:
-            db = survey if isinstance(survey, Survey) else load_survey(survey)
+            # A survey file is in the map frame; a Survey object is already in the plan frame.
+            db = survey if isinstance(survey, Survey) else load_survey(survey).in_plan_frame(scene.plan)
             if scene.profile.kind == "log_distance":
                 db = db.in_layout_order(scene.layout.beacon_ids)
             self.cell_covariance = _spacing_covariance(db.points)

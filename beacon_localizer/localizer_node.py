@@ -387,11 +387,12 @@ class LocalizerNode(Node):
         frame = self.params["frame_id"]
         now_ns = self.get_clock().now().nanoseconds
         done = time.monotonic()
+        plan = stream.pipeline.scene.plan
         for out in outputs:
             sec, nanosec = divmod(out.stamp_ns, 1_000_000_000)
             stamp = Time(sec=int(sec), nanosec=int(nanosec))
-            self.pose_pub.publish(pose_with_covariance(out.position[0], out.position[1], 0.0, out.covariance,
-                                                       stamp, frame))
+            x, y = plan.to_map(out.position)  # estimators work in the plan frame; the pose is in the map frame
+            self.pose_pub.publish(pose_with_covariance(x, y, 0.0, out.covariance, stamp, frame))
         with self.stats.lock:
             s = self.stats
             s.dropped.update(dropped)

@@ -31,6 +31,7 @@ from matplotlib.collections import EllipseCollection, LineCollection, PathCollec
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
+from matplotlib.ticker import FuncFormatter
 
 from beacon_sim.fileio import atomic_write_bytes
 from beacon_sim.floorplan import FloorPlan
@@ -130,6 +131,10 @@ def draw_floorplan(ax: Axes, plan: FloorPlan) -> dict[str, object]:
     ax.set_aspect("equal")
     ax.set_xlabel(f"x [{plan.units}]")
     ax.set_ylabel(f"y [{plan.units}]")
+    if any(plan.origin):  # drawn in the plan frame, labelled in the map frame that poses and layouts use
+        for axis, offset in ((ax.xaxis, plan.origin[0]), (ax.yaxis, plan.origin[1])):
+            axis.set_major_formatter(FuncFormatter(lambda v, _pos, o=offset: f"{v + o:g}"))
+        ax.set_xlabel(f"x [{plan.units}], map frame")
     return {"walls": walls, "obstacles": obstacles}
 
 
@@ -160,7 +165,7 @@ def layout_figure(plan: FloorPlan, layout: Layout | None = None, *, title: str |
     fig, (ax,) = new_figure(size=size, dpi=dpi)
     draw_floorplan(ax, plan)
     if layout is not None:
-        draw_beacons(ax, layout, labels=layout.count <= 40)
+        draw_beacons(ax, layout.in_plan_frame(plan), labels=layout.count <= 40)
     ax.set_title(title or layout_title(plan, layout))
     return fig
 
@@ -229,7 +234,7 @@ def heatmap_figure(plan: FloorPlan, locations: np.ndarray, values: np.ndarray, l
     draw_error_heatmap(ax, plan, locations, values, step=step)
     draw_floorplan(ax, plan)
     if layout is not None:
-        draw_beacons(ax, layout, legend=False)
+        draw_beacons(ax, layout.in_plan_frame(plan), legend=False)
     ax.set_title(title or "RMSE per test location")
     return fig
 
@@ -250,7 +255,7 @@ def face_map_figure(plan: FloorPlan, face_map: FaceMap, layout: Layout | None = 
     draw_face_map(ax, face_map, seed=seed)
     draw_floorplan(ax, plan)
     if layout is not None:
-        draw_beacons(ax, layout, legend=False)
+        draw_beacons(ax, layout.in_plan_frame(plan), legend=False)
     ax.set_title(title or f"{face_map.face_count} faces (mean area {face_map.mean_area:.3g} {plan.units}^2)")
     return fig
 
@@ -346,11 +351,14 @@ def trajectory_figure(plan: FloorPlan, truth: np.ndarray | None,
                       estimates: Mapping[str, tuple[np.ndarray, np.ndarray]], layout: Layout | None = None, *,
                       level: float = 0.95, title: str | None = None, size: tuple[float, float] = PANEL_SIZE,
                       dpi: int = DEFAULT_DPI) -> Figure:
+    """``truth`` and the estimates' positions are in the map frame (as poses are published and recorded)."""
     fig, (ax,) = new_figure(size=size, dpi=dpi)
     draw_floorplan(ax, plan)
     if layout is not None:
-        for collection in draw_beacons(ax, layout, legend=False).values():
+        for collection in draw_beacons(ax, layout.in_plan_frame(plan), legend=False).values():
             collection.set_alpha(0.5)
+    truth = None if truth is None else plan.from_map(truth)
+    estimates = {name: (plan.from_map(position), cov) for name, (position, cov) in estimates.items()}
     draw_trajectory(ax, truth, estimates, level=level)
     ax.set_title(title or f"trajectory, estimates and {100 * level:g} % ellipses")
     return fig
@@ -409,6 +417,7 @@ def residual_maps_figure(plan: FloorPlan, layout: Layout, radio_map, survey_poin
     nx, ny = radio_map.residual_db.shape[1:]
     extent = (x0 - step / 2, x0 + (nx - 0.5) * step, y0 - step / 2, y0 + (ny - 0.5) * step)
     index = {b: i for i, b in enumerate(layout.beacon_ids)}
+    layout = layout.in_plan_frame(plan)
     image = None
     for ax, (k, bid) in zip(axes, enumerate(radio_map.ids)):
         image = ax.imshow(radio_map.residual_db[k].T, origin="lower", extent=extent, cmap="RdBu_r", vmin=-limit,

@@ -13,8 +13,8 @@ Input: a UTF-8 text table, one reading per row::
 * ``beacon``: the id of the beacon heard, as the layout names it (``id`` in the layout, default ``b<i>``); for an
   interference layout the RSS entries are channels, ``ch0`` .. ``ch<C-1>``.
 * ``rssi``: the reading in the profile's units (dBm for log-distance profiles).
-* ``x``, ``y`` (optional, both or neither) and ``z`` (optional, default 0): the receiver's true position in the floor
-  plan's frame at that stamp (ground truth). An empty cell means "not known for this row".
+* ``x``, ``y`` (optional, both or neither) and ``z`` (optional, default 0): the receiver's true position in the map
+  frame (as the layout's beacons) at that stamp (ground truth). An empty cell means "not known for this row".
 
 Columns are found by header name (exact, else case-insensitive) or by 0-based position; a file without a header
 row (``header=False``) is read by position, by default in the order above. The delimiter is a comma, semicolon or

@@ -42,7 +42,7 @@ class Recording:
     values: list[np.ndarray]  # R readings
     layouts: list[tuple[int, str]]  # (bag time, YAML text), in bag-time order
     truth_stamp: np.ndarray | None = None  # (T,) int64
-    truth_position: np.ndarray | None = None  # (T, 2)
+    truth_position: np.ndarray | None = None  # (T, 2) map frame, as recorded
     odometry: list[tuple[int, float, float, float]] = field(default_factory=list)  # (stamp ns, x, y, yaw)
 
 
@@ -135,7 +135,7 @@ class ReplayedPoses:
     method: str
     stamp: np.ndarray  # (N,) int64: header.stamp of the newest reading used
     received: np.ndarray  # (N,) int64: bag time of the message that completed it + compute time per estimate
-    position: np.ndarray  # (N, 2)
+    position: np.ndarray  # (N, 2) map frame
     covariance: np.ndarray  # (N, 2, 2)
     seconds: float = 0.0  # summed wall time of the stream processing
 
@@ -196,7 +196,9 @@ def localize(rec: Recording, scenes: Sequence[Scene], scene_index: np.ndarray,
                 seconds += elapsed
                 if results:
                     per = int(round(elapsed / len(results) * 1e9))
-                    parts.extend((o.stamp_ns, int(o.received) + per, o.position, o.covariance) for o in results)
+                    # Estimators work in the plan frame; a replayed pose, like a published one, is in the map frame.
+                    parts.extend((o.stamp_ns, int(o.received) + per, scene.plan.to_map(o.position), o.covariance)
+                                 for o in results)
                 done += stop - start
                 if progress is not None:
                     progress(done / total, f"{method}: {stop}/{len(rec.values)} readings")

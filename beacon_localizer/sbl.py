@@ -26,7 +26,7 @@ from beacon_sim.scene import Scene
 
 from .base import Estimate, Estimator, group_rows, presence_mask, register
 from .facemap import FaceMap, FaceMapBuilder
-from .grids import PresenceCalibration, check_positive, default_step
+from .grids import PresenceCalibration, box_from_map, check_positive, default_step
 
 SUBSET_CACHE = 128  # face maps of entry subsets kept
 SUBSET_REPEATS = 16  # a subset gets its own face map once it has come this often (a build costs ~10 matches)
@@ -36,14 +36,14 @@ SUBSET_ROWS = 16  # ... or this many readings at once
 @register("sbl")
 class SequenceEstimator(Estimator):
     """Options: ``resolution`` (face-map cell size, floor units; default 1/200 of the longer side), ``box``
-    ([xmin, ymin, xmax, ymax]: ZOOM, map and estimates restricted to it), ``calibration_samples`` (0 = none),
+    ([xmin, ymin, xmax, ymax] in the map frame: ZOOM, map and estimates restricted to it), ``calibration_samples`` (0 = none),
     ``seed``."""
 
     def __init__(self, scene: Scene, *, resolution: float | None = None, box=None, calibration_samples: int = 500,
                  seed: int = 0):
         super().__init__(scene)
         resolution = default_step(scene.plan) / 2 if resolution is None else resolution
-        self.builder = FaceMapBuilder(scene.plan, scene.model, resolution, box)
+        self.builder = FaceMapBuilder(scene.plan, scene.model, resolution, box_from_map(scene.plan, box))
         self.face_map: FaceMap = self.builder.build(scene.beacons)
         self._subsets: OrderedDict[bytes, FaceMap] = OrderedDict()
         self._seen: dict[bytes, int] = {}  # how often each subset came

@@ -57,7 +57,7 @@ def survey_plan_dict(problem: ApecProblem, solution: ApecSolution, points: list[
                         "frequency": region.frequency,
                         "neighbors": [problem.region_names[j] for j in problem.neighbors[i]],
                         "confusion": round(float(confusion[i]), 6),
-                        "points": np.round(points[i], 4).tolist()})
+                        "points": np.round(problem.plan.to_map(points[i]), 4).tolist()})  # map frame
     return {"format": SURVEY_FORMAT, "floorplan": floorplan, "floorplan_hash": problem.plan.content_hash[:16],
             "propagation": propagation, "layout": layout, "fingerprints": int(solution.counts.sum()),
             "expected_loss": round(solution.loss, 6), "regions": regions}
@@ -158,7 +158,7 @@ def plan_apec(request: PlanRequest, progress: Progress) -> PlanResult:
     layout = Layout(positions=problem.sites[solution.routers], channel=np.arange(k),
                     tx_power_db=np.full(k, float(problem.model.tx_power_db)), channels=k,
                     floorplan=request.floorplan_ref, propagation=request.propagation_ref,
-                    floorplan_hash=request.plan.content_hash[:16],
+                    floorplan_hash=request.plan.content_hash[:16], origin=request.plan.origin,
                     metadata={"expected_loss": round(solution.loss, 6), "search": solution.method,
                               "router_sites": solution.routers.tolist(), "fingerprints": solution.counts.tolist(),
                               "survey": "survey.yaml", "cancelled": solution.cancelled})

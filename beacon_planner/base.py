@@ -126,8 +126,8 @@ def run_planner(method: str, request: PlanRequest, progress: Progress | None = N
                           "planner's tables grow with the beacon count)")
     result = planners[method].function(request, progress or NullProgress())
     request.out_dir.mkdir(parents=True, exist_ok=True)
-    layout = result.layout.with_metadata(planner=method, seed=request.seed)
-    layout.validate(request.plan, request.profile).save(request.out_dir / "layout.yaml")
+    layout = result.layout.with_metadata(planner=method, seed=request.seed).validate(request.plan, request.profile)
+    layout.save(request.out_dir / "layout.yaml")  # in the map frame: the plan's origin is added
     result.layout = layout
     result.artifacts = {"layout": request.out_dir / "layout.yaml", **result.artifacts}
     return result

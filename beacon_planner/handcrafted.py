@@ -265,7 +265,7 @@ def min_cochannel_distance(points: np.ndarray, channel: np.ndarray) -> float:
 # ---- planners -------------------------------------------------------------------------------------------------
 def _layout_fields(request: PlanRequest) -> dict:
     return dict(floorplan=request.floorplan_ref, propagation=request.propagation_ref,
-                floorplan_hash=floorplan_hash(request.plan))
+                floorplan_hash=floorplan_hash(request.plan), origin=request.plan.origin)
 
 
 def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:

@@ -226,7 +226,8 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
     power = default_tx_power_db(profile.model)
     layout = Layout(positions=plan.candidates[sites].reshape(-1, 2), channel=chans.astype(int),
                     tx_power_db=np.full(len(sites), power), channels=channels, floorplan=request.floorplan_ref,
-                    propagation=request.propagation_ref, floorplan_hash=floorplan_hash(plan), model="model.pt")
+                    propagation=request.propagation_ref, floorplan_hash=floorplan_hash(plan), model="model.pt",
+                    origin=plan.origin)
     scene = Scene(plan, profile, layout)
     trained = finish_model(trainer.layout_network(), scene, config, training_record(config, trainer))
     artifacts = _write_artifacts(out, trainer, trained, scene)

@@ -98,7 +98,8 @@ def layout_from_cells(plan: FloorPlan, cells: np.ndarray, channels: int, *, sour
         keep.append((sites[ix, iy], ch))
     rows = np.array(keep, dtype=int).reshape(-1, 2)
     return Layout(positions=plan.candidates[rows[:, 0]], channel=rows[:, 1],
-                  tx_power_db=np.full(len(rows), float(tx_power_db)), channels=channels, **layout_fields)
+                  tx_power_db=np.full(len(rows), float(tx_power_db)), channels=channels,
+                  **{"origin": plan.origin, **layout_fields})
 
 
 def cells_from_layout(plan: FloorPlan, layout: Layout) -> np.ndarray:

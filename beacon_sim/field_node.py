@@ -193,8 +193,8 @@ class FieldNode(Node):
             if self.latest_pose is None:
                 self.warn("no_pose", f"no pose received on {self.params['pose_topic']} yet")
                 return
-            pose = (self.latest_pose.x, self.latest_pose.y, self.latest_pose.yaw)
-            tick = self.sim.tick(t, pose)
+            x, y = self.sim.scene.plan.from_map((self.latest_pose.x, self.latest_pose.y))
+            tick = self.sim.tick(t, (x, y, self.latest_pose.yaw))
         else:
             tick = self.sim.tick(t)
         p = self.params
@@ -207,8 +207,8 @@ class FieldNode(Node):
             key = stamp.sec * 1_000_000_000 + stamp.nanosec
             if key not in truth_stamps:
                 truth_stamps.add(key)
-                self.truth_pub.publish(pose_stamped(scan.position[0], scan.position[1], scan.yaw, stamp,
-                                                    p["frame_id"]))
+                x, y = self.sim.scene.plan.to_map(scan.position[:2])
+                self.truth_pub.publish(pose_stamped(x, y, scan.yaw, stamp, p["frame_id"]))
         if self.odom_pub is not None:
             twist_var = (self.sim.odom_noise ** 2,) * 3
             self.odom_pub.publish(odometry_msg(*tick.odom_pose, tick.twist, now.to_msg(), p["odom_frame"],

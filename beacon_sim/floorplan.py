@@ -26,9 +26,12 @@ Two on-disk formats are read:
 A wall's *attenuation* is its weight in "standard walls": the propagation profile turns the summed weight along a path
 into a loss (beta^weight for ``interference``, ``wall_loss_db * weight`` for ``log_distance``).
 
-Frames: all plan coordinates (walls, obstacles, candidates, layouts, published poses) are in the plan frame, whose
-corner is (0, 0). ``origin`` only records where that corner sits in the ROS ``map`` frame (a Nav2 map's
-``origin[0:2]``); the ``map`` OccupancyGrid carries it as ``info.origin``. It is not part of :attr:`content_hash`.
+Frames: the plan's own geometry (extent, walls, obstacles, candidates, regions) is in the *plan frame*, whose corner
+is (0, 0); ``origin`` is where that corner sits in the ROS ``map`` frame (a Nav2 map's ``origin[0:2]``). Everything a
+user gives or gets besides the plan itself is in the map frame: layouts (files and topic), surveys, readings CSVs,
+bags, published poses, ground truth and markers, ``/initialpose``. Each of them converts once, where it enters or
+leaves (:meth:`FloorPlan.to_map` / :meth:`FloorPlan.from_map`); the algorithms work in the plan frame. The ``map``
+OccupancyGrid carries the origin as ``info.origin``. It is not part of :attr:`content_hash`.
 """
 from __future__ import annotations
 
@@ -130,6 +133,22 @@ class FloorPlan:
             floor = floor.difference(shapely.union_all([shapely.Polygon(o.polygon) for o in self.obstacles]))
         shapely.prepare(floor)
         return floor
+
+    # ---- frames ---------------------------------------------------------------------------------------------------
+    def to_map(self, points) -> np.ndarray:
+        """Plan-frame points (..., 2) in the ROS ``map`` frame: p_map = p_plan + origin."""
+        return np.asarray(points, dtype=float) + np.asarray(self.origin, dtype=float)
+
+    def from_map(self, points) -> np.ndarray:
+        """Map-frame points (..., 2) in the plan frame: p_plan = p_map - origin."""
+        return np.asarray(points, dtype=float) - np.asarray(self.origin, dtype=float)
+
+    def extent_text(self) -> str:
+        """The extent as a user sees it: ``30 x 20 extent``, or ``extent [-10, 20] x [-5, 15] (map frame)``."""
+        if not any(self.origin):
+            return f"{self.width:g} x {self.height:g} extent"
+        (x0, y0), (x1, y1) = self.to_map((0.0, 0.0)), self.to_map((self.width, self.height))
+        return f"extent [{x0:g}, {x1:g}] x [{y0:g}, {y1:g}] (map frame)"
 
     @property
     def free_area(self) -> float:

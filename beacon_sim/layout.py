@@ -13,6 +13,11 @@ YAML format::
     model: model.pt              # optional trained inference network (relative to this file)
     metadata: {planner: grid}    # optional: who made it, objective value, ...
 
+Frames: ``x`` / ``y`` are in the ROS ``map`` frame, as a user reads them off their map (RViz, a survey). A floor
+plan's geometry is relative to its own corner, which sits at the plan's ``origin`` in the map frame ([0, 0] for the
+shipped plans; a Nav2 map's origin for an imported one): :meth:`Layout.validate` brings the positions into the plan
+frame, and writing a layout brings them back, so the file and the ``layout`` topic always carry map coordinates.
+
 A beacon's ``id`` names its entry in RSS messages (log-distance profiles; default ``b<i>``, its place in the list).
 A beacon with a height ``z`` (floor units above the floor) is at the slant distance sqrt(r^2 + (z - receiver_z)^2)
 from a receiver at the profile's ``receiver_z``; one without ``z`` is taken at the receiver's height (the plan
@@ -52,6 +57,10 @@ class Layout:
     source: str = ""
     ids: tuple[str, ...] = ()  # one per beacon; empty: the defaults b0, b1, ...
     heights: np.ndarray | None = None  # (N,) heights above the floor, NaN where unset; None: none set
+    # Map-frame position of the (0, 0) of ``positions``: (0, 0) for a layout read from a file or message (map
+    # coordinates), the plan's origin once validated against it; None for a layout made in the frame of the plan it
+    # will be validated against (every planner's).
+    origin: tuple[float, float] | None = None
 
     @property
     def count(self) -> int:
@@ -89,7 +98,23 @@ class Layout:
         p = Path(self.model)
         return p if p.is_absolute() or not self.source else Path(self.source).parent / p
 
+    def in_plan_frame(self, plan: FloorPlan) -> "Layout":
+        """The layout with its positions in ``plan``'s frame: p_plan = p + origin_layout - origin_plan."""
+        origin = tuple(float(v) for v in plan.origin)
+        if self.origin is None:
+            return replace(self, origin=origin)
+        if tuple(self.origin) == origin:
+            return self
+        shift = np.asarray(self.origin, float) - np.asarray(origin, float)
+        return replace(self, positions=np.asarray(self.positions, float) + shift, origin=origin)
+
+    def map_positions(self) -> np.ndarray:
+        """Positions in the ``map`` frame (what files and the ``layout`` topic carry)."""
+        return np.asarray(self.positions, float) + np.asarray(self.origin or (0.0, 0.0), float)
+
     def validate(self, plan: FloorPlan, profile: Profile | None = None) -> "Layout":
+        """Checks against the floor plan (and profile); returns the layout in the plan's frame (use the result)."""
+        self = self.in_plan_frame(plan)
         src = self.source or "layout"
         if self.floorplan_hash and self.floorplan_hash != plan.content_hash[:len(self.floorplan_hash)]:
             raise ConfigError(src, "floorplan_hash",
@@ -101,9 +126,9 @@ class Layout:
             if not 0 <= c < self.channels:
                 raise ConfigError(src, f"beacons[{i}].channel", f"channel {c} is outside 0..{self.channels - 1}")
             if not (-1e-9 <= x <= plan.width + 1e-9 and -1e-9 <= y <= plan.height + 1e-9):
+                mx, my = plan.to_map((x, y))
                 raise ConfigError(src, f"beacons[{i}]",
-                                  f"position ({x:g}, {y:g}) is outside the {plan.width:g} x {plan.height:g} extent of "
-                                  f"{plan.name}")
+                                  f"position ({mx:g}, {my:g}) is outside {plan.name}'s {plan.extent_text()}")
         check_ids(self.beacon_ids, self.count, src)
         if profile is not None and profile.kind == "interference" and self.channels != profile.model.channels:
             raise ConfigError(src, "channels",
@@ -121,7 +146,7 @@ class Layout:
             out["floorplan_hash"] = self.floorplan_hash
         out["channels"] = int(self.channels)
         beacons = []
-        for i, ((x, y), c, p) in enumerate(zip(self.positions, self.channel, self.tx_power_db)):
+        for i, ((x, y), c, p) in enumerate(zip(self.map_positions(), self.channel, self.tx_power_db)):
             item = {"id": self.ids[i]} if self.ids else {}
             item.update({"x": round(float(x), 6), "y": round(float(y), 6)})
             if self.heights is not None and np.isfinite(self.heights[i]):
@@ -178,7 +203,7 @@ def layout_from_dict(data: object, source: str) -> Layout:
                   tx_power_db=np.array(power, float), channels=channels, floorplan=f.string("floorplan", ""),
                   propagation=f.string("propagation", ""), floorplan_hash=f.string("floorplan_hash", None),
                   model=f.string("model", None), metadata=meta, source=source, ids=given_ids,
-                  heights=z if np.isfinite(z).any() else None)
+                  heights=z if np.isfinite(z).any() else None, origin=(0.0, 0.0))
 
 
 MAX_HEIGHT = 1000.0  # floor units: a beacon height above this is a typo, not a building

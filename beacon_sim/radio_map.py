@@ -12,7 +12,8 @@ interpolation (cells beyond the grid read the nearest edge value; the calibratio
 survey). A beacon whose id the map does not know (a beacon added by a planner) gets the profile's plain model.
 
 File (``.npz``, read with ``allow_pickle=False``): ``ids`` (K,) str, ``offset_db`` (K,), ``eta`` (K,),
-``origin`` (2,) the floor position of cell (0, 0)'s centre, ``step`` () the cell size, ``residual_db`` (K, NX, NY).
+``origin`` (2,) the plan-frame position of cell (0, 0)'s centre (relative to the floor plan's corner, like its
+walls), ``step`` () the cell size, ``residual_db`` (K, NX, NY).
 """
 from __future__ import annotations
 

@@ -170,8 +170,8 @@ def pose_from_msg(msg: Odometry | PoseStamped | PoseWithCovarianceStamped) -> Pl
 
 def occupancy_grid(plan: FloorPlan, resolution: float, stamp: Time, frame_id: str) -> OccupancyGrid:
     """:func:`occupancy_cells` as an OccupancyGrid. ``info.origin`` is ``plan.origin``: the map-frame position of the
-    plan's (0, 0) corner (a Nav2 map's origin, [0, 0] for the shipped plans). Poses, markers and layouts stay in plan
-    coordinates (cell (0, 0)'s corner = (0, 0)); a consumer in the map frame adds ``plan.origin``."""
+    plan's (0, 0) corner (a Nav2 map's origin, [0, 0] for the shipped plans), so the grid, the markers and every pose
+    agree in the map frame."""
     cells = occupancy_cells(plan, resolution)
     msg = OccupancyGrid(header=Header(stamp=stamp, frame_id=frame_id))
     msg.info.map_load_time = stamp
@@ -202,7 +202,8 @@ def scene_markers(plan: FloorPlan, layout: Layout | None, stamp: Time, frame_id:
     out = [Marker(header=header, action=Marker.DELETEALL)]
 
     def lines(ns: str, segments: np.ndarray, color: ColorRGBA) -> Marker:
-        m = Marker(header=header, ns=ns, id=0, type=Marker.LINE_LIST, action=Marker.ADD, pose=make_pose(0, 0),
+        # Plan-frame points; the marker's pose puts the plan's corner at its map-frame origin.
+        m = Marker(header=header, ns=ns, id=0, type=Marker.LINE_LIST, action=Marker.ADD, pose=make_pose(*plan.origin),
                    color=color, scale=Vector3(x=0.004 * size, y=0.0, z=0.0))
         m.points = [Point(x=float(x), y=float(y), z=0.0) for x, y in segments.reshape(-1, 2)]
         return m
@@ -214,7 +215,8 @@ def scene_markers(plan: FloorPlan, layout: Layout | None, stamp: Time, frame_id:
     if layout is not None:
         diameters = beacon_marker_size(plan, layout.tx_power_db)
         ids = layout.beacon_ids
-        for i, ((x, y), ch, d) in enumerate(zip(layout.positions, layout.channel, diameters)):
+        at = plan.to_map(layout.in_plan_frame(plan).positions)
+        for i, ((x, y), ch, d) in enumerate(zip(at, layout.channel, diameters)):
             out.append(Marker(header=header, ns="beacons", id=i, type=Marker.SPHERE, action=Marker.ADD,
                               pose=make_pose(x, y), scale=Vector3(x=float(d), y=float(d), z=float(d)),
                               color=channel_color(int(ch), 0.9)))

@@ -40,6 +40,10 @@ class Scene:
     profile: Profile
     layout: Layout | None = None
 
+    def __post_init__(self):
+        if self.layout is not None:  # a scene works in its plan's frame, whatever frame its layout came in
+            object.__setattr__(self, "layout", self.layout.in_plan_frame(self.plan))
+
     @property
     def model(self):
         return self.profile.model
@@ -98,7 +102,7 @@ def load_scene(floorplan: str | Path | None = None, propagation: str | Path | No
     if receiver_z is not None:
         prof = with_receiver_z(prof, receiver_z)
     if lay is not None:
-        lay.validate(plan, prof)
+        lay = lay.validate(plan, prof)
     return Scene(plan, prof, lay)
 
 
@@ -142,4 +146,5 @@ def default_layout(plan: FloorPlan, profile: Profile, target: int | None = None)
     power = default_tx_power_db(profile.model)
     return Layout(positions=sites, channel=channel, tx_power_db=np.full(len(sites), power), channels=channels,
                   floorplan=plan.source or plan.name, propagation=profile.source or profile.name,
-                  floorplan_hash=plan.content_hash[:16], metadata={"planner": "default_grid", "grid": [gx, gy]})
+                  floorplan_hash=plan.content_hash[:16], metadata={"planner": "default_grid", "grid": [gx, gy]},
+                  origin=plan.origin)

@@ -101,7 +101,7 @@ def run_stream(scene, method: str, walk: dict, args, model_path: str = "") -> tu
         busy += time.perf_counter() - start
         for o in out:
             stamps.append(o.stamp_ns * 1e-9)
-            positions.append(o.position)
+            positions.append(scene.plan.to_map(o.position))  # the walk's truth is in the map frame
     n = max(len(stamps), 1)
     return np.array(stamps), np.array(positions).reshape(-1, 2), 1e3 * busy / n
 
@@ -124,7 +124,7 @@ def strongest(scene, walk: dict, window: float) -> tuple[np.ndarray, np.ndarray,
         latest[i], seen[i] = v, s
         live = np.where(seen >= s - window, latest, -np.inf)
         stamps.append(s)
-        positions.append(layout.positions[int(np.argmax(live))])
+        positions.append(scene.plan.to_map(layout.positions[int(np.argmax(live))]))
     ms = 1e3 * (time.perf_counter() - start) / max(len(stamps), 1)
     return np.array(stamps), np.array(positions), ms
 
@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     plan = find_floorplan(plan_path)
     layout = load_layout(layout_path)
     start = time.perf_counter()
-    observations = load_survey_observations(survey_path, layout)
+    observations = load_survey_observations(survey_path, layout, plan)
     calibration = calibrate(plan, layout, find_profile("log_distance"), observations,
                             CalibrationConfig(residual_maps=not args.no_residual_maps,
                                               per_beacon_eta=args.per_beacon_eta))
@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             wanted = [m for m in wanted if not m.startswith("net")]
 
-    centroid = np.array(plan.free_space.centroid.coords[0])
+    centroid = plan.to_map(plan.free_space.centroid.coords[0])
     walks = {p.stem: read_walk(p) for p in sorted((work / "walks").glob("*.csv"))}
     errors: dict[str, list[np.ndarray]] = {}
     rows = []

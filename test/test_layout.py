@@ -80,15 +80,18 @@ def test_hard_tensors(layout):
 
 
 def test_validate_accepts_a_matching_plan_and_profile(layout, office):
-    assert layout.validate(office, find_profile("nbp_metric")) is layout
+    def same(checked, original):  # the office's origin is (0, 0): validating moves nothing
+        return np.array_equal(checked.positions, original.positions) and checked.origin == (0.0, 0.0)
+
+    assert same(layout.validate(office, find_profile("nbp_metric")), layout)
     unhashed = replace(layout, floorplan_hash=None)
-    assert unhashed.validate(office) is unhashed  # no hash: nothing to compare
+    assert same(unhashed.validate(office), unhashed)  # no hash: nothing to compare
     three = replace(layout, channels=3, channel=np.array([0, 1, 2]))
-    assert three.validate(office, find_profile("log_distance")) is three  # log-distance: no channel count to match
+    assert same(three.validate(office, find_profile("log_distance")), three)  # log-distance: no channel count
 
 
 @pytest.mark.parametrize("change, field, words", [
-    ({"positions": np.array([[1.5, 2.0], [30.5, 9.5], [29.0, 19.0]])}, "beacons[1]", "outside the 30 x 20 extent"),
+    ({"positions": np.array([[1.5, 2.0], [30.5, 9.5], [29.0, 19.0]])}, "beacons[1]", "outside office's 30 x 20 extent"),
     ({"positions": np.array([[1.5, 2.0], [10.0, -0.1], [29.0, 19.0]])}, "beacons[1]", "outside"),
     ({"positions": np.array([[1.5, np.nan], [10.0, 9.5], [29.0, 19.0]])}, "beacons[0]", "finite"),
     ({"tx_power_db": np.array([0.0, np.inf, 0.0])}, "beacons[1]", "finite"),

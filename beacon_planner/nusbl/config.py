@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from beacon_localizer.grids import Box, check_box
+from beacon_localizer.grids import Box, box_from_map
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import read_yaml
 from beacon_sim.floorplan import FloorPlan
@@ -194,7 +194,7 @@ def _is_box(value) -> bool:
 
 def _zone_box(plan: FloorPlan, box, source: str, field: str | None) -> Box:
     try:
-        return check_box(plan, [float(v) for v in box])
+        return box_from_map(plan, [float(v) for v in box])  # a user's box: map frame
     except ConfigError as exc:
         raise ConfigError(source, field, exc.message) from None
 
@@ -243,8 +243,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="max-area (largest SBL face) or mean-error (Monte Carlo SBL error under the profile's "
                              f"fading) (default {d.objective})")
     parser.add_argument("--zoom", nargs="+", action="append", metavar=("X0|FILE", "Y0 X1 Y1"),
-                        help="ZOOM zone: re-optimise the powers for Max-Area inside this box (repeatable), or a "
-                             "zones YAML file (zones: [[x0, y0, x1, y1], ...] or zones: {grid: [nx, ny]})")
+                        help="ZOOM zone: re-optimise the powers for Max-Area inside this map-frame box (repeatable), "
+                             "or a zones YAML file (zones: [[x0, y0, x1, y1], ...] or zones: {grid: [nx, ny]})")
     parser.add_argument("--power-min", type=float, metavar="DB", help="lowest transmit power (default: the "
                                                                       "profile's tx_power_bounds_db)")
     parser.add_argument("--power-max", type=float, metavar="DB", help="highest transmit power (default: the "

@@ -43,7 +43,7 @@ def start_state(request: PlanRequest, config: NusblConfig) -> BeaconState:
         # Cells up to 2:1 so that N = 8 gives the 2 x 4 lattice rather than 3 x 3 less one.
         return BeaconState(regular_grid(plan, n, max_cell_aspect=2.0), np.full(n, equal))
     layout = find_layout(config.topology, source="--topology")
-    layout.validate(plan)
+    layout = layout.validate(plan)
     n = layout.count
     if request.beacons is not None and request.beacons != n:
         raise ConfigError("--beacons", None, f"--topology {config.topology} has {n} beacons, not {request.beacons}")
@@ -203,7 +203,8 @@ def plan_nusbl(request: PlanRequest, progress: Progress) -> PlanResult:
         zres = optimise(plan, model, best, zone_config, optimize="power", objective=objective,
                         rng=np.random.default_rng(seeds[1 + z]), report=reporter(1 + z, f"zone {zone.name}"),
                         polish_report=polish_reporter(1 + z, f"zone {zone.name}"))
-        zones.append({"name": zone.name, "box": [float(v) for v in zone.box],
+        (x0, y0), (x1, y1) = plan.to_map(zone.box[:2]), plan.to_map(zone.box[2:])
+        zones.append({"name": zone.name, "box": [float(v) for v in (x0, y0, x1, y1)],  # map frame, as given
                       "tx_power_db": [_round(p) for p in zres.state.power_db],
                       "max_area": _round(objective.face_map(zres.state).max_area),
                       "start_max_area": _round(objective.face_map(best).max_area)})
@@ -214,7 +215,7 @@ def plan_nusbl(request: PlanRequest, progress: Progress) -> PlanResult:
     n = best.count
     layout = Layout(positions=best.positions.copy(), channel=np.arange(n), tx_power_db=best.power_db.copy(),
                     channels=n, floorplan=request.floorplan_ref, propagation=request.propagation_ref,
-                    floorplan_hash=floorplan_hash(plan), metadata=metadata)
+                    floorplan_hash=floorplan_hash(plan), metadata=metadata, origin=plan.origin)
     progress(1.0, "done", max_area=metadata["max_area"], faces=faces.face_count)
     summary = {k: metadata[k] for k in ("max_area", "max_area_check", "polish_max_area", "start_max_area",
                                         "face_count", "mean_area", "evaluations") if k in metadata}
