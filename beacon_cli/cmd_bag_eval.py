@@ -1,4 +1,5 @@
-"""``beacon bag-eval BAG``: localization accuracy of every pose topic in a recorded bag.
+"""
+``beacon bag-eval BAG``: localization accuracy of every pose topic in a recorded bag.
 
 Each ``geometry_msgs/PoseWithCovarianceStamped`` pose is paired with the ground truth (``geometry_msgs/PoseStamped``
 on ``ground_truth``) of the measurement it came from by exact ``header.stamp``; the RSS message with that stamp
@@ -20,7 +21,7 @@ from beacon_sim.fileio import plain_data
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("bag-eval", help="accuracy, calibration and latency of the poses in a bag",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("bag", help="rosbag2 directory (or a single .mcap / .db3 file)")
     p.add_argument("--json", action="store_true", help="print one JSON object keyed by pose topic")
     p.add_argument("--thresholds", type=float, nargs="+", default=list(DEFAULT_THRESHOLDS), metavar="D",

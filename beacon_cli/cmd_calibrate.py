@@ -1,4 +1,5 @@
-"""``beacon calibrate --layout L [--floorplan F] (--survey S | --bag B) --out profile.yaml``: fit the log-distance
+"""
+``beacon calibrate --layout L [--floorplan F] (--survey S | --bag B) --out profile.yaml``: fit the log-distance
 model to a survey.
 
 Maximum likelihood in torch (per-beacon reference power, path-loss exponent shared or per beacon, shadowing sigma,
@@ -22,7 +23,7 @@ from .common import add_propagation_argument, load_layout_arg, non_negative_floa
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("calibrate", help="fit the log-distance model and residual maps to a survey",
-                                   description=__doc__.split("\n\n")[0])
+                                   description=__doc__.strip().split("\n\n")[0])
     parser.add_argument("--layout", required=True, metavar="LAYOUT",
                         help="the installed beacons (ids as in the survey)")
     parser.add_argument("--floorplan", default=None, metavar="F",

@@ -1,4 +1,5 @@
-"""``beacon compare --floorplan F --layouts L1 L2 ... --methods M1 M2 ...``: layouts x localizers side by side.
+"""
+``beacon compare --floorplan F --layouts L1 L2 ... --methods M1 M2 ...``: layouts x localizers side by side.
 
 Every cell (layout, method) is a ``beacon evaluate`` Monte Carlo run on the same test locations and the same seed:
 RMSE, worst-case RMSE, failure rates, 95 % ellipse coverage, beacon count and batched latency per estimate. Prints a
@@ -28,7 +29,7 @@ from .common import (ProgressBar, add_localizer_options, add_monte_carlo_argumen
 def register(subparsers) -> None:
     methods = sorted(load_estimators())
     p = subparsers.add_parser("compare", help="side-by-side accuracy of several layouts x localizers",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--floorplan", required=True, metavar="F", help="floor plan shared by the layouts")
     p.add_argument("--scale", type=positive_float, default=None,
                    help="multiplier for NBP text map coordinates (default: the layouts', else 0.001)")
@@ -151,7 +152,7 @@ def markdown(summary: dict, *, figures: dict | None = None) -> str:
 
 
 def report_figures(scenes: dict[str, Scene], cells: list[Cell], thresholds) -> dict[str, tuple[str, object]]:
-    """name -> (caption, figure factory): error CDF of all cells, each layout, each cell's heat map."""
+    """Name -> (caption, figure factory): error CDF of all cells, each layout, each cell's heat map."""
     from beacon_localizer import plots
 
     plan = next(iter(scenes.values())).plan

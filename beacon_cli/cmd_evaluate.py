@@ -1,4 +1,5 @@
-"""``beacon evaluate --layout L --method M``: Monte Carlo accuracy of a localizer on the layout's own model.
+"""
+``beacon evaluate --layout L --method M``: Monte Carlo accuracy of a localizer on the layout's own model.
 
 N test locations uniform over the free space (``--locations``, default 2000) x S noisy readings each (``--samples``,
 default 20), estimated in batches. Reports Schaff et al.'s metrics: RMSE over all samples, worst-case RMSE
@@ -33,7 +34,7 @@ from .common import (ProgressBar, add_localizer_options, add_monte_carlo_argumen
 def register(subparsers) -> None:
     methods = sorted(load_estimators())
     p = subparsers.add_parser("evaluate", help="Monte Carlo accuracy and latency of a localizer for a layout",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--layout", required=True, metavar="L", help="layout file (or shipped name)")
     p.add_argument("--method", required=True, choices=methods, metavar="M", help=f"localizer ({', '.join(methods)})")
     p.add_argument("--floorplan", default=None, metavar="F", help="floor plan (default: the layout's reference)")

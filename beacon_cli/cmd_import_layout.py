@@ -1,4 +1,5 @@
-"""``beacon import-layout FILE --floorplan F --out layout.yaml``: an ``ix iy channel`` text layout as a layout file.
+"""
+``beacon import-layout FILE --floorplan F --out layout.yaml``: an ``ix iy channel`` text layout as a layout file.
 
 The cells index the floor plan's candidate grid (see :mod:`beacon_planner.nbp_text`); the channel count defaults to
 the propagation profile's. A bad line is reported with the file and line number.
@@ -18,7 +19,7 @@ from .common import (add_floorplan_arguments, add_propagation_argument, load_pla
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("import-layout", help="convert an 'ix iy channel' text layout into a layout file",
-                                   description=__doc__.split("\n\n")[0])
+                                   description=__doc__.strip().split("\n\n")[0])
     parser.add_argument("file", metavar="FILE", help="text layout, one 'ix iy channel' line per beacon")
     add_floorplan_arguments(parser)
     add_propagation_argument(parser)

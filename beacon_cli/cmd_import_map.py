@@ -1,4 +1,5 @@
-"""``beacon import-map MAP.yaml --out floor.yaml``: a Nav2 map_server map (YAML + PGM/PNG) as a floor plan.
+"""
+``beacon import-map MAP.yaml --out floor.yaml``: a Nav2 map_server map (YAML + PGM/PNG) as a floor plan.
 
 Occupied cells become obstacle polygons (simplified, specks dropped), unknown cells non-free space without loss, and
 candidate sites fill the free cells at a spacing; see :mod:`beacon_sim.occupancy` for the rules. Every command and
@@ -19,7 +20,7 @@ from .common import non_negative_float, positive_float, print_json
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("import-map", help="convert a Nav2 map (YAML + PGM/PNG) into a floor plan YAML",
-                                   description=__doc__.split("\n\n")[0])
+                                   description=__doc__.strip().split("\n\n")[0])
     parser.add_argument("map", metavar="MAP", help="map_server YAML (image, resolution, origin, thresholds, ...)")
     parser.add_argument("--out", required=True, metavar="FLOOR", help="floor plan file to write (YAML)")
     parser.add_argument("--simplify", type=non_negative_float, default=None, metavar="M",

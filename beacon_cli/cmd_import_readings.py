@@ -1,4 +1,5 @@
-"""``beacon import-readings FILE.csv --layout L --out BAG``: a CSV of RSS readings as a rosbag2 recording.
+"""
+``beacon import-readings FILE.csv --layout L --out BAG``: a CSV of RSS readings as a rosbag2 recording.
 
 One reading per row: ``stamp, beacon, rssi[, x, y[, z]]`` (header names, or 0-based positions with --no-header or
 the --*-column options). The bag has what the recorder would have recorded from a live run: per-beacon RSS
@@ -33,7 +34,7 @@ def delimiter(text: str) -> str | None:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("import-readings", help="convert a CSV of RSS readings into a bag for replay / bag-eval",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", metavar="FILE", help="CSV (UTF-8): one reading per row")
     p.add_argument("--layout", required=True, metavar="L", help="layout the readings were taken with (file or "
                                                                 "shipped name); written into the bag")

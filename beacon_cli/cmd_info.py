@@ -1,4 +1,5 @@
-"""``beacon info FILE [--json]``: validate a floor plan, layout, propagation profile or ``ix iy channel`` layout text
+"""
+``beacon info FILE [--json]``: validate a floor plan, layout, propagation profile or ``ix iy channel`` layout text
 and print a summary.
 
 What FILE is comes from its content: YAML with ``extent`` is a floor plan, with ``beacons`` (or the layout
@@ -29,7 +30,7 @@ from .common import format_value, positive_float, print_json
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("info", help="validate and summarise a floor plan, layout or propagation profile",
-                                   description=__doc__.split("\n\n")[0])
+                                   description=__doc__.strip().split("\n\n")[0])
     parser.add_argument("file", metavar="FILE", help="a file or a shipped name (office, nbp_paper, ...)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--scale", type=positive_float, default=None,
@@ -38,8 +39,10 @@ def register(subparsers) -> None:
 
 
 def describe(path: Path, *, scale: float | None = None) -> dict:
-    """Load and validate ``path``; a JSON-ready summary with ``type`` = floorplan, layout, propagation or
-    nbp_layout."""
+    """
+    Load and validate ``path``; a JSON-ready summary with ``type`` = floorplan, layout, propagation or
+    nbp_layout.
+    """
     source = str(path)
     if path.suffix.lower() not in (".yaml", ".yml"):
         return _describe_text(path, scale)

@@ -1,4 +1,5 @@
-"""``beacon plan --method M --floorplan F [--propagation P] [--beacons N] [--channels C] [--seed S] --out DIR``.
+"""
+``beacon plan --method M --floorplan F [--propagation P] [--beacons N] [--channels C] [--seed S] --out DIR``.
 
 The parser is built from the planner registry (:mod:`beacon_planner.base`): the common flags above, then each
 method's own flags (``add_arguments``) in a group of their own. A flag only has to be given for the method that owns
@@ -37,7 +38,8 @@ class MethodOptions:
 
 
 class _MethodArguments:
-    """What a method's ``add_arguments`` sees: ``add_argument`` like a parser, recording the method's defaults.
+    """
+    What a method's ``add_arguments`` sees: ``add_argument`` like a parser, recording the method's defaults.
 
     Each flag is added to the real parser once with ``default=SUPPRESS``, so after parsing an attribute exists only if
     the user gave the flag; the method's own default is filled in by :func:`method_options`.

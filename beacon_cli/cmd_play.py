@@ -1,4 +1,5 @@
-"""``beacon play BAG``: republish a recorded bag into the live ROS graph with its original timing.
+"""
+``beacon play BAG``: republish a recorded bag into the live ROS graph with its original timing.
 
 Messages are published as recorded (raw CDR) at ``bag time / rate``; each topic is offered the QoS its recording
 publishers offered (reliability and durability; rosbag2's rule: when the recorded offers disagree, the default
@@ -22,7 +23,7 @@ REPLAY_DEPTH = 10
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("play", help="republish a bag into the live ROS graph (optionally with /clock)",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("bag", help="rosbag2 directory (or a single .mcap / .db3 file)")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default: %(default)s)")
     p.add_argument("--clock", type=float, nargs="?", const=40.0, default=None, metavar="HZ",
@@ -39,9 +40,11 @@ def register(subparsers) -> None:
 
 
 def replay_policies(offers) -> tuple[int, int, int | None]:
-    """(reliability, durability, finite deadline ns or None) to offer for a topic recorded with ``offers``
+    """
+    (reliability, durability, finite deadline ns or None) to offer for a topic recorded with ``offers``
     (rosbags Qos). Mirrors rosbag2's adapt_offer_to_recorded_offers: use the recorded offer when all offers agree
-    on the compatibility-relevant policies, else the default reliable / volatile offer."""
+    on the compatibility-relevant policies, else the default reliable / volatile offer.
+    """
     reliable, volatile = 1, 2  # rmw enum values
     keys = {(o.reliability.value, o.durability.value, qos_duration_ns(o.deadline)) for o in offers}
     if len(keys) != 1:

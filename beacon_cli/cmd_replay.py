@@ -1,4 +1,5 @@
-"""``beacon replay BAG --method M [M ...]``: run localizers offline over the RSS recorded in a bag.
+"""
+``beacon replay BAG --method M [M ...]``: run localizers offline over the RSS recorded in a bag.
 
 The ``sensor_msgs/JointState`` messages on ``--rss-topic`` are localized by each method exactly as
 ``localizer_node`` would (faster than real time, :mod:`beacon_localizer.replay`): named partial readings, bad
@@ -60,7 +61,7 @@ STREAM_QOS = make_qos(history=1, depth=10, reliability=1, durability=2, deadline
 def register(subparsers) -> None:
     methods = sorted(load_estimators())
     p = subparsers.add_parser("replay", help="run localizers offline over a bag's RSS; write poses to a bag or CSV",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("bag", metavar="BAG", help="rosbag2 directory (or a single .mcap / .db3 file)")
     p.add_argument("--method", nargs="+", default=["bayes"], choices=methods, metavar="M",
                    help=f"localizers ({', '.join(methods)}; default bayes)")
@@ -121,8 +122,10 @@ def _pose_stream(poses: ReplayedPoses, topic: str, frame_id: str) -> Iterator[tu
 
 def write_bag(bag: BagReader, out: Path, poses: dict[str, ReplayedPoses], *, storage: str = "mcap",
               frame_id: str = "map") -> Path:
-    """Copy every topic of ``bag`` and add one pose topic per method, merged in bag-time order, as the new bag
-    ``out``. Built in a hidden folder next to ``out`` and renamed into place: no partial bag on failure."""
+    """
+    Copy every topic of ``bag`` and add one pose topic per method, merged in bag-time order, as the new bag
+    ``out``. Built in a hidden folder next to ``out`` and renamed into place: no partial bag on failure.
+    """
     if out.exists():
         raise ConfigError("--out", None, f"{out} exists already; replay never overwrites (pick a new name)")
     topics = {p.method: "/" + p.topic for p in poses.values()}

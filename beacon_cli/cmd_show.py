@@ -1,4 +1,5 @@
-"""``beacon show FILE``: a PNG of a floor plan or a layout, optionally with an error heat map and the SBL face map.
+"""
+``beacon show FILE``: a PNG of a floor plan or a layout, optionally with an error heat map and the SBL face map.
 
 FILE is a floor plan (YAML, NBP text map or shipped name) or a layout (YAML). A floor plan is drawn with the layout
 given by ``--layout`` if any; a layout with the floor plan it refers to (or ``--floorplan``). ``--heatmap`` adds a
@@ -31,7 +32,7 @@ HEATMAP_SAMPLES = 10
 def register(subparsers) -> None:
     methods = sorted(load_estimators())
     p = subparsers.add_parser("show", help="draw a floor plan / layout (+ error heat map, + face map) as a PNG",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", metavar="FILE", help="floor plan or layout (file or shipped name)")
     p.add_argument("--layout", default=None, metavar="L", help="layout to draw on the floor plan FILE")
     p.add_argument("--floorplan", default=None, metavar="F",

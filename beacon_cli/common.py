@@ -134,7 +134,8 @@ def format_duration(seconds: float) -> str:
 
 # ---- progress ----------------------------------------------------------------------------------------------------
 class ProgressBar:
-    """A :class:`beacon_planner.base.Progress` for the terminal.
+    """
+    A :class:`beacon_planner.base.Progress` for the terminal.
 
     ``bar(fraction, message, **values)`` shows ``label [#####-----]  42% 0:12 eta 0:17 message k=v ...`` on stderr: one
     line redrawn in place on a terminal (at most every ``min_interval`` s), else a plain line every ``line_interval``
@@ -228,8 +229,10 @@ class ProgressBar:
 
 @contextlib.contextmanager
 def interrupts(progress: ProgressBar) -> Iterator[ProgressBar]:
-    """First Ctrl-C cancels ``progress`` (the job stops at its next check and keeps its best result so far); a
-    second one raises KeyboardInterrupt (``beacon`` exits 130). Outside the main thread this does nothing."""
+    """
+    First Ctrl-C cancels ``progress`` (the job stops at its next check and keeps its best result so far); a
+    second one raises KeyboardInterrupt (``beacon`` exits 130). Outside the main thread this does nothing.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield progress
         return
@@ -250,9 +253,11 @@ def interrupts(progress: ProgressBar) -> Iterator[ProgressBar]:
 
 # ---- localizer evaluation arguments (evaluate, compare, show, replay) ---------------------------------------------
 def add_localizer_options(parser: argparse.ArgumentParser, *, model_path: bool = True) -> None:
-    """``--k``, ``--grid-step``, ``--model-path``, ``--device``: the shared estimator options, each applying only to
+    """
+    ``--k``, ``--grid-step``, ``--model-path``, ``--device``: the shared estimator options, each applying only to
     the methods that take it (``beacon_localizer.evaluation.estimator_options`` maps them); read back with
-    :func:`localizer_options`."""
+    :func:`localizer_options`.
+    """
     group = parser.add_argument_group("localizer options (each applies only to the methods that take it)")
     group.add_argument("--k", type=positive_int, default=None, help="knn: neighbours")
     group.add_argument("--grid-step", type=positive_float, default=None, metavar="G",

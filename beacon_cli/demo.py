@@ -1,4 +1,5 @@
-"""``beacon demo``: plan a layout, run the whole node graph, record it, evaluate the bag, write a report.
+"""
+``beacon demo``: plan a layout, run the whole node graph, record it, evaluate the bag, write a report.
 
 Steps (each printed as it runs):
 
@@ -65,7 +66,7 @@ def _cache_key(**inputs) -> str:
 
 # ---- step 1: plan ---------------------------------------------------------------------------------------------------
 def plan_layouts(opts: DemoOptions, run_dir: Path, progress_factory) -> dict:
-    """Returns {'layout', 'model', 'ld_layout'} (paths) for the graph."""
+    """Return {'layout', 'model', 'ld_layout'} (paths) for the graph."""
     from beacon_planner.base import PlanRequest, run_planner
     from beacon_planner.joint import train_for_layout
     from beacon_sim.layout import load_layout
@@ -239,7 +240,8 @@ def choose_domain() -> int:
 
 
 def wait_until_publishing(launcher, monitor: LiveMonitor, timeout: float) -> None:
-    """Block until every localizer has published a pose, so ``--duration`` counts localization, not start-up.
+    """
+    Block until every localizer has published a pose, so ``--duration`` counts localization, not start-up.
 
     Nodes import torch and build their grids first; on a loaded machine that takes seconds. After ``timeout`` the run
     goes on with a warning naming the silent topics (their report rows will say how little they delivered).

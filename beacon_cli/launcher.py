@@ -1,4 +1,5 @@
-"""A small process launcher for node graphs (the ``launch`` package is not available as a wheel).
+"""
+A small process launcher for node graphs (the ``launch`` package is not available as a wheel).
 
 A graph is a YAML file::
 
@@ -146,10 +147,12 @@ class RunningNode:
 
 
 def node_program(module: str, func: str) -> str:
-    """The ``python -c`` program that runs node entry point ``module:func`` under the launcher: through
+    """
+    The ``python -c`` program that runs node entry point ``module:func`` under the launcher: through
     :func:`beacon_sim.ros_env.run_entry_point`, as the console scripts do (a stop during the imports is a clean,
     immediate stop; SIGUSR1 prints every thread's stack into the log: the launcher sends it to a node that ignored
-    SIGINT for the whole grace period, before escalating). The first line covers the interpreter's own start."""
+    SIGINT for the whole grace period, before escalating). The first line covers the interpreter's own start.
+    """
     return ("import os, signal\nfor s in (signal.SIGINT, signal.SIGTERM):\n"
             "    signal.signal(s, lambda *_: os._exit(0))\n"
             f"from beacon_sim.ros_env import run_entry_point\nrun_entry_point({module!r}, {func!r})")
@@ -237,8 +240,10 @@ class Launcher:
 
     @staticmethod
     def _dump_stacks(nodes: list[RunningNode], settle_s: float = 0.5) -> None:
-        """Ask nodes that did not stop on SIGINT for their threads' stacks (faulthandler, see :meth:`command`): it
-        needs neither the GIL nor the main thread, so it shows where a hung node is stuck."""
+        """
+        Ask nodes that did not stop on SIGINT for their threads' stacks (faulthandler, see :meth:`command`): it
+        needs neither the GIL nor the main thread, so it shows where a hung node is stuck.
+        """
         for n in nodes:
             try:
                 n.process.send_signal(signal.SIGUSR1)

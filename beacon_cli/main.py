@@ -13,16 +13,20 @@ SUBCOMMANDS = ["info", "plan", "import_layout", "calibrate", "import_map", "impo
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """argparse that reports a bad argument in one line (``beacon plan: error: ...``) and exits 2, without the
-    multi-line usage block (``-h`` still prints it)."""
+    """
+    argparse that reports a bad argument in one line (``beacon plan: error: ...``) and exits 2, without the
+    multi-line usage block (``-h`` still prints it).
+    """
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
-    """The parser; with ``argv`` naming a subcommand, only that subcommand's module is imported (each pulls in torch,
-    scipy, matplotlib or rclpy as it needs: importing them all costs seconds of start-up)."""
+    """
+    The parser; with ``argv`` naming a subcommand, only that subcommand's module is imported (each pulls in torch,
+    scipy, matplotlib or rclpy as it needs: importing them all costs seconds of start-up).
+    """
     parser = OneLineParser(prog="beacon", description="Beacon placement and localization tools")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     wanted = argv[0].replace("-", "_") if argv and argv[0].replace("-", "_") in SUBCOMMANDS else None

@@ -1,4 +1,5 @@
-"""rosbag2 reading and writing (ROS-free: works without rclpy; message definitions from ``rosbags``).
+"""
+rosbag2 reading and writing (ROS-free: works without rclpy; message definitions from ``rosbags``).
 
 Writing: :class:`SplitBagWriter` writes a rosbag2 version 9 directory the way rosbag2 Jazzy does (``mcap`` or
 ``sqlite3`` storage, ``ros_distro: jazzy``, each topic's ``type_description_hash``; in MCAP each channel's metadata
@@ -120,10 +121,12 @@ def qos_yaml(profiles: Sequence[Qos]) -> str:
 
 
 class _McapFile:
-    """One MCAP storage file in rosbag2_storage_mcap's layout (profile ``ros2``, ``ros2msg`` schemas, one ``cdr``
+    """
+    One MCAP storage file in rosbag2_storage_mcap's layout (profile ``ros2``, ``ros2msg`` schemas, one ``cdr``
     channel per topic, uncompressed chunks with message indexes, a full summary), written by ``mcap``'s Writer. A
     kill loses only the chunk still in memory: the header and metadata reach the file at once, each chunk (with the
-    schemas and channels registered since the previous one) when it is full or flushed."""
+    schemas and channels registered since the previous one) when it is full or flushed.
+    """
 
     def __init__(self, path: Path, metadata_yaml: str, *, chunk_size: int = MCAP_CHUNK_SIZE):
         self.path = path
@@ -187,8 +190,10 @@ class _McapFile:
 
 
 class _Sqlite3File:
-    """One sqlite3 storage file in rosbag2_storage_sqlite3's schema (version 4), written with rosbag2's "resilient"
-    settings: WAL journal, a transaction per flush. Closing checkpoints and leaves a plain (rollback-journal) .db3."""
+    """
+    One sqlite3 storage file in rosbag2_storage_sqlite3's schema (version 4), written with rosbag2's "resilient"
+    settings: WAL journal, a transaction per flush. Closing checkpoints and leaves a plain (rollback-journal) .db3.
+    """
 
     SCHEMA = """
     CREATE TABLE schema(schema_version INTEGER PRIMARY KEY, ros_distro TEXT NOT NULL);
@@ -305,7 +310,8 @@ class _FileInfo:
 
 
 class SplitBagWriter:
-    """rosbag2 (version 9) writer: ``add_topic`` then ``write``; ``flush`` every second or so to bound what a kill
+    """
+    rosbag2 (version 9) writer: ``add_topic`` then ``write``; ``flush`` every second or so to bound what a kill
     loses. One storage file unless ``split_seconds`` (bag time since the file's first message, rosbag2's
     ``--max-bag-duration``) or ``split_bytes`` (rosbag2's ``--max-bag-size``) say otherwise, or :meth:`split` is called.
 
@@ -361,8 +367,10 @@ class SplitBagWriter:
 
     def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Qos] = (), type_hash: str | None = None
                   ) -> None:
-        """Register a topic of a ROS 2 message type known to :func:`typestore` with its publishers' offered QoS and
-        its type hash (``RIHS01_...``; default: the hash of the Jazzy definition, which is what rclpy reports)."""
+        """
+        Register a topic of a ROS 2 message type known to :func:`typestore` with its publishers' offered QoS and
+        its type hash (``RIHS01_...``; default: the hash of the Jazzy definition, which is what rclpy reports).
+        """
         self._check_open()
         if topic in self.topics:
             raise ValueError(f"topic {topic} is already in the bag")
@@ -376,8 +384,10 @@ class SplitBagWriter:
         self._write_metadata()
 
     def write(self, topic: str, timestamp: int, data: bytes | memoryview, publish_time: int | None = None) -> None:
-        """Write one CDR message at bag time ``timestamp``; ``publish_time`` (the source timestamp; default: the bag
-        time) goes into MCAP's publish time, as rosbag2 stores send_timestamp."""
+        """
+        Write one CDR message at bag time ``timestamp``; ``publish_time`` (the source timestamp; default: the bag
+        time) goes into MCAP's publish time, as rosbag2 stores send_timestamp.
+        """
         self._check_open()
         entry = self.topics[topic]
         timestamp = int(timestamp)
@@ -391,8 +401,10 @@ class SplitBagWriter:
         info.start, info.end, info.count = min(info.start, timestamp), max(info.end, timestamp), info.count + 1
 
     def flush(self) -> bool:
-        """Make every message written so far durable (MCAP: close the chunk, fsync; sqlite3: commit) and describe it
-        in ``metadata.yaml``. True if there was something to flush."""
+        """
+        Make every message written so far durable (MCAP: close the chunk, fsync; sqlite3: commit) and describe it
+        in ``metadata.yaml``. True if there was something to flush.
+        """
         self._check_open()
         if self._file is None or not self.unflushed_count:
             return False
@@ -461,8 +473,10 @@ class SplitBagWriter:
         self._write_metadata()
 
     def metadata(self) -> dict:
-        """The ``metadata.yaml`` mapping (rosbag2 Jazzy layout, version 9) of what a kill now would keep: every
-        storage file, with the open one's messages as of the last flush."""
+        """
+        The ``metadata.yaml`` mapping (rosbag2 Jazzy layout, version 9) of what a kill now would keep: every
+        storage file, with the open one's messages as of the last flush.
+        """
         files = [f.durable for f in self.files]
         with_messages = [d for d in files if d[2]]
         start = min((d[0] for d in with_messages), default=NO_MESSAGES_START)
@@ -580,11 +594,13 @@ class _IntactStorage:
 
 
 class _McapStorage:
-    """An MCAP storage file read with ``mcap``. A complete file goes through its summary (``SeekingReader``: time
+    """
+    An MCAP storage file read with ``mcap``. A complete file goes through its summary (``SeekingReader``: time
     order, chunk CRCs checked). Anything else (what a killed writer leaves: no summary or footer; a file cut short;
     an unreadable summary) is read front to back with ``StreamReader`` up to the first record it cannot read: every
     complete chunk whose CRC holds (a corrupt one is skipped) and every message outside chunks. ``damage`` says what
-    was wrong ("" if nothing)."""
+    was wrong ("" if nothing).
+    """
 
     def __init__(self, path: Path):
         self._fh = open(path, "rb")
@@ -698,8 +714,10 @@ class _McapStorage:
 
 
 class _RecoveredSqlite(_IntactStorage):
-    """A sqlite3 file that a killed writer left with its WAL (or a hot rollback journal) beside it: replayed on a
-    temporary copy (the bag stays as it is), so every committed transaction is read."""
+    """
+    A sqlite3 file that a killed writer left with its WAL (or a hot rollback journal) beside it: replayed on a
+    temporary copy (the bag stays as it is), so every committed transaction is read.
+    """
 
     def __init__(self, path: Path, sidecars: list[Path]):
         self._tmp = tempfile.TemporaryDirectory(prefix="bagio-")
@@ -775,7 +793,8 @@ def _warn_stderr(text: str) -> None:
 
 
 class BagReader:
-    """An open bag: :attr:`topics`, :meth:`messages`, :meth:`decode`. Use as a context manager.
+    """
+    An open bag: :attr:`topics`, :meth:`messages`, :meth:`decode`. Use as a context manager.
 
     Each storage file is read on its own: a truncated, corrupt or missing one costs only what it lost (see the
     module docstring). ``warn`` (default: a ``warning: ...`` line on stderr) is called once per damaged file with a
@@ -906,8 +925,10 @@ class BagReader:
         return full if full in self.topics else None
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
-        """Messages of ``topics`` (all when None), file after file, in time order within each file. A file that
-        fails part-way costs what is left of it (one warning); with a compressed bag it is a ConfigError."""
+        """
+        Messages of ``topics`` (all when None), file after file, in time order within each file. A file that
+        fails part-way costs what is left of it (one warning); with a compressed bag it is a ConfigError.
+        """
         wanted = None if topics is None else set(topics)
         for source, storage in list(self._storages):
             if wanted is not None and not wanted & set(storage.topics):
@@ -953,7 +974,8 @@ def pose_topics(bag: BagReader) -> list[str]:
 
 def read_localization(bag: BagReader, truth_topic: str = "ground_truth", rss_topic: str = "rss",
                       pose_topic_names: Sequence[str] | None = None) -> LocalizationRecording:
-    """One pass over the bag collecting ground truth, RSS receive times and the poses of each pose topic.
+    """
+    One pass over the bag collecting ground truth, RSS receive times and the poses of each pose topic.
 
     Raises :class:`ConfigError` when the ground truth or every pose topic is missing, or a topic has the wrong type.
     """

@@ -1,4 +1,5 @@
-"""The estimator interface: built from a :class:`~beacon_sim.scene.Scene`, maps a batch of RSS vectors to positions
+"""
+The estimator interface: built from a :class:`~beacon_sim.scene.Scene`, maps a batch of RSS vectors to positions
 and a 2x2 covariance per estimate. Estimators register under a method name; :func:`build_estimator` makes one.
 
 Readings may be partial: ``estimate(rss, mask)`` takes values (B, K) and a presence mask (B, K) (True = the entry was
@@ -41,9 +42,11 @@ class Estimator(ABC):
 
     @abstractmethod
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
-        """``rss`` (B, K) and ``mask`` (B, K) bool (None: all present) -> :class:`Estimate`. Inputs are assumed
+        """
+        ``rss`` (B, K) and ``mask`` (B, K) bool (None: all present) -> :class:`Estimate`. Inputs are assumed
         checked (right length, every present entry finite, at least one present per row), as
-        :class:`beacon_sim.readings.ReadingSchema` leaves them."""
+        :class:`beacon_sim.readings.ReadingSchema` leaves them.
+        """
 
 
 def presence_mask(rss: np.ndarray, mask) -> np.ndarray | None:

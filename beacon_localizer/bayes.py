@@ -1,4 +1,5 @@
-"""``bayes``: grid posterior with the propagation model's own measurement likelihood (beyond the papers).
+"""
+``bayes``: grid posterior with the propagation model's own measurement likelihood (beyond the papers).
 
 The prior is uniform over the free-space cells of a grid (``grid_step``); the posterior mean and covariance (plus
 the cell's uniform spread) are the estimate. The likelihood of a reading vector s at position v, per entry k:
@@ -120,8 +121,10 @@ class MeasurementModel:
         return self.model.num_channels(self.beacons)
 
     def subset(self, entries: np.ndarray) -> tuple["MeasurementModel", np.ndarray]:
-        """The model of RSS entries ``entries`` alone and the indices of the beacons it needs: the same beacons
-        (log-distance: entry = beacon), or the beacons on those channels (interference)."""
+        """
+        The model of RSS entries ``entries`` alone and the indices of the beacons it needs: the same beacons
+        (log-distance: entry = beacon), or the beacons on those channels (interference).
+        """
         entries = np.asarray(entries, dtype=np.int64)
         b = self.beacons
         if self.kind == "log_distance":
@@ -137,14 +140,15 @@ class MeasurementModel:
         return MeasurementModel(self.model, sub, model_error_db=self._model_error_db, device=self.device), sites
 
     def censored_mask(self, rss: torch.Tensor) -> torch.Tensor:
-        """Readings at the sensitivity floor (log_distance) or the clip value (interference)."""
+        """Read at the sensitivity floor (log_distance) or the clip value (interference)."""
         if self.threshold is None:
             return torch.zeros_like(rss, dtype=torch.bool)
         tol = 1e-9 * max(1.0, abs(self.threshold))
         return rss <= self.threshold + tol if self.kind == "log_distance" else rss >= self.threshold - tol
 
     def log_likelihood(self, rss, tables: LikelihoodTables, mask=None) -> torch.Tensor:
-        """log p(rss_b | point p), (B, P), for rss (B, K) with presence ``mask`` (B, K) (None: all present).
+        """
+        Log p(rss_b | point p), (B, P), for rss (B, K) with presence ``mask`` (B, K) (None: all present).
 
         Uncensored entries contribute  linear * s + log_term * log s + constant  (+ the Gaussian's -s^2 / (2 sigma^2)),
         censored ones the tabled log-probability, absent ones nothing: up to four (B, K) x (K, P) products.
@@ -171,8 +175,10 @@ class MeasurementModel:
 
 
 def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:
-    """(nx, ny) grid point index of every cell: its own if free, else that of the nearest free cell (a point in
-    free space can lie in a cell whose centre is not free)."""
+    """
+    (nx, ny) grid point index of every cell: its own if free, else that of the nearest free cell (a point in
+    free space can lie in a cell whose centre is not free).
+    """
     from scipy.ndimage import distance_transform_edt
 
     dense = grid.dense(np.arange(grid.count), fill=-1)
@@ -186,11 +192,13 @@ DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` kee
 
 @register("bayes")
 class GridBayesEstimator(Estimator):
-    """Options: ``grid_step`` (default: 1/100 of the longer side, at most 0.5 m on metre plans), ``box`` (restrict
-    the grid; map frame), ``model_error_db`` (log_distance: added to sigma_db in quadrature), ``device`` (torch device, default
-    CPU), ``locality`` (``auto``, ``true``, ``false``: tiled tables and a branch and bound over tiles instead of dense
-    cells x beacons tables, :mod:`beacon_localizer.bayes_tiles`; ``auto`` takes them for a log_distance profile with
-    a sensitivity floor once the dense tables would pass ``DENSE_PAIRS`` pairs)."""
+    """
+    Options: ``grid_step`` (default: 1/100 of the longer side, at most 0.5 m on metre plans), ``box`` (restrict
+    the grid; map frame), ``model_error_db`` (log_distance: added to sigma_db in quadrature), ``device`` (torch
+    device, default CPU), ``locality`` (``auto``, ``true``, ``false``: tiled tables and a branch and bound over
+    tiles instead of dense cells x beacons tables, :mod:`beacon_localizer.bayes_tiles`; ``auto`` takes them for a
+    log_distance profile with a sensitivity floor once the dense tables would pass ``DENSE_PAIRS`` pairs).
+    """
 
     batch_rows = 256
     tiled_batch_rows = 2048
@@ -247,7 +255,7 @@ class GridBayesEstimator(Estimator):
         return self.grid.points
 
     def log_likelihood(self, rss, points_index=None, mask=None) -> torch.Tensor:
-        """log p(rss | grid point), (B, G) over all grid points, or (B, len(points_index)) over a subset."""
+        """Log p(rss | grid point), (B, G) over all grid points, or (B, len(points_index)) over a subset."""
         mask = presence_mask(rss, mask)
         if self.tiled is not None:
             cells = np.arange(self.grid.count) if points_index is None else np.asarray(points_index)
@@ -257,8 +265,10 @@ class GridBayesEstimator(Estimator):
         return self.measurement.log_likelihood(rss, tables, mask)
 
     def log_likelihood_at(self, rss, points: np.ndarray, mask=None) -> torch.Tensor:
-        """log p(rss | v) at arbitrary free-space points (P, 2): (B, P). Path features are computed for them, for
-        the beacons of the present entries only when every row has the same ``mask``."""
+        """
+        Log p(rss | v) at arbitrary free-space points (P, 2): (B, P). Path features are computed for them, for
+        the beacons of the present entries only when every row has the same ``mask``.
+        """
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
         if self.particle_lookup:
@@ -299,8 +309,10 @@ class GridBayesEstimator(Estimator):
         return torch.softmax(self.log_likelihood(rss, mask=mask), dim=1)
 
     def posterior_support(self, rss, mask=None) -> tuple[np.ndarray, np.ndarray]:
-        """One reading's posterior as (grid point indices (P,), normalised weights (P,)): every point on a dense
-        grid, the unpruned ones on a tiled grid (what a particle filter draws from)."""
+        """
+        One reading's posterior as (grid point indices (P,), normalised weights (P,)): every point on a dense
+        grid, the unpruned ones on a tiled grid (what a particle filter draws from).
+        """
         if self.tiled is not None:
             return self.tiled.posterior_support(*self._tiled_inputs(rss, mask))
         return np.arange(self.grid.count), self.posterior(rss, mask)[0].cpu().numpy().astype(np.float64)

@@ -1,4 +1,5 @@
-"""Locality for the ``bayes`` grid posterior on large floors: tiled tables and a branch-and-bound over tiles.
+"""
+Locality for the ``bayes`` grid posterior on large floors: tiled tables and a branch-and-bound over tiles.
 
 The dense posterior costs cells x beacons per reading (240 m x 120 m at 0.5 m, 288 beacons: 33 M table entries, about
 19 ms and 3.8 GB a batch). Two facts about the log-distance likelihood with a sensitivity floor f make it local:
@@ -47,9 +48,11 @@ _FEATURE_CHUNK = 4096  # cells whose path features to all beacons are held at on
 
 @dataclass(frozen=True)
 class _Tile:
-    """One tile's tables of its L listed beacons, stacked (3L, C) so that a reading's terms are one product:
+    """
+    One tile's tables of its L listed beacons, stacked (3L, C) so that a reading's terms are one product:
     rows 0..L-1 heard: coefficient of s - f relative to the far value; L..2L-1 heard: the rest; 2L..3L-1 censored:
-    log Phi((f - mu) / sigma). Every entry of a far pair is 0."""
+    log Phi((f - mu) / sigma). Every entry of a far pair is 0.
+    """
 
     cells: torch.Tensor  # (C,) grid point indices of the tile's free cells
     beacons: torch.Tensor  # (L,) the beacons near any of its cells
@@ -58,7 +61,8 @@ class _Tile:
 
 
 class TiledLikelihood:
-    """The log-distance grid likelihood of :class:`beacon_localizer.bayes.MeasurementModel` stored by tile.
+    """
+    The log-distance grid likelihood of :class:`beacon_localizer.bayes.MeasurementModel` stored by tile.
 
     ``features(points)`` gives the path features of points (P, 2) to every beacon (the scene's own, so a radio map's
     residuals are in). Building costs the dense tables' compute once, chunked, but keeps only near pairs.
@@ -107,8 +111,10 @@ class TiledLikelihood:
         self._points = torch.as_tensor(grid.points, dtype=torch.float64, device=self.device)
 
     def _add_tile(self, cells: np.ndarray, tables, mu: torch.Tensor, k: int):
-        """Keep the tables of one tile's near pairs (``tables`` and ``mu`` (C, K) of its cells ``cells``); return
-        its bound rows (lo, hi, any_far, cens_ub), each (K,): see the module docstring."""
+        """
+        Keep the tables of one tile's near pairs (``tables`` and ``mu`` (C, K) of its cells ``cells``); return
+        its bound rows (lo, hi, any_far, cens_ub), each (K,): see the module docstring.
+        """
         near = mu >= self.mu_far
         listed = torch.nonzero(near.any(0)).reshape(-1)
         near_l = near[:, listed].T  # (L, C)
@@ -151,9 +157,11 @@ class TiledLikelihood:
 
     # ---- per reading ---------------------------------------------------------------------------------------------
     def split(self, s: torch.Tensor, present: torch.Tensor | None):
-        """The readings with absent entries zeroed, heard and censored indicators (B, K) as float64, the stacked
+        """
+        The readings with absent entries zeroed, heard and censored indicators (B, K) as float64, the stacked
         reading features [(s - f) heard, heard, censored] (B, 3K) and each row's far constant: the sum over its heard
-        entries of log N(s_k; mu_far, sigma)."""
+        entries of log N(s_k; mu_far, sigma).
+        """
         cens = self.measurement.censored_mask(s)
         if present is None:
             present = torch.ones_like(s, dtype=torch.bool)
@@ -246,7 +254,7 @@ class TiledLikelihood:
         return torch.softmax(ll, dim=1)
 
     def log_likelihood_cells(self, s: torch.Tensor, present: torch.Tensor | None, cells: np.ndarray) -> torch.Tensor:
-        """log p(s | grid point) at grid point indices ``cells`` (P,): (B, P), row constants included."""
+        """Log p(s | grid point) at grid point indices ``cells`` (P,): (B, P), row constants included."""
         s, _, _, stacked, row = self.split(s, present)
         cells = np.asarray(cells, dtype=np.int64)
         out = torch.empty((len(s), len(cells)), dtype=torch.float64, device=self.device)

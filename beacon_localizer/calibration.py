@@ -1,4 +1,5 @@
-"""Calibrating the log-distance model from a survey: maximum likelihood in torch, then a residual map per beacon.
+"""
+Calibrating the log-distance model from a survey: maximum likelihood in torch, then a residual map per beacon.
 
 Observations are readings v of beacon k at surveyed receiver points x_i (with a weight: a histogram bin's share of
 a point's readings, or 1 for a single reading). The model (:class:`~beacon_sim.propagation.LogDistanceModel`)::
@@ -46,9 +47,11 @@ MAX_GP_POINTS = 4000  # surveyed points the residual GP handles exactly (K is po
 
 @dataclass(frozen=True)
 class SurveyObservations:
-    """Survey readings in layout order: points (N, 2), heights (N,) (NaN: unknown), and per observation its point,
+    """
+    Survey readings in layout order: points (N, 2), heights (N,) (NaN: unknown), and per observation its point,
     beacon (layout index), value (dBm) and weight. ``unheard`` (N, K): the weight of readings that never came
-    (None: the survey does not say)."""
+    (None: the survey does not say).
+    """
 
     points: np.ndarray
     heights: np.ndarray
@@ -78,9 +81,11 @@ class SurveyObservations:
 # ---- reading surveys ----------------------------------------------------------------------------------------------
 def load_survey_observations(path: str | Path, layout: Layout, plan: FloorPlan | None = None
                              ) -> SurveyObservations:
-    """A histogram survey (``format: beacon_localization/survey_histogram``, YAML or NPZ) or a fingerprint survey
+    """
+    A histogram survey (``format: beacon_localization/survey_histogram``, YAML or NPZ) or a fingerprint survey
     (the knn survey file: one reading per point and beacon, NaN for unheard) as observations. The file's points are
-    in the map frame; with ``plan`` they are returned in its frame."""
+    in the map frame; with ``plan`` they are returned in its frame.
+    """
     path = Path(path)
     src = str(path)
     if path.suffix.lower() == ".npz":
@@ -154,11 +159,13 @@ def _fingerprint_observations(data: object, source: str, layout: Layout) -> Surv
 def bag_observations(bag_path: str | Path, layout: Layout, plan: FloorPlan | None = None, *, rss_topic: str = "rss",
                      truth_topic: str = "ground_truth", max_gap_s: float = 1.0,
                      cell: float = BAG_CELL) -> SurveyObservations:
-    """Readings of a recording with ground truth: each reading at the truth interpolated at its stamp (readings
+    """
+    Read of a recording with ground truth: each reading at the truth interpolated at its stamp (readings
     farther than ``max_gap_s`` from a truth pose are left out). Readings are pooled into survey points by ``cell``
     (floor units): a point is the mean true position of the readings in one cell, so an hour of walking gives a
     survey of the cells visited, not one point per reading (the residual GP's cost grows with points cubed). The
-    bag's poses are in the map frame; with ``plan`` the points are returned in its frame."""
+    bag's poses are in the map frame; with ``plan`` the points are returned in its frame.
+    """
     from .bagio import open_bag
     from .replay import read_recording
 
@@ -198,8 +205,10 @@ def bag_observations(bag_path: str | Path, layout: Layout, plan: FloorPlan | Non
 # ---- the fit ------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class CalibrationConfig:
-    """What to fit and how. ``map_step`` is the residual grid's cell (floor units); ``residual_maps`` False fits the
-    parametric model only."""
+    """
+    What to fit and how. ``map_step`` is the residual grid's cell (floor units); ``residual_maps`` False fits the
+    parametric model only.
+    """
 
     per_beacon_eta: bool = False
     residual_maps: bool = True
@@ -239,8 +248,11 @@ class Calibration:
 
 def calibrate(plan: FloorPlan, layout: Layout, base: Profile, survey: SurveyObservations,
               config: CalibrationConfig = CalibrationConfig()) -> Calibration:
-    """Fit the log-distance model and (optionally) the residual maps to ``survey`` (see the module docstring).
-    ``survey`` is in the plan's frame (:meth:`SurveyObservations.in_plan_frame`); the radio map comes out in it."""
+    """
+    Fit the log-distance model and (optionally) the residual maps to ``survey`` (see the module docstring).
+
+    ``survey`` is in the plan's frame (:meth:`SurveyObservations.in_plan_frame`); the radio map comes out in it.
+    """
     layout = layout.in_plan_frame(plan)
     if base.kind != "log_distance":
         raise ConfigError(base.source or base.name, "model", "calibration fits a log_distance profile; "
@@ -408,10 +420,12 @@ def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def _fit_kernel(points: np.ndarray, resid: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """(signal s_b per beacon, length l, noise n) of the squared-exponential GP maximising the summed log marginal
+    """
+    (signal s_b per beacon, length l, noise n) of the squared-exponential GP maximising the summed log marginal
     likelihood over the beacons' residuals (each beacon's own surveyed points). One length and one noise for all
     (they describe the building and the receiver), a signal amplitude per beacon (one beacon can be far off the
-    textbook model where another is not). l is kept within [0.5, 20] floor units."""
+    textbook model where another is not). l is kept within [0.5, 20] floor units.
+    """
     x = torch.as_tensor(points, dtype=torch.float64)
     d2 = _sq_dist(x, x)
     n_b = resid.shape[1]

@@ -1,4 +1,5 @@
-"""Calibrated error covariance for a point estimator: a per-cell residual table indexed by the predicted position.
+"""
+Calibrated error covariance for a point estimator: a per-cell residual table indexed by the predicted position.
 
 The floor is cut into a coarse ``nx x ny`` grid. From held-out samples (true v, prediction v_hat) the residual
 r = v - v_hat is collected per cell of v_hat, and each cell gets the second moment (bias included)::
@@ -50,8 +51,10 @@ class CovarianceTable:
         return ix, iy
 
     def covariance(self, positions: np.ndarray, present_fraction: np.ndarray | None = None) -> np.ndarray:
-        """(B, 2, 2) covariance for predictions at ``positions`` from readings with ``present_fraction`` (B,) of
-        their entries (None: full readings)."""
+        """
+        (B, 2, 2) covariance for predictions at ``positions`` from readings with ``present_fraction`` (B,) of
+        their entries (None: full readings).
+        """
         ix, iy = self.cells(positions)
         out = self.table[ix, iy].copy()
         if present_fraction is not None and self.presence_scale is not None:

@@ -1,4 +1,5 @@
-"""Monte Carlo evaluation of a localizer on its scene's own propagation model (ROS-free): Schaff et al.'s metrics.
+"""
+Monte Carlo evaluation of a localizer on its scene's own propagation model (ROS-free): Schaff et al.'s metrics.
 
 For N test locations p_n drawn uniformly over the free space and S independent noisy readings s_ns at each, with
 errors e_ns = ||x_hat(s_ns) - p_n||_2:
@@ -54,7 +55,8 @@ METHOD_OPTIONS: dict[str, dict[str, str]] = {
 
 
 def estimator_options(method: str, *, strict: bool = False, **given) -> dict:
-    """Constructor keyword arguments of ``method`` from the shared options in ``given``.
+    """
+    Constructor keyword arguments of ``method`` from the shared options in ``given``.
 
     Options given as None are left to the estimator's default. With ``strict``, an option the method does not take
     raises ConfigError naming it (the CLI: a flag that would silently do nothing); otherwise it is ignored (the node,
@@ -156,10 +158,12 @@ test_locations.__test__ = False  # a library function, not a pytest test
 def evaluate(scene: Scene, estimator: Estimator, locations: int | np.ndarray = DEFAULT_LOCATIONS,
              samples: int = DEFAULT_SAMPLES, seed: int = 0, thresholds: Sequence[float] = DEFAULT_THRESHOLDS, *,
              progress: Progress | None = None, missing: float = 0.0, dead: Sequence[int] = ()) -> Evaluation:
-    """Run ``estimator`` on ``samples`` seeded noisy readings of ``scene`` at each of ``locations`` (a count, drawn
+    """
+    Run ``estimator`` on ``samples`` seeded noisy readings of ``scene`` at each of ``locations`` (a count, drawn
     with :func:`test_locations`, or an (N, 2) array), each entry lost with probability ``missing``, the beacons
     ``dead`` (layout indices) silent. ``progress(fraction, message)`` is called per chunk; when
-    ``progress.cancelled()`` turns true the run stops and returns what it has (``complete=False``)."""
+    ``progress.cancelled()`` turns true the run stops and returns what it has (``complete=False``).
+    """
     progress = progress or NullProgress()
     if scene.layout is None:
         raise ConfigError("layout", None, "evaluation needs a beacon layout")
@@ -222,7 +226,8 @@ def evaluate(scene: Scene, estimator: Estimator, locations: int | np.ndarray = D
 
 def delivered(scene: Scene, rss: np.ndarray, alive: np.ndarray, missing: float, rng: np.random.Generator
               ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Readings of the live beacons ``alive`` as the estimator of ``scene`` gets them: (rss (B, K), mask or None).
+    """
+    Read of the live beacons ``alive`` as the estimator of ``scene`` gets them: (rss (B, K), mask or None).
 
     Log-distance entries are beacons: the dead ones' entries are absent. Interference entries are channels, all
     measured. Then each entry is lost with probability ``missing`` (at least one stays: the one drawn last).
@@ -278,8 +283,10 @@ class FailureEvaluation:
 
 
 def failure_sets(count: int, k: int, max_sets: int, seed: int) -> tuple[list[tuple[int, ...]], bool]:
-    """Every k-subset of ``count`` beacons when there are at most ``max_sets``, else ``max_sets`` distinct ones drawn
-    with a seeded generator: (sets, exhaustive)."""
+    """
+    Every k-subset of ``count`` beacons when there are at most ``max_sets``, else ``max_sets`` distinct ones drawn
+    with a seeded generator: (sets, exhaustive).
+    """
     if not 1 <= k < count:
         raise ConfigError("--dead", None, f"must be between 1 and {count - 1} for {count} beacons, got {k}")
     total = math.comb(count, k)

@@ -1,4 +1,5 @@
-"""Sequence-based localization face maps (Yedavalli & Krishnamachari; Deora & Krishnamachari, NU-SBL).
+"""
+Sequence-based localization face maps (Yedavalli & Krishnamachari; Deora & Krishnamachari, NU-SBL).
 
 Every position v has a *rank vector*: the order of the n mean RSS values it would receive. The floor splits into
 *faces*, connected regions sharing a rank vector. With equal transmit powers and no walls the faces are the cells of
@@ -61,7 +62,8 @@ def _pack(bits: np.ndarray, words: int) -> np.ndarray:
 
 
 def encode_ranking(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pairwise-order codes of rows of ``values`` (N, n): (order (N, W), known (N, W)) uint64.
+    """
+    Pairwise-order codes of rows of ``values`` (N, n): (order (N, W), known (N, W)) uint64.
 
     ``order`` bit (i, j) = values_i > values_j; ``known`` bit (i, j) = values_i != values_j (a tie has no order).
     """
@@ -83,7 +85,8 @@ def encode_ranking(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def kendall_distance(face_codes: np.ndarray, order: np.ndarray, known: np.ndarray) -> np.ndarray:
-    """Discordant pairs between every observation (B, W) and every face code (F, W), over known pairs: (B, F).
+    """
+    Discordant pairs between every observation (B, W) and every face code (F, W), over known pairs: (B, F).
 
     One word at a time (XOR, mask, popcount, accumulate): a reduction over the short word axis would cost more than
     the bit operations themselves.
@@ -107,8 +110,10 @@ def _kendall_words_first(codes_t: np.ndarray, order: np.ndarray, known: np.ndarr
 
 
 def ranking_values(model: PropagationModel, features: PathFeatures, beacons: BeaconTensors) -> np.ndarray:
-    """The values whose order defines a face, (P, K): mean dB per beacon (log_distance, before the sensitivity floor)
-    or mean power per channel (interference, before clipping)."""
+    """
+    The values whose order defines a face, (P, K): mean dB per beacon (log_distance, before the sensitivity floor)
+    or mean power per channel (interference, before clipping).
+    """
     if model.kind == "log_distance":
         return model.mean_db(features, beacons).numpy()
     return model.mean(features, beacons).numpy()
@@ -116,8 +121,10 @@ def ranking_values(model: PropagationModel, features: PathFeatures, beacons: Bea
 
 @dataclass(frozen=True, eq=False)
 class FaceMap:
-    """Faces of one layout on one grid. Faces are numbered by decreasing area (ties: first cell in grid order), so
-    the first of several equally near faces in :meth:`match` is the largest."""
+    """
+    Faces of one layout on one grid. Faces are numbered by decreasing area (ties: first cell in grid order), so
+    the first of several equally near faces in :meth:`match` is the largest.
+    """
 
     grid: PositionGrid
     cell_face: np.ndarray  # (G,) face of each grid point
@@ -160,8 +167,10 @@ class FaceMap:
         return np.ascontiguousarray(self.codes.T)
 
     def match(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest face to each observation (B, K) in Kendall-tau distance: (face (B,), distance (B,)). A map of a
-        subset (:meth:`subset`) compares the pairs of its present items only (the other values are ignored)."""
+        """
+        Nearest face to each observation (B, K) in Kendall-tau distance: (face (B,), distance (B,)). A map of a
+        subset (:meth:`subset`) compares the pairs of its present items only (the other values are ignored).
+        """
         order, known = encode_ranking(values)
         if self.pair_mask is not None:
             known &= self.pair_mask[None]
@@ -178,7 +187,8 @@ class FaceMap:
         return np.unique(both, axis=0) if len(both) else np.zeros((0, 2), dtype=np.int64)
 
     def match_partial(self, values: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The answer of ``self.subset(present_b).match(values_b)`` for every row b (its own pattern), without
+        """
+        The answer of ``self.subset(present_b).match(values_b)`` for every row b (its own pattern), without
         building the subset maps: (centroid (B, 2), covariance (B, 2, 2)) of the matched subset face.
 
         The nearest subset face's members are exactly the full faces at the smallest masked Kendall distance; of
@@ -223,9 +233,11 @@ class FaceMap:
         return c, np.tensordot(w, self.covariances[members], 1) + (d * w[:, None]).T @ d
 
     def subset(self, present: np.ndarray) -> "FaceMap":
-        """The face map of the present items alone (``present`` (K,) bool): faces are the connected unions of this
+        """
+        The face map of the present items alone (``present`` (K,) bool): faces are the connected unions of this
         map's faces whose rankings agree on every pair of present items, numbered by decreasing area again; their
-        centroids and covariances are those of a uniform position over the union."""
+        centroids and covariances are those of a uniform position over the union.
+        """
         present = np.asarray(present, dtype=bool).reshape(self.items)
         if present.all():
             return self
@@ -261,7 +273,8 @@ class FaceMap:
 
 
 class FaceMapBuilder:
-    """Builds face maps of changing layouts on one grid, reusing what does not depend on the beacons.
+    """
+    Builds face maps of changing layouts on one grid, reusing what does not depend on the beacons.
 
     The grid, its wall-free neighbour pairs and (LRU, up to ``cache_mb``) the path features of every beacon site
     seen so far are kept, so a rebuild after a power change costs one mean evaluation plus the labelling, and after
@@ -314,8 +327,10 @@ class FaceMapBuilder:
 
 
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Connected components of n nodes joined by edges (a, b): each node labelled by its component's smallest node
-    (label propagation with pointer jumping: a few rounds for the handful of faces a partial match ties)."""
+    """
+    Connect components of n nodes joined by edges (a, b): each node labelled by its component's smallest node
+    (label propagation with pointer jumping: a few rounds for the handful of faces a partial match ties).
+    """
     label = np.arange(n)
     if not len(a):
         return label
@@ -330,7 +345,8 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def faces_from_values(grid: PositionGrid, pairs: np.ndarray, values: np.ndarray) -> FaceMap:
-    """Label the faces: grid points joined by a (wall-free) neighbour pair with equal rank vectors share a face.
+    """
+    Label the faces: grid points joined by a (wall-free) neighbour pair with equal rank vectors share a face.
 
     A cell's rank vector is its stable descending argsort (an exact tie ranks the lower index first), and a face's
     code is the pairwise order of that ranking; only the F face codes are bit-encoded, not every cell.

@@ -1,4 +1,5 @@
-"""Shared numerics of the grid-based estimators: position grids over the free floor, option checks, weighted moments.
+"""
+Shared numerics of the grid-based estimators: position grids over the free floor, option checks, weighted moments.
 
 A :class:`PositionGrid` is the set of free-space cell centres of a regular grid over the floor (or over a sub-box of
 it). ``sbl`` builds its face map on one, ``lse``/``bayes`` search/integrate over one, ``knn`` surveys on one.
@@ -29,8 +30,10 @@ MAX_METRIC_CELL = 0.5  # metres: the coarsest default cell of a metre plan (a 24
 
 
 def physical_step(plan: FloorPlan) -> float:
-    """The default cell of grids that scale with locality: :func:`default_step`, at most ``MAX_METRIC_CELL`` on a
-    metre plan (so accuracy does not fall apart with the building's size)."""
+    """
+    The default cell of grids that scale with locality: :func:`default_step`, at most ``MAX_METRIC_CELL`` on a
+    metre plan (so accuracy does not fall apart with the building's size).
+    """
     step = default_step(plan)
     return min(step, MAX_METRIC_CELL) if plan.units == "m" else step
 
@@ -79,8 +82,10 @@ def check_box(plan: FloorPlan, box, name: str = "box") -> Box | None:
 
 
 def box_from_map(plan: FloorPlan, box, name: str = "box") -> Box | None:
-    """A box a user gave ([xmin, ymin, xmax, ymax] in the map frame, or None) checked and moved into the plan frame:
-    (xmin, ymin, xmax, ymax) - (ox, oy, ox, oy). Boxes the code makes itself are plan-frame already: check_box."""
+    """
+    A box a user gave ([xmin, ymin, xmax, ymax] in the map frame, or None) checked and moved into the plan frame:
+    (xmin, ymin, xmax, ymax) - (ox, oy, ox, oy). Boxes the code makes itself are plan-frame already: check_box.
+    """
     if box is None or not any(plan.origin):
         return check_box(plan, box, name)
     try:
@@ -171,7 +176,8 @@ def nearest_psd(matrix: np.ndarray) -> np.ndarray:
 
 def calibration_covariance(estimate, scene, samples: int, seed: int, box: Box | None = None, *,
                            present: int | None = None) -> np.ndarray:
-    """The covariance an estimator misses on its model's own noise: psd(mean(e e^T) - mean(Sigma_reported)).
+    """
+    The covariance an estimator misses on its model's own noise: psd(mean(e e^T) - mean(Sigma_reported)).
 
     ``samples`` positions uniform over the free space (inside ``box``), one seeded noisy reading each, are run
     through ``estimate`` (RSS (B, K), mask (B, K) or None -> Estimate); e = true - estimated position. With
@@ -201,7 +207,8 @@ def calibration_covariance(estimate, scene, samples: int, seed: int, box: Box | 
 
 
 class PresenceCalibration:
-    """Sigma_cal(n): the calibrated covariance term of readings with n of their K entries present.
+    """
+    Sigma_cal(n): the calibrated covariance term of readings with n of their K entries present.
 
     The full-reading term is fitted at construction (:func:`calibration_covariance`); the term for a smaller n the
     first time a reading with n entries comes (a partial reading localises worse, and its covariance must say so),

@@ -1,4 +1,5 @@
-"""``knn``: fingerprint k-nearest-neighbours over a survey database.
+"""
+``knn``: fingerprint k-nearest-neighbours over a survey database.
 
 The database is either generated from the propagation model on a survey grid (the mean reading, or a seeded number
 of noisy readings per point) or read from a survey file (:func:`load_survey`). Readings are compared in the log-power
@@ -130,10 +131,12 @@ def survey_from_dict(data: object, source: str) -> Survey:
 
 @dataclass(frozen=True)
 class HistogramSurvey:
-    """A histogram survey (``format: beacon_localization/survey_histogram``): at each surveyed point, for each beacon
+    """
+    A histogram survey (``format: beacon_localization/survey_histogram``): at each surveyed point, for each beacon
     column, the shares of the scans whose reading fell in each RSS bin. Shares sum to at most 1 per point and beacon:
     the rest of the scans did not hear that beacon. ``counts`` is how many scans the shares stand for (1 if not
-    given). The one reader of the format (knn takes the means, calibration the full histograms)."""
+    given). The one reader of the format (knn takes the means, calibration the full histograms).
+    """
 
     points: np.ndarray  # (N, 2)
     heights: np.ndarray  # (N,) receiver height of each point; NaN where the survey gives none
@@ -144,8 +147,10 @@ class HistogramSurvey:
     source: str = ""
 
     def means(self) -> np.ndarray:
-        """(N, K): the mean reading of each point and beacon over the scans that heard it; the lowest bin where
-        none did (as weak as the survey could see)."""
+        """
+        (N, K): the mean reading of each point and beacon over the scans that heard it; the lowest bin where
+        none did (as weak as the survey could see).
+        """
         total = self.shares.sum(-1)
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(total > 0, (self.shares * self.bins).sum(-1) / np.where(total > 0, total, 1.0),
@@ -224,7 +229,7 @@ def save_survey(path: str | Path, survey: Survey) -> None:
 
 
 def fingerprint_features(scene: Scene, rss: np.ndarray) -> np.ndarray:
-    """Readings in the log-power domain the neighbours are searched in, (B, K)."""
+    """Read in the log-power domain the neighbours are searched in, (B, K)."""
     rss = np.asarray(rss, dtype=np.float64)
     model = scene.model
     if model.kind == "log_distance":
@@ -235,10 +240,12 @@ def fingerprint_features(scene: Scene, rss: np.ndarray) -> np.ndarray:
 
 @register("knn")
 class FingerprintEstimator(Estimator):
-    """Options: ``k`` (neighbours), ``survey`` (file; default: a model-generated grid), ``survey_step`` (grid
+    """
+    Options: ``k`` (neighbours), ``survey`` (file; default: a model-generated grid), ``survey_step`` (grid
     spacing, default 1/100 of the longer side), ``samples_per_point`` (0 = the mean reading, else that many seeded
     noisy readings per point, also for survey files without readings), ``weighted`` (inverse-distance weights),
-    ``calibration_samples`` (noisy model readings fitting the calibrated covariance term, 0 = none), ``seed``."""
+    ``calibration_samples`` (noisy model readings fitting the calibrated covariance term, 0 = none), ``seed``.
+    """
 
     def __init__(self, scene: Scene, *, k: int = 4, survey: str | Path | Survey | None = None,
                  survey_step: float | None = None, samples_per_point: int = 0, weighted: bool = False,
@@ -288,8 +295,10 @@ class FingerprintEstimator(Estimator):
         return Survey(points, rss, labels, db.source)
 
     def neighbours(self, rss: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Feature distances (over the present entries, normalised by their count) and survey indices of the k
-        nearest fingerprints, each (B, k)."""
+        """
+        Feature distances (over the present entries, normalised by their count) and survey indices of the k
+        nearest fingerprints, each (B, k).
+        """
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
         if mask is None:

@@ -1,4 +1,5 @@
-"""``localizer_node``: live localization. Turns RSS messages into poses with covariance.
+"""
+``localizer_node``: live localization. Turns RSS messages into poses with covariance.
 
 Topics (QoS)
   in  ``rss`` (sensor_msgs/JointState)        RELIABLE + VOLATILE, KEEP_LAST ``queue_size`` (best-effort publishers
@@ -174,7 +175,7 @@ class LocalizerNode(Node):
                                f"window {p['window']:g} s")
 
     def on_stop(self) -> None:
-        """Called by run_node after the stop signal, before destroy: the last /diagnostics, with the final counts."""
+        """Call by run_node after the stop signal, before destroy: the last /diagnostics, with the final counts."""
         self.publish_diagnostics(final=True)
 
     def destroy_node(self):
@@ -201,8 +202,10 @@ class LocalizerNode(Node):
             self.odometry.add(stamp_ns(msg.header.stamp), pose.x, pose.y, pose.yaw)
 
     def on_layout(self, msg: String) -> None:
-        """Executor thread: only the size check; parsing and validation run on the builder thread (a big layout
-        must not stall the readings), the newest text replacing one not yet started."""
+        """
+        Executor thread: only the size check; parsing and validation run on the builder thread (a big layout
+        must not stall the readings), the newest text replacing one not yet started.
+        """
         self.layouts_received += 1
         if len(msg.data) > MAX_LAYOUT_BYTES:
             self._reject_layout("oversize", f"{len(msg.data):,} bytes exceed a layout's budget of "
@@ -265,8 +268,10 @@ class LocalizerNode(Node):
 
     # ---- building (builder thread) ----
     def _current_scene(self) -> Scene:
-        """The scene of the newest layout: being built, else serving, else the base (no layout yet). A layout
-        message not parsed yet does not count (its scene is not known)."""
+        """
+        The scene of the newest layout: being built, else serving, else the base (no layout yet). A layout
+        message not parsed yet does not count (its scene is not known).
+        """
         with self._build_cond:
             wanted = [w for w in (self._request, self._building) if w is not None and isinstance(w[0], Scene)]
         if wanted:

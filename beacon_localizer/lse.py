@@ -1,4 +1,5 @@
-"""``lse``: least-squares multilateration, the baseline of Deora & Krishnamachari (log_distance profiles only).
+"""
+``lse``: least-squares multilateration, the baseline of Deora & Krishnamachari (log_distance profiles only).
 
 Each reading is inverted to a distance, d_i = d0 * 10^((P_T,i - P_d0 - RSS_i) / (10 eta))
 (:meth:`LogDistanceModel.distance_from_rss`), and the position minimises, over the beacons i whose reading is
@@ -56,11 +57,13 @@ STRIPE_CELLS = 8192  # grid cells whose path features are held at once while bui
 
 @register("lse")
 class LeastSquaresEstimator(Estimator):
-    """Options: ``grid_step`` (default 1/100 of the longer side, at most 0.5 m on metre plans), ``refine``
+    """
+    Options: ``grid_step`` (default 1/100 of the longer side, at most 0.5 m on metre plans), ``refine``
     (Gauss-Newton below the grid step), ``iterations``, ``starts`` (best cells refined), ``walls`` (wall-aware
     apparent distances), ``block`` (cells per side of a fine branch-and-bound block; coarse blocks are 4x that),
     ``locality`` (``auto``, ``true``, ``false``: block tables of the pairs below the cap, see the module docstring;
-    ``auto`` takes them with a sensitivity floor once dense tables would pass ``DENSE_PAIRS`` pairs)."""
+    ``auto`` takes them with a sensitivity floor once dense tables would pass ``DENSE_PAIRS`` pairs).
+    """
 
     def __init__(self, scene: Scene, *, grid_step: float | None = None, refine: bool = True, iterations: int = 8,
                  starts: int = 4, walls: bool = True, block: int = 4, locality="auto"):
@@ -107,7 +110,8 @@ class LeastSquaresEstimator(Estimator):
         return usable and value == "auto" and pairs > DENSE_PAIRS
 
     def _factors(self, features) -> tuple[np.ndarray, np.ndarray]:
-        """rho_i (slant distance, at least d_min) and the wall factor f_i of ``features``' points, (P, L) each.
+        """
+        rho_i (slant distance, at least d_min) and the wall factor f_i of ``features``' points, (P, L) each.
 
         A radio map's per-beacon offset and eta change the inversion; its residual R_i(x) is apparent distance like a
         wall: f_i = 10^((wall_loss_db walls_i(x) - R_i(x)) / (10 eta_i)).
@@ -124,8 +128,10 @@ class LeastSquaresEstimator(Estimator):
         return distance, 10.0 ** (apparent_db / (10.0 * self._eta.numpy()))
 
     def _neighbours(self, rows: slice = slice(None), index: np.ndarray | None = None) -> np.ndarray:
-        """(n, 8): the 8-neighbours of grid points ``rows`` that are free and on the same side of every wall (-1: none
-        there). ``index``: the grid's dense point index, padded by one cell (built here if not given)."""
+        """
+        (n, 8): the 8-neighbours of grid points ``rows`` that are free and on the same side of every wall (-1: none
+        there). ``index``: the grid's dense point index, padded by one cell (built here if not given).
+        """
         grid, plan = self.grid, self.scene.plan
         if index is None:
             index = np.pad(grid.dense(np.arange(grid.count), fill=-1), 1, constant_values=-1)
@@ -138,8 +144,10 @@ class LeastSquaresEstimator(Estimator):
         return out
 
     def _build_blocks(self, block: int) -> None:
-        """The block tables of :class:`_BlockRanges`, built in stripes of grid columns (each with a one-column halo,
-        which the neighbourhood ranges of its edge cells read): the memory of one stripe's features at a time."""
+        """
+        The block tables of :class:`_BlockRanges`, built in stripes of grid columns (each with a one-column halo,
+        which the neighbourhood ranges of its edge cells read): the memory of one stripe's features at a time.
+        """
         grid, scene = self.grid, self.scene
         nx, ny = grid.shape
         col = grid.cell_index[:, 0]
@@ -229,7 +237,8 @@ class LeastSquaresEstimator(Estimator):
         return cost
 
     def best_cells(self, rss: np.ndarray, k: int, mask: np.ndarray | None = None) -> np.ndarray:
-        """The k cells of lowest S for each reading, (B, k) (in no particular order).
+        """
+        The k cells of lowest S for each reading, (B, k) (in no particular order).
 
         Open floors: S everywhere by one matrix product. With walls: best-first branch and bound over a two-level
         tree of cell blocks, whose interval [min f_lo r, max f_hi r] over the block bounds S of every cell in it
@@ -308,8 +317,10 @@ class LeastSquaresEstimator(Estimator):
         return Estimate(x, cov)
 
     def _terms(self, x, d, floored, lo, hi, weight=None):
-        """Residuals e_i (B, L), their Jacobian d e_i / dx (B, L, 2) and S (B,) at x with factor ranges lo, hi
-        (absent readings, ``weight`` 0, give no residual)."""
+        """
+        Residuals e_i (B, L), their Jacobian d e_i / dx (B, L, 2) and S (B,) at x with factor ranges lo, hi
+        (absent readings, ``weight`` 0, give no residual).
+        """
         v = x[:, None, :] - self.beacon_xy[None]
         dist = self._slant_distance(x)
         e = _interval_residual(lo * dist, hi * dist, d, floored)
@@ -326,10 +337,12 @@ def _normal_equations(e: np.ndarray, jac: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 class _Blocks:
-    """A two-level tree of square cell blocks (``block`` and 4 * ``block`` cells a side) with per-beacon bounds
+    """
+    A two-level tree of square cell blocks (``block`` and 4 * ``block`` cells a side) with per-beacon bounds
     [min f_lo r, max f_hi r] on the apparent distance over each block, for a best-first branch and bound.
     ``cells[j]``: the grid points of fine block j (in key order), ``fine_lo`` / ``fine_hi`` (fine blocks, L) its
-    bounds, ``ranges(j)``: its cells' [f_lo r, f_hi r], (n_j, L) each."""
+    bounds, ``ranges(j)``: its cells' [f_lo r, f_hi r], (n_j, L) each.
+    """
 
     def __init__(self, grid, block: int, cells: list[np.ndarray], fine_lo: np.ndarray, fine_hi: np.ndarray, ranges):
         ix, iy = grid.cell_index[:, 0], grid.cell_index[:, 1]
@@ -385,7 +398,7 @@ class _Blocks:
 
 
 def _group(key: np.ndarray) -> tuple[list[np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """Indices grouped by ``key``: (list of index arrays, (indices sorted by key, start of each group))."""
+    """Indicate grouped by ``key``: (list of index arrays, (indices sorted by key, start of each group))."""
     order = np.argsort(key, kind="stable")
     starts = np.flatnonzero(np.diff(key[order], prepend=-1))
     return np.split(order, starts[1:]), (order, starts)
@@ -399,7 +412,8 @@ def _interval_residual(lo, hi, d, floored):
 
 def _neighbourhood_range(factor: np.ndarray, neighbours: np.ndarray, rows: slice = slice(None)
                          ) -> tuple[np.ndarray, np.ndarray]:
-    """Min and max of each cell's per-beacon factor over itself and its 8 neighbours on the same side of every wall,
+    """
+    Min and max of each cell's per-beacon factor over itself and its 8 neighbours on the same side of every wall,
     for the cells ``rows`` of ``factor`` (P, L); ``neighbours`` (rows, 8): their neighbours' rows of ``factor``
     (-1: none).
 
@@ -418,8 +432,10 @@ def _neighbourhood_range(factor: np.ndarray, neighbours: np.ndarray, rows: slice
 
 
 class _BlockRanges:
-    """Per fine block: its cells and, for the beacons below the cap anywhere in it, their capped [f_lo r, f_hi r]
-    (n_j, L_j); every other pair's range is the cap."""
+    """
+    Per fine block: its cells and, for the beacons below the cap anywhere in it, their capped [f_lo r, f_hi r]
+    (n_j, L_j); every other pair's range is the cap.
+    """
 
     def __init__(self, cells: int, beacons: int):
         self.cells: list[np.ndarray] = []

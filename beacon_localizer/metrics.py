@@ -1,4 +1,5 @@
-"""Localization error metrics (ROS-free): position errors, their summary statistics, covariance calibration and
+"""
+Localization error metrics (ROS-free): position errors, their summary statistics, covariance calibration and
 the pairing of recorded poses with the ground truth of the measurement they came from.
 
 Every function takes plain numpy arrays; :func:`evaluate_localizer` is what ``beacon bag-eval`` reports per pose
@@ -31,7 +32,8 @@ def failure_rates(errors: np.ndarray, thresholds: Sequence[float]) -> dict[float
 
 
 def mahalanobis_squared(estimated: np.ndarray, covariance: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """``d_i^2 = (p_i - p_hat_i)^T S_i^-1 (p_i - p_hat_i)`` for (N, 2) positions and (N, 2, 2) covariances.
+    """
+    ``d_i^2 = (p_i - p_hat_i)^T S_i^-1 (p_i - p_hat_i)`` for (N, 2) positions and (N, 2, 2) covariances.
 
     A covariance that is not symmetric positive definite (e.g. the all-zero "unknown" covariance) gives ``inf``:
     such an estimate claims no usable uncertainty, so it never counts as covering the truth.
@@ -54,7 +56,8 @@ def mahalanobis_squared(estimated: np.ndarray, covariance: np.ndarray, truth: np
 
 def ellipse_coverage(estimated: np.ndarray, covariance: np.ndarray, truth: np.ndarray,
                      level: float = 0.95) -> float:
-    """Fraction of true positions inside the ``level`` confidence ellipse: ``mean(d_i^2 <= chi2_2.ppf(level))``.
+    """
+    Fraction of true positions inside the ``level`` confidence ellipse: ``mean(d_i^2 <= chi2_2.ppf(level))``.
 
     A well calibrated Gaussian estimator scores ``level``; lower means over-confident covariances.
     """
@@ -65,8 +68,10 @@ def ellipse_coverage(estimated: np.ndarray, covariance: np.ndarray, truth: np.nd
 
 
 def chi2_2_ppf(level: float) -> float:
-    """Quantile of the chi-square distribution with 2 degrees of freedom: an exponential of mean 2, so
-    ``ppf(p) = -2 ln(1 - p)`` (5.991 for p = 0.95); closed form instead of scipy.stats (0.7 s to import)."""
+    """
+    Quantile of the chi-square distribution with 2 degrees of freedom: an exponential of mean 2, so
+    ``ppf(p) = -2 ln(1 - p)`` (5.991 for p = 0.95); closed form instead of scipy.stats (0.7 s to import).
+    """
     return float(-2.0 * np.log1p(-level))
 
 
@@ -99,8 +104,10 @@ def summarize_errors(errors: np.ndarray, thresholds: Sequence[float] = DEFAULT_T
 
 @dataclass(frozen=True)
 class StampedPoses:
-    """Poses of one localizer topic as recorded: measurement stamps (ns), positions, x/y covariances and the bag
-    receive time (ns) of each pose."""
+    """
+    Poses of one localizer topic as recorded: measurement stamps (ns), positions, x/y covariances and the bag
+    receive time (ns) of each pose.
+    """
 
     stamp: np.ndarray  # (N,) int64
     position: np.ndarray  # (N, 2)
@@ -129,7 +136,7 @@ class LocalizerReport:
 
 
 def _first_index(stamps: np.ndarray) -> dict[int, int]:
-    """stamp -> index of its first occurrence (a repeated stamp keeps the first message)."""
+    """Stamp -> index of its first occurrence (a repeated stamp keeps the first message)."""
     out: dict[int, int] = {}
     for i, s in enumerate(stamps.tolist()):
         out.setdefault(int(s), i)
@@ -137,14 +144,15 @@ def _first_index(stamps: np.ndarray) -> dict[int, int]:
 
 
 def _last_index(stamps: np.ndarray) -> dict[int, int]:
-    """stamp -> index of its last occurrence."""
+    """Stamp -> index of its last occurrence."""
     return {int(s): i for i, s in enumerate(stamps.tolist())}
 
 
 def evaluate_localizer(poses: StampedPoses, truth_stamp: np.ndarray, truth_position: np.ndarray,
                        rss_stamp: np.ndarray | None = None, rss_received: np.ndarray | None = None,
                        thresholds: Sequence[float] = DEFAULT_THRESHOLDS) -> LocalizerReport:
-    """Pair every pose with the ground truth of the same measurement (exact stamp match) and summarize.
+    """
+    Pair every pose with the ground truth of the same measurement (exact stamp match) and summarize.
 
     Latency is ``received(pose) - received(rss)`` for the RSS message with the pose's stamp, in ms. ``dropped``
     counts RSS stamps that no pose on this topic carries. A repeated truth or RSS stamp uses its first message; a
@@ -175,8 +183,10 @@ def evaluate_localizer(poses: StampedPoses, truth_stamp: np.ndarray, truth_posit
 
 
 def pair_by_stamp(pose_stamp: np.ndarray, truth_stamp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(pose rows, truth rows) of the poses whose stamp has a ground truth: the last pose of a repeated stamp (it
-    has heard the whole burst), the first truth; in the order of the poses' stamps' first appearance."""
+    """
+    (pose rows, truth rows) of the poses whose stamp has a ground truth: the last pose of a repeated stamp (it
+    has heard the whole burst), the first truth; in the order of the poses' stamps' first appearance.
+    """
     truth_index = _first_index(np.asarray(truth_stamp))
     pairs = [(i, truth_index[s]) for s, i in _last_index(np.asarray(pose_stamp)).items() if s in truth_index]
     return (np.array([p for p, _ in pairs], dtype=np.int64).reshape(-1),

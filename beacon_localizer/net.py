@@ -1,4 +1,5 @@
-"""``net``: the neural localizer trained by the ``joint`` planner (or by ``--train-net`` for any layout).
+"""
+``net``: the neural localizer trained by the ``joint`` planner (or by ``--train-net`` for any layout).
 
 Loads ``model.pt`` with ``torch.load(..., weights_only=True)`` from the option ``model_path`` or the layout's ``model``
 field (relative to the layout file). A network trained for another floor plan, propagation model, channel count or

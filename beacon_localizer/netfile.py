@@ -1,4 +1,5 @@
-"""The ``model.pt`` file of a trained localizer: tensors and plain types only (loads with ``weights_only=True``).
+"""
+The ``model.pt`` file of a trained localizer: tensors and plain types only (loads with ``weights_only=True``).
 
 Layout::
 
@@ -40,8 +41,10 @@ VERSION = 1
 
 def beacons_hash(positions: np.ndarray, channel: np.ndarray, tx_power_db: np.ndarray,
                  heights: np.ndarray | None = None) -> str:
-    """SHA-256 over the beacons as a layout file stores them (positions to 1e-6, powers to 1e-4, heights to 1e-6
-    where set), in order."""
+    """
+    SHA-256 over the beacons as a layout file stores them (positions to 1e-6, powers to 1e-4, heights to 1e-6
+    where set), in order.
+    """
     content = {
         "positions": np.round(np.asarray(positions, float).reshape(-1, 2), 6).tolist(),
         "channel": np.asarray(channel, int).reshape(-1).tolist(),

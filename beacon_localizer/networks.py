@@ -1,4 +1,5 @@
-"""Neural localizers f_theta: an RSS vector s (K entries) -> a position v_hat (2,).
+"""
+Neural localizers f_theta: an RSS vector s (K entries) -> a position v_hat (2,).
 
 Every localizer is one :class:`Localizer` module: input transform, running standardisation, a body, and an output
 affine map to floor coordinates. All of it (standardisation statistics and output map included) lives in the module's
@@ -67,7 +68,8 @@ class NetworkSpec:
 
 
 class Standardize(nn.Module):
-    """x -> (x - mean) / std with mean/std tracked as an exponential moving average while training.
+    """
+    x -> (x - mean) / std with mean/std tracked as an exponential moving average while training.
 
     Training mode updates the statistics from the (detached) batch *before* normalising, and both modes normalise with
     the stored statistics, so the function the optimiser saw at its last step is exactly the one that is evaluated.
@@ -143,7 +145,8 @@ def _paper_body(spec: NetworkSpec) -> nn.Sequential:
 
 
 class Localizer(nn.Module):
-    """v_hat = center + half_extent * body(standardize(transform(s))), or for a ``masked`` spec
+    """
+    v_hat = center + half_extent * body(standardize(transform(s))), or for a ``masked`` spec
     v_hat = center + half_extent * body([standardize(transform(s)) * m, m]).
 
     ``center`` and ``half_extent`` (buffers) map the body's roughly unit-scale output onto the floor, so the same
@@ -164,8 +167,10 @@ class Localizer(nn.Module):
         return rss
 
     def forward(self, rss: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Positions (B, 2) of readings ``rss`` (B, K); ``mask`` (B, K) bool / {0, 1}: the entries present (only a
-        ``masked`` network takes one; None: all present)."""
+        """
+        Positions (B, 2) of readings ``rss`` (B, K); ``mask`` (B, K) bool / {0, 1}: the entries present (only a
+        ``masked`` network takes one; None: all present).
+        """
         rss = rss.to(self.center.dtype)
         if self.spec.masked:
             m = torch.ones_like(rss) if mask is None else mask.to(device=rss.device, dtype=rss.dtype)
@@ -185,8 +190,10 @@ class Localizer(nn.Module):
 
 def build_localizer(spec: NetworkSpec, width: float, height: float, *, seed: int = 0,
                     device: torch.device | str = "cpu") -> Localizer:
-    """A freshly initialised localizer for a ``width`` x ``height`` floor; the initial weights depend only on ``seed``
-    (the global torch RNG is forked, not disturbed)."""
+    """
+    A freshly initialised localizer for a ``width`` x ``height`` floor; the initial weights depend only on ``seed``
+    (the global torch RNG is forked, not disturbed).
+    """
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         net = Localizer(spec, (width / 2, height / 2), (width / 2, height / 2))
@@ -194,9 +201,11 @@ def build_localizer(spec: NetworkSpec, width: float, height: float, *, seed: int
 
 
 def restrict_inputs(network: Localizer, entries) -> Localizer:
-    """A copy of ``network`` that takes only its input entries ``entries`` (in that order), for a masked network
+    """
+    A copy of ``network`` that takes only its input entries ``entries`` (in that order), for a masked network
     trained with every other entry absent: the first layer's columns of the other entries' values and presences
-    (both 0 for an absent entry) are dropped, so the copy computes exactly what ``network`` does on such readings."""
+    (both 0 for an absent entry) are dropped, so the copy computes exactly what ``network`` does on such readings.
+    """
     if not network.spec.masked:
         raise ValueError("only a masked network can drop inputs")
     entries = torch.as_tensor(entries, dtype=torch.long).reshape(-1).cpu()
@@ -218,8 +227,10 @@ def parameter_count(module: nn.Module) -> int:
 @torch.no_grad()
 def predict(network: Localizer, rss: np.ndarray, mask: np.ndarray | None = None, *, batch: int = 65536
             ) -> np.ndarray:
-    """Positions (B, 2) float64 for RSS vectors (B, K) with presence ``mask`` (B, K) (None: all present); the one code
-    path shared by the planner and the estimator."""
+    """
+    Positions (B, 2) float64 for RSS vectors (B, K) with presence ``mask`` (B, K) (None: all present); the one code
+    path shared by the planner and the estimator.
+    """
     network.eval()
     device = network.center.device
     x = torch.as_tensor(np.nan_to_num(np.asarray(rss, dtype=np.float32)))

@@ -1,4 +1,5 @@
-"""Pictures of floor plans, layouts and localization results (matplotlib, ROS-free, no display needed).
+"""
+Pictures of floor plans, layouts and localization results (matplotlib, ROS-free, no display needed).
 
 Figures are built as :class:`matplotlib.figure.Figure` objects without ``pyplot``: no global state, no GUI backend,
 nothing to close, safe in threads and tests; :func:`save_png` renders them with the Agg canvas. Every ``draw_*``
@@ -50,8 +51,10 @@ TRUTH_COLOR = "black"
 
 # ---- colours and sizes ---------------------------------------------------------------------------------------------
 def channel_colors(channels: int) -> np.ndarray:
-    """(C, 4) RGBA per channel: the tab10 / tab20 qualitative colours when they suffice, else golden-ratio hue steps
-    (neighbouring channels stay far apart on the colour wheel)."""
+    """
+    (C, 4) RGBA per channel: the tab10 / tab20 qualitative colours when they suffice, else golden-ratio hue steps
+    (neighbouring channels stay far apart on the colour wheel).
+    """
     from matplotlib import colormaps
     if channels <= 10:
         return colormaps["tab10"](np.arange(channels))
@@ -82,8 +85,10 @@ def face_colors(count: int, seed: int = 0) -> np.ndarray:
 # ---- figures -------------------------------------------------------------------------------------------------------
 def new_figure(panels: int = 1, *, size: tuple[float, float] = PANEL_SIZE, dpi: int = DEFAULT_DPI
                ) -> tuple[Figure, list[Axes]]:
-    """A figure of ``panels`` axes side by side, ``size`` inches each (the PNG is ``panels * w * dpi`` x ``h * dpi``
-    pixels)."""
+    """
+    A figure of ``panels`` axes side by side, ``size`` inches each (the PNG is ``panels * w * dpi`` x ``h * dpi``
+    pixels).
+    """
     if panels < 1:
         raise ValueError("a figure needs at least one panel")
     fig = Figure(figsize=(size[0] * panels, size[1]), dpi=dpi, layout="constrained")
@@ -108,9 +113,11 @@ def save_png(fig: Figure, path: str | os.PathLike, dpi: int | None = None) -> Pa
 
 # ---- floor plan and beacons ------------------------------------------------------------------------------------------
 def draw_floorplan(ax: Axes, plan: FloorPlan) -> dict[str, object]:
-    """Walls (line width ~ attenuation, 1 = a standard wall) and obstacles; equal aspect over the plan's extent.
+    """
+    Walls (line width ~ attenuation, 1 = a standard wall) and obstacles; equal aspect over the plan's extent.
 
-    Returns ``{"walls": LineCollection | None, "obstacles": [Polygon, ...]}``."""
+    Returns ``{"walls": LineCollection | None, "obstacles": [Polygon, ...]}``.
+    """
     walls = None
     if len(plan.walls):
         widths = 1.5 * np.clip(np.asarray(plan.wall_attenuation, dtype=float), 0.3, 4.0)
@@ -140,9 +147,11 @@ def draw_floorplan(ax: Axes, plan: FloorPlan) -> dict[str, object]:
 
 def draw_beacons(ax: Axes, layout: Layout, *, legend: bool = True, labels: bool = False
                  ) -> dict[int, PathCollection]:
-    """One marker collection per used channel (colour = channel, area by transmit power); ``channel -> collection``.
+    """
+    One marker collection per used channel (colour = channel, area by transmit power); ``channel -> collection``.
 
-    ``labels`` writes each beacon's id next to it (readable for a few dozen beacons)."""
+    ``labels`` writes each beacon's id next to it (readable for a few dozen beacons).
+    """
     colors = channel_colors(layout.channels)
     areas = marker_areas(layout.tx_power_db)
     out: dict[int, PathCollection] = {}
@@ -179,7 +188,8 @@ def layout_title(plan: FloorPlan, layout: Layout | None) -> str:
 # ---- error heat map --------------------------------------------------------------------------------------------------
 def interpolate_errors(plan: FloorPlan, locations: np.ndarray, values: np.ndarray, step: float | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ma.MaskedArray]:
-    """Per-location values onto a cell grid over the floor: (x edges (nx+1,), y edges (ny+1,), (ny, nx) masked).
+    """
+    Per-location values onto a cell grid over the floor: (x edges (nx+1,), y edges (ny+1,), (ny, nx) masked).
 
     Linear (Delaunay) interpolation inside the locations' convex hull, the nearest location's value outside it;
     cells whose centre is not free space are masked. Fewer than three non-collinear locations: nearest only.
@@ -263,8 +273,10 @@ def face_map_figure(plan: FloorPlan, face_map: FaceMap, layout: Layout | None = 
 # ---- error CDF -------------------------------------------------------------------------------------------------------
 def draw_error_cdf(ax: Axes, errors: Mapping[str, np.ndarray], *, units: str = "",
                    thresholds: Sequence[float] = ()) -> dict[str, object]:
-    """Empirical CDF ``F(e) = #{e_i <= e} / N`` of each named error set (one step line each, legend with the RMSE);
-    dashed verticals at ``thresholds``. Returns ``name -> Line2D``."""
+    """
+    Empirical CDF ``F(e) = #{e_i <= e} / N`` of each named error set (one step line each, legend with the RMSE);
+    dashed verticals at ``thresholds``. Returns ``name -> Line2D``.
+    """
     lines = {}
     colors = method_colors(max(1, len(errors)))
     for name, errs in errors.items():
@@ -299,7 +311,8 @@ def cdf_figure(errors: Mapping[str, np.ndarray], *, units: str = "", thresholds:
 # ---- trajectory ------------------------------------------------------------------------------------------------------
 def ellipse_axes(covariance: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                                        np.ndarray]:
-    """Full axis lengths and orientation of the ``level`` confidence ellipses of (N, 2, 2) covariances.
+    """
+    Full axis lengths and orientation of the ``level`` confidence ellipses of (N, 2, 2) covariances.
 
     The ellipse ``x^T S^-1 x = chi2_2(level)`` has semi-axes ``sqrt(chi2 * lambda_k)`` along the eigenvectors of S.
     Returns (width along the major axis, height, angle of the major axis in degrees, valid mask); a covariance that
@@ -320,10 +333,12 @@ def ellipse_axes(covariance: np.ndarray, level: float = 0.95) -> tuple[np.ndarra
 
 def draw_trajectory(ax: Axes, truth: np.ndarray | None, estimates: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
                     level: float = 0.95, max_ellipses: int = 150) -> dict[str, object]:
-    """Ground truth as a black line, each method's estimates as dots and (every k-th, at most ``max_ellipses`` per
+    """
+    Ground truth as a black line, each method's estimates as dots and (every k-th, at most ``max_ellipses`` per
     method) its ``level`` covariance ellipses. ``estimates``: name -> (positions (N, 2), covariances (N, 2, 2)).
 
-    Returns ``{"truth": Line2D | None, "<name>": PathCollection, "<name> ellipses": EllipseCollection}``."""
+    Returns ``{"truth": Line2D | None, "<name>": PathCollection, "<name> ellipses": EllipseCollection}``.
+    """
     out: dict[str, object] = {"truth": None}
     if truth is not None and len(truth):
         t = np.asarray(truth, dtype=float).reshape(-1, 2)
@@ -367,8 +382,10 @@ def trajectory_figure(plan: FloorPlan, truth: np.ndarray | None,
 # ---- recordings ----------------------------------------------------------------------------------------------------
 def paired_errors(stamp: np.ndarray, position: np.ndarray, truth_stamp: np.ndarray, truth_position: np.ndarray
                   ) -> np.ndarray:
-    """Errors ``||p_hat - p||`` of the estimates whose stamp has a ground truth, paired as
-    :func:`beacon_localizer.metrics.evaluate_localizer` pairs them (:func:`~beacon_localizer.metrics.pair_by_stamp`)."""
+    """
+    Errors ``||p_hat - p||`` of the estimates whose stamp has a ground truth, paired as
+    :func:`beacon_localizer.metrics.evaluate_localizer` pairs them (:func:`~beacon_localizer.metrics.pair_by_stamp`).
+    """
     pose_rows, truth_rows = pair_by_stamp(stamp, truth_stamp)
     est = np.asarray(position, dtype=float).reshape(-1, 2)[pose_rows]
     true = np.asarray(truth_position, dtype=float).reshape(-1, 2)[truth_rows]
@@ -377,10 +394,12 @@ def paired_errors(stamp: np.ndarray, position: np.ndarray, truth_stamp: np.ndarr
 
 def demo_figures(run_dir: str | os.PathLike, scene, recordings: Mapping, reports: Mapping,
                  layouts: Mapping | None = None) -> dict[str, Path]:
-    """The ``beacon demo`` pictures in ``run_dir``: layout, trajectory vs estimates (95 % ellipses) per ground-truth
+    """
+    The ``beacon demo`` pictures in ``run_dir``: layout, trajectory vs estimates (95 % ellipses) per ground-truth
     topic, error CDF of every pose topic. ``recordings``: truth topic -> LocalizationRecording; ``reports``: pose
     topic -> LocalizerReport (only its keys are used); ``layouts``: truth topic -> the layout its localizers used
-    (default ``scene.layout``). Returns name -> PNG path."""
+    (default ``scene.layout``). Returns name -> PNG path.
+    """
     run_dir = Path(run_dir)
     out = {"layout": save_png(layout_figure(scene.plan, scene.layout), run_dir / "layout.png")}
     errors = {}

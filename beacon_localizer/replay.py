@@ -1,4 +1,5 @@
-"""Localizing a recorded bag offline exactly as ``localizer_node`` would have (ROS-free; ``beacon replay``).
+"""
+Localizing a recorded bag offline exactly as ``localizer_node`` would have (ROS-free; ``beacon replay``).
 
 The RSS messages are taken in bag-time order, as the node receives them, and run through the node's own
 :class:`~beacon_localizer.stream.StreamLocalizer` (named partial readings, the window, the publish rate, the
@@ -162,8 +163,10 @@ def localize(rec: Recording, scenes: Sequence[Scene], scene_index: np.ndarray,
              make_pipeline: Callable[[str, Scene], Pipeline], methods: Sequence[str], *,
              window_s: float = DEFAULT_WINDOW_S, publish_rate: float = 0.0, batch: int = DEFAULT_BATCH,
              progress: Callable[[float, str], None] | None = None) -> tuple[dict[str, ReplayedPoses], Counter]:
-    """Every method's poses over the recording, as the node would publish them; (method -> poses, drop counts of
-    the first method by cause)."""
+    """
+    Every method's poses over the recording, as the node would publish them; (method -> poses, drop counts of
+    the first method by cause).
+    """
     pipelines: dict[tuple[int, str], Pipeline] = {}
     distinct = {id(s): k for k, s in enumerate(scenes)}
     cuts = np.flatnonzero(np.diff(scene_index)) + 1

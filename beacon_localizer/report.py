@@ -1,4 +1,5 @@
-"""Report folders: ``report.json`` (the numbers), ``report.md`` (a Markdown summary) and one PNG per figure.
+"""
+Report folders: ``report.json`` (the numbers), ``report.md`` (a Markdown summary) and one PNG per figure.
 
 A report folder appears whole or not at all: everything is built in a hidden temporary folder next to the target
 and renamed into place; an exception on the way (a failing figure, a full disk, Ctrl-C) removes the temporary
@@ -45,7 +46,8 @@ def check_report_target(out_dir: str | os.PathLike, flag: str = "--out") -> Path
 
 def write_report(out_dir: str | os.PathLike, summary: Mapping, figures: Mapping[str, FigureSource],
                  markdown: str, *, dpi: int | None = None, flag: str = "--out") -> Path:
-    """Write ``summary`` (JSON), ``markdown`` and ``figures`` (name -> Figure, or a callable making one, rendered
+    """
+    Write ``summary`` (JSON), ``markdown`` and ``figures`` (name -> Figure, or a callable making one, rendered
     as ``<name>.png``) as the folder ``out_dir``, atomically. Returns the folder's path.
 
     Callables are called inside the temporary folder's lifetime, so a figure that raises leaves no folder behind.
@@ -141,8 +143,10 @@ def figure_markdown(name: str, caption: str) -> str:
 
 # ---- standard reports ------------------------------------------------------------------------------------------------
 def write_evaluation_report(out_dir: str | os.PathLike, scene, result, *, flag: str = "--out") -> Path:
-    """The ``beacon evaluate --out DIR`` folder of one :class:`~beacon_localizer.evaluation.Evaluation` on ``scene``:
-    its ``to_dict()`` numbers with the inputs, a metrics table, and the layout, RMSE heat map and error CDF."""
+    """
+    The ``beacon evaluate --out DIR`` folder of one :class:`~beacon_localizer.evaluation.Evaluation` on ``scene``:
+    its ``to_dict()`` numbers with the inputs, a metrics table, and the layout, RMSE heat map and error CDF.
+    """
     from . import plots
 
     check_report_target(out_dir, flag)

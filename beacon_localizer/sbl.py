@@ -1,4 +1,5 @@
-"""``sbl``: sequence-based localization (Yedavalli & Krishnamachari; NU-SBL of Deora & Krishnamachari).
+"""
+``sbl``: sequence-based localization (Yedavalli & Krishnamachari; NU-SBL of Deora & Krishnamachari).
 
 The observed RSS vector is reduced to its ranking; the estimate is the centroid of the face whose rank vector is
 nearest in Kendall-tau distance (discordant pairs; among equally near faces the largest wins). See
@@ -35,9 +36,11 @@ SUBSET_ROWS = 16  # ... or this many readings at once
 
 @register("sbl")
 class SequenceEstimator(Estimator):
-    """Options: ``resolution`` (face-map cell size, floor units; default 1/200 of the longer side), ``box``
-    ([xmin, ymin, xmax, ymax] in the map frame: ZOOM, map and estimates restricted to it), ``calibration_samples`` (0 = none),
-    ``seed``."""
+    """
+    Options: ``resolution`` (face-map cell size, floor units; default 1/200 of the longer side), ``box``
+    ([xmin, ymin, xmax, ymax] in the map frame: ZOOM, map and estimates restricted to it), ``calibration_samples``
+    (0 = none), ``seed``.
+    """
 
     def __init__(self, scene: Scene, *, resolution: float | None = None, box=None, calibration_samples: int = 500,
                  seed: int = 0):

@@ -1,4 +1,5 @@
-"""A point estimator as a sensor: the distribution of its output given the true position, for tracking.
+"""
+A point estimator as a sensor: the distribution of its output given the true position, for tracking.
 
 A network (or any point estimator) errs systematically: at a true position v its estimates z scatter around
 v + b(v), not around v (an ambiguous reading is answered by an average of the places it could come from). A filter
@@ -46,7 +47,7 @@ class SensorModel:
         return ix, iy
 
     def log_density(self, estimate: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """log N(estimate; v + b(v), Sigma(v)) at every v in ``points`` (P, 2): (P,)."""
+        """Log N(estimate; v + b(v), Sigma(v)) at every v in ``points`` (P, 2): (P,)."""
         ix, iy = self.cells(points)
         cov = self.covariance[ix, iy]
         r = np.asarray(estimate, float).reshape(1, 2) - np.asarray(points, float) - self.bias[ix, iy]
@@ -67,8 +68,10 @@ class SensorModel:
 
 
 def fit_sensor_model(estimate, scene, step: float, samples: int, seed: int) -> SensorModel:
-    """Fit b and Sigma per cell of a ``step`` grid over the floor from ``samples`` seeded readings at every free cell
-    centre (fewer where READING_BUDGET says so); ``estimate`` maps readings (B, K) to an Estimate."""
+    """
+    Fit b and Sigma per cell of a ``step`` grid over the floor from ``samples`` seeded readings at every free cell
+    centre (fewer where READING_BUDGET says so); ``estimate`` maps readings (B, K) to an Estimate.
+    """
     import torch  # local: the rest of this module is numpy only
     grid = position_grid(scene.plan, step)
     samples = int(max(8, min(samples, READING_BUDGET // max(1, grid.count))))

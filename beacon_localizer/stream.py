@@ -1,4 +1,5 @@
-"""Localizing a stream of RSS messages as a live receiver delivers them (ROS-free): ``localizer_node`` and
+"""
+Localizing a stream of RSS messages as a live receiver delivers them (ROS-free): ``localizer_node`` and
 ``beacon replay`` run the same :class:`StreamLocalizer`, so a bag replays exactly as the node localized it.
 
 Messages are (names, values, stamp): any subset of the layout's entries, in any order, one reading or all
@@ -63,8 +64,10 @@ class Output:
 
 
 class OdometryBuffer:
-    """The latest ``size`` odometry poses (stamp ns, x, y, yaw) in stamp order; the motion between two stamps in the
-    robot frame. Look-ups bisect the stamps (a replay holds a whole bag's odometry)."""
+    """
+    The latest ``size`` odometry poses (stamp ns, x, y, yaw) in stamp order; the motion between two stamps in the
+    robot frame. Look-ups bisect the stamps (a replay holds a whole bag's odometry).
+    """
 
     def __init__(self, size: int = 500):
         self.size = int(size)
@@ -132,9 +135,11 @@ class ReadingWindow:
 
 
 class StreamLocalizer:
-    """One pipeline's estimates over a stream of messages (see the module docstring). ``counts`` collects what was
+    """
+    One pipeline's estimates over a stream of messages (see the module docstring). ``counts`` collects what was
     dropped, by cause (message-level ``malformed``, ``no_entries``, ``stale``, ``partial_unsupported`` and the
-    per-entry causes of :data:`beacon_sim.readings.DROP_CAUSES`)."""
+    per-entry causes of :data:`beacon_sim.readings.DROP_CAUSES`).
+    """
 
     def __init__(self, pipeline: Pipeline, odometry: OdometryBuffer | None = None, *,
                  window_s: float = DEFAULT_WINDOW_S, publish_rate: float = 0.0, counts: Counter | None = None):
@@ -208,8 +213,10 @@ class StreamLocalizer:
         return out
 
     def _full_vectors(self, messages: Sequence[Incoming]) -> np.ndarray | None:
-        """The batch's readings (N, K) when every message is a whole, valid vector in layout order with stamps that
-        never go back: then the window after each message is that message (the common case, done in one go)."""
+        """
+        The batch's readings (N, K) when every message is a whole, valid vector in layout order with stamps that
+        never go back: then the window after each message is that message (the common case, done in one go).
+        """
         labels = self.schema.label_list
         k = self.schema.length
         stamps = [m.stamp_ns for m in messages]

@@ -1,4 +1,5 @@
-"""The survey-plan file (``format: beacon_localization/survey_plan``): fingerprint spots per region.
+"""
+The survey-plan file (``format: beacon_localization/survey_plan``): fingerprint spots per region.
 
 Written by the APEC planner (:mod:`beacon_planner.apec`, which documents the format), read here by the ``knn``
 localizer, which takes the spots as its survey database.

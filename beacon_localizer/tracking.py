@@ -1,4 +1,5 @@
-"""Tracking over time: a particle filter around any estimator, updated by each reading at its own stamp.
+"""
+Tracking over time: a particle filter around any estimator, updated by each reading at its own stamp.
 
 State: N particles (x, y, heading) with log-weights. Measurements come in *scans*: consecutive measurements with the
 same stamp (a full RSS vector, or a burst of one-beacon messages sharing a stamp). :meth:`ParticleFilter.update`
@@ -69,9 +70,11 @@ class ReadingMeasurement:
 
 @dataclass(frozen=True)
 class PoseMeasurement:
-    """A position estimate ``mean`` (2,) with its covariance (2, 2), and the estimator's sensor model when it has
+    """
+    A position estimate ``mean`` (2,) with its covariance (2, 2), and the estimator's sensor model when it has
     one (:class:`~beacon_localizer.sensor_model.SensorModel`: then the likelihood of a particle at v is the density
-    of this estimate given v, bias included, instead of N(v; mean, covariance))."""
+    of this estimate given v, bias included, instead of N(v; mean, covariance)).
+    """
 
     mean: np.ndarray
     covariance: np.ndarray
@@ -88,12 +91,14 @@ SCAN_MERGE_S = 0.02  # a real advertisement reaches 10-11 receivers within ~10 m
 
 
 class ParticleFilter:
-    """Options: ``particles`` (N), ``seed``, ``max_speed`` (floor units / s, random walk without odometry),
+    """
+    Options: ``particles`` (N), ``seed``, ``max_speed`` (floor units / s, random walk without odometry),
     ``trans_noise`` (floor units / sqrt(s), relative), ``rot_noise`` (rad / sqrt(s), relative), ``resample_below``
     (ESS fraction), ``inject`` (share replaced by fresh draws at a resampling), ``outlier`` (eps of a pose
     measurement), ``scan_merge`` (seconds: a reading this close after the current scan's stamp joins that scan,
     as the reports of one advertisement from several receivers do, without a motion step between them). The heading
-    starts unknown (uniform); the rotation diffusion is what lets a wrong one die out."""
+    starts unknown (uniform); the rotation diffusion is what lets a wrong one die out.
+    """
 
     def __init__(self, estimator: Estimator, *, particles: int = 2000, seed: int = 0, max_speed: float = 1.0,
                  trans_noise: tuple[float, float] = (0.05, 0.1), rot_noise: tuple[float, float] = (0.1, 0.1),
@@ -140,8 +145,10 @@ class ParticleFilter:
 
     # ---- the two entry points ---------------------------------------------------------------------------------
     def measurement(self, rss, mask=None) -> Measurement:
-        """The measurement this filter takes from a reading: the reading itself (likelihood estimators) or the
-        estimator's pose and covariance for it."""
+        """
+        The measurement this filter takes from a reading: the reading itself (likelihood estimators) or the
+        estimator's pose and covariance for it.
+        """
         rss = np.asarray(rss, dtype=np.float64).reshape(-1)
         mask = None if mask is None or np.all(mask) else np.asarray(mask, dtype=bool).reshape(-1)
         if self.by_likelihood:
@@ -151,9 +158,11 @@ class ParticleFilter:
         return PoseMeasurement(est.position[0], est.covariance[0], sensor)
 
     def step(self, rss, dt: float, odom=None, *, velocity=None, mask=None) -> Estimate:
-        """A reading ``dt`` seconds after the previous one (0: the same scan) with optional ``odom`` (dx, dy,
+        """
+        A reading ``dt`` seconds after the previous one (0: the same scan) with optional ``odom`` (dx, dy,
         dtheta) or ``velocity`` (vx, vy, omega), both in the robot frame. Returns the (1, 2) mean and (1, 2, 2)
-        covariance."""
+        covariance.
+        """
         if velocity is not None:
             odom = np.asarray(velocity, dtype=np.float64) * float(dt)
         self._clock += max(float(dt), 0.0)
@@ -161,9 +170,11 @@ class ParticleFilter:
 
     def update(self, measurement: Measurement, stamp: float, odom=None, *, context: Measurement | None = None
                ) -> Estimate:
-        """Take ``measurement`` made at ``stamp`` (seconds). ``odom``: the robot-frame motion since the current
+        """
+        Take ``measurement`` made at ``stamp`` (seconds). ``odom``: the robot-frame motion since the current
         scan's stamp (used when this measurement starts a new scan). ``context``: what to draw fresh particles from
-        at a resampling (default: what the current scan measured)."""
+        at a resampling (default: what the current scan measured).
+        """
         stamp = float(stamp)
         if self.state is None or (self._first_scan and stamp <= self.scan_stamp + self.scan_merge):
             self._start(measurement, stamp)
@@ -181,8 +192,10 @@ class ParticleFilter:
         return Estimate(mean, cov)
 
     def resample_if_needed(self, context: Measurement | None) -> bool:
-        """Resample (and inject fresh draws from ``context``) when the effective sample size is below
-        ``resample_below`` N; True when it did."""
+        """
+        Resample (and inject fresh draws from ``context``) when the effective sample size is below
+        ``resample_below`` N; True when it did.
+        """
         if self.effective_sample_size() >= self.resample_below * self.count:
             return False
         self._resample(self.weights)
@@ -218,8 +231,10 @@ class ParticleFilter:
         return hasattr(self.estimator, "posterior_support") and hasattr(self.estimator, "grid")
 
     def _draws(self, measurement: Measurement, n: int) -> np.ndarray:
-        """``n`` states drawn from what ``measurement`` says (uniform jitter in a posterior cell, or a Gaussian draw
-        of a pose; free space only), with random headings."""
+        """
+        ``n`` states drawn from what ``measurement`` says (uniform jitter in a posterior cell, or a Gaussian draw
+        of a pose; free space only), with random headings.
+        """
         if isinstance(measurement, PoseMeasurement):
             pts = self._gaussian_draws(measurement, n)
         else:

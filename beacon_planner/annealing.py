@@ -1,4 +1,5 @@
-"""Seeded simulated annealing with restarts, for planners whose objective is cheap to update after a small move.
+"""
+Seeded simulated annealing with restarts, for planners whose objective is cheap to update after a small move.
 
 Schedule (one restart, ``K = iterations`` moves):
 

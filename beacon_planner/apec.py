@@ -1,4 +1,5 @@
-"""The ``apec`` planner: router layout + fingerprint survey plan (Jin, Jia & Spanos). The math is in
+"""
+The ``apec`` planner: router layout + fingerprint survey plan (Jin, Jia & Spanos). The math is in
 :mod:`beacon_planner.apec_model`; this module is the glue: options, output files, the survey-plan format.
 
 ``beacon plan --method apec --propagation log_distance --routers 3 --fingerprints 15`` writes into the output folder:
@@ -121,7 +122,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_request(request: PlanRequest) -> ApecConfig:
-    """ApecConfig from ``request.options`` (parsed flags or node parameters; missing/None = default)."""
+    """Apecconfig from ``request.options`` (parsed flags or node parameters; missing/None = default)."""
     opts = request.options or {}
     d = ApecConfig()
 

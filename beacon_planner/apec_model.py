@@ -1,4 +1,5 @@
-"""APEC's model and search (Jin, Jia & Spanos, "APEC: Auto Planner for Efficient Configuration of Indoor Positioning
+"""
+APEC's model and search (Jin, Jia & Spanos, "APEC: Auto Planner for Efficient Configuration of Indoor Positioning
 System"): where to put K routers among M candidate sites and how many of N_tot survey fingerprints to take in each of
 N floor regions so that the expected, weighted confusion between neighbouring regions is smallest. ROS-free, numpy.
 
@@ -92,8 +93,10 @@ EXHAUSTIVE_LIMIT = 200_000_000  # pair-probability evaluations --exhaustive may 
 # ---- configuration -------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ApecConfig:
-    """Search settings. ``fingerprints`` None means 4 per region. ``decouple`` 0 optimises every router set; None means
-    0 for the exhaustive search (the joint optimum) and 10 for the greedy one."""
+    """
+    Search settings. ``fingerprints`` None means 4 per region. ``decouple`` 0 optimises every router set; None means
+    0 for the exhaustive search (the joint optimum) and 10 for the greedy one.
+    """
 
     routers: int = 3  # K
     fingerprints: int | None = None  # N_tot
@@ -263,8 +266,10 @@ def sample_in_region(shape: shapely.Geometry, count: int, rng: np.random.Generat
 
 
 def survey_points(shape: shapely.Geometry, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` survey spots spread over ``shape``: k-means (seeded k-means++) centres of a dense grid, i.e. a
-    centroidal Voronoi partition of the region; a centre outside a non-convex region moves to its nearest grid point."""
+    """
+    ``count`` survey spots spread over ``shape``: k-means (seeded k-means++) centres of a dense grid, i.e. a
+    centroidal Voronoi partition of the region; a centre outside a non-convex region moves to its nearest grid point.
+    """
     dense = region_grid(shape, max(200, 20 * count))
     if count >= len(dense):
         return dense[rng.choice(len(dense), size=count, replace=count > len(dense))]
@@ -289,7 +294,8 @@ def predictive_variances(n_true, n_other, rho: float) -> tuple[np.ndarray, np.nd
 
 
 def pair_error_probability(dist2, var_true, var_other, dim: int) -> np.ndarray:
-    """P_m(h(x) = l) for x ~ N(mu_m, s_m^2 I_K) under the Bayes rule between N(mu_m, s_m^2 I) and N(mu_l, s_l^2 I).
+    """
+    P_m(h(x) = l) for x ~ N(mu_m, s_m^2 I_K) under the Bayes rule between N(mu_m, s_m^2 I) and N(mu_l, s_l^2 I).
 
     ``dist2`` = |mu_m - mu_l|^2, ``var_true`` = s_m^2, ``var_other`` = s_l^2 (same units), broadcast together;
     ``dim`` = K. LDA (Gaussian CDF) when the variances are equal, QDA (noncentral chi-square) otherwise.
@@ -320,8 +326,10 @@ def router_dist2(problem: ApecProblem, routers) -> np.ndarray:
 
 
 def loss_from_dist2(problem: ApecProblem, dist2: np.ndarray, counts: np.ndarray, dim: int) -> np.ndarray:
-    """Eq. 11 for router sets given by their pair distances ``dist2`` (S, P) and allocations ``counts`` (A, N):
-    (S, A)."""
+    """
+    Eq. 11 for router sets given by their pair distances ``dist2`` (S, P) and allocations ``counts`` (A, N):
+    (S, A).
+    """
     counts = np.atleast_2d(counts)
     v_t, v_o = predictive_variances(counts[:, problem.pair_true], counts[:, problem.pair_other], problem.rho)
     prob = pair_error_probability(dist2[:, None, :], v_t[None], v_o[None], dim)
@@ -329,7 +337,8 @@ def loss_from_dist2(problem: ApecProblem, dist2: np.ndarray, counts: np.ndarray,
 
 
 def expected_loss(problem: ApecProblem, routers, counts) -> np.ndarray | float:
-    """Eq. 11, L = sum_i pi_i sum_{j in R(i)} c_j P_i(h(x) = j).
+    """
+    Eq. 11, L = sum_i pi_i sum_{j in R(i)} c_j P_i(h(x) = j).
 
     ``routers``: site indices (K,) or router sets (S, K); ``counts``: fingerprints per region (N,) or (A, N).
     Returns a float, (S,), (A,) or (S, A) following the inputs.
@@ -365,8 +374,10 @@ class Allocation:
 
 
 def compositions(total: int, parts: int, minimum: int = 1) -> np.ndarray:
-    """Every way to write ``total`` as ``parts`` ordered integers >= ``minimum``: (C(total - parts (1 - minimum) - 1,
-    parts - 1), parts), lexicographic (stars and bars)."""
+    """
+    Every way to write ``total`` as ``parts`` ordered integers >= ``minimum``: (C(total - parts (1 - minimum) - 1,
+    parts - 1), parts), lexicographic (stars and bars).
+    """
     free = total - parts * minimum
     if free < 0:
         return np.zeros((0, parts), dtype=int)
@@ -404,9 +415,11 @@ def exhaustive_allocation(problem: ApecProblem, routers, total: int, *, chunk: i
 
 def greedy_allocation(problem: ApecProblem, routers, total: int, *, batch: int = 1, candidates: int = 10,
                       rng: np.random.Generator | None = None) -> Allocation:
-    """APEC Greedy (Algorithm 1) for one router set: from one fingerprint per region, repeatedly add ``batch`` of them,
+    """
+    APEC Greedy (Algorithm 1) for one router set: from one fingerprint per region, repeatedly add ``batch`` of them,
     keeping the best of ``candidates`` random placements (multisets of regions drawn with replacement), or of all
-    placements when there are no more than ``candidates`` of them."""
+    placements when there are no more than ``candidates`` of them.
+    """
     start = time.perf_counter()
     rng = rng if rng is not None else np.random.default_rng(0)
     sets = np.asarray(routers, dtype=int)[None]
@@ -546,8 +559,11 @@ class ActualLoss:
 
 def simulate_survey(problem: ApecProblem, routers, counts, rng: np.random.Generator,
                     points: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Draw the planned fingerprints: at each region's survey points, one noisy log-distance reading per router.
-    Returns (fingerprints (sum n, K) dB, region label per fingerprint)."""
+    """
+    Draw the planned fingerprints: at each region's survey points, one noisy log-distance reading per router.
+
+    Returns (fingerprints (sum n, K) dB, region label per fingerprint).
+    """
     if points is None:
         points = [survey_points(problem.region_shapes[i], int(c), rng) for i, c in enumerate(counts)]
     labels = np.repeat(np.arange(problem.num_regions), [len(p) for p in points])
@@ -557,8 +573,10 @@ def simulate_survey(problem: ApecProblem, routers, counts, rng: np.random.Genera
 def simulate_actual_loss(problem: ApecProblem, routers, counts, rng: np.random.Generator, *,
                          tests_per_region: int = 200, surveys: int = 1,
                          points: list[np.ndarray] | None = None) -> ActualLoss:
-    """Simulate the survey, classify fresh test fingerprints (uniform over each region) with 1-NN in RSS space, and
-    score eq. 12-13. ``surveys`` independent survey draws are averaged; ``points`` fixes the survey spots."""
+    """
+    Simulate the survey, classify fresh test fingerprints (uniform over each region) with 1-NN in RSS space, and
+    score eq. 12-13. ``surveys`` independent survey draws are averaged; ``points`` fixes the survey spots.
+    """
     n = problem.num_regions
     confusion = np.zeros((n, n))
     for _ in range(surveys):

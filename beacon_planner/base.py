@@ -1,4 +1,5 @@
-"""The planner interface shared by every method: floor plan + profile + budget -> layout file (+ artifacts).
+"""
+The planner interface shared by every method: floor plan + profile + budget -> layout file (+ artifacts).
 
 A planner is a function ``plan(request: PlanRequest, progress: Progress) -> PlanResult`` registered under a method
 name with :func:`register`. ``beacon plan`` and ``planner_node`` both go through :func:`run_planner`, so every method
@@ -95,8 +96,10 @@ FAILURE_ESTIMATORS = {"nu-sbl": "sbl", "apec": "knn"}  # each method's own local
 
 def failure_report(method: str, result: PlanResult, request: PlanRequest, dead: int, *, locations: int = 500,
                    samples: int = 4, max_sets: int = 64) -> dict:
-    """How the plan's layout localizes when ``dead`` beacons die, with the method's own localizer: intact RMSE and the
-    mean and worst RMSE over the sets of dead beacons (:func:`beacon_localizer.evaluation.evaluate_failures`)."""
+    """
+    How the plan's layout localizes when ``dead`` beacons die, with the method's own localizer: intact RMSE and the
+    mean and worst RMSE over the sets of dead beacons (:func:`beacon_localizer.evaluation.evaluate_failures`).
+    """
     from beacon_localizer.base import build_estimator
     from beacon_localizer.evaluation import evaluate, evaluate_failures
     from beacon_sim.scene import Scene

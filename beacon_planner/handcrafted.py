@@ -1,4 +1,5 @@
-"""Handcrafted layouts: a regular grid of N beacons (``grid``) and Schaff et al.'s two baselines (``grid-a``,
+"""
+Handcrafted layouts: a regular grid of N beacons (``grid``) and Schaff et al.'s two baselines (``grid-a``,
 ``grid-b``).
 
 ``grid-a`` / ``grid-b`` are fixed patterns on the floor plan's candidate grid (NX x NY). On the paper's 25 x 25 grid
@@ -36,7 +37,8 @@ def _round_half_up(x: float) -> int:
 
 # ---- the paper's patterns --------------------------------------------------------------------------------------
 def pattern_a(nx: int, ny: int) -> np.ndarray:
-    """Handcrafted A (dense): a 3 x 3 block partition of the grid, centre block empty, one channel per block.
+    """
+    Handcrafted A (dense): a 3 x 3 block partition of the grid, centre block empty, one channel per block.
 
     Block boundaries are at ``round(N/3)`` and ``N - round(N/3)`` along each axis (25 -> 8, 17). Channels: 0, 1, 2 for
     the bottom row of blocks (left to right), 3 and 4 for the middle row's left and right blocks, 5, 6, 7 for the top
@@ -60,7 +62,8 @@ def pattern_a(nx: int, ny: int) -> np.ndarray:
 
 
 def pattern_b(nx: int, ny: int) -> np.ndarray:
-    """Handcrafted B (sparse): the perimeter as a pinwheel plus two vertical and two horizontal interior lines.
+    """
+    Handcrafted B (sparse): the perimeter as a pinwheel plus two vertical and two horizontal interior lines.
 
     Perimeter: left column ``ix=0, iy=0..NY-2`` -> 0; bottom row ``iy=0, ix=1..NX-1`` -> 2; right column
     ``ix=NX-1, iy=1..NY-1`` -> 1; top row ``iy=NY-1, ix=0..NX-2`` -> 3. Interior: vertical lines at
@@ -89,7 +92,8 @@ PATTERNS = {"grid-a": pattern_a, "grid-b": pattern_b}
 
 # ---- the regular grid -----------------------------------------------------------------------------------------
 def regular_grid(plan: FloorPlan, n: int, *, max_cell_aspect: float = 1.5) -> np.ndarray:
-    """``n`` points of a regular lattice over the free space, shape (n, 2).
+    """
+    ``n`` points of a regular lattice over the free space, shape (n, 2).
 
     Among the lattices of ``nx x ny`` cell centres whose cells are nearly square (aspect within ``max_cell_aspect``)
     the one with the fewest free centres that is still >= n is taken (ties: squarer cells); when it has more than n
@@ -148,7 +152,8 @@ def snap_to_candidates(points: np.ndarray, candidates: np.ndarray) -> np.ndarray
 
 def assign_channels(points: np.ndarray, channels: int, *, exponents: tuple[float, ...] = (4.0, 16.0, 64.0),
                     max_steps: int | None = None) -> np.ndarray:
-    """Channels (N,) for beacons at ``points`` so that beacons sharing a channel are as far apart as possible.
+    """
+    Channels (N,) for beacons at ``points`` so that beacons sharing a channel are as far apart as possible.
 
     The target is max-min: maximise the smallest distance between two beacons on the same channel, with at most
     ceil(N/C) beacons per channel.
@@ -195,7 +200,8 @@ def assign_channels(points: np.ndarray, channels: int, *, exponents: tuple[float
 
 
 def _dsatur(conflict: np.ndarray, channels: int, capacity: int) -> np.ndarray | None:
-    """DSatur greedy colouring of the graph ``conflict`` (N, N bool) with at most ``capacity`` vertices per colour.
+    """
+    Dsatur greedy colouring of the graph ``conflict`` (N, N bool) with at most ``capacity`` vertices per colour.
 
     Repeatedly colours the uncoloured vertex with the most distinct colours among its neighbours (ties: most
     neighbours, then lowest index) with the least-used colour it may take. None if some vertex has no colour left.

@@ -1,4 +1,5 @@
-"""``joint``: Schaff et al.'s joint optimisation of beacon placement and a neural localizer, and localizer training
+"""
+``joint``: Schaff et al.'s joint optimisation of beacon placement and a neural localizer, and localizer training
 for any fixed layout (``--train-net``).
 
 The method (objective and schedules in :mod:`beacon_planner.training`): every candidate site holds a softmax over
@@ -160,7 +161,8 @@ def _progress_reporter(progress: Progress):
 def train_localizer(scene: Scene, config: TrainConfig | None = None, *, options: dict | None = None,
                     progress: Progress | None = None, out_dir: str | Path | None = None,
                     resume: bool = False) -> TrainResult:
-    """Train the ``net`` localizer for the fixed layout of ``scene`` (any propagation model).
+    """
+    Train the ``net`` localizer for the fixed layout of ``scene`` (any propagation model).
 
     ``config`` or ``options`` (the planner flags as a dict: iterations, minutes, profile, device) set the run. With
     ``out_dir``, model.pt, training.csv, training.png and checkpoint.pt are written there (``resume`` continues the
@@ -187,8 +189,10 @@ def train_localizer(scene: Scene, config: TrainConfig | None = None, *, options:
 
 
 def train_for_layout(request: PlanRequest, layout: Layout, progress: Progress | None = None) -> PlanResult:
-    """``--train-net`` after any planner (or for ``--layout FILE``): train model.pt for ``layout`` in
-    ``request.out_dir`` and rewrite ``layout.yaml`` there with its ``model`` field set."""
+    """
+    ``--train-net`` after any planner (or for ``--layout FILE``): train model.pt for ``layout`` in
+    ``request.out_dir`` and rewrite ``layout.yaml`` there with its ``model`` field set.
+    """
     layout = layout.validate(request.plan, request.profile)
     scene = Scene(request.plan, request.profile, layout)
     config = config_from_options(request.options, request.seed)

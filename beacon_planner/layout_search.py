@@ -1,4 +1,5 @@
-"""Local search over a hard layout, scored by the grid-Bayes estimator (beyond the papers).
+"""
+Local search over a hard layout, scored by the grid-Bayes estimator (beyond the papers).
 
 The soft relaxation of the joint planner (Schaff et al.) settles the beacon count and a rough layout early; its
 argmax is then a good start, not a local optimum. This module improves it directly: a hard layout (sites of the
@@ -100,8 +101,10 @@ class SearchState:
                             self.evaluations, self.accepted)
 
     def to_dict(self) -> dict:
-        """Plain data (lists, numbers, strings) for a ``weights_only`` checkpoint; the rng's 128-bit integers as
-        decimal strings."""
+        """
+        Plain data (lists, numbers, strings) for a ``weights_only`` checkpoint; the rng's 128-bit integers as
+        decimal strings.
+        """
         return {"sites": self.sites.tolist(), "channels": self.channels.tolist(),
                 "initial_score": self.initial_score, "score": self.score, "evaluations": self.evaluations,
                 "accepted": self.accepted, "round": self.round, "refreshed_at": self.refreshed_at,
@@ -165,8 +168,10 @@ class LayoutScorer:
 
     @torch.no_grad()
     def score(self, sites: np.ndarray, channels: np.ndarray) -> float:
-        """Posterior-mean RMSE of the layout (``sites`` candidate indices, 0-based ``channels``) on this round's
-        test readings; with ``robust`` K, the mean of that and the RMSE with K beacons dead."""
+        """
+        Posterior-mean RMSE of the layout (``sites`` candidate indices, 0-based ``channels``) on this round's
+        test readings; with ``robust`` K, the mean of that and the RMSE with K beacons dead.
+        """
         sites = np.asarray(sites, dtype=np.int64)
         channels = np.asarray(channels, dtype=np.int64)
         part = self._test_slice()
@@ -206,8 +211,10 @@ class LayoutScorer:
         return 0.5 * (math.sqrt(intact / len(truth)) + math.sqrt(failed / len(truth)))
 
     def _tables(self, sites: np.ndarray, channels: np.ndarray, columns: np.ndarray | None = None):
-        """The measurement model of the beacons at ``sites`` on ``channels`` and its tables over the scoring grid
-        (for the channels ``columns`` only, when given)."""
+        """
+        The measurement model of the beacons at ``sites`` on ``channels`` and its tables over the scoring grid
+        (for the channels ``columns`` only, when given).
+        """
         index = torch.as_tensor(sites, device=self.device)
         assignment = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
         if columns is not None:
@@ -220,9 +227,11 @@ class LayoutScorer:
         return measurement, measurement.tables(self.grid_features.columns(index))
 
     def _readings(self, terms: torch.Tensor, sites: np.ndarray, channels: np.ndarray) -> torch.Tensor:
-        """Readings of the layout at the test points from their path ``terms`` over every candidate site (unused
+        """
+        Read of the layout at the test points from their path ``terms`` over every candidate site (unused
         ones with an all-zero assignment row), from a re-seeded generator: each site keeps its random phase whatever
-        the layout, so layouts differ by placement, not luck."""
+        the layout, so layouts differ by placement, not luck.
+        """
         index = torch.as_tensor(sites, device=self.device)
         full = torch.zeros((len(self.candidates), self.channels), dtype=torch.float64, device=self.device)
         full[index] = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
@@ -233,7 +242,7 @@ class LayoutScorer:
 
     def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, measurement: MeasurementModel,
                         tables) -> float:
-        """Summed squared error of the posterior mean over ``rss`` under ``measurement``'s likelihood ``tables``."""
+        """Sum squared error of the posterior mean over ``rss`` under ``measurement``'s likelihood ``tables``."""
         total = 0.0
         for start in range(0, len(rss), self.config.batch):
             w = torch.softmax(measurement.log_likelihood(rss[start:start + self.config.batch], tables), dim=1)
@@ -242,8 +251,10 @@ class LayoutScorer:
 
 
 def neighbour_table(candidates: np.ndarray, radius: float) -> list[np.ndarray]:
-    """For each candidate, the other candidates within ``radius`` candidate spacings (the smallest pairwise
-    distance)."""
+    """
+    For each candidate, the other candidates within ``radius`` candidate spacings (the smallest pairwise
+    distance).
+    """
     tree = cKDTree(candidates)
     spacing = float(tree.query(candidates, k=2)[0][:, 1].min()) if len(candidates) > 1 else 1.0
     return [np.array(sorted(set(n) - {i}), dtype=np.int64)
@@ -255,10 +266,12 @@ def search_layout(scorer: LayoutScorer, sites: np.ndarray, channels: np.ndarray,
                   should_stop: Callable[[], bool] = lambda: False,
                   report: Callable[[SearchState], None] | None = None,
                   resume: SearchState | None = None) -> SearchState:
-    """Greedy local search from (``sites``, ``channels``) until ``evaluations`` scores in all (None: no limit) or
+    """
+    Greedy local search from (``sites``, ``channels``) until ``evaluations`` scores in all (None: no limit) or
     ``should_stop()`` (a deadline, a cancel flag). ``report`` sees the state after every evaluation (the caller
     checkpoints it); ``resume`` continues from such a state exactly as if the search had not stopped (``sites`` and
-    ``channels`` are then ignored). Deterministic for a given seed and evaluation count."""
+    ``channels`` are then ignored). Deterministic for a given seed and evaluation count.
+    """
     cfg = scorer.config
     rng = np.random.default_rng([seed, 41])
     neighbours = neighbour_table(scorer.candidates, cfg.neighbour_radius)

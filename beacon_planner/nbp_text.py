@@ -1,4 +1,5 @@
-"""The reference text format for layouts on a candidate grid: one beacon per line, ``ix iy channel``.
+"""
+The reference text format for layouts on a candidate grid: one beacon per line, ``ix iy channel``.
 
 This is how the handcrafted layouts of Schaff et al. are kept as data (``nbp_layouts/handcrafted_{a,b}.txt``)::
 
@@ -71,7 +72,8 @@ def site_lookup(plan: FloorPlan, source: str) -> dict[tuple[int, int], int]:
 def layout_from_cells(plan: FloorPlan, cells: np.ndarray, channels: int, *, source: str,
                       lines: np.ndarray | None = None, skip_missing: bool = False,
                       tx_power_db: float = 0.0, **layout_fields) -> Layout:
-    """Beacons at the candidate sites named by ``cells`` (K, 3) = (ix, iy, channel).
+    """
+    Beacons at the candidate sites named by ``cells`` (K, 3) = (ix, iy, channel).
 
     A cell outside the grid, a channel >= ``channels`` or a repeated cell raises ConfigError naming ``source`` and the
     line (``lines[k]``, else the row). A cell whose site was removed by an obstacle raises too, unless

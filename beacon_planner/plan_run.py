@@ -1,4 +1,5 @@
-"""Plan runs, ROS-free: what ``planner_node`` runs on its worker thread, usable (and tested) without ROS.
+"""
+Plan runs, ROS-free: what ``planner_node`` runs on its worker thread, usable (and tested) without ROS.
 
 * Parameters -> a plan request: :func:`method_options` turns the node's ``options`` YAML (keys named like the
   method's ``beacon plan`` flags) into the method's parsed options, :func:`build_job` the node's parameters into a
@@ -69,7 +70,8 @@ def _option_tokens(action: argparse.Action, key: str, value: Any) -> list[str]:
 
 
 def method_options(method: str, text: str = "", budget: Mapping[str, Any] | None = None) -> dict:
-    """``request.options`` for ``method`` from the ``options`` parameter (a YAML/JSON mapping) and the budget
+    """
+    ``request.options`` for ``method`` from the ``options`` parameter (a YAML/JSON mapping) and the budget
     parameters (name -> value; None / 0 = unset), the way ``beacon plan`` builds it from flags: every option the
     method declares, given values checked by the method's own argparse types and choices, the others at their
     defaults. Keys may be spelled like the flags (``max-router-sets``) or like the option (``max_router_sets``).
@@ -130,8 +132,10 @@ def default_output_dir(node_name: str) -> Path:
 
 
 def _reference(value: str, kind: str, param: str):
-    """(path, how a layout names it): a shipped name stays a name, anything else becomes an absolute path, so the
-    layout message resolves on any node of this host."""
+    """
+    (path, how a layout names it): a shipped name stays a name, anything else becomes an absolute path, so the
+    layout message resolves on any node of this host.
+    """
     try:
         where = locate(value, kind)
     except ConfigError as exc:
@@ -189,8 +193,10 @@ def published_layout(layout: Layout, out_dir: Path) -> Layout:
 
 
 def node_error_text(exc: BaseException) -> str:
-    """One line for a failed run. Planners name their inputs as ``beacon plan`` flags (``--beacons``); here those are
-    parameters (or keys of ``options``)."""
+    """
+    One line for a failed run. Planners name their inputs as ``beacon plan`` flags (``--beacons``); here those are
+    parameters (or keys of ``options``).
+    """
     if isinstance(exc, ConfigError):
         if exc.source.startswith("--"):
             name = exc.source[2:].replace("-", "_")
@@ -202,8 +208,11 @@ def node_error_text(exc: BaseException) -> str:
 
 # ---- the worker (ROS-free) ------------------------------------------------------------------------------------------
 class RunAborted(BaseException):
-    """Raised inside the planner (from its progress report) when a run is superseded or the node shuts down.
-    A BaseException, so a planner's ``except Exception`` does not swallow it."""
+    """
+    Raised inside the planner (from its progress report) when a run is superseded or the node shuts down.
+
+    A BaseException, so a planner's ``except Exception`` does not swallow it.
+    """
 
 
 @dataclass(frozen=True)
@@ -228,7 +237,8 @@ class RunStatus:
 
 
 class PlanRun:
-    """One planner run on a daemon worker thread. It is also the run's :class:`~beacon_planner.base.Progress`.
+    """
+    One planner run on a daemon worker thread. It is also the run's :class:`~beacon_planner.base.Progress`.
 
     ``cancel()`` asks the planner to stop early and keep its best result (``cancelled()`` turns true);
     ``abort()`` also makes the next progress report raise :class:`RunAborted`, and the result is discarded.

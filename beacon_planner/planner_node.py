@@ -1,4 +1,5 @@
-"""``planner_node``: run a beacon planner in the background and publish the layout it finds.
+"""
+``planner_node``: run a beacon planner in the background and publish the layout it finds.
 
 Topics and services
   out ``layout`` (std_msgs/String)                 the finished layout's YAML (RELIABLE + TRANSIENT_LOCAL, depth 1):
@@ -85,9 +86,11 @@ def _text(value: Any) -> str:
 
 
 def diagnostic_status(name: str, status: RunStatus | None, output_dir: str = "") -> DiagnosticStatus:
-    """The node's one DiagnosticStatus: level by state (failed: ERROR, stopped early: WARN), the message, and
+    """
+    The node's one DiagnosticStatus: level by state (failed: ERROR, stopped early: WARN), the message, and
     key/values state, run, method, fraction, elapsed_s, eta_s ('' while unknown), the planner's own values, and
-    beacons / layout when done or error when failed."""
+    beacons / layout when done or error when failed.
+    """
     if status is None:
         return DiagnosticStatus(level=DiagnosticStatus.OK, name=name, message="idle: call replan to plan",
                                 values=[KeyValue(key="state", value="idle"),
@@ -233,8 +236,10 @@ class PlannerNode(Node):
 
     # ---- shutdown ----
     def on_stop(self) -> None:
-        """Called by run_node after the stop signal, before destroy: stop the run, then the last /diagnostics
-        (the run aborted, with its checkpoint, or finished)."""
+        """
+        Call by run_node after the stop signal, before destroy: stop the run, then the last /diagnostics
+        (the run aborted, with its checkpoint, or finished).
+        """
         self._abort_current()
         self.publish_diagnostics()
 

@@ -1,4 +1,5 @@
-"""Synthetic office buildings of any size: the floors that the scaling benchmark and the locality tests run on.
+"""
+Synthetic office buildings of any size: the floors that the scaling benchmark and the locality tests run on.
 
 A building of ``width`` x ``height`` metres is a stack of modules along y, each ``room + corridor + room`` deep
 (default 6 + 3 + 6 = 15 m): a row of rooms ``room`` wide on each side of an east-west corridor, every room opening onto
@@ -17,8 +18,10 @@ MAX_BUILDING_SIDE = 2000.0  # metres: a synthetic floor beyond this is a typo, a
 
 def office_building_dict(width: float, height: float, *, room: float = 6.0, corridor: float = 3.0,
                          door: float = 1.0, candidate_spacing: float = 2.0, regions: bool = False) -> dict:
-    """The floor plan dict (our YAML format) of the synthetic office building described in the module docstring;
-    with ``regions`` every room (MED priority, SOME visits) and corridor (HIGH, OFTEN) is an APEC region."""
+    """
+    The floor plan dict (our YAML format) of the synthetic office building described in the module docstring;
+    with ``regions`` every room (MED priority, SOME visits) and corridor (HIGH, OFTEN) is an APEC region.
+    """
     for name, value in (("width", width), ("height", height), ("room", room), ("corridor", corridor),
                         ("door", door), ("candidate_spacing", candidate_spacing)):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 
 class ConfigError(ValueError):
-    """A malformed input file or parameter.
+    """
+    A malformed input file or parameter.
 
     ``str(err)`` is a single line naming the source (file or parameter) and the field, e.g.
     ``office.yaml: walls[3]: endpoint (31, 2) lies outside the extent 30 x 20``.

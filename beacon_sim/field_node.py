@@ -1,4 +1,5 @@
-"""``field_node``: the simulated beacon field. Publishes what a robot's receiver would measure where the robot is.
+"""
+``field_node``: the simulated beacon field. Publishes what a robot's receiver would measure where the robot is.
 
 Topics
   out ``rss`` (sensor_msgs/JointState)      noisy RSS readings at the true position, ``rate`` ticks per second:

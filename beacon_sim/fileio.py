@@ -69,8 +69,10 @@ UMASK = _read_umask()  # read once at import: os.umask can only be read by setti
 
 
 def make_staging_dir(target: Path) -> Path:
-    """A hidden temporary folder next to ``target`` (same file system, for an atomic rename) with the usual
-    permissions (``mkdtemp`` makes 0700)."""
+    """
+    A hidden temporary folder next to ``target`` (same file system, for an atomic rename) with the usual
+    permissions (``mkdtemp`` makes 0700).
+    """
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     staging.chmod(0o777 & ~UMASK)
     return staging
@@ -81,8 +83,10 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 
 def plain_data(value: Any, *, finite: bool = False) -> Any:
-    """``value`` as plain YAML/JSON types: mappings (str keys), lists (from tuples, sets, arrays), Python numbers (from
-    numpy scalars), strings (from paths). With ``finite``, NaN and inf become None (JSON has no NaN)."""
+    """
+    ``value`` as plain YAML/JSON types: mappings (str keys), lists (from tuples, sets, arrays), Python numbers (from
+    numpy scalars), strings (from paths). With ``finite``, NaN and inf become None (JSON has no NaN).
+    """
     if isinstance(value, dict):
         return {str(k): plain_data(v, finite=finite) for k, v in value.items()}
     if isinstance(value, (list, tuple, set)):

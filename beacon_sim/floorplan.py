@@ -1,4 +1,5 @@
-"""Floor plans: extent, walls, obstacles, candidate beacon sites and named regions.
+"""
+Floor plans: extent, walls, obstacles, candidate beacon sites and named regions.
 
 Two on-disk formats are read:
 
@@ -115,8 +116,10 @@ class FloorPlan:
 
     @cached_property
     def segment_grid(self):
-        """The segments binned into cells (:class:`beacon_sim.geometry.SegmentGrid`) for short moves: 2 m on a metre
-        plan (moves up to 1 m use it: a robot's between two readings), else 1/64 of the longer side."""
+        """
+        The segments binned into cells (:class:`beacon_sim.geometry.SegmentGrid`) for short moves: 2 m on a metre
+        plan (moves up to 1 m use it: a robot's between two readings), else 1/64 of the longer side.
+        """
         from .geometry import SegmentGrid  # geometry imports this module
         return SegmentGrid(self.segments, 2.0 if self.units == "m" else max(self.width, self.height) / 64.0)
 
@@ -211,8 +214,10 @@ class FloorPlan:
 
 # ---- loading ------------------------------------------------------------------------------------------------------
 def load_floorplan(path: str | Path, *, scale: float | None = None) -> FloorPlan:
-    """Load a YAML floor plan, a Nav2 map YAML (an ``image`` key: converted with the default import options) or an
-    NBP text map (``scale`` multiplies NBP coordinates; default 1/1000)."""
+    """
+    Load a YAML floor plan, a Nav2 map YAML (an ``image`` key: converted with the default import options) or an
+    NBP text map (``scale`` multiplies NBP coordinates; default 1/1000).
+    """
     path = Path(path)
     if path.suffix.lower() in (".yaml", ".yml"):
         if scale is not None:
@@ -231,7 +236,8 @@ def is_map_yaml(data: object) -> bool:
 
 
 def interior_grid(width: float, height: float, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
-    """Sites at ``linspace(0, W, nx+2)[1:-1] x linspace(0, H, ny+2)[1:-1]`` (NBP's candidate grid), x-major order.
+    """
+    Sites at ``linspace(0, W, nx+2)[1:-1] x linspace(0, H, ny+2)[1:-1]`` (NBP's candidate grid), x-major order.
 
     Returns (points (nx*ny, 2), indices (nx*ny, 2) as (ix, iy)).
     """
@@ -435,9 +441,11 @@ def _polygon_edges(poly: np.ndarray) -> np.ndarray:
 
 # ---- writing ------------------------------------------------------------------------------------------------------
 def floorplan_to_dict(plan: FloorPlan, *, digits: int = 9) -> dict:
-    """The YAML mapping :func:`floorplan_from_dict` reads back to the same geometry (coordinates rounded to
+    """
+    The YAML mapping :func:`floorplan_from_dict` reads back to the same geometry (coordinates rounded to
     ``digits`` decimals). Candidates are written as ``grid`` when the plan has one (it reproduces the sites), else as
-    ``points``."""
+    ``points``.
+    """
     def num(v) -> float | int:
         v = round(float(v), digits)
         return int(v) if v == int(v) and abs(v) < 1e15 else v

@@ -1,4 +1,5 @@
-"""Path geometry between receiver positions and beacon sites: distances, wall crossings, summed wall attenuation.
+"""
+Path geometry between receiver positions and beacon sites: distances, wall crossings, summed wall attenuation.
 
 Crossing rule: the straight path from ``p`` to ``s`` crosses wall ``a-b`` when ``p`` and ``s`` lie strictly on opposite
 sides of the wall's line and the ray from the site towards ``p`` points into the wedge spanned by ``a`` and ``b``
@@ -81,7 +82,8 @@ def path_features(plan: FloorPlan, points, sites, *, dtype: torch.dtype = torch.
 def crossing_matrix(points, sites, segments, weights=None, *, dtype: torch.dtype = torch.float64,
                     chunk_pairs: int = _CHUNK_PAIRS, grid: tuple[int, int] | None = None,
                     workers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Number of ``segments`` (W, 4) crossed by the straight path from each point (P, 2) to each site (L, 2).
+    """
+    Number of ``segments`` (W, 4) crossed by the straight path from each point (P, 2) to each site (L, 2).
 
     See the module docstring for the rule and the algorithm. Returns (count (P, L), summed ``weights`` (P, L)), both
     ``dtype``. ``grid`` = (bands, angular bins) overrides the polar grid (bands * bins <= 65536); ``workers`` threads
@@ -363,11 +365,13 @@ def segment_box_tree(segments) -> shapely.STRtree:
 
 
 class SegmentGrid:
-    """Segments binned into square cells of side ``cell``: each segment is listed in every cell whose square, grown
+    """
+    Segments binned into square cells of side ``cell``: each segment is listed in every cell whose square, grown
     by ``cell`` / 2 on every side, meets the segment's bounding box. A path shorter than ``cell`` / 2 per axis lies
     inside its start's grown cell, so the segments it can cross are all listed there (a conservative test: the exact
     one follows). For a particle filter's short moves that is a few candidates per path, found with array indexing
-    (no geometry objects per path, which shapely's boxes needed: 1.1 ms of a 2000-particle step on 1291 walls)."""
+    (no geometry objects per path, which shapely's boxes needed: 1.1 ms of a 2000-particle step on 1291 walls).
+    """
 
     def __init__(self, segments, cell: float):
         seg = np.asarray(segments, dtype=float).reshape(-1, 4)
@@ -393,8 +397,10 @@ class SegmentGrid:
         self.starts = np.searchsorted(key[order], np.arange(self.shape[0] * self.shape[1] + 1))
 
     def candidates(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(path index, segment index) pairs to test for the short paths p -> q, and the indices of the paths too
-        long (or starting outside the grid) for this index."""
+        """
+        (path index, segment index) pairs to test for the short paths p -> q, and the indices of the paths too
+        long (or starting outside the grid) for this index.
+        """
         cell = np.floor((p - self.origin) / self.cell).astype(np.int64)
         short = (np.abs(q - p).max(1) <= 0.5 * self.cell) & (cell >= 0).all(1) & (cell[:, 0] < self.shape[0]) \
             & (cell[:, 1] < self.shape[1])
@@ -414,7 +420,8 @@ class SegmentGrid:
 
 def segments_cross_walls(starts, ends, segments, index: "shapely.STRtree | SegmentGrid | None" = None
                          ) -> np.ndarray:
-    """For paired paths ``starts[i] -> ends[i]`` (N, 2), whether each crosses any of ``segments`` (W, 4).
+    """
+    For paired paths ``starts[i] -> ends[i]`` (N, 2), whether each crosses any of ``segments`` (W, 4).
 
     Used for motion: a step that would pass through a wall is rejected. Same crossing rule as
     :func:`crossing_matrix`. Small problems test every pair (N*W); large ones first pair each path only with the

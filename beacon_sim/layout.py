@@ -1,4 +1,5 @@
-"""Beacon layouts: where the beacons are, on which channel, at what transmit power.
+"""
+Beacon layouts: where the beacons are, on which channel, at what transmit power.
 
 YAML format::
 
@@ -113,7 +114,7 @@ class Layout:
         return np.asarray(self.positions, float) + np.asarray(self.origin or (0.0, 0.0), float)
 
     def validate(self, plan: FloorPlan, profile: Profile | None = None) -> "Layout":
-        """Checks against the floor plan (and profile); returns the layout in the plan's frame (use the result)."""
+        """Check against the floor plan (and profile); returns the layout in the plan's frame (use the result)."""
         self = self.in_plan_frame(plan)
         src = self.source or "layout"
         if self.floorplan_hash and self.floorplan_hash != plan.content_hash[:len(self.floorplan_hash)]:

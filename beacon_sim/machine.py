@@ -1,4 +1,5 @@
-"""What machine a number came from: CPU model, the instruction set torch runs its kernels with, threads, device.
+"""
+What machine a number came from: CPU model, the instruction set torch runs its kernels with, threads, device.
 
 Two planner runs of the same budget on two CPUs are not comparable (a CPU with AMX / AVX512-BF16 trains about 3x
 more steps per minute in bfloat16 than an AVX2-only one in float32), so every timed result records these facts.
@@ -34,8 +35,10 @@ def fast_bfloat16_cpu() -> bool:
 
 
 def machine_facts(device: str = "cpu") -> dict:
-    """Plain data for a results file: cpu, cores, torch version, the ISA torch dispatches to, fast bf16, threads,
-    the ISA environment variables that are set, and the CUDA device name when ``device`` is one."""
+    """
+    Plain data for a results file: cpu, cores, torch version, the ISA torch dispatches to, fast bf16, threads,
+    the ISA environment variables that are set, and the CUDA device name when ``device`` is one.
+    """
     # torch as a plain str: torch.load(weights_only=True) refuses a TorchVersion
     facts = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": str(torch.__version__),
              "torch_cpu_isa": str(torch.backends.cpu.get_cpu_capability()), "fast_bfloat16": fast_bfloat16_cpu(),
@@ -55,7 +58,8 @@ def describe_machine(facts: dict) -> str:
 
 
 def release_free_memory() -> None:
-    """Give the C heap's free pages back to the system (glibc ``malloc_trim``; a no-op elsewhere).
+    """
+    Give the C heap's free pages back to the system (glibc ``malloc_trim``; a no-op elsewhere).
 
     A build that allocates and frees many tens-of-MB arrays in turn (a large floor's tables, chunk by chunk) leaves
     them as free heap that glibc keeps: measured on a 240 m floor, 0.3 GB of the build's peak was such garbage.

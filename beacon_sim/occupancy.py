@@ -1,4 +1,5 @@
-"""Occupancy grids <-> floor plans: read a Nav2 map_server map (YAML + PGM/PNG), vectorise it into a
+"""
+Occupancy grids <-> floor plans: read a Nav2 map_server map (YAML + PGM/PNG), vectorise it into a
 :class:`~beacon_sim.floorplan.FloorPlan`, and rasterise a plan into the grid the field node publishes on ``map``.
 
 Reading (:func:`read_map_yaml`) follows nav2_map_server's ``map_io.cpp`` (``loadMapYaml`` / ``loadMapFromFile``):
@@ -84,8 +85,10 @@ class CellClass:
 
 @dataclass(frozen=True, eq=False)
 class OccupancyMap:
-    """A map as map_server loads it: ``cells`` (rows, cols) int8 in OccupancyGrid order (row 0 at the bottom),
-    values -1 (unknown) or 0..100."""
+    """
+    A map as map_server loads it: ``cells`` (rows, cols) int8 in OccupancyGrid order (row 0 at the bottom),
+    values -1 (unknown) or 0..100.
+    """
 
     cells: np.ndarray
     resolution: float
@@ -133,8 +136,10 @@ class MapImportOptions:
 
 # ---- reading --------------------------------------------------------------------------------------------------------
 def read_map_yaml(path: str | Path, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> OccupancyMap:
-    """Load a Nav2 map YAML and its image with map_server's semantics; every bad field raises a one-line
-    :class:`ConfigError` naming the file and the field."""
+    """
+    Load a Nav2 map YAML and its image with map_server's semantics; every bad field raises a one-line
+    :class:`ConfigError` naming the file and the field.
+    """
     return map_from_dict(read_yaml(path), path, max_pixels=max_pixels)
 
 
@@ -218,10 +223,12 @@ def alpha_max(quantum: int) -> int:
 
 
 def _channel_sums(img, *, with_alpha: bool):
-    """(integer channel-value sum per pixel, channel count, Q16 quanta per unit, alpha or None) of a Pillow image.
+    """
+    (integer channel-value sum per pixel, channel count, Q16 quanta per unit, alpha or None) of a Pillow image.
 
     The sum counts R, G and B (a grey pixel: 3 x grey, which averages to grey), plus alpha when ``with_alpha``
-    (trinary mode) and the image has one; 8-bit values count 257 quanta each, 16-bit ones 1."""
+    (trinary mode) and the image has one; 8-bit values count 257 quanta each, 16-bit ones 1.
+    """
     m = img.mode
     if m == "P":
         img = img.convert("RGBA" if "transparency" in img.info else "RGB")
@@ -274,8 +281,10 @@ def _cell_table(*, len_table: int, channels: int, quantum: int, mode: str, negat
 # ---- vectorising ----------------------------------------------------------------------------------------------------
 def floorplan_from_occupancy(occ: OccupancyMap, options: MapImportOptions | None = None, *,
                              name: str | None = None) -> FloorPlan:
-    """The floor plan of a map (see the module docstring for the rules); ``meta["import"]`` records the options,
-    counts and timing."""
+    """
+    The floor plan of a map (see the module docstring for the rules); ``meta["import"]`` records the options,
+    counts and timing.
+    """
     opts = options or MapImportOptions()
     started = time.perf_counter()
     data, stats = occupancy_floorplan_dict(occ, opts, name=name)
@@ -403,12 +412,14 @@ def remove_specks(classes: np.ndarray, min_cells: float) -> np.ndarray:
 
 
 def mask_outline(mask: np.ndarray) -> shapely.Geometry:
-    """The union of the True cells of ``mask`` (rows, cols), cell (r, c) = square [c, c+1] x [r, r+1], as a (Multi)
+    """
+    The union of the True cells of ``mask`` (rows, cols), cell (r, c) = square [c, c+1] x [r, r+1], as a (Multi)
     Polygon with holes whose edges are cell edges.
 
     Runs: per row, a +1/-1 step of the zero-padded row marks where a run starts/ends; runs with the same columns in
     consecutive rows merge into one rectangle (a vertical wall is one box, not one per row), and GEOS unions the
-    rectangles (exact: every coordinate is an integer)."""
+    rectangles (exact: every coordinate is an integer).
+    """
     rows, cols = mask.shape
     padded = np.zeros((rows, cols + 2), np.int8)
     padded[:, 1:-1] = mask
@@ -429,9 +440,11 @@ def mask_outline(mask: np.ndarray) -> shapely.Geometry:
 
 
 def split_holes(poly: shapely.Polygon) -> list[shapely.Polygon]:
-    """Simple polygons (no holes) covering ``poly``: cut along the vertical line through a point inside the median
+    """
+    Simple polygons (no holes) covering ``poly``: cut along the vertical line through a point inside the median
     hole (by x), recursively. The line crosses that hole's interior, so each side has at least one hole fewer; median
-    cuts keep the recursion about log2(holes) deep."""
+    cuts keep the recursion about log2(holes) deep.
+    """
     out, stack = [], [poly]
     while stack:
         p = stack.pop()
@@ -450,13 +463,15 @@ def split_holes(poly: shapely.Polygon) -> list[shapely.Polygon]:
 
 # ---- rasterising and writing maps -------------------------------------------------------------------------------
 def occupancy_cells(plan: FloorPlan, resolution: float) -> np.ndarray:
-    """(rows = ceil(H / res), cols = ceil(W / res)) int8 grid, row-major from the plan's corner (0, 0): a cell is
+    """
+    (rows = ceil(H / res), cols = ceil(W / res)) int8 grid, row-major from the plan's corner (0, 0): a cell is
     occupied (100) when its centre lies in an obstacle or within half a cell across a wall (every wall is at least one
     cell thick), else free (0). This is what the field node publishes on ``map``.
 
     The walls are noded and chained first (``line_merge``) and buffered with flat caps and mitre joins: a free end (a
     door jamb) stops where the wall stops, so a door keeps its width (square caps would narrow it by a cell), while
-    chained corners stay closed. A hair over half a cell: a wall on a cell border marks the cells on both sides."""
+    chained corners stay closed. A hair over half a cell: a wall on a cell border marks the cells on both sides.
+    """
     cols = max(1, int(math.ceil(plan.width / resolution - 1e-9)))
     rows = max(1, int(math.ceil(plan.height / resolution - 1e-9)))
     cx = (np.arange(cols) + 0.5) * resolution
@@ -481,15 +496,19 @@ class MapFiles:
 
 
 def write_map_yaml(plan: FloorPlan, resolution: float, path: str | Path) -> MapFiles:
-    """Write ``plan`` as a Nav2 map (YAML + PGM next to it) from :func:`occupancy_cells`, the grid the field node
-    publishes: the round trip of ``map`` through map_server's format."""
+    """
+    Write ``plan`` as a Nav2 map (YAML + PGM next to it) from :func:`occupancy_cells`, the grid the field node
+    publishes: the round trip of ``map`` through map_server's format.
+    """
     return write_cells(occupancy_cells(plan, resolution), resolution, path, origin=plan.origin)
 
 
 def write_cells(cells: np.ndarray, resolution: float, path: str | Path, *, origin=(0.0, 0.0)) -> MapFiles:
-    """Write OccupancyGrid-order ``cells`` as map_saver does in trinary mode: 0 (black) occupied, 254 free,
+    """
+    Write OccupancyGrid-order ``cells`` as map_saver does in trinary mode: 0 (black) occupied, 254 free,
     205 unknown, thresholds 0.65 / 0.196 (ROS's classic pair: 205 reads back as unknown, which 0.25 would call
-    free), the image ``<stem>.pgm`` beside the YAML (both written atomically)."""
+    free), the image ``<stem>.pgm`` beside the YAML (both written atomically).
+    """
     from PIL import Image
 
     path = Path(path)
@@ -510,7 +529,8 @@ def write_cells(cells: np.ndarray, resolution: float, path: str | Path, *, origi
 # ---- round-trip agreement -----------------------------------------------------------------------------------------
 def crossing_agreement(original: FloorPlan, imported: FloorPlan, *, points: int = 10_000, seed: int = 0,
                        sites: np.ndarray | None = None, wall_attenuation: float = 0.5) -> dict:
-    """How well ``imported`` (a map import of ``original``) keeps the wall crossings, per (point, site) pair.
+    """
+    How well ``imported`` (a map import of ``original``) keeps the wall crossings, per (point, site) pair.
 
     Pairs: ``points`` uniform free points of ``original`` (seeded) x ``sites`` (default: its candidates), both kept
     where ``imported`` is free too. Per pair, ``c`` = walls the original path crosses (each wall counts once whatever
@@ -518,7 +538,8 @@ def crossing_agreement(original: FloorPlan, imported: FloorPlan, *, points: int 
     traverses, ``round(wall_loss' / (2 wall_attenuation))`` (each traversal crosses two boundary edges; zero-loss
     edges, cuts and unknown space, do not count). Figures: ``line_of_sight`` = share with ``(c > 0) == (c' > 0)``,
     ``count`` = share with ``c == c'``, ``within_one`` = share with ``|c - c'| <= 1``, ``crossing_share`` = share with
-    ``c > 0`` (what always answering "a wall" would score on line of sight)."""
+    ``c > 0`` (what always answering "a wall" would score on line of sight).
+    """
     from .geometry import path_features
 
     rng = np.random.default_rng(seed)

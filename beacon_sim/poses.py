@@ -1,4 +1,5 @@
-"""The pose covariance convention of the whole suite (ROS-free, shared by the node, bag replay and the tests).
+"""
+The pose covariance convention of the whole suite (ROS-free, shared by the node, bag replay and the tests).
 
 Poses are planar, in the floor-plan frame (REP-103 metres, REP-105 ``map``). A ``PoseWithCovarianceStamped``
 covariance is the row-major 6 x 6 over (x, y, z, roll, pitch, yaw): the estimator's 2 x 2 in the x/y block and
@@ -14,8 +15,10 @@ UNOBSERVED_VARIANCE = 1e6
 
 def pose_covariance(covariance_xy, *, yaw_variance: float = UNOBSERVED_VARIANCE,
                     planar_variance: float = UNOBSERVED_VARIANCE) -> np.ndarray:
-    """(36,) row-major 6 x 6: ``covariance_xy`` (2, 2), ``yaw_variance`` on yaw, ``planar_variance`` on z, roll and
-    pitch (0 where a planar robot knows them, e.g. odometry)."""
+    """
+    (36,) row-major 6 x 6: ``covariance_xy`` (2, 2), ``yaw_variance`` on yaw, ``planar_variance`` on z, roll and
+    pitch (0 where a planar robot knows them, e.g. odometry).
+    """
     cov = np.zeros((6, 6))
     cov[:2, :2] = np.asarray(covariance_xy, dtype=float).reshape(2, 2)
     cov[2, 2] = cov[3, 3] = cov[4, 4] = planar_variance

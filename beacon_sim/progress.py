@@ -1,4 +1,5 @@
-"""Progress reporting of long work (planning, training, evaluation), shared by every layer.
+"""
+Progress reporting of long work (planning, training, evaluation), shared by every layer.
 
 A callable ``progress(fraction, message, **values)`` that long work calls as it goes, and ``cancelled()``, which
 it polls to stop early (Ctrl-C in the CLI, the cancel service of the planner node).

@@ -1,4 +1,5 @@
-"""Propagation models, one implementation each, shared by the simulator, the planners and the localizers.
+"""
+Propagation models, one implementation each, shared by the simulator, the planners and the localizers.
 
 Every model is a frozen config object with pure, batched torch methods. Inputs are :class:`PathFeatures` (P, L) for P
 receiver positions and L beacon sites, and a :class:`BeaconTensors` describing what transmits at each site (a hard
@@ -58,8 +59,10 @@ class BeaconTensors:
 
 
 def slant_distance(features: PathFeatures, beacons: BeaconTensors, receiver_z: float) -> torch.Tensor:
-    """Distance from each receiver to each beacon, (P, L): the plan distance r, or sqrt(r^2 + (z_l - z_rx)^2) for
-    beacons with a height z_l (a beacon without one is taken at the receiver's height: the plan geometry)."""
+    """
+    Distance from each receiver to each beacon, (P, L): the plan distance r, or sqrt(r^2 + (z_l - z_rx)^2) for
+    beacons with a height z_l (a beacon without one is taken at the receiver's height: the plan geometry).
+    """
     d = features.distance
     if beacons.heights is None:
         return d
@@ -75,8 +78,10 @@ def vertical_offsets(beacons: BeaconTensors, receiver_z: float) -> torch.Tensor:
 
 
 def default_tx_power_db(model) -> float:
-    """The transmit power offset a newly placed beacon gets: the profile's ``tx_power_db`` (log-distance), 0 dB
-    (interference, whose powers are relative)."""
+    """
+    The transmit power offset a newly placed beacon gets: the profile's ``tx_power_db`` (log-distance), 0 dB
+    (interference, whose powers are relative).
+    """
     return float(model.tx_power_db) if model.kind == "log_distance" else 0.0
 
 
@@ -94,7 +99,8 @@ def _power_ratio(db: torch.Tensor) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class InterferenceModel:
-    """Schaff et al.'s channel-interference model.
+    """
+    Schaff et al.'s channel-interference model.
 
     Received power of beacon l at v (eq. 3), with r in model units (floor units / ``length_scale``; the plan
     distance, or the slant distance to a beacon with a height, see :func:`slant_distance`)::
@@ -123,8 +129,10 @@ class InterferenceModel:
         return int(beacons.assignment.shape[1])
 
     def reading_bounds(self, beacons: BeaconTensors) -> tuple[torch.Tensor, torch.Tensor]:
-        """The physically possible range of each entry, (K,) low and high: a channel reading is a power, clipped by
-        the receiver at tau, so anything outside [0, tau] cannot come from this model's receiver."""
+        """
+        The physically possible range of each entry, (K,) low and high: a channel reading is a power, clipped by
+        the receiver at tau, so anything outside [0, tau] cannot come from this model's receiver.
+        """
         k = self.num_channels(beacons)
         tol = 1e-6 * self.clip
         return torch.full((k,), -tol, dtype=torch.float64), torch.full((k,), self.clip + tol, dtype=torch.float64)
@@ -146,8 +154,10 @@ class InterferenceModel:
         return self.sample_from_terms(self.path_terms(features, beacons), beacons.assignment, generator, clip=clip)
 
     def path_terms(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
-        """The noise-free part of a reading per (point, site): the amplitudes a_l, (P, L). A trainer caches these for
-        a pool of locations and draws only the random phases and noise per step (:meth:`sample_from_terms`)."""
+        """
+        The noise-free part of a reading per (point, site): the amplitudes a_l, (P, L). A trainer caches these for
+        a pool of locations and draws only the random phases and noise per step (:meth:`sample_from_terms`).
+        """
         return self.amplitudes(features, beacons)
 
     def sample_from_terms(self, amp: torch.Tensor, assignment: torch.Tensor, generator: torch.Generator | None = None,
@@ -169,7 +179,8 @@ class InterferenceModel:
         return power @ beacons.assignment.to(power.dtype).pow(2) + 2 * self.noise_var
 
     def moments(self, features: PathFeatures, beacons: BeaconTensors) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and variance of s_c before clipping, each (P, C).
+        """
+        Mean and variance of s_c before clipping, each (P, C).
 
         With a_l = I_lc sqrt(P_l) and independent uniform phases, |sum a_l e^{i phi_l} + e|^2 has
         mean m = sum a_l^2 + 2 sigma_z^2 and variance m^2 - sum a_l^4 (fourth moment of the phasor sum).
@@ -183,7 +194,8 @@ class InterferenceModel:
 
 @dataclass(frozen=True)
 class LogDistanceModel:
-    """Log-distance path loss with per-wall loss and Gaussian shadowing (Deora & Krishnamachari; Jin et al.)::
+    """
+    Log-distance path loss with per-wall loss and Gaussian shadowing (Deora & Krishnamachari; Jin et al.)::
 
         RSS_l(v) [dBm] = P_T,l - P_d0 - 10 eta log10(max(d, d_min) / d0) - wall_loss_db * walls(l, v) + N(0, sigma^2)
 
@@ -218,7 +230,8 @@ class LogDistanceModel:
         return max(READING_MARGIN_DB, 4.0 * self.sigma_db)
 
     def reading_bounds(self, beacons: BeaconTensors) -> tuple[torch.Tensor, torch.Tensor]:
-        """The physically possible range of each beacon's reading, (L,) low and high, in dBm.
+        """
+        The physically possible range of each beacon's reading, (L,) low and high, in dBm.
 
         High: the strongest mean this beacon can give anywhere (at the closest distance the geometry allows,
         max(d_min, |z_l - z_rx|), no wall) plus :meth:`reading_margin_db`. Low: the sensitivity floor minus that
@@ -243,8 +256,10 @@ class LogDistanceModel:
         return mu if residual is None else mu + residual
 
     def beacon_terms(self, beacons: BeaconTensors, points: torch.Tensor | None, like: torch.Tensor):
-        """(offset_db, eta, residual or None) per beacon: the radio map's where it knows the beacon, else 0, the
-        profile's eta and no residual. eta is the scalar when nothing overrides it (the plain model's exact ops)."""
+        """
+        (offset_db, eta, residual or None) per beacon: the radio map's where it knows the beacon, else 0, the
+        profile's eta and no residual. eta is the scalar when nothing overrides it (the plain model's exact ops).
+        """
         if self.radio_map is None or beacons.ids is None:
             return 0.0, self.eta, None
         offset, eta, residual = self.radio_map.terms(beacons.ids, points, like)
@@ -266,8 +281,10 @@ class LogDistanceModel:
 
     def sample_from_terms(self, mu: torch.Tensor, assignment: torch.Tensor | None = None,
                           generator: torch.Generator | None = None) -> torch.Tensor:
-        """A reading from the mean ``mu`` (P, L) dB: mu + N(0, sigma^2), then the sensitivity floor. Each beacon is its
-        own channel, so ``assignment`` is not used (it is taken for the same call shape as the interference model)."""
+        """
+        A reading from the mean ``mu`` (P, L) dB: mu + N(0, sigma^2), then the sensitivity floor. Each beacon is its
+        own channel, so ``assignment`` is not used (it is taken for the same call shape as the interference model).
+        """
         noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device) * self.sigma_db
         return self.apply_floor(mu + noise)
 
@@ -275,8 +292,10 @@ class LogDistanceModel:
         return rss if self.sensitivity_db is None else torch.clamp(rss, min=self.sensitivity_db)
 
     def distance_from_rss(self, rss_db: torch.Tensor, tx_power_db: torch.Tensor, eta=None) -> torch.Tensor:
-        """Inverse of the wall-free mean: d = d0 * 10^((P_T - P_d0 - RSS) / (10 eta)), the (slant) distance
-        (``eta`` per beacon where a radio map gives one, else the profile's)."""
+        """
+        Inverse of the wall-free mean: d = d0 * 10^((P_T - P_d0 - RSS) / (10 eta)), the (slant) distance
+        (``eta`` per beacon where a radio map gives one, else the profile's).
+        """
         eta = self.eta if eta is None else eta
         return self.d0 * torch.pow(10.0, (tx_power_db - self.p_d0_db - rss_db) / (10.0 * eta))
 

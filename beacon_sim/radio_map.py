@@ -1,4 +1,5 @@
-"""A measured radio map: per-beacon corrections of the log-distance model, fitted from a survey.
+"""
+A measured radio map: per-beacon corrections of the log-distance model, fitted from a survey.
 
 A textbook path-loss model misses a real building by several dB, systematically (furniture, reflections, the
 antenna's pattern). ``beacon calibrate`` measures that and stores it here; a log-distance profile that names a radio
@@ -60,9 +61,11 @@ class RadioMap:
 
     def terms(self, ids, points: torch.Tensor | None, like: torch.Tensor
               ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """(offset (L,), eta (L,) or None when every beacon uses the profile's, residual (P, L) or None) for
+        """
+        (offset (L,), eta (L,) or None when every beacon uses the profile's, residual (P, L) or None) for
         beacons ``ids`` at receiver ``points`` (P, 2); zeros / NaN for beacons the map does not know. ``like``
-        gives dtype and device."""
+        gives dtype and device.
+        """
         rows, known = self.columns(ids)
         opts = dict(dtype=like.dtype, device=like.device)
         offset = torch.zeros(len(rows), **opts)

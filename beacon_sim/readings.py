@@ -1,4 +1,5 @@
-"""RSS readings as receivers deliver them: named entries, any subset of a layout's, each checked on its own.
+"""
+RSS readings as receivers deliver them: named entries, any subset of a layout's, each checked on its own.
 
 An RSS vector has one entry per beacon (log-distance profiles, named by the beacon's ``id``) or per channel
 (interference profiles, ``ch<i>``). A real scanner reports some of them at a time: one beacon per message, a burst
@@ -34,8 +35,10 @@ def entry_labels(scene) -> tuple[str, ...]:
 
 
 class MalformedMessage(ValueError):
-    """The message as a whole cannot be read (names and values disagree, an unnamed vector of the wrong length,
-    no entries at all)."""
+    """
+    The message as a whole cannot be read (names and values disagree, an unnamed vector of the wrong length,
+    no entries at all).
+    """
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,8 @@ class ReadingSchema:
         return {name: i for i, name in enumerate(self.labels)}
 
     def parse(self, names: Sequence[str], values) -> Reading:
-        """Entries of one message (``names`` may be empty: then ``values`` is the whole vector in layout order).
+        """
+        Entries of one message (``names`` may be empty: then ``values`` is the whole vector in layout order).
 
         Raises :class:`MalformedMessage` when the message as a whole is unusable; otherwise returns the usable
         entries (possibly none) and the count of dropped ones by cause.

@@ -27,7 +27,8 @@ def config_dir() -> Path:
 
 
 def resolve(value: str | os.PathLike, kind: str, *, base: Path | None = None, source: str | None = None) -> Path:
-    """A path as given (relative to ``base`` if set), or a shipped config by name (``office`` ->
+    """
+    A path as given (relative to ``base`` if set), or a shipped config by name (``office`` ->
     floorplans/office.yaml).
 
     ``source`` names what supplied the value (a parameter, a file field) for the error message.
@@ -52,8 +53,10 @@ def resolve(value: str | os.PathLike, kind: str, *, base: Path | None = None, so
 
 
 def interference_profile_for(units: str) -> str:
-    """The paper's interference settings in a floor's units: ``nbp_paper`` for the NBP maps' units (1 unit = the map
-    width), ``nbp_metric`` (the same model with 1 unit = 30 m) for floors in metres."""
+    """
+    The paper's interference settings in a floor's units: ``nbp_paper`` for the NBP maps' units (1 unit = the map
+    width), ``nbp_metric`` (the same model with 1 unit = 30 m) for floors in metres.
+    """
     return "nbp_metric" if units == "m" else "nbp_paper"
 
 
@@ -70,8 +73,10 @@ class Located:
     shipped: str | None = None
 
     def reference(self, from_dir: Path) -> str:
-        """How a file in ``from_dir`` should name this input: the shipped name, else a relative path when the input
-        lies under ``from_dir`` (the pair moves together), else the absolute path."""
+        """
+        How a file in ``from_dir`` should name this input: the shipped name, else a relative path when the input
+        lies under ``from_dir`` (the pair moves together), else the absolute path.
+        """
         if self.shipped:
             return self.shipped
         target = self.path.resolve()

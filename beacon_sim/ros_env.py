@@ -1,4 +1,5 @@
-"""Process set-up of every node: the environment the ROS 2 pip wheels need, and the console-script entry.
+"""
+Process set-up of every node: the environment the ROS 2 pip wheels need, and the console-script entry.
 
 Only unset variables are filled in, so an exported value (e.g. ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` to spread a
 graph over several hosts) always wins.
@@ -28,7 +29,8 @@ def ensure_ros_environment() -> None:
 
 
 def exit_process(status: int) -> NoReturn:
-    """End the process with ``status`` now: flush Python's streams and logging, then ``os._exit``.
+    """
+    End the process with ``status`` now: flush Python's streams and logging, then ``os._exit``.
 
     Once a node has been destroyed and its context shut down (``run_node``), all the interpreter would still do is
     tear down every module and collect the garbage of torch, shapely and rclpy: 0.3-0.9 s measured on the office
@@ -48,7 +50,8 @@ def _stopped_while_starting(*_) -> None:
 
 
 def run_entry_point(module: str, func: str = "main") -> NoReturn:
-    """Import ``module`` and run ``func()`` (a node's ``main``, returning its exit status), then exit at once.
+    """
+    Import ``module`` and run ``func()`` (a node's ``main``, returning its exit status), then exit at once.
 
     Until the node installs its own stop handling (``run_node``), SIGINT / SIGTERM end the process with status 0
     on the spot: no KeyboardInterrupt traceback from inside an import, no import lock callback swallowing it and

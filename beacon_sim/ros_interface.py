@@ -1,4 +1,5 @@
-"""ROS 2 glue every node shares: QoS profiles, message conversions, scene visualisation, parameters, ``main()``.
+"""
+ROS 2 glue every node shares: QoS profiles, message conversions, scene visualisation, parameters, ``main()``.
 
 Wire conventions (decided for the whole suite):
 
@@ -50,8 +51,10 @@ from .poses import UNOBSERVED_VARIANCE, pose_covariance  # noqa: E402
 
 # ---- QoS ----------------------------------------------------------------------------------------------------------
 def stream_qos(depth: int = 10) -> QoSProfile:
-    """Measurement streams (rss, ground_truth, odom, pose): RELIABLE + VOLATILE, so reliable and best-effort
-    subscribers both match."""
+    """
+    Measurement streams (rss, ground_truth, odom, pose): RELIABLE + VOLATILE, so reliable and best-effort
+    subscribers both match.
+    """
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 
@@ -140,8 +143,10 @@ def pose_with_covariance(x: float, y: float, yaw: float, covariance_xy: np.ndarr
 def odometry_msg(x: float, y: float, yaw: float, twist: Sequence[float], stamp: Time, frame_id: str,
                  child_frame_id: str, *, pose_variance: Sequence[float] = (0.0, 0.0, 0.0),
                  twist_variance: Sequence[float] = (0.0, 0.0, 0.0)) -> Odometry:
-    """Planar odometry: pose in ``frame_id``, ``twist`` = (vx, vy, wz) in ``child_frame_id``; variances for
-    (x, y, yaw) of the pose and (vx, vy, wz) of the twist."""
+    """
+    Planar odometry: pose in ``frame_id``, ``twist`` = (vx, vy, wz) in ``child_frame_id``; variances for
+    (x, y, yaw) of the pose and (vx, vy, wz) of the twist.
+    """
     msg = Odometry(header=Header(stamp=stamp, frame_id=frame_id), child_frame_id=child_frame_id)
     msg.pose.pose = make_pose(x, y, yaw)
     msg.pose.covariance = pose_covariance(np.diag(pose_variance[:2]), yaw_variance=pose_variance[2],
@@ -169,9 +174,11 @@ def pose_from_msg(msg: Odometry | PoseStamped | PoseWithCovarianceStamped) -> Pl
 
 
 def occupancy_grid(plan: FloorPlan, resolution: float, stamp: Time, frame_id: str) -> OccupancyGrid:
-    """:func:`occupancy_cells` as an OccupancyGrid. ``info.origin`` is ``plan.origin``: the map-frame position of the
+    """
+    :func:`occupancy_cells` as an OccupancyGrid. ``info.origin`` is ``plan.origin``: the map-frame position of the
     plan's (0, 0) corner (a Nav2 map's origin, [0, 0] for the shipped plans), so the grid, the markers and every pose
-    agree in the map frame."""
+    agree in the map frame.
+    """
     cells = occupancy_cells(plan, resolution)
     msg = OccupancyGrid(header=Header(stamp=stamp, frame_id=frame_id))
     msg.info.map_load_time = stamp
@@ -195,8 +202,10 @@ def beacon_marker_size(plan: FloorPlan, tx_power_db: np.ndarray) -> np.ndarray:
 
 
 def scene_markers(plan: FloorPlan, layout: Layout | None, stamp: Time, frame_id: str) -> MarkerArray:
-    """DELETEALL, then walls (grey lines), obstacle outlines (brown), one sphere + label per beacon (colour = channel,
-    size = tx power). Sent whole on every layout change, so a swap never leaves stale beacons."""
+    """
+    DELETEALL, then walls (grey lines), obstacle outlines (brown), one sphere + label per beacon (colour = channel,
+    size = tx power). Sent whole on every layout change, so a swap never leaves stale beacons.
+    """
     header = Header(stamp=stamp, frame_id=frame_id)
     size = max(plan.width, plan.height)
     out = [Marker(header=header, action=Marker.DELETEALL)]
@@ -229,7 +238,8 @@ def scene_markers(plan: FloorPlan, layout: Layout | None, stamp: Time, frame_id:
 
 # ---- throttled warnings ----------------------------------------------------------------------------------------------
 class ThrottledWarning:
-    """Log a recurring problem at most once per ``period_s`` per key, saying how many were suppressed in between.
+    """
+    Log a recurring problem at most once per ``period_s`` per key, saying how many were suppressed in between.
 
     ``counts[key]`` is the total number of occurrences (report it in diagnostics). ``clock`` returns seconds.
     """
@@ -307,7 +317,8 @@ class ParamSpec:
 
 
 def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
-    """Declare every spec (overrides from --ros-args / params files apply) and return the checked values.
+    """
+    Declare every spec (overrides from --ros-args / params files apply) and return the checked values.
 
     Run-time updates are checked the same way: a bad value is refused with the reason (``ros2 param set`` shows it).
     Raises ConfigError naming the first bad parameter.
@@ -350,7 +361,8 @@ STOP_LINGER_S = 0.2
 
 
 def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, program: str = "node") -> int:
-    """Init, build the node, spin until Ctrl-C / SIGTERM / shutdown, clean up. Returns the exit status.
+    """
+    Init, build the node, spin until Ctrl-C / SIGTERM / shutdown, clean up. Returns the exit status.
 
     Bad configuration (ConfigError while building, or unusable --ros-args) prints one line on stderr and returns 2,
     without a traceback; a normal stop returns 0.

@@ -1,4 +1,5 @@
-"""ROS message classes by type name, imported on demand.
+"""
+ROS message classes by type name, imported on demand.
 
 Light on purpose (nothing of ours, no torch): the recorder and ``beacon play`` look up the classes of the topics they
 meet, and the recorder must start (and stop) fast.

@@ -1,4 +1,5 @@
-"""A floor plan, a propagation profile and (optionally) a layout, resolved and checked together.
+"""
+A floor plan, a propagation profile and (optionally) a layout, resolved and checked together.
 
 This is what every node and CLI command builds first: names resolve to shipped configs, paths inside a layout
 resolve relative to the layout file, and the three are validated against each other.
@@ -73,7 +74,8 @@ class Scene:
 def load_scene(floorplan: str | Path | None = None, propagation: str | Path | None = None,
                layout: str | Path | Layout | None = None, *, scale: float | None = None,
                receiver_z: float | None = None, sources: tuple[str, str, str] | None = None) -> Scene:
-    """The one scene resolver of every node and command: resolve and cross-check.
+    """
+    The one scene resolver of every node and command: resolve and cross-check.
 
     Unset floor plan / profile come from the layout's own references (relative to the layout file), then the
     defaults: the ``office`` floor and the paper's interference settings in the floor's units
@@ -114,7 +116,8 @@ def with_receiver_z(profile: Profile, receiver_z: float) -> Profile:
 
 
 def default_layout(plan: FloorPlan, profile: Profile, target: int | None = None) -> Layout:
-    """A planner-free layout: a regular gx x gy grid of beacons snapped to the nearest free candidate sites.
+    """
+    A planner-free layout: a regular gx x gy grid of beacons snapped to the nearest free candidate sites.
 
     ``gx * gy`` is close to ``target`` (default: 2 C for an interference profile with C channels, 8 for log-distance)
     with ``gx / gy`` close to the plan's aspect ratio. Channels are spread greedily: each beacon in turn takes the

@@ -1,4 +1,5 @@
-"""The simulated beacon field without ROS: what a robot's receiver measures, and how a real scanner delivers it.
+"""
+The simulated beacon field without ROS: what a robot's receiver measures, and how a real scanner delivers it.
 
 :class:`FieldSimulator` turns tick times (and the built-in trajectory, or poses from elsewhere) into measurements,
 odometry and ground truth; ``field_node`` publishes them. Noise comes from ``torch.Generator``\\ s seeded from
@@ -43,8 +44,10 @@ def seeded_generator(seed: int, stream: int) -> torch.Generator:
 
 @dataclass(frozen=True)
 class ReceptionConfig:
-    """How the scanner delivers readings (see the module docstring). The defaults are an ideal receiver: every
-    reading of every beacon, one vector per tick."""
+    """
+    How the scanner delivers readings (see the module docstring). The defaults are an ideal receiver: every
+    reading of every beacon, one vector per tick.
+    """
 
     detection: float = 1.0
     detection_width_db: float = 0.0
@@ -70,8 +73,10 @@ class ReceptionConfig:
 
 @dataclass(frozen=True)
 class Scan:
-    """Readings taken together: ``values`` of RSS entries ``entries`` at ``offset`` seconds from the tick, with the
-    true pose then."""
+    """
+    Readings taken together: ``values`` of RSS entries ``entries`` at ``offset`` seconds from the tick, with the
+    true pose then.
+    """
 
     offset: float
     position: np.ndarray  # (2,)
@@ -92,7 +97,8 @@ class Tick:
 
 
 class FieldSimulator:
-    """Measurements (and odometry on the built-in trajectory) for a sequence of tick times.
+    """
+    Measurements (and odometry on the built-in trajectory) for a sequence of tick times.
 
     Odometry: between ticks the true pose changes by ``d = R(-yaw_prev) (p - p_prev)`` (body frame) and
     ``dyaw = wrap(yaw - yaw_prev)``; the twist is ``(d, dyaw) / dt`` plus N(0, odom_noise^2) per component, and the
@@ -115,8 +121,10 @@ class FieldSimulator:
         self._set_lifetimes()
 
     def _set_lifetimes(self) -> None:
-        """Death time of every beacon (seconds; inf: never): 0 for the dead ones, exponential with the failure
-        rate for the others."""
+        """
+        Death time of every beacon (seconds; inf: never): 0 for the dead ones, exponential with the failure
+        rate for the others.
+        """
         layout = self.scene.layout
         ids = layout.beacon_ids
         unknown = sorted(set(self.reception.dead) - set(ids))

@@ -1,4 +1,5 @@
-"""A seeded, wall-respecting robot trajectory: random waypoints in free space joined by straight, clear legs.
+"""
+A seeded, wall-respecting robot trajectory: random waypoints in free space joined by straight, clear legs.
 
 The path is a closed polyline ``v_0, v_1, ..., v_N = v_0`` walked at constant speed, so the pose is a pure function of
 time. With leg lengths ``l_k = |v_{k+1} - v_k|``, cumulative arc length ``S_k = l_0 + ... + l_{k-1}`` and unit

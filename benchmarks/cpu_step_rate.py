@@ -1,4 +1,5 @@
-"""The joint planner's training steps per budget on this CPU, natively and as an AVX2-only CPU would run it.
+"""
+The joint planner's training steps per budget on this CPU, natively and as an AVX2-only CPU would run it.
 
 Issue 18's reference: on a 2-core AMD EPYC (AVX2, no AVX-512, no AMX) ``beacon plan --method joint`` on Map 1 with a
 2-minute budget and 2 threads made 1,122 training iterations (1 thread: 758). This script runs the same command
@@ -50,7 +51,7 @@ def run(map_path: Path, minutes: float, threads: int, precision: str, env_extra:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument("--minutes", type=float, default=2.0, help="planning budget per run (the reference: 2)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (the reference: 1 and 2)")
     ap.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE, help="folder holding nbp_maps/")

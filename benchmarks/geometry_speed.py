@@ -1,4 +1,5 @@
-"""Speed of the path-geometry kernel: ``path_features`` (distances, wall counts, wall loss) for P points x L sites.
+"""
+Speed of the path-geometry kernel: ``path_features`` (distances, wall counts, wall loss) for P points x L sites.
 
 Cases: NBP Map 1/2/3 (625 candidate sites, 10,000 uniform points; the requirement is "well under a second" on
 Map 1), the shipped ``office`` plan, and a few other sizes. Each case is timed after one warm-up call (best and
@@ -92,7 +93,7 @@ def cases(reference: Path, quick: bool) -> list[tuple[str, Path | None, int, int
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="Map 1 and office only, 2 repeats")
     ap.add_argument("--repeats", type=int, default=None, help="timed calls per case (default 5, quick 2)")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (the kernel uses up to 2)")

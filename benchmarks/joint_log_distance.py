@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark: the joint planner on a log-distance profile against the grid layout (issue 17).
+"""
+Benchmark: the joint planner on a log-distance profile against the grid layout (issue 17).
 
 On the shipped office floor with the ``log_distance`` profile, per seed: a joint plan of ``--minutes`` (every
 candidate site a potential beacon, presence learnt with the network, the count penalty annealed as for the
@@ -48,7 +49,7 @@ def rmse_of(scene, estimator: str, points, seed: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument("--minutes", type=float, default=3.0)
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--reg", default="anneal")

@@ -1,4 +1,5 @@
-"""Per-estimate latency of every localizer and end-to-end throughput of ``localizer_node`` across processes.
+"""
+Per-estimate latency of every localizer and end-to-end throughput of ``localizer_node`` across processes.
 
 Scenes
   * ``square40 n=16``: the NU-SBL paper's 40 m x 40 m open square, profile ``sbl_paper``, 16 beacons on a 4 x 4
@@ -182,9 +183,11 @@ def ros_env(domain: int) -> dict:
 
 
 def blast(layout_path: Path, rate: float, seconds: float, seed: int, per_beacon: bool = False) -> int:
-    """Publisher mode: wait for a subscriber on ``rss``, publish at ``rate`` msg/s for ``seconds`` (with
+    """
+    Publish mode: wait for a subscriber on ``rss``, publish at ``rate`` msg/s for ``seconds`` (with
     ``per_beacon``, each message one beacon's reading), print a JSON summary (sent, seconds, first/last stamp)
-    and exit."""
+    and exit.
+    """
     from beacon_sim.readings import entry_labels
     from beacon_sim.ros_interface import rss_to_msg, stream_qos
     import rclpy
@@ -233,9 +236,11 @@ def blast(layout_path: Path, rate: float, seconds: float, seed: int, per_beacon:
 
 def node_throughput(scene: Scene, method: str, rates: list[float], seconds: float, folder: Path,
                     domain: int, per_beacon: bool = False, publish_rate: float = 0.0) -> list[dict]:
-    """With ``publish_rate`` > 0 the node publishes at most that many poses per second of stamp time, so "keeps up"
+    """
+    With ``publish_rate`` > 0 the node publishes at most that many poses per second of stamp time, so "keeps up"
     means: nothing dropped, the queue drains, and the last pose carries the last reading's stamp (every reading
-    was taken in); otherwise every reading must get its pose."""
+    was taken in); otherwise every reading must get its pose.
+    """
     env = ros_env(domain)
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -344,7 +349,7 @@ def print_latency_table(scene_name: str, rows: list[dict]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer calls, a shorter net training, sbl-only node run")
     ap.add_argument("--no-node", action="store_true", help="skip the node throughput runs")
     ap.add_argument("--single", type=int, default=None, help="single-reading calls per method (300, quick 100)")

@@ -1,4 +1,5 @@
-"""Nav2 map round trip: the shipped office -> the field node's ``map`` cells -> PGM/YAML -> ``import-map`` -> wall
+"""
+Nav2 map round trip: the shipped office -> the field node's ``map`` cells -> PGM/YAML -> ``import-map`` -> wall
 crossings, and the import time of a 250 m x 250 m map at 0.05 m (5000 x 5000 cells).
 
 Agreement (:func:`beacon_sim.occupancy.crossing_agreement`), per (point, site) pair over ``--points`` uniform free
@@ -84,7 +85,7 @@ def large_case(size: int, seed: int, folder: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="0.05 m only, 2,000 points, no large map")
     ap.add_argument("--points", type=int, default=None, help="random free points (default 10,000; quick 2,000)")
     ap.add_argument("--resolutions", type=float, nargs="+", default=None, help="cell sizes (default 0.1 0.05 0.025)")

@@ -1,4 +1,5 @@
-"""Start-up and shutdown of the nodes as real processes: first pose after process start, exit after SIGINT.
+"""
+Start-up and shutdown of the nodes as real processes: first pose after process start, exit after SIGINT.
 
 Start-up (issue goal: first pose <= 3 s after process start for bayes / sbl / lse on the office floor, <= 5 s for
 net). A field node runs already (office floor: ``office_demo``, interference profile, for bayes / sbl / knn / net;
@@ -142,8 +143,10 @@ def train_net(folder: Path, iterations: int) -> Path:
 
 
 def ready_after(log: Path, wall0: float) -> float:
-    """Seconds from ``wall0`` to the localizer's first INFO line (``[INFO] [<wall s>] [name]: <method> on ...``),
-    logged when its imports, scene and first build are done; nan if absent."""
+    """
+    Seconds from ``wall0`` to the localizer's first INFO line (``[INFO] [<wall s>] [name]: <method> on ...``),
+    logged when its imports, scene and first build are done; nan if absent.
+    """
     for line in log.read_text(errors="replace").splitlines():
         if line.startswith("[INFO] ["):
             try:
@@ -255,7 +258,7 @@ def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, lo
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 starts per method, 8 stops per node, no net")
     ap.add_argument("--starts", type=int, default=None, help="starts per localizer method (5, quick 3)")
     ap.add_argument("--stops", type=int, default=None, help="stops per node (20, quick 8)")

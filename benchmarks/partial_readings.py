@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark: accuracy on partial readings (each entry lost with probability ``--missing``, default 0.3).
+"""
+Benchmark: accuracy on partial readings (each entry lost with probability ``--missing``, default 0.3).
 
 Scenes: Schaff et al.'s Map 1 with the handcrafted layout B (``nbp_paper``, 180 beacons on 8 channels: an entry is a
 channel) and the shipped office demo layout (``config/layouts/office_demo.yaml``, ``nbp_metric``, 16 beacons on
@@ -61,7 +62,7 @@ def trained_net(name: str, scene, model: Path | None, args) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument("--missing", type=float, default=0.3)
     ap.add_argument("--minutes", type=float, default=10.0, help="net training per scene, unless a model is given")
     ap.add_argument("--model-b", type=Path, default=None, help="a trained model.pt for Map 1 grid-b")

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark: localization on a real BLE installation (ble_tetam: 12 fixed sensors, camera ground truth).
+"""
+Benchmark: localization on a real BLE installation (ble_tetam: 12 fixed sensors, camera ground truth).
 
 1. ``benchmarks/datasets/ble_tetam.py`` turns the dataset into the product's generic files (layout with ids and
    heights, Nav2 map, histogram survey, a readings CSV per walk).
@@ -45,7 +46,7 @@ METHODS = ("bayes", "bayes+tracking", "knn", "lse", "sbl", "net", "net+tracking"
 
 
 def read_walk(path: Path) -> dict:
-    """Readings (stamp s, beacon id, rssi) in file order and the ground truth (stamp, x, y) of each reading."""
+    """Read (stamp s, beacon id, rssi) in file order and the ground truth (stamp, x, y) of each reading."""
     stamps, beacons, rssi, xy = [], [], [], []
     with path.open(newline="") as f:
         for row in csv.DictReader(f):
@@ -107,8 +108,10 @@ def run_stream(scene, method: str, walk: dict, args, model_path: str = "") -> tu
 
 
 def strongest(scene, walk: dict, window: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """The position of the beacon with the strongest reading among the latest readings within ``window``; readings
-    the calibrated profile cannot produce are dropped, as the localizer drops them (:class:`ReadingSchema`)."""
+    """
+    The position of the beacon with the strongest reading among the latest readings within ``window``; readings
+    the calibrated profile cannot produce are dropped, as the localizer drops them (:class:`ReadingSchema`).
+    """
     from beacon_sim.readings import ReadingSchema
     layout = scene.layout
     schema = ReadingSchema.for_scene(scene)
@@ -135,7 +138,7 @@ def errors_row(err: np.ndarray, count: int, ms: float) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=DATA, help="the ble_tetam folder")
     ap.add_argument("--tracks", type=Path, nargs="*", default=None, help="walk files (.mbd); default: the five")
     ap.add_argument("--work", type=Path, default=None, help="folder for the converted files (default: a temp dir)")

@@ -1,4 +1,5 @@
-"""Reproduce APEC's toy case (Jin, Jia & Spanos): M = 9 sites, N = 5 regions, K = 3 routers, N_tot = 15.
+"""
+Reproduce APEC's toy case (Jin, Jia & Spanos): M = 9 sites, N = 5 regions, K = 3 routers, N_tot = 15.
 
 For each of the C(9, 3) = 84 router sets: the expected loss (eq. 11) of APEC Exhaustive, of APEC Greedy for several
 (b, B), of a uniform and of random allocations, and the run times. Then the decoupling heuristic (rank router sets by
@@ -33,7 +34,7 @@ K, N_TOT, RHO = 3, 15, 0.5
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer greedy settings, draws and test fingerprints")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "reproduce_apec.json")

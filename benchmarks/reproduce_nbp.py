@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark: Schaff et al.'s Table I setting on the NBP maps (not a test; minutes to hours of CPU).
+"""
+Benchmark: Schaff et al.'s Table I setting on the NBP maps (not a test; minutes to hours of CPU).
 
 For each map: the joint planner (``--minutes`` of training) and, with ``--baselines``, the handcrafted layouts A and B
 (``grid-a``, ``grid-b``) with a localizer trained for them for the same time, also scored with the paper's ``knn``
@@ -48,8 +49,10 @@ REG_LINES = {"low": "fixed:0.01", "high": "fixed:0.05"}
 
 
 def line_name(method: str, reg: str) -> str:
-    """The Table I line of a run: ``joint`` (annealed penalty), ``joint-low`` / ``joint-high`` (REG_LINES), or
-    ``joint-fixed:L`` for another fixed lambda; handcrafted layouts are their method."""
+    """
+    The Table I line of a run: ``joint`` (annealed penalty), ``joint-low`` / ``joint-high`` (REG_LINES), or
+    ``joint-fixed:L`` for another fixed lambda; handcrafted layouts are their method.
+    """
     if method != "joint" or reg.startswith("anneal"):
         return method
     for name, value in REG_LINES.items():
@@ -121,7 +124,7 @@ def summary_table(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     parser.add_argument("--maps", nargs="+", type=int, default=[1], choices=[1, 2, 3])
     parser.add_argument("--minutes", type=float, default=15.0, help="training budget per method and map")
     parser.add_argument("--profile", default="fast", choices=["fast", "paper"])

@@ -1,4 +1,5 @@
-"""Reproduce NU-SBL (Deora & Krishnamachari): Table I (Max-Area) and Fig. 7 (worst-case expected error vs fading).
+"""
+Reproduce NU-SBL (Deora & Krishnamachari): Table I (Max-Area) and Fig. 7 (worst-case expected error vs fading).
 
 Setting: the 40 m x 40 m open square (``square40``), profile ``sbl_paper`` (log-distance, eta = 2, powers in
 [-10, 10] dBm).
@@ -252,7 +253,7 @@ def run_all(jobs, workers: int) -> list:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="coarse grids, short anneals, eta = 2 only (~1 min)")
     parser.add_argument("--jobs", type=int, default=1, help="worker processes for the independent runs")
     parser.add_argument("--seed", type=int, default=0)

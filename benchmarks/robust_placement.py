@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark: placement that survives a dead beacon (Map 1, the paper's settings; not a test, 15 CPU-minutes a plan).
+"""
+Benchmark: placement that survives a dead beacon (Map 1, the paper's settings; not a test, 15 CPU-minutes a plan).
 
 Three plans, each with ``--minutes`` of training, at most 25 beacons for the joint ones (the paper's count):
 
@@ -88,7 +89,7 @@ def score(name: str, args: argparse.Namespace) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument("--minutes", type=float, default=15.0, help="training budget per plan (default 15)")
     ap.add_argument("--runs", nargs="+", default=list(RUNS), choices=list(RUNS))
     ap.add_argument("--jobs", type=int, default=1, help="plans at a time (one core each on an idle machine)")

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark: cost against building size (issue 17): per-estimate latency, build time and peak memory.
+"""
+Benchmark: cost against building size (issue 17): per-estimate latency, build time and peak memory.
 
 Buildings: the synthetic offices of :mod:`beacon_sim.buildings` (6 m rooms along 3 m corridors, 1 m doors) of
 30 x 15, 60 x 30, 120 x 60 and 240 x 120 m, the ``log_distance`` profile, a grid layout of one beacon per 100 m^2.
@@ -105,8 +106,10 @@ def measure(job: dict) -> dict:
 
 
 def _measure_joint(job: dict, scene, pts, base: float) -> dict:
-    """The joint planner on the building for ``job['minutes']``: its precompute (everything but the training
-    budget), ms per training iteration, beacons, and the bayes RMSE of its layout on the benchmark's readings."""
+    """
+    The joint planner on the building for ``job['minutes']``: its precompute (everything but the training
+    budget), ms per training iteration, beacons, and the bayes RMSE of its layout on the benchmark's readings.
+    """
     import tempfile
 
     import numpy as np
@@ -158,7 +161,7 @@ def parse_sizes(text: str) -> list[tuple[float, float]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES))
     ap.add_argument("--estimators", default=",".join(ESTIMATORS))
     ap.add_argument("--step", type=float, default=0.5, help="grid cell (m)")

@@ -1,4 +1,5 @@
-"""The demo node graph for a full ROS 2 Jazzy install: ``ros2 launch beacon_localization demo.launch.py``.
+"""
+The demo node graph for a full ROS 2 Jazzy install: ``ros2 launch beacon_localization demo.launch.py``.
 
 It describes the same graph as ``config/graphs/demo.yaml`` (what ``beacon demo`` runs without ROS installed; a test
 checks the two agree). With no arguments it runs the shipped office demo layout (the two net localizers exit at

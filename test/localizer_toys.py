@@ -31,8 +31,10 @@ def log_distance_scene(sigma_db: float = 0.0, *, walls: bool = True, beacons: np
 
 def interference_scene(*, walls: bool = True, shared: bool = True, noise_var: float = 1e-4, clip: float = 1.0
                        ) -> Scene:
-    """Schaff et al.'s model on the 10 m room (1 model unit = 10 m): 4 channels with two beacons each (``shared``),
-    or 8 channels with one beacon each (then a reading is a_l^2 plus small noise: nearly deterministic)."""
+    """
+    Schaff et al.'s model on the 10 m room (1 model unit = 10 m): 4 channels with two beacons each (``shared``),
+    or 8 channels with one beacon each (then a reading is a_l^2 plus small noise: nearly deterministic).
+    """
     channel = np.array([0, 1, 2, 3, 1, 0, 3, 2]) if shared else np.arange(8)
     channels = int(channel.max()) + 1
     model = InterferenceModel(channels=channels, length_scale=10.0, noise_var=noise_var, clip=clip)
@@ -51,7 +53,7 @@ def mahalanobis2(truth: np.ndarray, position: np.ndarray, covariance: np.ndarray
 
 
 def coverage_tolerance(n: int, p: float = 0.95, z: float = 3.0) -> float:
-    """z binomial standard deviations of the hit rate of n independent trials."""
+    """Z binomial standard deviations of the hit rate of n independent trials."""
     return z * float(np.sqrt(p * (1 - p) / n))
 
 

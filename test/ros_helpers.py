@@ -1,4 +1,5 @@
-"""Helpers for tests that run nodes as real processes over real DDS (on the test's own ROS_DOMAIN_ID, loopback).
+"""
+Helpers for tests that run nodes as real processes over real DDS (on the test's own ROS_DOMAIN_ID, loopback).
 
 * :class:`NodeProcess` -- start a node executable with parameters, capture its stderr, stop it with SIGINT/SIGTERM
   and return its exit status.
@@ -81,7 +82,7 @@ class NodeProcess:
         return self.stderr_path.read_text(errors="replace")
 
     def output(self) -> str:
-        """stdout + stderr (ROS logging goes to stderr; kept apart for one-line error checks)."""
+        """Stdout + stderr (ROS logging goes to stderr; kept apart for one-line error checks)."""
         return self.stdout_path.read_text(errors="replace") + self.stderr()
 
     def wait(self, timeout: float = WAIT_S) -> int:
@@ -161,8 +162,10 @@ class Graph:
 
     def publish_until(self, publisher, make_msg: Callable[[], Any], condition: Callable[[], bool],
                       period: float = 0.1, timeout: float = WAIT_S) -> bool:
-        """Publish ``make_msg()`` every ``period`` s until ``condition()`` holds: for streams (poses, RSS), where
-        the first messages after matching may still be dropped while the other side finishes discovery."""
+        """
+        Publish ``make_msg()`` every ``period`` s until ``condition()`` holds: for streams (poses, RSS), where
+        the first messages after matching may still be dropped while the other side finishes discovery.
+        """
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             publisher.publish(make_msg())
@@ -180,8 +183,10 @@ class Graph:
         return self.wait_for_count(lambda: self.node.count_subscribers(topic), count, timeout)
 
     def wait_for_matched(self, endpoint, count: int = 1, timeout: float = WAIT_S) -> bool:
-        """Until a publisher of ours has ``count`` matched subscriptions (or a subscription ``count`` matched
-        publishers). Stronger than the graph counts: a message published after this is delivered (reliable)."""
+        """
+        Until a publisher of ours has ``count`` matched subscriptions (or a subscription ``count`` matched
+        publishers). Stronger than the graph counts: a message published after this is delivered (reliable).
+        """
         counter = getattr(endpoint, "get_subscription_count", None) or endpoint.get_publisher_count
         return self.wait_for_count(counter, count, timeout)
 

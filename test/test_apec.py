@@ -1,5 +1,7 @@
-"""APEC: pairwise LDA/QDA error probabilities vs Monte Carlo, the predictive variances vs a hierarchical simulation,
-the expected loss, greedy vs exhaustive search, the planner's output files and bad-input errors."""
+"""
+APEC: pairwise LDA/QDA error probabilities vs Monte Carlo, the predictive variances vs a hierarchical simulation,
+the expected loss, greedy vs exhaustive search, the planner's output files and bad-input errors.
+"""
 from __future__ import annotations
 
 import json
@@ -96,8 +98,10 @@ def test_qda_tends_to_lda_as_the_variances_meet():
 
 
 def test_predictive_variance_matches_hierarchical_simulation():
-    """theta ~ N(0, sigma^2 [[1, rho], [rho, 1]]), survey means ~ N(theta, sigma^2 / n); a new fingerprint of region m
-    minus the posterior mean of theta_m (Gaussian conditioning, computed here with plain linear algebra)."""
+    """
+    Theta ~ N(0, sigma^2 [[1, rho], [rho, 1]]), survey means ~ N(theta, sigma^2 / n); a new fingerprint of region m
+    minus the posterior mean of theta_m (Gaussian conditioning, computed here with plain linear algebra).
+    """
     rng = np.random.default_rng(7)
     sigma, rho, n = 3.0, 0.6, np.array([2, 5])
     prior = sigma**2 * np.array([[1, rho], [rho, 1]])

@@ -1,4 +1,5 @@
-"""The import rules the package layout stands for, read from the code itself (every import, also inside functions).
+"""
+The import rules the package layout stands for, read from the code itself (every import, also inside functions).
 
 * Layers: beacon_sim <- beacon_localizer <- beacon_planner <- beacon_cli / benchmarks; nothing imports upwards.
 * No node module imports another node module; no CLI verb (``beacon_cli/cmd_*.py``) imports another verb or a node.

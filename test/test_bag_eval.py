@@ -1,5 +1,7 @@
-"""``beacon bag-eval`` on synthetic bags written with rosbags (known errors, covariances, latencies, drops) and on
-bags that are not readable."""
+"""
+``beacon bag-eval`` on synthetic bags written with rosbags (known errors, covariances, latencies, drops) and on
+bags that are not readable.
+"""
 from __future__ import annotations
 
 import json
@@ -39,11 +41,13 @@ def pose_msg(i, x, y, var):
 
 
 def synthetic_messages():
-    """(topic, msgtype, bag time, message) of a 20-measurement run with two localizers.
+    """
+    (topic, msgtype, bag time, message) of a 20-measurement run with two localizers.
 
     pose_a: +0.3 m in x for the first half, +0.4 m for the second; sigma 0.15 m, so d^2 = 4 (inside the 95 %
     ellipse, 5.99) then 7.1 (outside); latency 5 ms then 15 ms. pose_b: exact, but skips measurements 3 and 7 and
-    publishes one pose whose stamp matches no measurement; zero covariance ("unknown")."""
+    publishes one pose whose stamp matches no measurement; zero covariance ("unknown").
+    """
     rng = np.random.default_rng(7)
     truth = rng.uniform(0, 30, size=(N, 2))
     out = []
@@ -178,8 +182,10 @@ def test_truncated_bag_is_a_one_line_error(tmp_path, capsys, storage, suffix):
 
 
 def test_a_truncated_split_costs_only_that_split_with_one_warning(tmp_path, capsys):
-    """Four splits, the third cut short: bag-eval runs on the rest (plus what the cut file still holds) and says so
-    in one warning line naming the file."""
+    """
+    Four splits, the third cut short: bag-eval runs on the rest (plus what the cut file still holds) and says so
+    in one warning line naming the file.
+    """
     bag = tmp_path / "split"
     messages = synthetic_messages()
     with SplitBagWriter(bag, "mcap", chunk_size=512) as writer:

@@ -1,6 +1,8 @@
-"""``bayes``: the measurement likelihood against scipy's densities (Gaussian with a censored floor, moment-matched
+"""
+``bayes``: the measurement likelihood against scipy's densities (Gaussian with a censored floor, moment-matched
 gamma with a censored clip), grid vs arbitrary-point evaluation, noise-free recovery, 95 % ellipse coverage on noisy
-data, and the paper's Map 1 / handcrafted B benchmark."""
+data, and the paper's Map 1 / handcrafted B benchmark.
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -103,8 +105,10 @@ def test_options_are_checked():
 
 @pytest.mark.slow
 def test_map1_handcrafted_b_matches_the_paper(nbp_maps, nbp_layouts):
-    """Schaff et al. Table I: handcrafted B on Map 1 has RMSE 0.0811 (their network); the model's own posterior
-    mean on a 100 x 70 grid gets about 0.08."""
+    """
+    Schaff et al. Table I: handcrafted B on Map 1 has RMSE 0.0811 (their network); the model's own posterior
+    mean on a 100 x 70 grid gets about 0.08.
+    """
     torch.set_num_threads(1)
     plan = find_floorplan(nbp_maps / "map1.txt")
     rows = np.loadtxt(nbp_layouts / "handcrafted_b.txt", dtype=int, comments="#")

@@ -1,5 +1,7 @@
-"""Synthetic office buildings: the walls the module docstring counts, doors that connect every room to its
-corridor, regions that tile the floor, and bad sizes refused."""
+"""
+Synthetic office buildings: the walls the module docstring counts, doors that connect every room to its
+corridor, regions that tile the floor, and bad sizes refused.
+"""
 from __future__ import annotations
 
 import numpy as np

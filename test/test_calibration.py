@@ -40,7 +40,7 @@ def site_layout(ids=True) -> Layout:
 
 
 def simulate_survey(plan, layout, *, points=150, samples=40, bump=None, seed=0):
-    """Readings of the TRUE model (offsets per beacon, optional smooth +bump dB near a point for beacon 0)."""
+    """Read of the TRUE model (offsets per beacon, optional smooth +bump dB near a point for beacon 0)."""
     rng = np.random.default_rng(seed)
     pts = plan.sample_free(points, rng)
     model = LogDistanceModel(**TRUE, receiver_z=1.2)
@@ -276,8 +276,10 @@ def test_calibrate_from_a_recorded_walk_with_ground_truth(office, tmp_path, caps
 
 
 def test_knn_and_calibration_read_a_histogram_survey_alike(office, tmp_path):
-    """One reader of the histogram format: knn's fingerprint means are calibration's per-point means where a
-    beacon was heard, the lowest bin where it never was; a bad file is refused by both with the same field."""
+    """
+    One reader of the histogram format: knn's fingerprint means are calibration's per-point means where a
+    beacon was heard, the lowest bin where it never was; a bad file is refused by both with the same field.
+    """
     layout = site_layout()
     pts, rss = simulate_survey(office, layout, samples=6)
     rss[0, :, 2] = -200.0  # beacon 2 never heard at point 0 (outside every bin)

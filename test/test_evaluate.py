@@ -1,5 +1,7 @@
-"""Monte Carlo evaluation (beacon_localizer.evaluation) and ``beacon evaluate``: metric formulas against hand-made
-errors, exact localization on noise-free data, seeds, Ctrl-C and one-line errors."""
+"""
+Monte Carlo evaluation (beacon_localizer.evaluation) and ``beacon evaluate``: metric formulas against hand-made
+errors, exact localization on noise-free data, seeds, Ctrl-C and one-line errors.
+"""
 from __future__ import annotations
 
 import json
@@ -110,8 +112,10 @@ def test_constant_estimator_errors_are_distances_to_its_point(square):
 
 # ---- real estimators -----------------------------------------------------------------------------------------------
 def test_lse_is_exact_on_noise_free_open_floor(square):
-    """Noise-free log-distance in open space: every reading inverts to the exact distance, so multilateration is
-    exact up to rounding (the Gauss-Newton refinement converges to the true point)."""
+    """
+    Noise-free log-distance in open space: every reading inverts to the exact distance, so multilateration is
+    exact up to rounding (the Gauss-Newton refinement converges to the true point).
+    """
     scene = load_scene(None, None, square / "layout.yaml")
     ev = evaluate(scene, build_estimator("lse", scene), 100, samples=2, seed=1)
     assert ev.rmse < 1e-6 and ev.worst_rmse < 1e-6

@@ -1,5 +1,7 @@
-"""flake8 over the package, its tests, benchmarks and launch file with the project's configuration (setup.cfg
-[flake8]), through ament_flake8 as the ament_python template's test_flake8.py runs it."""
+"""
+flake8 over the package, its tests, benchmarks and launch file with the project's configuration (setup.cfg
+[flake8]), through ament_flake8 as the ament_python template's test_flake8.py runs it.
+"""
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,5 +1,7 @@
-"""``beacon import-readings``: CSV readings -> a bag read back message by message; column, delimiter and unit
-options; counted drops and one-line errors; and a simulated walk imported, replayed with tracking and evaluated."""
+"""
+``beacon import-readings``: CSV readings -> a bag read back message by message; column, delimiter and unit
+options; counted drops and one-line errors; and a simulated walk imported, replayed with tracking and evaluated.
+"""
 from __future__ import annotations
 
 import json
@@ -31,8 +33,10 @@ IDS = ["c4:7c:8d:6a:01:02", "b1", "hall-east", "b3"]  # b1 and b3: the default i
 
 @pytest.fixture
 def layout_path(tmp_path) -> Path:
-    """Four beacons in the 40 m open square, two with ids of their own, and a quiet log-distance profile next to
-    the layout (a relative reference the bag must keep resolvable)."""
+    """
+    Four beacons in the 40 m open square, two with ids of their own, and a quiet log-distance profile next to
+    the layout (a relative reference the bag must keep resolvable).
+    """
     folder = tmp_path / "site"
     folder.mkdir()
     (folder / "quiet.yaml").write_text(
@@ -313,8 +317,10 @@ WALK_SPEED = 1.0  # m/s
 
 
 def walk_csv(path: Path, layout_path: Path, seconds: float = 28.0) -> np.ndarray:
-    """Readings of a walk along a line across the square, each beacon heard at its own stamp from where the walker
-    is at that moment; (N, 2) true positions of the rows."""
+    """
+    Read of a walk along a line across the square, each beacon heard at its own stamp from where the walker
+    is at that moment; (N, 2) true positions of the rows.
+    """
     scene = load_scene(layout=load_layout(layout_path))
     ids = scene.layout.beacon_ids
     offsets = np.arange(len(ids)) * SCAN_PERIOD_S / len(ids)

@@ -1,5 +1,7 @@
-"""Joint placement + inference (Schaff et al.): the soft model, the schedules, short training runs, artifacts,
-resume."""
+"""
+Joint placement + inference (Schaff et al.): the soft model, the schedules, short training runs, artifacts,
+resume.
+"""
 from __future__ import annotations
 
 import csv
@@ -161,8 +163,10 @@ def test_regularizer_lowers_the_expected_beacon_count():
 
 
 def test_the_beacon_penalty_means_the_same_on_a_floor_in_metres():
-    """The same floor at 30x the size (with the profile's length_scale to match) prunes the same way: the loss
-    measures errors in floor widths, the unit of the paper's lambda."""
+    """
+    The same floor at 30x the size (with the profile's length_scale to match) prunes the same way: the loss
+    measures errors in floor widths, the unit of the paper's lambda.
+    """
     plan = tiny_plan()
     k = 30.0
     big = FloorPlan(name="tiny30", width=k, height=0.7 * k, walls=plan.walls * k,
@@ -288,8 +292,10 @@ def test_flags_parse_into_the_config():
 
 
 def test_a_killed_joint_plan_resumes_from_its_last_checkpoint(tmp_path):
-    """SIGKILL (no chance to save) a ``beacon plan --method joint`` seconds into training: the time-based
-    checkpoint is there from the first seconds on, and ``--resume`` finishes the run from it."""
+    """
+    SIGKILL (no chance to save) a ``beacon plan --method joint`` seconds into training: the time-based
+    checkpoint is there from the first seconds on, and ``--resume`` finishes the run from it.
+    """
     from beacon_cli.main import main
     from ros_helpers import node_command
     out = tmp_path / "joint"

@@ -1,6 +1,8 @@
-"""The joint planner on log-distance profiles: every candidate site a potential beacon whose reading a relaxed
+"""
+The joint planner on log-distance profiles: every candidate site a potential beacon whose reading a relaxed
 presence gate lets through, the network restricted exactly to the chosen sites, and a short run that places beacons
-and localizes with them."""
+and localizes with them.
+"""
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,7 @@
-"""``knn``: noise-free recovery on a model survey grid, the log-power feature domain, survey files (YAML, NPZ, the
-APEC planner's survey plan), seeded noisy databases, option errors and the calibrated covariance."""
+"""
+``knn``: noise-free recovery on a model survey grid, the log-power feature domain, survey files (YAML, NPZ, the
+APEC planner's survey plan), seeded noisy databases, option errors and the calibrated covariance.
+"""
 from __future__ import annotations
 
 import numpy as np

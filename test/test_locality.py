@@ -1,4 +1,5 @@
-"""Estimators on large floors: ``bayes``'s tiled tables and branch and bound over tiles give the dense posterior,
+"""
+Estimators on large floors: ``bayes``'s tiled tables and branch and bound over tiles give the dense posterior,
 ``lse``'s capped block tables give the dense least-squares fit.
 
 On synthetic office buildings (:mod:`beacon_sim.buildings`) with walls lossy enough that many (cell, beacon) pairs

@@ -1,5 +1,7 @@
-"""localizer_node: the ROS-free pieces in-process, and the node as a real subprocess over DDS on the test's domain
-(fed by field_node, or by RSS the test publishes)."""
+"""
+localizer_node: the ROS-free pieces in-process, and the node as a real subprocess over DDS on the test's domain
+(fed by field_node, or by RSS the test publishes).
+"""
 from __future__ import annotations
 
 import math
@@ -289,8 +291,10 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
 
 @pytest.mark.timeout(120)
 def test_tracking_steps_the_seeded_particle_filter_in_stamp_order(ros_graph, tmp_path, office):
-    """A burst of readings along a trajectory, no odometry: the node's poses are exactly those of the same seeded
-    filter stepped in-process through the same readings (dt from the stamps, batching notwithstanding)."""
+    """
+    A burst of readings along a trajectory, no odometry: the node's poses are exactly those of the same seeded
+    filter stepped in-process through the same readings (dt from the stamps, batching notwithstanding).
+    """
     layout = str(office / "nine.yaml")
     scene = load_scene(layout=layout)
     sim = FieldSimulator(scene, plan_trajectory(scene.plan, TrajectoryConfig(seed=3)), seed=3)

@@ -1,5 +1,7 @@
-"""``lse``: distance inversion, the grid cost against its definition, exact noise-free recovery (open room and with a
-wall), the one-sided floor term, the Gauss-Newton covariance against Monte-Carlo spread, and the profile check."""
+"""
+``lse``: distance inversion, the grid cost against its definition, exact noise-free recovery (open room and with a
+wall), the one-sided floor term, the Gauss-Newton covariance against Monte-Carlo spread, and the profile check.
+"""
 from __future__ import annotations
 
 import numpy as np

@@ -22,8 +22,10 @@ def test_facts_are_those_of_this_process():
 
 
 def test_an_avx2_emulation_is_seen_and_recorded():
-    """ATEN_CPU_CAPABILITY=avx2 makes torch dispatch to its AVX2 kernels (how an AVX2-only CPU runs); the facts
-    say so, with the variable, so a number measured that way is labelled."""
+    """
+    ATEN_CPU_CAPABILITY=avx2 makes torch dispatch to its AVX2 kernels (how an AVX2-only CPU runs); the facts
+    say so, with the variable, so a number measured that way is labelled.
+    """
     code = "import json; from beacon_sim.machine import machine_facts; print(json.dumps(machine_facts()))"
     env = {**os.environ, "ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120,

@@ -1,7 +1,9 @@
-"""A floor plan whose corner is not the map frame's origin (every Nav2 map that slam_toolbox writes): layouts,
+"""
+A floor plan whose corner is not the map frame's origin (every Nav2 map that slam_toolbox writes): layouts,
 surveys, readings CSVs, bags, poses, ground truth and markers are in the map frame, the plan's geometry relative to
 its corner. The test data are made in the plan frame and shifted by the test itself (p_map = p_plan + ORIGIN), so a
-boundary that forgot to convert shows up as a 13 m error, not as a self-consistent one."""
+boundary that forgot to convert shows up as a 13 m error, not as a self-consistent one.
+"""
 from __future__ import annotations
 
 import csv
@@ -37,8 +39,10 @@ def layout_yaml(positions_map: np.ndarray, floorplan: str, propagation: str) -> 
 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory):
-    """A Nav2 map of the office with its corner at ORIGIN, imported; a 1 dB profile; 9 beacons given in map
-    coordinates (the office's plan-frame sites + ORIGIN)."""
+    """
+    A Nav2 map of the office with its corner at ORIGIN, imported; a 1 dB profile; 9 beacons given in map
+    coordinates (the office's plan-frame sites + ORIGIN).
+    """
     folder = tmp_path_factory.mktemp("site")
     office = find_floorplan("office")
     write_map_yaml(replace(office, origin=tuple(ORIGIN)), 0.1, folder / "map.yaml")
@@ -51,7 +55,7 @@ def site(tmp_path_factory):
 
 
 def simulate(scene, points_plan: np.ndarray, seed: int) -> np.ndarray:
-    """Readings at plan-frame points from the scene's model (its layout in the plan frame)."""
+    """Read at plan-frame points from the scene's model (its layout in the plan frame)."""
     return scene.model.sample(path_features(scene.plan, points_plan, scene.layout.positions, dtype=torch.float64),
                               scene.beacons, torch.Generator().manual_seed(seed)).numpy()
 
@@ -90,8 +94,10 @@ def test_markers_and_the_map_agree_in_the_map_frame(site):
 
 
 def test_survey_calibration_replay_and_knn_in_the_map_frame(site, tmp_path, capsys):
-    """The README walkthrough on a map with an origin: a survey and a walk given in map coordinates calibrate the
-    model and localize the walk in map coordinates."""
+    """
+    The README walkthrough on a map with an origin: a survey and a walk given in map coordinates calibrate the
+    model and localize the walk in map coordinates.
+    """
     folder = site["folder"]
     scene = load_scene(layout=folder / "layout.yaml")
     rng = np.random.default_rng(0)
@@ -167,8 +173,10 @@ def test_planners_write_map_coordinates(tmp_path, capsys, method, extra):
 
 @pytest.mark.timeout(120)
 def test_nodes_publish_ground_truth_and_poses_in_the_map_frame(site, ros_graph, tmp_path):
-    """field_node and localizer_node over DDS on the moved map: ground truth walks inside the map-frame extent and
-    the poses follow it there."""
+    """
+    field_node and localizer_node over DDS on the moved map: ground truth walks inside the map-frame extent and
+    the poses follow it there.
+    """
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 
     from beacon_sim.ros_interface import stream_qos

@@ -1,5 +1,7 @@
-"""The ``net`` estimator: loads what the joint planner / train_localizer wrote, refuses mismatches, calibrated
-ellipses."""
+"""
+The ``net`` estimator: loads what the joint planner / train_localizer wrote, refuses mismatches, calibrated
+ellipses.
+"""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -187,9 +189,11 @@ def test_batch_norm_network_round_trips_through_model_pt(tmp_path):
 
 
 def test_a_masked_net_localizes_partial_readings_with_honest_ellipses(tmp_path):
-    """Trained with random presence masks, one network serves full and partial readings: with 2 of 5 beacons
+    """
+    Trained with random presence masks, one network serves full and partial readings: with 2 of 5 beacons
     absent it is worse than with all five but far better than the centroid, and its partial-reading covariance
-    factor keeps the 95 % ellipses near 95 %. A network trained on full readings only refuses partial ones."""
+    factor keeps the 95 % ellipses near 95 %. A network trained on full readings only refuses partial ones.
+    """
     scene = five_beacon_scene(tmp_path)
     train_localizer(scene, tiny_config(600), out_dir=tmp_path)
     estimator = build_estimator("net", scene)

@@ -1,6 +1,8 @@
-"""NU-SBL planner: grid Max-Area against exact face polygons (bisectors, Apollonius circles, a wall), the incremental
+"""
+NU-SBL planner: grid Max-Area against exact face polygons (bisectors, Apollonius circles, a wall), the incremental
 rank-vector hash against a full recomputation, the annealing schedule, optimisation and ZOOM on toy cases, the
-mean-error objective against the ``sbl`` estimator, and bad input."""
+mean-error objective against the ``sbl`` estimator, and bad input.
+"""
 from __future__ import annotations
 
 import itertools
@@ -39,9 +41,11 @@ def plan_with_wall(width=20.0, height=10.0, wall=(10.0, 0.0, 10.0, 10.0)):
 
 
 def exact_faces(pos, power, eta, box, walls=()) -> list:
-    """Faces cut out of ``box`` by every pair's equal-RSS locus, |v - b_i| / |v - b_j| = 10^((P_i - P_j) / (10 eta))
+    """
+    Faces cut out of ``box`` by every pair's equal-RSS locus, |v - b_i| / |v - b_j| = 10^((P_i - P_j) / (10 eta))
     (the perpendicular bisector for equal powers, else the Apollonius circle), and by the ``walls``; shapely
-    polygonize. Slivers of concurrent loci (< 1e-6) are not faces."""
+    polygonize. Slivers of concurrent loci (< 1e-6) are not faces.
+    """
     region = shapely.box(*box)
     curves = [region.boundary]
     for i, j in itertools.combinations(range(len(pos)), 2):
@@ -85,8 +89,10 @@ def test_unequal_power_max_area_matches_the_apollonius_arrangement(seed):
 
 
 def test_two_beacons_6db_apart_split_the_floor_at_the_apollonius_circle():
-    """Hand-derived: k = 10^(6/20) ~ 1.995; the weaker beacon at (6, 5) owns the disc of centre
-    (b0 - k^2 b1)/(1 - k^2) and radius k |b0 - b1| / (k^2 - 1), wholly inside the 10 m room."""
+    """
+    Hand-derived: k = 10^(6/20) ~ 1.995; the weaker beacon at (6, 5) owns the disc of centre
+    (b0 - k^2 b1)/(1 - k^2) and radius k |b0 - b1| / (k^2 - 1), wholly inside the 10 m room.
+    """
     pos, power = np.array([[3.0, 5.0], [6.0, 5.0]]), np.array([6.0, 0.0])
     k = 10 ** (6 / 20)
     radius = k * 3.0 / (k * k - 1)
@@ -97,9 +103,11 @@ def test_two_beacons_6db_apart_split_the_floor_at_the_apollonius_circle():
 
 
 def test_a_wall_cuts_faces_and_the_wall_free_case_does_not():
-    """Two equal beacons in the left half of a 20 x 10 floor. Without a wall the face of the right beacon runs from
+    """
+    Two equal beacons in the left half of a 20 x 10 floor. Without a wall the face of the right beacon runs from
     x = 5 to the far end (150 m^2); a full-height wall at x = 10 cuts it into 50 + 100 m^2 (both paths into the
-    right half cross the wall, so the ranking there is unchanged, but the face stops at the wall)."""
+    right half cross the wall, so the ranking there is unchanged, but the face stops at the wall).
+    """
     pos, power = np.array([[2.0, 5.0], [8.0, 5.0]]), np.zeros(2)
     open_floor = floorplan_from_dict({"name": "open", "extent": {"width": 20, "height": 10}, "walls": [],
                                       "candidates": {"spacing": 1.0}}, "open")
@@ -164,9 +172,11 @@ def test_largest_face_is_the_face_maps_largest_face(walls):
 
 @pytest.mark.parametrize("optimize", ["power", "position"])
 def test_a_targeted_move_puts_an_equal_rss_locus_through_the_point(optimize):
-    """Without walls, after the move the changed beacon and a beacon next to it in the ranking at the point receive
+    """
+    Without walls, after the move the changed beacon and a beacon next to it in the ranking at the point receive
     equal RSS there; a power move changes one power, a position move slides one beacon along the ray from the
-    point."""
+    point.
+    """
     plan = room(walls=False)
     rng = np.random.default_rng(2)
     state = BeaconState(rng.uniform(1, 9, (6, 2)), rng.uniform(-3, 3, 6))
@@ -263,8 +273,10 @@ def test_annealing_reduces_max_area_and_the_same_seed_gives_the_same_layout(opti
 
 
 def test_targeted_moves_shrink_max_area_further_on_a_toy_case():
-    """Eight beacons on a 10 m floor, powers only from a collinear start: with half the moves aimed at the largest
-    face, the same number of moves ends lower, for each of three seeds, and a seed reproduces its layout."""
+    """
+    Eight beacons on a 10 m floor, powers only from a collinear start: with half the moves aimed at the largest
+    face, the same number of moves ends lower, for each of three seeds, and a seed reproduces its layout.
+    """
     plan = room(walls=False)
     start = BeaconState(np.column_stack([np.linspace(1, 9, 8), np.full(8, 5.0)]), np.zeros(8))
     areas = {}
@@ -295,11 +307,13 @@ def test_refinement_anneals_the_best_layout_on_a_grid_twice_as_fine():
 
 # ---- minimax polish ----------------------------------------------------------------------------------------------
 def test_soft_face_area_and_its_gradient_match_the_bisector_by_hand():
-    """Beacons at (3, 5) and (7, 5) in the 10 m room, equal power: beacon 0's face is x < 5, area 50. Moving either
+    """
+    Beacons at (3, 5) and (7, 5) in the 10 m room, equal power: beacon 0's face is x < 5, area 50. Moving either
     beacon by dx along x moves the bisector by dx / 2: dA/dx_0 = dA/dx_1 = 10 / 2 = 5, and dA/dy = 0 (the bisector
     turns about (5, 5)). Raising P_0 by dP shifts the locus at (5, y), where d_0 = d_1 = D, D^2 = 4 + (y - 5)^2, by
     dx = ln(10) D^2 / (40 eta) dP (from RSS_0 - RSS_1 = dP - 10 eta log10(d_0 / d_1)), so
-    dA/dP_0 = ln(10) / (40 eta) * int_0^10 (4 + (y - 5)^2) dy = ln(10) / (40 eta) * (40 + 250 / 3) = -dA/dP_1."""
+    dA/dP_0 = ln(10) / (40 eta) * int_0^10 (4 + (y - 5)^2) dy = ln(10) / (40 eta) * (40 + 250 / 3) = -dA/dP_1.
+    """
     plan = room(walls=False)
     state = BeaconState(np.array([[3.0, 5.0], [7.0, 5.0]]), np.zeros(2))
     step = 0.05
@@ -317,9 +331,11 @@ def test_soft_face_area_and_its_gradient_match_the_bisector_by_hand():
 
 @pytest.mark.parametrize("optimize", ["position", "power", "joint"])
 def test_polish_shrinks_the_largest_face_and_is_deterministic(optimize):
-    """Four collinear beacons: the largest faces are the strips between the bisectors (exact polygons). The polish
+    """
+    Four collinear beacons: the largest faces are the strips between the bisectors (exact polygons). The polish
     moves every beacon at once and never keeps a step the grid does not confirm: Max-Area falls on its grid and on
-    the exact arrangement, positions stay on the floor and powers in bounds, and a rerun gives the same layout."""
+    the exact arrangement, positions stay on the floor and powers in bounds, and a rerun gives the same layout.
+    """
     plan = room(walls=False)
     start = BeaconState(np.array([[1.0, 5.0], [3.5, 5.0], [6.0, 5.0], [8.5, 5.0]]), np.zeros(4))
     config = PolishConfig(steps=8, resolution=0.1)
@@ -342,8 +358,10 @@ def test_polish_shrinks_the_largest_face_and_is_deterministic(optimize):
 
 
 def test_polish_after_annealing_keeps_beacons_in_free_space_and_stops_on_request():
-    """With a wall the polish still only keeps grid-confirmed steps (faces do not connect through the wall) and no
-    beacon leaves the free space; ``report`` returning True stops it after that step, the best layout kept."""
+    """
+    With a wall the polish still only keeps grid-confirmed steps (faces do not connect through the wall) and no
+    beacon leaves the free space; ``report`` returning True stops it after that step, the best layout kept.
+    """
     plan = plan_with_wall()
     start = BeaconState(np.array([[2.0, 5.0], [6.0, 2.0], [13.0, 8.0], [17.0, 4.0], [9.0, 7.0]]), np.zeros(5))
     annealed = optimise(plan, SBL, start, NusblConfig(optimize="joint", iterations=300, resolution=0.5,
@@ -360,8 +378,10 @@ def test_polish_after_annealing_keeps_beacons_in_free_space_and_stops_on_request
 
 
 def test_optimise_ends_with_the_polish():
-    """``polish_steps`` runs the polish on each restart's annealed layout: the result is the best polished layout,
-    scored on the polish grid (a quarter of the anneal grid's cell), no worse there than the unpolished one."""
+    """
+    ``polish_steps`` runs the polish on each restart's annealed layout: the result is the best polished layout,
+    scored on the polish grid (a quarter of the anneal grid's cell), no worse there than the unpolished one.
+    """
     plan = room(walls=False)
     start = BeaconState(np.array([[1.0, 5.0], [3.5, 5.0], [6.0, 5.0], [8.5, 5.0]]), np.zeros(4))
     config = NusblConfig(optimize="position", iterations=200, restarts=1, resolution=0.4, polish_steps=0)

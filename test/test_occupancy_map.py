@@ -1,5 +1,7 @@
-"""Nav2 map import (beacon_sim.occupancy, ``beacon import-map``): map_server semantics, vectorising, bad input, and
-the round trip office -> the field node's ``map`` cells -> PGM/YAML -> import -> wall crossings."""
+"""
+Nav2 map import (beacon_sim.occupancy, ``beacon import-map``): map_server semantics, vectorising, bad input, and
+the round trip office -> the field node's ``map`` cells -> PGM/YAML -> import -> wall crossings.
+"""
 from __future__ import annotations
 
 import sys
@@ -245,11 +247,13 @@ def test_cli_errors_are_one_line_and_exit_2(tmp_path, capsys):
 
 # ---- the round trip ------------------------------------------------------------------------------------------------
 def test_office_round_trip_through_the_field_nodes_map(tmp_path, capsys):
-    """Agreement (see :func:`crossing_agreement`): per (point, site) pair, ``c`` = walls the office path crosses,
+    """
+    Agreement (see :func:`crossing_agreement`): per (point, site) pair, ``c`` = walls the office path crosses,
     ``c'`` = occupied regions the imported path traverses. Required: line of sight, ``(c > 0) == (c' > 0)``, on
     >= 99 % of pairs. The exact count differs only where a path passes within a wall's thickness of a wall end or a
     junction (a door jamb clipped, two walls crossed in one junction blob): guarded at >= 95 %, within one >= 99.5 %.
-    The full 10k-point figure is in benchmarks/map_roundtrip.py."""
+    The full 10k-point figure is in benchmarks/map_roundtrip.py.
+    """
     office = load_floorplan(OFFICE)
     files = write_map_yaml(office, 0.05, tmp_path / "office_map.yaml")
     assert Image.open(files.image).size == (600, 400)

@@ -1,5 +1,7 @@
-"""planner_node: options and requests from parameters, the worker run in-process, and the node as a real subprocess
-over DDS (with field_node picking its layout up live)."""
+"""
+planner_node: options and requests from parameters, the worker run in-process, and the node as a real subprocess
+over DDS (with field_node picking its layout up live).
+"""
 from __future__ import annotations
 
 import signal
@@ -116,8 +118,10 @@ def test_planner_errors_name_node_parameters():
 # ---- the worker, in-process ---------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SteppedJob:
-    """A planner that reports ``steps`` progress points, each after ``gate`` lets it, stopping when cancelled;
-    its layout has as many beacons as steps completed (so an early stop is visible)."""
+    """
+    A planner that reports ``steps`` progress points, each after ``gate`` lets it, stopping when cancelled;
+    its layout has as many beacons as steps completed (so an early stop is visible).
+    """
 
     request: PlanRequest
     gate: threading.Semaphore

@@ -1,5 +1,7 @@
-"""Pictures: PNG sizes, the artists drawn (beacon markers per channel, walls, faces, ellipses) and the numbers behind
-them (interpolation, CDF steps, ellipse axes, stamp pairing) against hand-derived values."""
+"""
+Pictures: PNG sizes, the artists drawn (beacon markers per channel, walls, faces, ellipses) and the numbers behind
+them (interpolation, CDF steps, ellipse axes, stamp pairing) against hand-derived values.
+"""
 from __future__ import annotations
 
 import struct

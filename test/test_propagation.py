@@ -1,4 +1,5 @@
-"""Propagation models against hand-derived values and their own statistics; profile files and their errors.
+"""
+Propagation models against hand-derived values and their own statistics; profile files and their errors.
 
 Statistical checks use many independent draws with tolerances of several standard errors derived from the sample
 size, so they fail for a wrong model (bias of a few per cent) and essentially never by chance.

@@ -1,4 +1,5 @@
-"""A real site end to end, as the README's walkthrough runs it, on the ble_tetam BLE recording (skipped without it).
+"""
+A real site end to end, as the README's walkthrough runs it, on the ble_tetam BLE recording (skipped without it).
 
 Map in (Nav2 map of the dataset's occupancy grid), survey in, calibrated profile out, a real walk replayed as the
 node would receive it, scored against the camera ground truth.

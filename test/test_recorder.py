@@ -1,4 +1,5 @@
-"""recorder_node and ``beacon play`` across real processes over real DDS (loopback, a domain per test).
+"""
+recorder_node and ``beacon play`` across real processes over real DDS (loopback, a domain per test).
 
 The publisher is this file run as a script (``python test_recorder.py publish ...``): it publishes rss /
 ground_truth / pose topics at a fixed rate plus a latched layout and logs every message it sent, so the tests can
@@ -123,8 +124,10 @@ def real_type_hash(msgtype: str) -> str:
 
 
 def mcap_records(path: Path) -> list[tuple[int, bytes]]:
-    """(opcode, body) of the top-level records of an MCAP file (a plain reading of the MCAP spec, independent of
-    the code under test); stops at the end of the file or at a record cut short."""
+    """
+    (opcode, body) of the top-level records of an MCAP file (a plain reading of the MCAP spec, independent of
+    the code under test); stops at the end of the file or at a record cut short.
+    """
     data = path.read_bytes()
     assert data[:8] == b"\x89MCAP0\r\n"
     out, at = [], 8
@@ -204,9 +207,11 @@ def recorded_content(topic: str, msg):
 
 
 def check_bag_against_publisher(bag: Path, pub_log: Path, ns: str, messages=None):
-    """Every recorded message is one the publisher sent, per topic in order with no gap or duplicate; returns the
+    """
+    Every recorded message is one the publisher sent, per topic in order with no gap or duplicate; returns the
     connections and, per topic, the publisher-log entries of the recorded messages. ``messages``: (connections,
-    messages) already read (default: :func:`read_bag`)."""
+    messages) already read (default: :func:`read_bag`).
+    """
     from rosbags.typesys import Stores, get_typestore
     store = get_typestore(Stores.ROS2_JAZZY)
     conns, messages = read_bag(bag, ns) if messages is None else messages
@@ -253,8 +258,10 @@ def string_payloads(n: int, pad: int = 0) -> list[bytes]:
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_writer_on_disk_is_always_a_valid_bag(tmp_path, storage):
-    """What a SIGKILL would leave at each point (a copy of the bag directory taken while the writer is open): a
-    metadata.yaml naming the one storage file, and every message written before the last flush, no more."""
+    """
+    What a SIGKILL would leave at each point (a copy of the bag directory taken while the writer is open): a
+    metadata.yaml naming the one storage file, and every message written before the last flush, no more.
+    """
     import yaml
     from beacon_localizer.bagio import SplitBagWriter, make_qos
     from beacon_sim.errors import ConfigError
@@ -454,8 +461,10 @@ def test_interrupt_mid_write_keeps_everything_up_to_the_signal(ros_env, ns, stor
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_sigkill_keeps_everything_up_to_the_last_flush(ros_env, ns, storage):
-    """No split (the default): the one storage file is unfinished after a SIGKILL, yet every message up to the last
-    flush reads back (one warning naming the file), gap-free, and at most about flush_seconds is lost."""
+    """
+    No split (the default): the one storage file is unfinished after a SIGKILL, yet every message up to the last
+    flush reads back (one warning naming the file), gap-free, and at most about flush_seconds is lost.
+    """
     bag, rec_log, pub_log = ros_env / "run", ros_env / "recorder.log", ros_env / "publisher.log"
     flush = 0.5
     rec = recorder(ns, bag, rec_log, "-p", f"storage:={storage}", "-p", f"flush_seconds:={flush}")
@@ -591,8 +600,10 @@ def test_play_republishes_bytes_with_scaled_timing_and_clock(ros_env, ns):
 
 
 def publisher_main(argv: list[str]) -> int:
-    """Publish ``count`` (0: until SIGINT/SIGTERM) rounds of rss/ground_truth/pose/pose_net at ``rate`` Hz after
-    the layout (latched) and once every topic has a subscriber; log every message (index, stamp) as JSON lines."""
+    """
+    Publish ``count`` (0: until SIGINT/SIGTERM) rounds of rss/ground_truth/pose/pose_net at ``rate`` Hz after
+    the layout (latched) and once every topic has a subscriber; log every message (index, stamp) as JSON lines.
+    """
     ap = argparse.ArgumentParser()
     ap.add_argument("--count", type=int, default=20)
     ap.add_argument("--rate", type=float, default=20.0)

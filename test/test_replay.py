@@ -1,5 +1,7 @@
-"""``beacon replay`` on synthetic bags written here with rosbags: RSS simulated from a known layout along a known
-path, ground truth with the same stamps, the layout on its topic (swapped mid-bag in one test)."""
+"""
+``beacon replay`` on synthetic bags written here with rosbags: RSS simulated from a known layout along a known
+path, ground truth with the same stamps, the layout on its topic (swapped mid-bag in one test).
+"""
 from __future__ import annotations
 
 import csv
@@ -68,7 +70,7 @@ def truth_msg(stamp: int, xy):
 
 
 def simulate(layouts: list[Layout], points: np.ndarray, switch: int | None = None, seed: int = 3) -> list[np.ndarray]:
-    """Readings at ``points``: from layouts[0], and from layouts[1] from index ``switch`` on."""
+    """Read at ``points``: from layouts[0], and from layouts[1] from index ``switch`` on."""
     generator = torch.Generator().manual_seed(seed)
     out = []
     for i, p in enumerate(points):
@@ -78,8 +80,10 @@ def simulate(layouts: list[Layout], points: np.ndarray, switch: int | None = Non
 
 
 def write_bag(path, readings, points, layout_events=(), *, with_rss=True, storage="mcap", bad_names=()):
-    """``layout_events``: (index of the reading it precedes, Layout). Bag time = stamp + 2 ms. Readings at the indices
-    ``bad_names`` get one name too few."""
+    """
+    ``layout_events``: (index of the reading it precedes, Layout). Bag time = stamp + 2 ms. Readings at the indices
+    ``bad_names`` get one name too few.
+    """
     store = typestore()
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Writer(path, version=9, storage_plugin=plugin) as writer:
@@ -186,8 +190,10 @@ def test_layout_swap_mid_bag_uses_the_layout_in_force(tmp_path, capsys, profile)
 
 
 def test_partial_and_bad_readings_as_the_node_takes_them(tmp_path, capsys, profile):
-    """A named subset is localized from its entries (with the window's latest of the others, as the node does); a
-    reading whose every entry is unusable, or whose names and values disagree, is skipped and counted."""
+    """
+    A named subset is localized from its entries (with the window's latest of the others, as the node does); a
+    reading whose every entry is unusable, or whose names and values disagree, is skipped and counted.
+    """
     layout = grid_layout(profile)
     points = path_points()
     readings = simulate([layout], points)
@@ -270,9 +276,11 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys, profile):
 
 
 def test_one_beacon_messages_replay_like_the_vectors_they_came_from(tmp_path, capsys, profile):
-    """A bag of one-beacon messages (each vector sent as bursts of single readings sharing its stamp): replay gives
+    """
+    A bag of one-beacon messages (each vector sent as bursts of single readings sharing its stamp): replay gives
     a pose per message, the last of each stamp is the vector's pose (bayes, and bayes tracked), and bag-eval scores
-    the bursts by those last poses."""
+    the bursts by those last poses.
+    """
     layout = grid_layout(profile)
     points = path_points(12)
     readings = simulate([layout], points)

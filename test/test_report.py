@@ -1,5 +1,7 @@
-"""Report folders (whole or nothing, replacing only earlier reports), the Markdown helpers, ``beacon compare`` and
-``beacon show``."""
+"""
+Report folders (whole or nothing, replacing only earlier reports), the Markdown helpers, ``beacon compare`` and
+``beacon show``.
+"""
 from __future__ import annotations
 
 import json

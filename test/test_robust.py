@@ -1,5 +1,7 @@
-"""Placement that survives dead beacons: the layout search's failure term, beacon dropout in training, the joint
-planner's --robust flag, and every planner's --failures report."""
+"""
+Placement that survives dead beacons: the layout search's failure term, beacon dropout in training, the joint
+planner's --robust flag, and every planner's --failures report.
+"""
 from __future__ import annotations
 
 import json
@@ -25,8 +27,10 @@ def scorer():
 
 
 def test_a_failure_costs_a_lean_layout_more_than_a_redundant_one(scorer):
-    """Three beacons: each is crucial. Six (the three, each with a near twin on another channel): one can die. The
-    robust score (mean of intact and single-failure RMSE) is above the intact one, and rises more for the lean."""
+    """
+    Three beacons: each is crucial. Six (the three, each with a near twin on another channel): one can die. The
+    robust score (mean of intact and single-failure RMSE) is above the intact one, and rises more for the lean.
+    """
     lean_sites, lean_channels = np.array([0, 9, 29]), np.array([0, 1, 2])
     twins, twin_channels = np.array([0, 1, 9, 10, 28, 29]), np.array([0, 3, 1, 4, 5, 2])
     robust = replace(scorer.config, robust=1)
@@ -42,8 +46,10 @@ def test_a_failure_costs_a_lean_layout_more_than_a_redundant_one(scorer):
 
 
 def test_the_failure_term_is_the_mean_over_single_failures(scorer):
-    """With robust 1, score = (intact + failed) / 2, where failed is the RMSE over the readings of each group with
-    its one beacon dead: rebuilt here from the same pieces for a five-beacon layout."""
+    """
+    With robust 1, score = (intact + failed) / 2, where failed is the RMSE over the readings of each group with
+    its one beacon dead: rebuilt here from the same pieces for a five-beacon layout.
+    """
     sites, channels = np.array([0, 7, 22, 29, 14]), np.array([0, 1, 2, 3, 1])  # b1, b4 share a channel
     part = scorer._test_slice()
     terms, truth = scorer.all_terms[part], scorer.all_points[part]

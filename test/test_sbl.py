@@ -1,5 +1,7 @@
-"""SBL face map and the ``sbl`` estimator: face counts against the bisector / Apollonius arrangements, the popcount
-Kendall matcher against a brute-force count, ZOOM, NU-SBL loci, walls, and noise-free recovery."""
+"""
+SBL face map and the ``sbl`` estimator: face counts against the bisector / Apollonius arrangements, the popcount
+Kendall matcher against a brute-force count, ZOOM, NU-SBL loci, walls, and noise-free recovery.
+"""
 from __future__ import annotations
 
 import itertools
@@ -42,8 +44,10 @@ def bound_unequal(n: int) -> float:
 
 
 def bisector_face_count(pos: np.ndarray, size: float) -> int:
-    """Faces of the perpendicular-bisector arrangement inside the open box, by Euler's formula for lines in a convex
-    region: 1 + (lines meeting the box) + sum over interior vertices of (lines through it - 1)."""
+    """
+    Faces of the perpendicular-bisector arrangement inside the open box, by Euler's formula for lines in a convex
+    region: 1 + (lines meeting the box) + sum over interior vertices of (lines through it - 1).
+    """
     lines = []
     for i, j in itertools.combinations(range(len(pos)), 2):
         d = pos[j] - pos[i]
@@ -69,9 +73,11 @@ def bisector_face_count(pos: np.ndarray, size: float) -> int:
 
 
 def apollonius_face_count(pos: np.ndarray, power_db: np.ndarray, eta: float, size: float) -> int:
-    """Faces cut out of the box by the equal-RSS loci |v - b_i| / |v - b_j| = 10^((P_i - P_j) / (10 eta)) (circles,
+    """
+    Faces cut out of the box by the equal-RSS loci |v - b_i| / |v - b_j| = 10^((P_i - P_j) / (10 eta)) (circles,
     or lines for equal powers), via shapely polygonize. Concurrent loci meet in numerical slivers (< 1e-6 m^2 for
-    1024-gon circles), which are not faces."""
+    1024-gon circles), which are not faces.
+    """
     box = shapely.box(0, 0, size, size)
     curves = [box.boundary]
     for i, j in itertools.combinations(range(len(pos)), 2):

@@ -1,5 +1,7 @@
-"""Readings as scanners deliver them, across real processes over real DDS: one-beacon messages give the poses of the
-vectors they came from (with and without tracking), and beacons dying mid-run do not stop the poses."""
+"""
+Readings as scanners deliver them, across real processes over real DDS: one-beacon messages give the poses of the
+vectors they came from (with and without tracking), and beacons dying mid-run do not stop the poses.
+"""
 from __future__ import annotations
 
 import re
@@ -39,8 +41,10 @@ def office(tmp_path_factory):
 
 
 def _field_start_ns(log: str) -> int:
-    """The field node's t = 0 as a stamp, from the first ``[INFO] [<wall s>] [field_node]: beacon(s) ... stopped
-    transmitting at t = <t> s`` line of its log (ROS's default console format)."""
+    """
+    The field node's t = 0 as a stamp, from the first ``[INFO] [<wall s>] [field_node]: beacon(s) ... stopped
+    transmitting at t = <t> s`` line of its log (ROS's default console format).
+    """
     match = re.search(r"\[(\d+\.\d+)\] \[[^]]*\]: beacon\(s\) .* stopped transmitting at t = ([\d.]+) s", log)
     assert match, log
     return int(float(match.group(1)) * 1e9 - float(match.group(2)) * 1e9)
@@ -52,9 +56,11 @@ def _cov(msg) -> np.ndarray:
 
 @pytest.mark.timeout(150)
 def test_one_beacon_messages_give_the_poses_of_their_vectors(ros_graph, tmp_path, office):
-    """Vectors along a path, each sent as one-beacon messages (a burst sharing the vector's stamp, in shuffled
+    """
+    Vectors along a path, each sent as one-beacon messages (a burst sharing the vector's stamp, in shuffled
     order): the last pose a localizer publishes for each stamp is the pose of the vector, for bayes alone and for
-    bayes inside the particle filter."""
+    bayes inside the particle filter.
+    """
     layout = str(office / "grid.yaml")
     scene = load_scene(layout=layout)
     sim = FieldSimulator(scene, plan_trajectory(scene.plan, TrajectoryConfig(seed=4)), seed=4)
@@ -108,8 +114,10 @@ def test_one_beacon_messages_give_the_poses_of_their_vectors(ros_graph, tmp_path
 
 @pytest.mark.timeout(150)
 def test_beacons_dying_mid_run_do_not_stop_the_poses(ros_graph, tmp_path, office):
-    """field_node as a BLE scanner (one message per reading, 90 % detection, one beacon dead from the start, the
-    others failing at seeded times): the localizer keeps publishing honest poses after the deaths."""
+    """
+    field_node as a BLE scanner (one message per reading, 90 % detection, one beacon dead from the start, the
+    others failing at seeded times): the localizer keeps publishing honest poses after the deaths.
+    """
     layout = str(office / "grid.yaml")
     scene = load_scene(layout=layout)
     reception = ReceptionConfig(publish_mode="per_beacon", detection=0.9, dead=("b3",), failure_rate=0.08)

@@ -1,6 +1,8 @@
-"""Readings as scanners deliver them, end to end without ROS: the simulator's reception model (detection, packaging,
+"""
+Readings as scanners deliver them, end to end without ROS: the simulator's reception model (detection, packaging,
 dead beacons), the stream localizer's window / publish rate / tracking, and evaluation with missing readings and
-dead beacons."""
+dead beacons.
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -158,8 +160,10 @@ def test_publish_rate_limits_poses_by_stamp_time_and_a_jump_restarts():
 
 
 def test_tracked_pose_estimators_use_every_reading_once():
-    """lse inside the filter, fed one beacon at a time: a pose measurement each time all beacons have reported
-    again, or an entry reports twice (a beacon missed the round)."""
+    """
+    Lse inside the filter, fed one beacon at a time: a pose measurement each time all beacons have reported
+    again, or an entry reports twice (a beacon missed the round).
+    """
     scene = log_distance_scene(3.0)
     s = stream(scene, "lse", tracking=True)
     used = []

@@ -1,5 +1,7 @@
-"""Particle filter on the bayes likelihood: consistency along a noisy track (odometry and random walk), walls stop
-particles, seeded replay, resampling, and the estimator check."""
+"""
+Particle filter on the bayes likelihood: consistency along a noisy track (odometry and random walk), walls stop
+particles, seeded replay, resampling, and the estimator check.
+"""
 from __future__ import annotations
 
 import math
@@ -129,8 +131,10 @@ def test_systematic_resampling_below_half_the_particles(bayes):
 @pytest.mark.parametrize("method, options", [("lse", {"grid_step": 0.25}), ("knn", {"survey_step": 0.5}),
                                              ("sbl", {"resolution": 0.1})])
 def test_any_estimator_tracks_through_its_pose_and_covariance(method, options):
-    """An estimator without a likelihood feeds its estimate and calibrated covariance in as a pose measurement:
-    with odometry the track beats the single estimates, and its ellipses stay honest."""
+    """
+    An estimator without a likelihood feeds its estimate and calibrated covariance in as a pose measurement:
+    with odometry the track beats the single estimates, and its ellipses stay honest.
+    """
     scene = log_distance_scene(sigma_db=4.0)
     est = build_estimator(method, scene, **options)
     steps, burn_in = 150, 10
@@ -147,8 +151,10 @@ def test_any_estimator_tracks_through_its_pose_and_covariance(method, options):
 
 
 def test_readings_one_beacon_at_a_time_give_the_track_of_whole_vectors(bayes):
-    """The likelihood of a vector is the product of its entries': one-beacon measurements sharing a stamp, then the
-    next stamp, weigh the particles as the vectors do (the first scan starts the same, split or not)."""
+    """
+    The likelihood of a vector is the product of its entries': one-beacon measurements sharing a stamp, then the
+    next stamp, weigh the particles as the vectors do (the first scan starts the same, split or not).
+    """
     scene, est = bayes
     truth, heading = loop_track(20)
     rss = scene.sample_rss(truth, torch.Generator().manual_seed(5))
@@ -169,8 +175,10 @@ def test_readings_one_beacon_at_a_time_give_the_track_of_whole_vectors(bayes):
 
 @pytest.mark.parametrize("inject", [0.0, 0.05])
 def test_a_cloud_locked_on_a_wrong_heading_recovers_by_sensor_resetting(bayes, inject):
-    """Every particle starts at the right place but facing backwards: the odometry then drives the cloud away from
-    the robot. Fresh posterior draws at each resampling (inject > 0) bring the track back; without them it is lost."""
+    """
+    Every particle starts at the right place but facing backwards: the odometry then drives the cloud away from
+    the robot. Fresh posterior draws at each resampling (inject > 0) bring the track back; without them it is lost.
+    """
     scene, est = bayes
     steps = 200
     truth, heading = loop_track(steps)
@@ -207,9 +215,11 @@ class Shifted:
 
 
 def test_a_sensor_model_takes_an_estimators_bias_out_of_the_track(bayes):
-    """The fitted bias of a shifted estimator is its shift plus the plain one's bias (same seeded readings), and a
+    """
+    The fitted bias of a shifted estimator is its shift plus the plain one's bias (same seeded readings), and a
     filter given that sensor model tracks the robot, while one that trusts the estimates follows them off by the
-    shift."""
+    shift.
+    """
     from beacon_localizer.sensor_model import fit_sensor_model
     scene, est = bayes
     shifted = Shifted(est)

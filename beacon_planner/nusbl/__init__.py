@@ -1,4 +1,5 @@
-"""``nu-sbl``: beacon positions and non-uniform transmit powers for sequence-based localization (Deora &
+"""
+``nu-sbl``: beacon positions and non-uniform transmit powers for sequence-based localization (Deora &
 Krishnamachari, "Harnessing Non-Uniform Transmit Power Levels for Improved Sequence Based Localization").
 
 SBL locates a receiver to a *face*: a connected region of the floor where the order of the mean RSS values of the n

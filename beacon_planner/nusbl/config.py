@@ -1,4 +1,5 @@
-"""The planner's settings: :class:`NusblConfig` (with its annealing, refinement and polish schedules), validated from a
+"""
+The planner's settings: :class:`NusblConfig` (with its annealing, refinement and polish schedules), validated from a
 request's options by :func:`config_from_request` (:func:`check_profile` insists on a log_distance profile), the ZOOM
 zones (:class:`Zone`, from ``--zoom`` boxes or a zones file: :func:`parse_zones`, :func:`zones_from_file`) and the
 method's CLI flags (:func:`add_arguments`).
@@ -57,8 +58,10 @@ class NusblConfig:
         return Schedule(iterations=self.iterations, restarts=self.restarts)
 
     def refine_schedule(self) -> Schedule:
-        """The refinement from the best layout: one run, moves a tenth of full size falling to 1/100, started
-        cool (the average uphill probe accepted with probability 0.2) and cooled 100-fold."""
+        """
+        The refinement from the best layout: one run, moves a tenth of full size falling to 1/100, started
+        cool (the average uphill probe accepted with probability 0.2) and cooled 100-fold.
+        """
         return Schedule(iterations=self.refine_iterations, restarts=1, initial_acceptance=0.2, final_ratio=1e-2,
                         first_step=0.1, min_step=0.01)
 
@@ -66,8 +69,10 @@ class NusblConfig:
         return self.resolution if self.resolution is not None else max(plan.width, plan.height) / 200.0
 
     def polish_config(self, plan: FloorPlan) -> PolishConfig:
-        """The polish on ``polish_resolution``, by default a quarter of the anneal grid's cell (but no finer than
-        :data:`POLISH_MAX_CELLS` cells over the floor)."""
+        """
+        The polish on ``polish_resolution``, by default a quarter of the anneal grid's cell (but no finer than
+        :data:`POLISH_MAX_CELLS` cells over the floor).
+        """
         resolution = self.polish_resolution
         if resolution is None:
             resolution = max(self.grid_resolution(plan) / 4, math.sqrt(plan.width * plan.height / POLISH_MAX_CELLS))
@@ -105,7 +110,7 @@ def check_profile(profile: Profile) -> LogDistanceModel:
 
 
 def config_from_request(request: PlanRequest) -> NusblConfig:
-    """Validated :class:`NusblConfig` from ``request.options`` (parsed flags or node parameters; None = default)."""
+    """Validate :class:`NusblConfig` from ``request.options`` (parsed flags or node parameters; None = default)."""
     model = check_profile(request.profile)
     opts = request.options or {}
     d = NusblConfig()
@@ -155,7 +160,8 @@ def config_from_request(request: PlanRequest) -> NusblConfig:
 
 
 def parse_zones(plan: FloorPlan, value) -> tuple[Zone, ...]:
-    """``--zoom``: boxes [x0, y0, x1, y1] (repeatable) and/or zones files; each box must lie inside the floor.
+    """
+    ``--zoom``: boxes [x0, y0, x1, y1] (repeatable) and/or zones files; each box must lie inside the floor.
 
     Zones file (YAML)::
 

@@ -1,4 +1,5 @@
-"""The layouts being annealed: :class:`BeaconState` (positions and transmit powers of the n beacons) and the annealer's
+"""
+The layouts being annealed: :class:`BeaconState` (positions and transmit powers of the n beacons) and the annealer's
 moves of one beacon, :class:`MoveSet` (random moves of its position or power, and moves aimed at a cell of the largest
 face, :meth:`MoveSet.toward`), with :func:`reflect` folding a move back into its bounds.
 """
@@ -25,7 +26,7 @@ class BeaconState:
         return int(len(self.power_db))
 
     def changed(self, other: "BeaconState") -> np.ndarray:
-        """Indices of the beacons whose position or power differs from ``other``."""
+        """Indicate of the beacons whose position or power differs from ``other``."""
         moved = np.any(self.positions != other.positions, axis=1) | (self.power_db != other.power_db)
         return np.flatnonzero(moved)
 
@@ -37,8 +38,10 @@ class BeaconState:
 
 @dataclass(frozen=True)
 class MoveSet:
-    """Random moves of one beacon: its position (Gaussian, std ``step * position_step``, resampled until it lands in
-    the free space), its power (Gaussian, std ``step * power_step``, reflected into ``bounds``), or either (joint)."""
+    """
+    Random moves of one beacon: its position (Gaussian, std ``step * position_step``, resampled until it lands in
+    the free space), its power (Gaussian, std ``step * power_step``, reflected into ``bounds``), or either (joint).
+    """
 
     plan: FloorPlan
     optimize: str
@@ -68,11 +71,13 @@ class MoveSet:
 
     def toward(self, state: BeaconState, rng: np.random.Generator, point: np.ndarray, rss: np.ndarray,
                step: float) -> BeaconState:
-        """A move that cuts the face around ``point`` (mean dB ``rss`` (n,) there): a random beacon k and a beacon
+        """
+        A move that cuts the face around ``point`` (mean dB ``rss`` (n,) there): a random beacon k and a beacon
         j next to it in the ranking at ``point`` are made equal there, so their equal-RSS locus passes through it.
         k gains d = rss_j - rss_k dB at ``point``: its power rises by d (else j's falls by d, if k's would leave the
         bounds), or it moves along the ray from ``point`` to distance |b_k - point| 10^(-d / (10 eta)) (exact without
-        walls). A move that would leave the bounds or the free space is a random move instead."""
+        walls). A move that would leave the bounds or the free space is a random move instead.
+        """
         n = state.count
         k = int(rng.integers(n))
         order = np.argsort(-rss, kind="stable")

@@ -1,4 +1,5 @@
-"""The annealer's objectives on a face-map grid: :class:`FaceAreaObjective` (Max-Area, updated incrementally through the
+"""
+The annealer's objectives on a face-map grid: :class:`FaceAreaObjective` (Max-Area, updated incrementally through the
 rank hashes, plus a p-norm of the face areas) and :class:`MeanErrorObjective` (the Monte Carlo SBL error under
 fading, with common random numbers), over the shared grid state of ``_GridObjective``; :class:`NusblProblem` joins an
 objective and a :class:`~beacon_planner.nusbl.moves.MoveSet` into the problem :func:`beacon_planner.annealing.anneal`
@@ -25,8 +26,10 @@ from .ranks import SiteColumns, hash_change, pair_keys, rank_hash
 
 
 class _GridObjective:
-    """Shared state of the face-map objectives: the grid (and its wall-free neighbour pairs) of the face map, the mean
-    RSS rows (n, G) of the current layout, and the trial bookkeeping of :class:`AnnealingProblem`."""
+    """
+    Shared state of the face-map objectives: the grid (and its wall-free neighbour pairs) of the face map, the mean
+    RSS rows (n, G) of the current layout, and the trial bookkeeping of :class:`AnnealingProblem`.
+    """
 
     def __init__(self, plan: FloorPlan, model: LogDistanceModel, resolution: float, box: Box | None = None):
         if model.kind != "log_distance":
@@ -53,7 +56,8 @@ class _GridObjective:
 
 
 class FaceAreaObjective(_GridObjective):
-    """Max-Area of a layout on a grid of cell size ``resolution`` over ``box`` (ZOOM) or the whole floor, updated
+    """
+    Max-Area of a layout on a grid of cell size ``resolution`` over ``box`` (ZOOM) or the whole floor, updated
     incrementally (module docstring).
 
     The annealer's cost adds a smooth term to the largest face area A_max (floor units squared)::
@@ -120,8 +124,10 @@ class FaceAreaObjective(_GridObjective):
         return cost
 
     def max_area_of(self, h: np.ndarray) -> np.ndarray:
-        """Sets :attr:`max_area` to the largest face area of hashes ``h``: groups of equal hash, split into connected
-        faces largest group first. Returns the cells per group."""
+        """
+        Set :attr:`max_area` to the largest face area of hashes ``h``: groups of equal hash, split into connected
+        faces largest group first. Returns the cells per group.
+        """
         codes, counts = self._largest(h)
         self.max_area = len(codes) * self.grid.cell_area
         return counts
@@ -169,10 +175,12 @@ class FaceAreaObjective(_GridObjective):
 
 
 class MeanErrorObjective(_GridObjective):
-    """Expected SBL localization error (floor units) under the profile's fading, by Monte Carlo with common random
+    """
+    Expected SBL localization error (floor units) under the profile's fading, by Monte Carlo with common random
     numbers: ``points`` sample positions uniform over the free space of the box and ``draws`` standard-normal RSS
     draws each, fixed by ``seed``. Each layout's estimate of a draw is the centroid of the Kendall-nearest face
-    (:meth:`FaceMap.match`); the cost is the mean distance to the true position."""
+    (:meth:`FaceMap.match`); the cost is the mean distance to the true position.
+    """
 
     def __init__(self, plan: FloorPlan, model: LogDistanceModel, resolution: float, box: Box | None = None, *,
                  points: int = 300, draws: int = 4, seed: int = 0):

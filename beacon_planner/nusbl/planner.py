@@ -1,4 +1,5 @@
-"""The ``nu-sbl`` planner: :func:`optimise` anneals a layout from its start (:func:`start_state`, the ``--topology``)
+"""
+The ``nu-sbl`` planner: :func:`optimise` anneals a layout from its start (:func:`start_state`, the ``--topology``)
 and random restarts (:func:`random_state`) on the objective of :func:`build_objective`, refines and polishes each
 restart's best, and :func:`plan_nusbl`, registered as ``nu-sbl``, runs it for the layout and then for each ZOOM zone's
 power vector and writes the layout with its metadata.
@@ -29,8 +30,10 @@ from .ranks import torch_threads
 
 
 def start_state(request: PlanRequest, config: NusblConfig) -> BeaconState:
-    """The search's first state: the ``--topology`` (a regular grid, or a layout file's beacons) at equal power (the
-    profile's default power folded into the bounds), or at the layout file's powers for power/joint optimisation."""
+    """
+    The search's first state: the ``--topology`` (a regular grid, or a layout file's beacons) at equal power (the
+    profile's default power folded into the bounds), or at the layout file's powers for power/joint optimisation.
+    """
     plan, model = request.plan, request.profile.model
     low, high = config.power_bounds
     equal = float(np.clip(model.tx_power_db, low, high))
@@ -74,7 +77,8 @@ def build_objective(plan: FloorPlan, model: LogDistanceModel, config: NusblConfi
 def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, config: NusblConfig, *,
              optimize: str | None = None, box: Box | None = None, objective=None, rng: np.random.Generator,
              report=None, polish_report=None) -> AnnealResult:
-    """Anneal from ``start`` (restart 0) and random restarts; powers only, positions only or both.
+    """
+    Anneal from ``start`` (restart 0) and random restarts; powers only, positions only or both.
 
     Each restart runs the whole pipeline and the best final layout wins (by its last stage's score, so every
     restart is judged on the same grid): the anneal; with ``refine_iterations`` (max-area) an anneal of its best
@@ -85,7 +89,8 @@ def optimise(plan: FloorPlan, model: LogDistanceModel, start: BeaconState, confi
     than on the annealed score (N = 16 joint, five seeds: 1.85-2.27 m^2 polished from 2.2-2.6 annealed), hence per
     restart.
     The result's state is the winning layout, its score and cost its final score; ``evaluations`` counts each
-    polish step once and ``restart_costs`` holds each stage's best score, restart by restart."""
+    polish step once and ``restart_costs`` holds each stage's best score, restart by restart.
+    """
     optimize = optimize or config.optimize
     low, high = config.power_bounds
     moves = MoveSet(plan, optimize, (low, high), position_step=0.25 * max(plan.width, plan.height),

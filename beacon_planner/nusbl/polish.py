@@ -1,4 +1,5 @@
-"""The minimax polish after annealing: :func:`polish` shrinks the largest faces together by trust-region linear programs
+"""
+The minimax polish after annealing: :func:`polish` shrinks the largest faces together by trust-region linear programs
 that move all beacons at once, over the smoothed, differentiable face areas of :func:`soft_face_area`, each step
 confirmed on a fine grid; :class:`PolishConfig` holds its settings and :class:`PolishResult` its outcome.
 """
@@ -22,7 +23,8 @@ from .objectives import FaceAreaObjective
 
 def soft_face_area(plan: FloorPlan, model: LogDistanceModel, state: BeaconState, ranking: np.ndarray,
                    points: np.ndarray, spacing: float, *, width: float = 0.5) -> tuple[float, np.ndarray, np.ndarray]:
-    """Smoothed area of the face with beacon order ``ranking`` (n,), strongest first, over sample ``points`` (P, 2)
+    """
+    Smoothed area of the face with beacon order ``ranking`` (n,), strongest first, over sample ``points`` (P, 2)
     on a lattice of ``spacing``, and its gradient with respect to the positions (n, 2) and powers (n,)::
 
         A(b, P) = h^2 sum_v prod_k s(D_k(v) / (w h |grad_v D_k(v)|)),   D_k = RSS_sigma_k - RSS_sigma_k+1
@@ -31,7 +33,8 @@ def soft_face_area(plan: FloorPlan, model: LogDistanceModel, state: BeaconState,
     order) with each pair's dB margin turned into a signed distance to its equal-RSS locus (the spatial gradient by
     central differences, held constant), so the smoothing band is w h metres wide everywhere. The RSS is the model's
     ``mean_db`` with the distances as a differentiable function of the positions; wall crossings are held constant
-    (their derivative is a delta)."""
+    (their derivative is a delta).
+    """
     pts = torch.from_numpy(np.asarray(points, dtype=np.float64))
     positions = torch.tensor(state.positions, dtype=torch.float64, requires_grad=True)
     power = torch.tensor(state.power_db, dtype=torch.float64, requires_grad=True)
@@ -58,9 +61,11 @@ def soft_face_area(plan: FloorPlan, model: LogDistanceModel, state: BeaconState,
 
 @dataclass(frozen=True)
 class PolishConfig:
-    """The minimax polish (:func:`polish`): ``steps`` linear programs at most, faces down to ``face_share`` of the
+    """
+    The minimax polish (:func:`polish`): ``steps`` linear programs at most, faces down to ``face_share`` of the
     largest (at most ``max_faces``) in each, a trust region starting at ``radius`` (metres for positions, dB for
-    powers) and ending the polish below ``min_radius``."""
+    powers) and ending the polish below ``min_radius``.
+    """
 
     steps: int = 20
     resolution: float = 0.05  # grid the faces are found and Max-Area is judged on
@@ -84,7 +89,8 @@ class PolishResult:
 
 def polish(plan: FloorPlan, model: LogDistanceModel, state: BeaconState, optimize: str,
            bounds: tuple[float, float], config: PolishConfig, box: Box | None = None, report=None) -> PolishResult:
-    """Shrink the largest faces together by sequential linear programming (minimax with a trust region).
+    """
+    Shrink the largest faces together by sequential linear programming (minimax with a trust region).
 
     Annealing moves one beacon at a time; its optima have many faces of nearly the same largest area (N = 16 on
     square40: 10 within 10 %), and no single-beacon move shrinks them all. With F of them tied and 2n (or 3n)
@@ -100,7 +106,8 @@ def polish(plan: FloorPlan, model: LogDistanceModel, state: BeaconState, optimiz
     r < ``min_radius``. So it never returns a layout worse than ``state`` on its grid. It ends in a local minimax
     optimum of the linearisation or where steps the LP predicts to help are refused: faces merging (two faces of
     one rank vector, as the face between them vanishes) are invisible to the gradients.
-    ``report(step, max_area) -> True`` stops it (the best layout so far is kept)."""
+    ``report(step, max_area) -> True`` stops it (the best layout so far is kept).
+    """
     objective = FaceAreaObjective(plan, model, config.resolution, box, smoothing=0.0)
     objective.reset(state)
     grid, n = objective.grid, state.count

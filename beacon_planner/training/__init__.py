@@ -1,4 +1,5 @@
-"""Training a neural localizer, jointly with a soft beacon placement (Schaff et al.) or for a fixed layout.
+"""
+Training a neural localizer, jointly with a soft beacon placement (Schaff et al.) or for a fixed layout.
 
 Joint objective (Schaff et al.), over training locations v sampled uniformly in free space::
 

@@ -1,4 +1,5 @@
-"""What a run is configured with: the network, optimiser and sampling settings of a :class:`TrainingProfile` (the
+"""
+What a run is configured with: the network, optimiser and sampling settings of a :class:`TrainingProfile` (the
 shipped ones in :data:`PROFILES`: ``fast`` and ``paper``), the whole :class:`TrainConfig` (its fingerprint is what a
 ``--resume`` must match) and the checkpoint constants (file format, interval and its stretch with the cost of a write).
 """
@@ -90,8 +91,10 @@ class TrainConfig:
     sensor_samples: int = 96  # readings per cell of the net's sensor model (tracking); 0: none
 
     def autocast_dtype(self) -> torch.dtype | None:
-        """bfloat16 when asked, or with ``auto`` on hardware with fast bf16 matmuls (CPU AMX / AVX512-BF16, CUDA
-        with bf16): about 3x faster steps for the 512-wide MLP on such a CPU. Evaluation always runs in float32."""
+        """
+        bfloat16 when asked, or with ``auto`` on hardware with fast bf16 matmuls (CPU AMX / AVX512-BF16, CUDA
+        with bf16): about 3x faster steps for the 512-wide MLP on such a CPU. Evaluation always runs in float32.
+        """
         if self.precision == "float32":
             return None
         if self.precision == "bfloat16":

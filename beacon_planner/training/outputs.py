@@ -1,4 +1,5 @@
-"""Finishing a run: the held-out readings (:func:`heldout_set`) and :func:`rmse`, the calibrated model
+"""
+Finishing a run: the held-out readings (:func:`heldout_set`) and :func:`rmse`, the calibrated model
 (:func:`finish_model`: covariance table, its factors for partial readings, held-out RMSE, sensor model), and the
 artifacts next to the layout: the training record in the model's metadata (:func:`training_record`), training.csv
 (:func:`write_history_csv`) and training.png (:func:`plot_training`).
@@ -33,8 +34,10 @@ SENSOR_STEP = 2.0  # cells of the net's sensor model, in estimator grid steps (o
 
 
 def heldout_set(scene: Scene, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``count`` fresh locations and one RSS sample each, drawn from ``seed`` through the scene's own float64 model
-    (the path live data takes). Returns (points (count, 2), rss (count, K))."""
+    """
+    ``count`` fresh locations and one RSS sample each, drawn from ``seed`` through the scene's own float64 model
+    (the path live data takes). Returns (points (count, 2), rss (count, K)).
+    """
     points = scene.plan.sample_free(count, np.random.default_rng([seed, 7]))
     gen = torch.Generator()
     gen.manual_seed(seed + 7)
@@ -52,10 +55,12 @@ def presence_masks(rows: int, entries: int, present: int, seed: int) -> np.ndarr
 
 
 def finish_model(network: Localizer, scene: Scene, config: TrainConfig, training: dict) -> TrainedModel:
-    """Calibrate the covariance table and measure the held-out RMSE for the final layout (``scene.layout``).
+    """
+    Calibrate the covariance table and measure the held-out RMSE for the final layout (``scene.layout``).
 
     A masked network's table also gets its factors for partial readings (:class:`CovarianceTable`), fitted on the
-    same calibration readings with a share of PRESENCE_FRACTIONS of their entries present."""
+    same calibration readings with a share of PRESENCE_FRACTIONS of their entries present.
+    """
     cal_points, cal_rss = heldout_set(scene, config.calibration_points, config.seed + 1000)
     table = fit_covariance_table(cal_points, predict(network, cal_rss), scene.plan.width, scene.plan.height)
     entries = cal_rss.shape[1]

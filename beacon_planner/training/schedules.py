@@ -1,4 +1,5 @@
-"""The schedules of a run, as functions of the budget fraction f in [0, 1]: the softmax temperature
+"""
+The schedules of a run, as functions of the budget fraction f in [0, 1]: the softmax temperature
 (:class:`TemperatureSchedule`), the regularizer weight (:class:`RegSchedule`, parsed from ``--reg``) and the budget
 itself (:class:`Budget`: iterations and/or minutes, whichever ends first, and the fraction spent).
 """
@@ -23,8 +24,10 @@ class TemperatureSchedule:
 
 @dataclass(frozen=True)
 class RegSchedule:
-    """lambda(f): ``fixed`` (weight), ``anneal`` (weight * decay^(periods * f)) or ``none``; R is the mean beacon
-    probability (``reduction="mean"``, the authors' code) or the expected beacon count (``"sum"``)."""
+    """
+    lambda(f): ``fixed`` (weight), ``anneal`` (weight * decay^(periods * f)) or ``none``; R is the mean beacon
+    probability (``reduction="mean"``, the authors' code) or the expected beacon count (``"sum"``).
+    """
 
     kind: str = "anneal"
     weight: float = 0.2

@@ -1,4 +1,5 @@
-"""The training loop: :class:`Trainer` (joint placement + localizer, or the localizer for a fixed layout) steps, hardens
+"""
+The training loop: :class:`Trainer` (joint placement + localizer, or the localizer for a fixed layout) steps, hardens
 the placement, runs the layout search, evaluates on a fixed held-out set into :class:`TrainingRow` rows, and writes,
 loads and checks its checkpoints against the run's fingerprint.
 """
@@ -55,8 +56,10 @@ class TrainingRow:
 
 
 class Trainer:
-    """Joint placement + localizer training (``site_positions`` = candidate sites, ``fixed=None``), or localizer
-    training for a fixed layout (``fixed`` = its hard BeaconTensors, ``site_positions`` = its beacon positions)."""
+    """
+    Joint placement + localizer training (``site_positions`` = candidate sites, ``fixed=None``), or localizer
+    training for a fixed layout (``fixed`` = its hard BeaconTensors, ``site_positions`` = its beacon positions).
+    """
 
     def __init__(self, plan: FloorPlan, model: PropagationModel, site_positions: np.ndarray, channels: int,
                  config: TrainConfig, *, fixed: BeaconTensors | None = None, transform: str | None = None,
@@ -165,8 +168,10 @@ class Trainer:
         self.site_weights.weight.requires_grad_(False)
 
     def search_evaluations(self) -> int | None:
-        """With an iteration-only budget the search is counted in evaluations (one costs about ten steps on an NBP
-        map), so a seed still fixes the result; with a time budget it runs until its share of the time is spent."""
+        """
+        With an iteration-only budget the search is counted in evaluations (one costs about ten steps on an NBP
+        map), so a seed still fixes the result; with a time budget it runs until its share of the time is spent.
+        """
         budget = self.config.budget
         if budget.minutes is not None:
             return None
@@ -174,10 +179,12 @@ class Trainer:
 
     def run_search(self, progress: Progress, should_stop: Callable[[], bool],
                    save: Callable[[], None] | None = None) -> None:
-        """Improve the hard layout with the Bayes-scored local search, from where a checkpoint left it if it was
+        """
+        Improve the hard layout with the Bayes-scored local search, from where a checkpoint left it if it was
         under way. It is finished when its evaluations or its share of the budget are spent; stopped earlier
         (Ctrl-C, cancel) it stays under way, with its best layout as the hard layout, and ``--resume`` continues
-        it. ``save`` (a checkpoint) runs every ``checkpoint_seconds`` while it searches."""
+        it. ``save`` (a checkpoint) runs every ``checkpoint_seconds`` while it searches.
+        """
         cfg = self.config
         scorer = LayoutScorer(self.plan, self.model, self.sites.cpu().numpy().astype(float), self.channels,
                               cfg.search, seed=cfg.seed, device=self.device)
@@ -215,8 +222,10 @@ class Trainer:
 
     # ---- one step --------------------------------------------------------------------------------------------------
     def batch_loss(self, f: float) -> tuple[torch.Tensor, torch.Tensor]:
-        """(loss, mse) of one fresh batch at budget fraction ``f``, differentiable in the network and (before
-        hardening) the site weights."""
+        """
+        (loss, mse) of one fresh batch at budget fraction ``f``, differentiable in the network and (before
+        hardening) the site weights.
+        """
         cfg, prof = self.config, self.config.profile
         index = torch.randint(self.pool.size, (prof.batch_size,), generator=self.generator, device=self.device)
         reg = torch.zeros((), device=self.device)
@@ -308,8 +317,10 @@ class Trainer:
         return float(torch.sqrt(err)), int(len(sites))
 
     def layout_network(self) -> Localizer:
-        """The network for the layout the run outputs: itself, or for gated training its restriction to the
-        layout's sites (exact: an absent entry's value and presence inputs are both 0, so its weights never act)."""
+        """
+        The network for the layout the run outputs: itself, or for gated training its restriction to the
+        layout's sites (exact: an absent entry's value and presence inputs are both 0, so its weights never act).
+        """
         if not self.gated:
             return self.network
         sites, _ = self.current_hard_layout()
@@ -337,7 +348,8 @@ class Trainer:
 
     # ---- the loop ---------------------------------------------------------------------------------------------------
     def run(self, progress: Progress | None = None, checkpoint: Path | None = None) -> bool:
-        """Train until the budget is spent, ``progress.cancelled()`` or Ctrl-C. Returns True when the budget was spent.
+        """
+        Train until the budget is spent, ``progress.cancelled()`` or Ctrl-C. Returns True when the budget was spent.
 
         A checkpoint (if a path is given) is written atomically every ``checkpoint_seconds`` and when stopping.
         """

@@ -1,4 +1,5 @@
-"""Convert the ble_tetam BLE dataset (Daniş et al., CC0) into the product's generic files.
+"""
+Convert the ble_tetam BLE dataset (Daniş et al., CC0) into the product's generic files.
 
     python benchmarks/datasets/ble_tetam.py [--data ../shared/reference/ble_tetam] --out DIR [--cell 0.2]
 
@@ -74,9 +75,11 @@ def read_occupancy(path: Path) -> tuple[np.ndarray, float, tuple[float, float, f
 
 
 def write_map(grid: np.ndarray, cell: float, out: Path) -> None:
-    """map_server trinary map: PGM rows top = largest y; 0 (black) occupied, 254 free. The .occ cell centres start
+    """
+    map_server trinary map: PGM rows top = largest y; 0 (black) occupied, 254 free. The .occ cell centres start
     at 0, so the true corner is at -cell / 2; the map puts its corner at the frame origin instead (obstacles shift by
-    half a cell, 0.1 m at 0.2 m cells) so that the floor plan's frame is the dataset's frame (layout, walks)."""
+    half a cell, 0.1 m at 0.2 m cells) so that the floor plan's frame is the dataset's frame (layout, walks).
+    """
     image = np.where(grid[::-1] > 0, 0, 254).astype(np.uint8)
     h, w = image.shape
     (out / "map.pgm").write_bytes(f"P5\n{w} {h}\n255\n".encode() + image.tobytes())
@@ -147,7 +150,7 @@ def convert(data: Path, out: Path, *, cell: float = 0.2, tracks: list[Path] | No
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--cell", type=float, default=0.2, choices=[0.1, 0.2, 0.5, 1.0])
