@@ -1,4 +1,6 @@
 """
+``beacon calibrate``: fit the log-distance model to a survey.
+
 ``beacon calibrate --layout L [--floorplan F] (--survey S | --bag B) --out profile.yaml``: fit the log-distance
 model to a survey.
 

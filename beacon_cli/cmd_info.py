@@ -1,4 +1,6 @@
 """
+``beacon info``: validate a floor plan, layout, propagation profile or layout text and print a summary.
+
 ``beacon info FILE [--json]``: validate a floor plan, layout, propagation profile or ``ix iy channel`` layout text
 and print a summary.
 
@@ -40,8 +42,9 @@ def register(subparsers) -> None:
 
 def describe(path: Path, *, scale: float | None = None) -> dict:
     """
-    Load and validate ``path``; a JSON-ready summary with ``type`` = floorplan, layout, propagation or
-    nbp_layout.
+    Load and validate ``path`` and return a JSON-ready summary.
+
+    The summary has ``type`` = floorplan, layout, propagation or nbp_layout.
     """
     source = str(path)
     if path.suffix.lower() not in (".yaml", ".yml"):

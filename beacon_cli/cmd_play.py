@@ -41,9 +41,11 @@ def register(subparsers) -> None:
 
 def replay_policies(offers) -> tuple[int, int, int | None]:
     """
-    (reliability, durability, finite deadline ns or None) to offer for a topic recorded with ``offers``
-    (rosbags Qos). Mirrors rosbag2's adapt_offer_to_recorded_offers: use the recorded offer when all offers agree
-    on the compatibility-relevant policies, else the default reliable / volatile offer.
+    Return the QoS policies to offer for a topic recorded with ``offers`` (rosbags Qos).
+
+    The result is (reliability, durability, finite deadline ns or None). Mirrors rosbag2's
+    adapt_offer_to_recorded_offers: use the recorded offer when all offers agree on the compatibility-relevant
+    policies, else the default reliable / volatile offer.
     """
     reliable, volatile = 1, 2  # rmw enum values
     keys = {(o.reliability.value, o.durability.value, qos_duration_ns(o.deadline)) for o in offers}

@@ -123,8 +123,10 @@ def _pose_stream(poses: ReplayedPoses, topic: str, frame_id: str) -> Iterator[tu
 def write_bag(bag: BagReader, out: Path, poses: dict[str, ReplayedPoses], *, storage: str = "mcap",
               frame_id: str = "map") -> Path:
     """
-    Copy every topic of ``bag`` and add one pose topic per method, merged in bag-time order, as the new bag
-    ``out``. Built in a hidden folder next to ``out`` and renamed into place: no partial bag on failure.
+    Copy every topic of ``bag`` and add one pose topic per method, as the new bag ``out``.
+
+    The messages are merged in bag-time order. Built in a hidden folder next to ``out`` and renamed into place: no
+    partial bag on failure.
     """
     if out.exists():
         raise ConfigError("--out", None, f"{out} exists already; replay never overwrites (pick a new name)")

@@ -206,7 +206,7 @@ class ProgressBar:
         self.stream.flush()
 
     def note(self, text: str) -> None:
-        """A message line that does not garble the bar."""
+        """Write a message line that does not garble the bar."""
         if self._drawn:
             self.stream.write("\n")
             self._drawn = False
@@ -230,6 +230,8 @@ class ProgressBar:
 @contextlib.contextmanager
 def interrupts(progress: ProgressBar) -> Iterator[ProgressBar]:
     """
+    Cancel ``progress`` on the first Ctrl-C and raise KeyboardInterrupt on the second.
+
     First Ctrl-C cancels ``progress`` (the job stops at its next check and keeps its best result so far); a
     second one raises KeyboardInterrupt (``beacon`` exits 130). Outside the main thread this does nothing.
     """
@@ -254,6 +256,8 @@ def interrupts(progress: ProgressBar) -> Iterator[ProgressBar]:
 # ---- localizer evaluation arguments (evaluate, compare, show, replay) ---------------------------------------------
 def add_localizer_options(parser: argparse.ArgumentParser, *, model_path: bool = True) -> None:
     """
+    Add the shared estimator options to ``parser``.
+
     ``--k``, ``--grid-step``, ``--model-path``, ``--device``: the shared estimator options, each applying only to
     the methods that take it (``beacon_localizer.evaluation.estimator_options`` maps them); read back with
     :func:`localizer_options`.
@@ -270,7 +274,7 @@ def add_localizer_options(parser: argparse.ArgumentParser, *, model_path: bool =
 
 
 def localizer_options(args: argparse.Namespace) -> dict:
-    """The options of :func:`add_localizer_options` as keyword arguments (None = the method's default)."""
+    """Return the options of :func:`add_localizer_options` as keyword arguments (None = the method's default)."""
     return {"k": args.k, "grid_step": args.grid_step, "model_path": getattr(args, "model_path", None),
             "device": args.device, "locality": args.locality}
 

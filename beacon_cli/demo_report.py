@@ -12,7 +12,11 @@ MAP_THRESHOLDS = (0.1, 0.2, 0.5)
 
 
 def evaluate_run(bag: Path, truth_topics: dict[str, list[str]], rss_topics: dict[str, str], thresholds):
-    """(reports {pose topic: LocalizerReport}, recordings {truth topic: LocalizationRecording})."""
+    """
+    Evaluate the localizers recorded in ``bag``.
+
+    Return (reports {pose topic: LocalizerReport}, recordings {truth topic: LocalizationRecording}).
+    """
     from beacon_localizer.bagio import open_bag, read_localization
     from beacon_localizer.metrics import evaluate_localizer
 

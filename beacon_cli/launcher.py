@@ -123,7 +123,7 @@ def substitute(value, variables: dict[str, object], source: str):
 
 
 def file_stem(spec: NodeSpec) -> str:
-    """Unique per node of a graph (names repeat across namespaces): ``ns_name``."""
+    """Return the node's file stem, unique per node of a graph (names repeat across namespaces): ``ns_name``."""
     ns = spec.namespace.strip("/").replace("/", "_")
     return f"{ns}_{spec.name}" if ns else spec.name
 
@@ -148,10 +148,12 @@ class RunningNode:
 
 def node_program(module: str, func: str) -> str:
     """
-    The ``python -c`` program that runs node entry point ``module:func`` under the launcher: through
-    :func:`beacon_sim.ros_env.run_entry_point`, as the console scripts do (a stop during the imports is a clean,
-    immediate stop; SIGUSR1 prints every thread's stack into the log: the launcher sends it to a node that ignored
-    SIGINT for the whole grace period, before escalating). The first line covers the interpreter's own start.
+    Return the ``python -c`` program that runs node entry point ``module:func`` under the launcher.
+
+    The program runs it through :func:`beacon_sim.ros_env.run_entry_point`, as the console scripts do (a stop during
+    the imports is a clean, immediate stop; SIGUSR1 prints every thread's stack into the log: the launcher sends it to a
+    node that ignored SIGINT for the whole grace period, before escalating). The first line covers the interpreter's own
+    start.
     """
     return ("import os, signal\nfor s in (signal.SIGINT, signal.SIGTERM):\n"
             "    signal.signal(s, lambda *_: os._exit(0))\n"
@@ -241,8 +243,10 @@ class Launcher:
     @staticmethod
     def _dump_stacks(nodes: list[RunningNode], settle_s: float = 0.5) -> None:
         """
-        Ask nodes that did not stop on SIGINT for their threads' stacks (faulthandler, see :meth:`command`): it
-        needs neither the GIL nor the main thread, so it shows where a hung node is stuck.
+        Ask nodes that did not stop on SIGINT for their threads' stacks.
+
+        The stacks come from faulthandler (see :meth:`command`): it needs neither the GIL nor the main thread, so it
+        shows where a hung node is stuck.
         """
         for n in nodes:
             try:

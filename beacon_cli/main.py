@@ -14,8 +14,9 @@ SUBCOMMANDS = ["info", "plan", "import_layout", "calibrate", "import_map", "impo
 
 class OneLineParser(argparse.ArgumentParser):
     """
-    argparse that reports a bad argument in one line (``beacon plan: error: ...``) and exits 2, without the
-    multi-line usage block (``-h`` still prints it).
+    An argparse parser that reports a bad argument in one line and exits 2.
+
+    The line reads ``beacon plan: error: ...``; the multi-line usage block is left out (``-h`` still prints it).
     """
 
     def error(self, message: str):
@@ -24,8 +25,10 @@ class OneLineParser(argparse.ArgumentParser):
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """
-    The parser; with ``argv`` naming a subcommand, only that subcommand's module is imported (each pulls in torch,
-    scipy, matplotlib or rclpy as it needs: importing them all costs seconds of start-up).
+    Build the ``beacon`` argument parser.
+
+    With ``argv`` naming a subcommand, only that subcommand's module is imported (each pulls in torch, scipy,
+    matplotlib or rclpy as it needs: importing them all costs seconds of start-up).
     """
     parser = OneLineParser(prog="beacon", description="Beacon placement and localization tools")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -6,12 +6,12 @@
 
 
 def localizer_node_main() -> None:
-    """The ``localizer_node`` executable: :func:`beacon_localizer.localizer_node.main`."""
+    """Run the ``localizer_node`` executable: :func:`beacon_localizer.localizer_node.main`."""
     from beacon_sim.ros_env import run_entry_point
     run_entry_point("beacon_localizer.localizer_node")
 
 
 def recorder_node_main() -> None:
-    """The ``recorder_node`` executable: :func:`beacon_localizer.recorder_node.main`."""
+    """Run the ``recorder_node`` executable: :func:`beacon_localizer.recorder_node.main`."""
     from beacon_sim.ros_env import run_entry_point
     run_entry_point("beacon_localizer.recorder_node")

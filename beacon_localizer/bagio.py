@@ -78,7 +78,7 @@ SQLITE_SCHEMA_VERSION = 4  # rosbag2_storage_sqlite3 (Jazzy) kDBSchemaVersion_
 
 @lru_cache(maxsize=1)
 def typestore():
-    """The ROS 2 Jazzy message definitions (std/geometry/sensor/nav/rosgraph msgs and friends)."""
+    """Return the ROS 2 Jazzy message definitions (std/geometry/sensor/nav/rosgraph msgs and friends)."""
     return get_typestore(Stores.ROS2_JAZZY)
 
 
@@ -90,7 +90,7 @@ def qos_time(nanoseconds: int) -> QosTime:
 
 def make_qos(history: int, depth: int, reliability: int, durability: int, deadline_ns: int, lifespan_ns: int,
              liveliness: int, liveliness_lease_ns: int, avoid_ros_namespace_conventions: bool = False) -> Qos:
-    """A rosbags :class:`Qos` from rmw enum values (rmw's and rosbags' enum numbering agree) and ns durations."""
+    """Build a rosbags :class:`Qos` from rmw enum values (rmw's and rosbags' enum numbering agree) and ns durations."""
     return Qos(QosHistory(int(history)), int(depth), QosReliability(int(reliability)),
                QosDurability(int(durability)), qos_time(deadline_ns), qos_time(lifespan_ns),
                QosLiveliness(int(liveliness)), qos_time(liveliness_lease_ns), bool(avoid_ros_namespace_conventions))
@@ -122,10 +122,12 @@ def qos_yaml(profiles: Sequence[Qos]) -> str:
 
 class _McapFile:
     """
-    One MCAP storage file in rosbag2_storage_mcap's layout (profile ``ros2``, ``ros2msg`` schemas, one ``cdr``
-    channel per topic, uncompressed chunks with message indexes, a full summary), written by ``mcap``'s Writer. A
-    kill loses only the chunk still in memory: the header and metadata reach the file at once, each chunk (with the
-    schemas and channels registered since the previous one) when it is full or flushed.
+    One MCAP storage file in rosbag2_storage_mcap's layout, written by ``mcap``'s Writer.
+
+    The layout: profile ``ros2``, ``ros2msg`` schemas, one ``cdr`` channel per topic, uncompressed chunks with
+    message indexes, a full summary. A kill loses only the chunk still in memory: the header and metadata reach the
+    file at once, each chunk (with the schemas and channels registered since the previous one) when it is full or
+    flushed.
     """
 
     def __init__(self, path: Path, metadata_yaml: str, *, chunk_size: int = MCAP_CHUNK_SIZE):
@@ -191,8 +193,10 @@ class _McapFile:
 
 class _Sqlite3File:
     """
-    One sqlite3 storage file in rosbag2_storage_sqlite3's schema (version 4), written with rosbag2's "resilient"
-    settings: WAL journal, a transaction per flush. Closing checkpoints and leaves a plain (rollback-journal) .db3.
+    One sqlite3 storage file in rosbag2_storage_sqlite3's schema (version 4).
+
+    It is written with rosbag2's "resilient" settings: WAL journal, a transaction per flush. Closing checkpoints and
+    leaves a plain (rollback-journal) .db3.
     """
 
     SCHEMA = """
@@ -311,9 +315,11 @@ class _FileInfo:
 
 class SplitBagWriter:
     """
-    rosbag2 (version 9) writer: ``add_topic`` then ``write``; ``flush`` every second or so to bound what a kill
-    loses. One storage file unless ``split_seconds`` (bag time since the file's first message, rosbag2's
-    ``--max-bag-duration``) or ``split_bytes`` (rosbag2's ``--max-bag-size``) say otherwise, or :meth:`split` is called.
+    Writer of a rosbag2 (version 9) bag, in one or several storage files.
+
+    Call ``add_topic`` then ``write``; ``flush`` every second or so to bound what a kill loses. One storage file
+    unless ``split_seconds`` (bag time since the file's first message, rosbag2's ``--max-bag-duration``) or
+    ``split_bytes`` (rosbag2's ``--max-bag-size``) say otherwise, or :meth:`split` is called.
 
     ``path`` must not exist. Timestamps are the bag (receive) times in ns. Not thread-safe: call from one thread.
     """
@@ -368,8 +374,10 @@ class SplitBagWriter:
     def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Qos] = (), type_hash: str | None = None
                   ) -> None:
         """
-        Register a topic of a ROS 2 message type known to :func:`typestore` with its publishers' offered QoS and
-        its type hash (``RIHS01_...``; default: the hash of the Jazzy definition, which is what rclpy reports).
+        Register a topic of a ROS 2 message type known to :func:`typestore`.
+
+        The topic comes with its publishers' offered QoS and its type hash (``RIHS01_...``; default: the hash of the
+        Jazzy definition, which is what rclpy reports).
         """
         self._check_open()
         if topic in self.topics:
@@ -385,8 +393,10 @@ class SplitBagWriter:
 
     def write(self, topic: str, timestamp: int, data: bytes | memoryview, publish_time: int | None = None) -> None:
         """
-        Write one CDR message at bag time ``timestamp``; ``publish_time`` (the source timestamp; default: the bag
-        time) goes into MCAP's publish time, as rosbag2 stores send_timestamp.
+        Write one CDR message at bag time ``timestamp``.
+
+        ``publish_time`` (the source timestamp; default: the bag time) goes into MCAP's publish time, as rosbag2
+        stores send_timestamp.
         """
         self._check_open()
         entry = self.topics[topic]
@@ -402,8 +412,10 @@ class SplitBagWriter:
 
     def flush(self) -> bool:
         """
-        Make every message written so far durable (MCAP: close the chunk, fsync; sqlite3: commit) and describe it
-        in ``metadata.yaml``. True if there was something to flush.
+        Make every message written so far durable and describe it in ``metadata.yaml``.
+
+        Durable means, for MCAP: close the chunk, fsync; for sqlite3: commit. Return True if there was something to
+        flush.
         """
         self._check_open()
         if self._file is None or not self.unflushed_count:
@@ -474,8 +486,9 @@ class SplitBagWriter:
 
     def metadata(self) -> dict:
         """
-        The ``metadata.yaml`` mapping (rosbag2 Jazzy layout, version 9) of what a kill now would keep: every
-        storage file, with the open one's messages as of the last flush.
+        Return the ``metadata.yaml`` mapping (rosbag2 Jazzy layout, version 9) of what a kill now would keep.
+
+        That is every storage file, with the open one's messages as of the last flush.
         """
         files = [f.durable for f in self.files]
         with_messages = [d for d in files if d[2]]
@@ -506,7 +519,7 @@ class SplitBagWriter:
         }}
 
     def _metadata_text(self) -> str:
-        """The serialized metadata rosbag2 stores inside each storage file (the inner mapping, as YAML)."""
+        """Return the serialized metadata rosbag2 stores inside each storage file (the inner mapping, as YAML)."""
         return dump_yaml(self.metadata()["rosbag2_bagfile_information"])
 
     def _write_metadata(self) -> None:
@@ -595,11 +608,12 @@ class _IntactStorage:
 
 class _McapStorage:
     """
-    An MCAP storage file read with ``mcap``. A complete file goes through its summary (``SeekingReader``: time
-    order, chunk CRCs checked). Anything else (what a killed writer leaves: no summary or footer; a file cut short;
-    an unreadable summary) is read front to back with ``StreamReader`` up to the first record it cannot read: every
-    complete chunk whose CRC holds (a corrupt one is skipped) and every message outside chunks. ``damage`` says what
-    was wrong ("" if nothing).
+    An MCAP storage file read with ``mcap``.
+
+    A complete file goes through its summary (``SeekingReader``: time order, chunk CRCs checked). Anything else (what a
+    killed writer leaves: no summary or footer; a file cut short; an unreadable summary) is read front to back with
+    ``StreamReader`` up to the first record it cannot read: every complete chunk whose CRC holds (a corrupt one is
+    skipped) and every message outside chunks. ``damage`` says what was wrong ("" if nothing).
     """
 
     def __init__(self, path: Path):
@@ -715,8 +729,9 @@ class _McapStorage:
 
 class _RecoveredSqlite(_IntactStorage):
     """
-    A sqlite3 file that a killed writer left with its WAL (or a hot rollback journal) beside it: replayed on a
-    temporary copy (the bag stays as it is), so every committed transaction is read.
+    A sqlite3 file that a killed writer left with its WAL (or a hot rollback journal) beside it.
+
+    It is replayed on a temporary copy (the bag stays as it is), so every committed transaction is read.
     """
 
     def __init__(self, path: Path, sidecars: list[Path]):
@@ -760,7 +775,7 @@ def _open_storage(path: Path, storage: str):
 
 
 def _bag_metadata(path: Path) -> dict:
-    """The parts of ``metadata.yaml`` the reader needs (raises ReaderError for anything it cannot use)."""
+    """Return the parts of ``metadata.yaml`` the reader needs (raises ReaderError for anything it cannot use)."""
     try:
         info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
         version = int(info["version"])
@@ -918,7 +933,7 @@ class BagReader:
         return NO_MESSAGES_START
 
     def find_topic(self, name: str) -> str | None:
-        """The bag's name for ``name`` (exact, or with the leading slash bags use)."""
+        """Return the bag's name for ``name`` (exact, or with the leading slash bags use)."""
         if name in self.topics:
             return name
         full = normalize_topic(name)
@@ -926,8 +941,9 @@ class BagReader:
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
         """
-        Messages of ``topics`` (all when None), file after file, in time order within each file. A file that
-        fails part-way costs what is left of it (one warning); with a compressed bag it is a ConfigError.
+        Yield the messages of ``topics`` (all when None), file after file, in time order within each file.
+
+        A file that fails part-way costs what is left of it (one warning); with a compressed bag it is a ConfigError.
         """
         wanted = None if topics is None else set(topics)
         for source, storage in list(self._storages):

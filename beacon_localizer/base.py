@@ -1,6 +1,8 @@
 """
-The estimator interface: built from a :class:`~beacon_sim.scene.Scene`, maps a batch of RSS vectors to positions
-and a 2x2 covariance per estimate. Estimators register under a method name; :func:`build_estimator` makes one.
+The estimator interface and the registry of estimators by method name.
+
+An estimator, built from a :class:`~beacon_sim.scene.Scene`, maps a batch of RSS vectors to positions and a 2x2
+covariance per estimate. Estimators register under a method name; :func:`build_estimator` makes one.
 
 Readings may be partial: ``estimate(rss, mask)`` takes values (B, K) and a presence mask (B, K) (True = the entry was
 received). Absent entries carry no information (their values are ignored, NaN or not); ``mask=None`` means every
@@ -43,8 +45,9 @@ class Estimator(ABC):
     @abstractmethod
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
         """
-        ``rss`` (B, K) and ``mask`` (B, K) bool (None: all present) -> :class:`Estimate`. Inputs are assumed
-        checked (right length, every present entry finite, at least one present per row), as
+        Map ``rss`` (B, K) and ``mask`` (B, K) bool (None: all present) to an :class:`Estimate`.
+
+        Inputs are assumed checked (right length, every present entry finite, at least one present per row), as
         :class:`beacon_sim.readings.ReadingSchema` leaves them.
         """
 

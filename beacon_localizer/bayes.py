@@ -62,7 +62,7 @@ class LikelihoodTables:
     censored: torch.Tensor  # log-probability of a reading at the floor / clip value
 
     def with_columns(self, columns, other: "LikelihoodTables") -> "LikelihoodTables":
-        """These tables with entries ``columns`` replaced by ``other``'s (P, len(columns))."""
+        """Return these tables with entries ``columns`` replaced by ``other``'s (P, len(columns))."""
         out = []
         for mine, theirs in zip((self.linear, self.log_term, self.constant, self.censored),
                                 (other.linear, other.log_term, other.constant, other.censored)):
@@ -122,8 +122,9 @@ class MeasurementModel:
 
     def subset(self, entries: np.ndarray) -> tuple["MeasurementModel", np.ndarray]:
         """
-        The model of RSS entries ``entries`` alone and the indices of the beacons it needs: the same beacons
-        (log-distance: entry = beacon), or the beacons on those channels (interference).
+        Return the model of RSS entries ``entries`` alone and the indices of the beacons it needs.
+
+        Those are the same beacons (log-distance: entry = beacon), or the beacons on those channels (interference).
         """
         entries = np.asarray(entries, dtype=np.int64)
         b = self.beacons
@@ -176,8 +177,10 @@ class MeasurementModel:
 
 def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:
     """
-    (nx, ny) grid point index of every cell: its own if free, else that of the nearest free cell (a point in
-    free space can lie in a cell whose centre is not free).
+    Return the (nx, ny) grid point index of every cell.
+
+    It is the cell's own if free, else that of the nearest free cell (a point in free space can lie in a cell whose
+    centre is not free).
     """
     from scipy.ndimage import distance_transform_edt
 
@@ -193,6 +196,8 @@ DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` kee
 @register("bayes")
 class GridBayesEstimator(Estimator):
     """
+    Grid posterior with the propagation model's own measurement likelihood (method ``bayes``).
+
     Options: ``grid_step`` (default: 1/100 of the longer side, at most 0.5 m on metre plans), ``box`` (restrict
     the grid; map frame), ``model_error_db`` (log_distance: added to sigma_db in quadrature), ``device`` (torch
     device, default CPU), ``locality`` (``auto``, ``true``, ``false``: tiled tables and a branch and bound over
@@ -251,7 +256,7 @@ class GridBayesEstimator(Estimator):
 
     @property
     def points(self) -> np.ndarray:
-        """The grid points (G, 2) the posterior lives on."""
+        """Return the (G, 2) grid points the posterior lives on."""
         return self.grid.points
 
     def log_likelihood(self, rss, points_index=None, mask=None) -> torch.Tensor:
@@ -266,8 +271,10 @@ class GridBayesEstimator(Estimator):
 
     def log_likelihood_at(self, rss, points: np.ndarray, mask=None) -> torch.Tensor:
         """
-        Log p(rss | v) at arbitrary free-space points (P, 2): (B, P). Path features are computed for them, for
-        the beacons of the present entries only when every row has the same ``mask``.
+        Log p(rss | v) at arbitrary free-space points (P, 2): (B, P).
+
+        Path features are computed for them, for the beacons of the present entries only when every row has the same
+        ``mask``.
         """
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
@@ -276,7 +283,7 @@ class GridBayesEstimator(Estimator):
         return self._exact_at(rss, points, mask)
 
     def _cells_of(self, points: np.ndarray) -> np.ndarray:
-        """The grid index of the cell holding each point: its own where free, else the nearest free cell."""
+        """Return the grid index of the cell holding each point: its own where free, else the nearest free cell."""
         x0, y0 = self.grid.box[:2]
         nx, ny = self.grid.shape
         ix = np.clip(np.floor((points[:, 0] - x0) / self.grid.cell[0]).astype(np.int64), 0, nx - 1)
@@ -310,8 +317,10 @@ class GridBayesEstimator(Estimator):
 
     def posterior_support(self, rss, mask=None) -> tuple[np.ndarray, np.ndarray]:
         """
-        One reading's posterior as (grid point indices (P,), normalised weights (P,)): every point on a dense
-        grid, the unpruned ones on a tiled grid (what a particle filter draws from).
+        Return one reading's posterior as (grid point indices (P,), normalised weights (P,)).
+
+        The points are every point on a dense grid, the unpruned ones on a tiled grid (what a particle filter draws
+        from).
         """
         if self.tiled is not None:
             return self.tiled.posterior_support(*self._tiled_inputs(rss, mask))

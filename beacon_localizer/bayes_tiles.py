@@ -49,8 +49,9 @@ _FEATURE_CHUNK = 4096  # cells whose path features to all beacons are held at on
 @dataclass(frozen=True)
 class _Tile:
     """
-    One tile's tables of its L listed beacons, stacked (3L, C) so that a reading's terms are one product:
-    rows 0..L-1 heard: coefficient of s - f relative to the far value; L..2L-1 heard: the rest; 2L..3L-1 censored:
+    One tile's tables of its L listed beacons, stacked (3L, C) so that a reading's terms are one product.
+
+    Rows 0..L-1 heard: coefficient of s - f relative to the far value; L..2L-1 heard: the rest; 2L..3L-1 censored:
     log Phi((f - mu) / sigma). Every entry of a far pair is 0.
     """
 
@@ -112,8 +113,10 @@ class TiledLikelihood:
 
     def _add_tile(self, cells: np.ndarray, tables, mu: torch.Tensor, k: int):
         """
-        Keep the tables of one tile's near pairs (``tables`` and ``mu`` (C, K) of its cells ``cells``); return
-        its bound rows (lo, hi, any_far, cens_ub), each (K,): see the module docstring.
+        Keep the tables of one tile's near pairs and return its bound rows.
+
+        The inputs are ``tables`` and ``mu`` (C, K) of its cells ``cells``; the bound rows are (lo, hi, any_far,
+        cens_ub), each (K,): see the module docstring.
         """
         near = mu >= self.mu_far
         listed = torch.nonzero(near.any(0)).reshape(-1)
@@ -158,7 +161,9 @@ class TiledLikelihood:
     # ---- per reading ---------------------------------------------------------------------------------------------
     def split(self, s: torch.Tensor, present: torch.Tensor | None):
         """
-        The readings with absent entries zeroed, heard and censored indicators (B, K) as float64, the stacked
+        Prepare a batch of readings for the tile products.
+
+        Return the readings with absent entries zeroed, heard and censored indicators (B, K) as float64, the stacked
         reading features [(s - f) heard, heard, censored] (B, 3K) and each row's far constant: the sum over its heard
         entries of log N(s_k; mu_far, sigma).
         """
@@ -217,7 +222,7 @@ class TiledLikelihood:
             yield t, rows, self.tile_log_likelihood(t, stacked, rows)
 
     def moments(self, s: torch.Tensor, present: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Posterior mean (B, 2) and second moments (B, 3: xx, xy, yy) over the grid, by branch and bound."""
+        """Return the posterior mean (B, 2) and second moments xx, xy, yy (B, 3) over the grid, by branch and bound."""
         b = len(s)
         # Per (reading, tile): the tile's largest log-likelihood m and its sums relative to it; then each reading's
         # sums rescaled to its overall largest (a log-sum-exp across tiles, safe however loose the bounds are).

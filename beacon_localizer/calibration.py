@@ -48,9 +48,10 @@ MAX_GP_POINTS = 4000  # surveyed points the residual GP handles exactly (K is po
 @dataclass(frozen=True)
 class SurveyObservations:
     """
-    Survey readings in layout order: points (N, 2), heights (N,) (NaN: unknown), and per observation its point,
-    beacon (layout index), value (dBm) and weight. ``unheard`` (N, K): the weight of readings that never came
-    (None: the survey does not say).
+    Survey readings in layout order, as survey points and per-observation arrays.
+
+    Points (N, 2), heights (N,) (NaN: unknown), and per observation its point, beacon (layout index), value (dBm)
+    and weight. ``unheard`` (N, K): the weight of readings that never came (None: the survey does not say).
     """
 
     points: np.ndarray
@@ -64,7 +65,7 @@ class SurveyObservations:
     source: str = ""
 
     def in_plan_frame(self, plan: FloorPlan | None) -> "SurveyObservations":
-        """The observations with their points moved from the map frame into ``plan``'s (None: unchanged)."""
+        """Return the observations with their points moved from the map frame into ``plan``'s (None: unchanged)."""
         return replace(self, points=plan.from_map(self.points)) if plan is not None and any(plan.origin) else self
 
     def point_means(self) -> tuple[np.ndarray, np.ndarray]:
@@ -82,9 +83,11 @@ class SurveyObservations:
 def load_survey_observations(path: str | Path, layout: Layout, plan: FloorPlan | None = None
                              ) -> SurveyObservations:
     """
-    A histogram survey (``format: beacon_localization/survey_histogram``, YAML or NPZ) or a fingerprint survey
-    (the knn survey file: one reading per point and beacon, NaN for unheard) as observations. The file's points are
-    in the map frame; with ``plan`` they are returned in its frame.
+    Load a histogram survey or a fingerprint survey as observations.
+
+    The file is a histogram survey (``format: beacon_localization/survey_histogram``, YAML or NPZ) or a fingerprint
+    survey (the knn survey file: one reading per point and beacon, NaN for unheard). The file's points are in the
+    map frame; with ``plan`` they are returned in its frame.
     """
     path = Path(path)
     src = str(path)
@@ -99,7 +102,7 @@ def load_survey_observations(path: str | Path, layout: Layout, plan: FloorPlan |
 
 
 def _beacon_columns(f: Fields, layout: Layout, count: int) -> np.ndarray:
-    """The layout index of each survey column (-1: a beacon the layout does not have)."""
+    """Return the layout index of each survey column (-1: a beacon the layout does not have)."""
     if not f.has("beacons"):
         if count != layout.count:
             raise f.error(None, f"{count} readings per point but the layout has {layout.count} beacons; name the "
@@ -160,11 +163,13 @@ def bag_observations(bag_path: str | Path, layout: Layout, plan: FloorPlan | Non
                      truth_topic: str = "ground_truth", max_gap_s: float = 1.0,
                      cell: float = BAG_CELL) -> SurveyObservations:
     """
-    Read of a recording with ground truth: each reading at the truth interpolated at its stamp (readings
-    farther than ``max_gap_s`` from a truth pose are left out). Readings are pooled into survey points by ``cell``
-    (floor units): a point is the mean true position of the readings in one cell, so an hour of walking gives a
-    survey of the cells visited, not one point per reading (the residual GP's cost grows with points cubed). The
-    bag's poses are in the map frame; with ``plan`` the points are returned in its frame.
+    Read survey observations from a recording with ground truth.
+
+    Each reading is placed at the truth interpolated at its stamp (readings farther than ``max_gap_s`` from a truth pose
+    are left out). Readings are pooled into survey points by ``cell`` (floor units): a point is the mean true position
+    of the readings in one cell, so an hour of walking gives a survey of the cells visited, not one point per reading
+    (the residual GP's cost grows with points cubed). The bag's poses are in the map frame; with ``plan`` the points are
+    returned in its frame.
     """
     from .bagio import open_bag
     from .replay import read_recording
@@ -206,8 +211,9 @@ def bag_observations(bag_path: str | Path, layout: Layout, plan: FloorPlan | Non
 @dataclass(frozen=True)
 class CalibrationConfig:
     """
-    What to fit and how. ``map_step`` is the residual grid's cell (floor units); ``residual_maps`` False fits the
-    parametric model only.
+    What to fit and how.
+
+    ``map_step`` is the residual grid's cell (floor units); ``residual_maps`` False fits the parametric model only.
     """
 
     per_beacon_eta: bool = False
@@ -421,10 +427,12 @@ def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def _fit_kernel(points: np.ndarray, resid: np.ndarray) -> tuple[np.ndarray, float, float]:
     """
-    (signal s_b per beacon, length l, noise n) of the squared-exponential GP maximising the summed log marginal
-    likelihood over the beacons' residuals (each beacon's own surveyed points). One length and one noise for all
-    (they describe the building and the receiver), a signal amplitude per beacon (one beacon can be far off the
-    textbook model where another is not). l is kept within [0.5, 20] floor units.
+    Fit the squared-exponential GP kernel of the beacons' residuals.
+
+    Return (signal s_b per beacon, length l, noise n) of the squared-exponential GP maximising the summed log
+    marginal likelihood over the beacons' residuals (each beacon's own surveyed points). One length and one noise
+    for all (they describe the building and the receiver), a signal amplitude per beacon (one beacon can be far off
+    the textbook model where another is not). l is kept within [0.5, 20] floor units.
     """
     x = torch.as_tensor(points, dtype=torch.float64)
     d2 = _sq_dist(x, x)
@@ -505,7 +513,7 @@ def save_calibration(calibration: Calibration, out: Path) -> dict:
 
 def histogram_survey_dict(points: np.ndarray, beacons: list[str], bins: np.ndarray, histograms: np.ndarray,
                           heights: np.ndarray | None = None, metadata: dict | None = None) -> dict:
-    """A histogram survey as a mapping (YAML) for :func:`load_survey_observations`."""
+    """Return a histogram survey as a mapping (YAML) for :func:`load_survey_observations`."""
     pts = np.asarray(points, float)
     if heights is not None:
         pts = np.concatenate([pts, np.asarray(heights, float)[:, None]], 1)

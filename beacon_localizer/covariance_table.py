@@ -52,8 +52,9 @@ class CovarianceTable:
 
     def covariance(self, positions: np.ndarray, present_fraction: np.ndarray | None = None) -> np.ndarray:
         """
-        (B, 2, 2) covariance for predictions at ``positions`` from readings with ``present_fraction`` (B,) of
-        their entries (None: full readings).
+        Return the (B, 2, 2) covariance for predictions at ``positions``.
+
+        The predictions come from readings with ``present_fraction`` (B,) of their entries (None: full readings).
         """
         ix, iy = self.cells(positions)
         out = self.table[ix, iy].copy()
@@ -84,7 +85,7 @@ class CovarianceTable:
                    None if scales is None else np.asarray(scales, dtype=float))
 
     def level_factor(self, truth: np.ndarray, predicted: np.ndarray, level_quantile: float = 0.95) -> float:
-        """The factor that makes this table's ``level_quantile`` ellipses hold that share of the residuals."""
+        """Return the factor that makes this table's ``level_quantile`` ellipses hold that share of the residuals."""
         r = np.asarray(truth, float).reshape(-1, 2) - np.asarray(predicted, float).reshape(-1, 2)
         d2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(self.covariance(predicted)), r)
         return max(float(np.quantile(d2, level_quantile) / CHI2_2DOF_95), 1e-12) if len(d2) else 1.0

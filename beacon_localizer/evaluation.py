@@ -56,7 +56,7 @@ METHOD_OPTIONS: dict[str, dict[str, str]] = {
 
 def estimator_options(method: str, *, strict: bool = False, **given) -> dict:
     """
-    Constructor keyword arguments of ``method`` from the shared options in ``given``.
+    Return the constructor keyword arguments of ``method`` from the shared options in ``given``.
 
     Options given as None are left to the estimator's default. With ``strict``, an option the method does not take
     raises ConfigError naming it (the CLI: a flag that would silently do nothing); otherwise it is ignored (the node,
@@ -78,7 +78,7 @@ def estimator_options(method: str, *, strict: bool = False, **given) -> dict:
 
 
 def check_method_options(methods: Sequence[str], given: dict) -> None:
-    """An option no chosen method takes is a flag that would silently do nothing: say so."""
+    """Reject an option that no chosen method takes: it is a flag that would silently do nothing."""
     for name, value in given.items():
         if value is not None and not any(name in METHOD_OPTIONS.get(m, {}) for m in methods):
             users = sorted(m for m, t in METHOD_OPTIONS.items() if name in t)
@@ -135,7 +135,7 @@ class Evaluation:
         return 1e3 * self.estimate_seconds / self.count if self.count else float("nan")
 
     def to_dict(self) -> dict:
-        """The ``beacon evaluate --json`` object (threshold keys written with ``%g``)."""
+        """Return the ``beacon evaluate --json`` object (threshold keys written with ``%g``)."""
         summary = summarize_errors(self.errors.reshape(-1), self.thresholds)
         return {"method": self.method, "rmse": self.rmse, "worst_rmse": self.worst_rmse,
                 "failure_rate": {f"{t:g}": v for t, v in summary.failure_rate.items()},
@@ -159,10 +159,12 @@ def evaluate(scene: Scene, estimator: Estimator, locations: int | np.ndarray = D
              samples: int = DEFAULT_SAMPLES, seed: int = 0, thresholds: Sequence[float] = DEFAULT_THRESHOLDS, *,
              progress: Progress | None = None, missing: float = 0.0, dead: Sequence[int] = ()) -> Evaluation:
     """
-    Run ``estimator`` on ``samples`` seeded noisy readings of ``scene`` at each of ``locations`` (a count, drawn
-    with :func:`test_locations`, or an (N, 2) array), each entry lost with probability ``missing``, the beacons
-    ``dead`` (layout indices) silent. ``progress(fraction, message)`` is called per chunk; when
-    ``progress.cancelled()`` turns true the run stops and returns what it has (``complete=False``).
+    Run ``estimator`` on ``samples`` seeded noisy readings of ``scene`` at each of ``locations``.
+
+    ``locations`` is a count (drawn with :func:`test_locations`) or an (N, 2) array; each entry is lost with
+    probability ``missing``, the beacons ``dead`` (layout indices) are silent. ``progress(fraction, message)`` is
+    called per chunk; when ``progress.cancelled()`` turns true the run stops and returns what it has
+    (``complete=False``).
     """
     progress = progress or NullProgress()
     if scene.layout is None:
@@ -284,8 +286,10 @@ class FailureEvaluation:
 
 def failure_sets(count: int, k: int, max_sets: int, seed: int) -> tuple[list[tuple[int, ...]], bool]:
     """
-    Every k-subset of ``count`` beacons when there are at most ``max_sets``, else ``max_sets`` distinct ones drawn
-    with a seeded generator: (sets, exhaustive).
+    Return the sets of k failed beacons to evaluate: (sets, exhaustive).
+
+    The sets are every k-subset of ``count`` beacons when there are at most ``max_sets``, else ``max_sets`` distinct
+    ones drawn with a seeded generator.
     """
     if not 1 <= k < count:
         raise ConfigError("--dead", None, f"must be between 1 and {count - 1} for {count} beacons, got {k}")

@@ -43,7 +43,7 @@ _CHUNK_WORDS = 1 << 22  # uint64 words materialised at once while matching
 
 
 def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The n(n-1)/2 pairs (i, j), i < j, in the bit order of the codes."""
+    """Return the n(n-1)/2 pairs (i, j), i < j, in the bit order of the codes."""
     return _pairs(n)[:2]
 
 
@@ -111,8 +111,10 @@ def _kendall_words_first(codes_t: np.ndarray, order: np.ndarray, known: np.ndarr
 
 def ranking_values(model: PropagationModel, features: PathFeatures, beacons: BeaconTensors) -> np.ndarray:
     """
-    The values whose order defines a face, (P, K): mean dB per beacon (log_distance, before the sensitivity floor)
-    or mean power per channel (interference, before clipping).
+    Return the values whose order defines a face, (P, K).
+
+    They are the mean dB per beacon (log_distance, before the sensitivity floor) or the mean power per channel
+    (interference, before clipping).
     """
     if model.kind == "log_distance":
         return model.mean_db(features, beacons).numpy()
@@ -122,8 +124,10 @@ def ranking_values(model: PropagationModel, features: PathFeatures, beacons: Bea
 @dataclass(frozen=True, eq=False)
 class FaceMap:
     """
-    Faces of one layout on one grid. Faces are numbered by decreasing area (ties: first cell in grid order), so
-    the first of several equally near faces in :meth:`match` is the largest.
+    Faces of one layout on one grid.
+
+    Faces are numbered by decreasing area (ties: first cell in grid order), so the first of several equally near
+    faces in :meth:`match` is the largest.
     """
 
     grid: PositionGrid
@@ -168,8 +172,10 @@ class FaceMap:
 
     def match(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
-        Nearest face to each observation (B, K) in Kendall-tau distance: (face (B,), distance (B,)). A map of a
-        subset (:meth:`subset`) compares the pairs of its present items only (the other values are ignored).
+        Return the nearest face to each observation (B, K) in Kendall-tau distance: (face (B,), distance (B,)).
+
+        A map of a subset (:meth:`subset`) compares the pairs of its present items only (the other values are
+        ignored).
         """
         order, known = encode_ranking(values)
         if self.pair_mask is not None:
@@ -188,8 +194,10 @@ class FaceMap:
 
     def match_partial(self, values: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
-        The answer of ``self.subset(present_b).match(values_b)`` for every row b (its own pattern), without
-        building the subset maps: (centroid (B, 2), covariance (B, 2, 2)) of the matched subset face.
+        Match every row against the subset map of its own pattern, without building the subset maps.
+
+        Return the answer of ``self.subset(present_b).match(values_b)`` for every row b (its own pattern):
+        (centroid (B, 2), covariance (B, 2, 2)) of the matched subset face.
 
         The nearest subset face's members are exactly the full faces at the smallest masked Kendall distance; of
         those, faces joined by an adjacency whose codes agree on the present pairs form the subset faces, and the
@@ -234,9 +242,11 @@ class FaceMap:
 
     def subset(self, present: np.ndarray) -> "FaceMap":
         """
-        The face map of the present items alone (``present`` (K,) bool): faces are the connected unions of this
-        map's faces whose rankings agree on every pair of present items, numbered by decreasing area again; their
-        centroids and covariances are those of a uniform position over the union.
+        Return the face map of the present items alone (``present`` (K,) bool).
+
+        Its faces are the connected unions of this map's faces whose rankings agree on every pair of present items,
+        numbered by decreasing area again; their centroids and covariances are those of a uniform position over the
+        union.
         """
         present = np.asarray(present, dtype=bool).reshape(self.items)
         if present.all():
@@ -328,8 +338,10 @@ class FaceMapBuilder:
 
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
-    Connect components of n nodes joined by edges (a, b): each node labelled by its component's smallest node
-    (label propagation with pointer jumping: a few rounds for the handful of faces a partial match ties).
+    Label the connected components of n nodes joined by edges (a, b).
+
+    Each node is labelled by its component's smallest node (label propagation with pointer jumping: a few rounds for
+    the handful of faces a partial match ties).
     """
     label = np.arange(n)
     if not len(a):
@@ -387,5 +399,5 @@ def faces_from_values(grid: PositionGrid, pairs: np.ndarray, values: np.ndarray)
 
 def build_face_map(plan: FloorPlan, model: PropagationModel, beacons: BeaconTensors, resolution: float,
                    box: Box | None = None) -> FaceMap:
-    """The face map of ``beacons`` on a grid of cell size ``resolution`` over ``box`` (ZOOM) or the whole floor."""
+    """Make the face map of ``beacons`` on a grid of cell size ``resolution`` over ``box`` (ZOOM) or the whole floor."""
     return FaceMapBuilder(plan, model, resolution, box).build(beacons)

@@ -31,15 +31,17 @@ MAX_METRIC_CELL = 0.5  # metres: the coarsest default cell of a metre plan (a 24
 
 def physical_step(plan: FloorPlan) -> float:
     """
-    The default cell of grids that scale with locality: :func:`default_step`, at most ``MAX_METRIC_CELL`` on a
-    metre plan (so accuracy does not fall apart with the building's size).
+    Return the default cell of grids that scale with locality.
+
+    That is :func:`default_step`, at most ``MAX_METRIC_CELL`` on a metre plan (so accuracy does not fall apart with
+    the building's size).
     """
     step = default_step(plan)
     return min(step, MAX_METRIC_CELL) if plan.units == "m" else step
 
 
 def check_positive(name: str, value, *, integer: bool = False, allow_zero: bool = False):
-    """An estimator option that must be a positive (or non-negative) finite number; ConfigError otherwise."""
+    """Check an estimator option that must be a positive (or non-negative) finite number; ConfigError otherwise."""
     ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
     if ok and integer:
         ok = float(value) == int(value)
@@ -54,7 +56,7 @@ def check_positive(name: str, value, *, integer: bool = False, allow_zero: bool 
 
 
 def check_device(value) -> "torch.device":
-    """A torch device option (``cpu``, ``cuda``, ``cuda:1``, a torch.device); ConfigError if torch rejects it."""
+    """Check a torch device option (``cpu``, ``cuda``, ``cuda:1``, a torch.device); ConfigError if torch rejects it."""
     import torch
     try:
         return torch.device(value)
@@ -83,8 +85,10 @@ def check_box(plan: FloorPlan, box, name: str = "box") -> Box | None:
 
 def box_from_map(plan: FloorPlan, box, name: str = "box") -> Box | None:
     """
-    A box a user gave ([xmin, ymin, xmax, ymax] in the map frame, or None) checked and moved into the plan frame:
-    (xmin, ymin, xmax, ymax) - (ox, oy, ox, oy). Boxes the code makes itself are plan-frame already: check_box.
+    Check a box a user gave and move it into the plan frame.
+
+    The box is [xmin, ymin, xmax, ymax] in the map frame, or None; moved, it is (xmin, ymin, xmax, ymax) -
+    (ox, oy, ox, oy). Boxes the code makes itself are plan-frame already: check_box.
     """
     if box is None or not any(plan.origin):
         return check_box(plan, box, name)
@@ -177,7 +181,7 @@ def nearest_psd(matrix: np.ndarray) -> np.ndarray:
 def calibration_covariance(estimate, scene, samples: int, seed: int, box: Box | None = None, *,
                            present: int | None = None) -> np.ndarray:
     """
-    The covariance an estimator misses on its model's own noise: psd(mean(e e^T) - mean(Sigma_reported)).
+    Return the covariance an estimator misses on its model's own noise: psd(mean(e e^T) - mean(Sigma_reported)).
 
     ``samples`` positions uniform over the free space (inside ``box``), one seeded noisy reading each, are run
     through ``estimate`` (RSS (B, K), mask (B, K) or None -> Estimate); e = true - estimated position. With

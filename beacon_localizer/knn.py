@@ -68,11 +68,11 @@ class Survey:
     beacons: tuple[str, ...] | None = None  # the beacon id of each rss column (None: layout order)
 
     def in_plan_frame(self, plan) -> "Survey":
-        """The survey with its points moved from the map frame (as files give them) into ``plan``'s frame."""
+        """Return the survey with its points moved from the map frame (as files give them) into ``plan``'s frame."""
         return replace(self, points=plan.from_map(self.points)) if any(plan.origin) else self
 
     def in_layout_order(self, beacon_ids: tuple[str, ...]) -> "Survey":
-        """The fingerprints with their columns in layout order (named columns only; every layout beacon needed)."""
+        """Return the fingerprints with columns in layout order (named columns only; every layout beacon needed)."""
         if self.beacons is None or self.rss is None or tuple(self.beacons) == tuple(beacon_ids):
             return self
         index = {b: i for i, b in enumerate(self.beacons)}
@@ -132,8 +132,10 @@ def survey_from_dict(data: object, source: str) -> Survey:
 @dataclass(frozen=True)
 class HistogramSurvey:
     """
-    A histogram survey (``format: beacon_localization/survey_histogram``): at each surveyed point, for each beacon
-    column, the shares of the scans whose reading fell in each RSS bin. Shares sum to at most 1 per point and beacon:
+    A histogram survey (``format: beacon_localization/survey_histogram``).
+
+    At each surveyed point, for each beacon column, the shares of the scans whose reading fell in each RSS bin.
+    Shares sum to at most 1 per point and beacon:
     the rest of the scans did not hear that beacon. ``counts`` is how many scans the shares stand for (1 if not
     given). The one reader of the format (knn takes the means, calibration the full histograms).
     """
@@ -148,8 +150,9 @@ class HistogramSurvey:
 
     def means(self) -> np.ndarray:
         """
-        (N, K): the mean reading of each point and beacon over the scans that heard it; the lowest bin where
-        none did (as weak as the survey could see).
+        Return the mean reading of each point and beacon over the scans that heard it, (N, K).
+
+        Where none did, it is the lowest bin (as weak as the survey could see).
         """
         total = self.shares.sum(-1)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -158,7 +161,7 @@ class HistogramSurvey:
 
 
 def survey_points(f: Fields, source: str) -> tuple[np.ndarray, np.ndarray]:
-    """A survey's ``points`` as (N, 2) positions and (N,) receiver heights (NaN where a point gives only x, y)."""
+    """Read a survey's ``points`` as (N, 2) positions and (N,) receiver heights (NaN where a point gives only x, y)."""
     raw = f.raw("points")
     if not isinstance(raw, list) or not raw:
         raise f.error("points", "expected a non-empty list of [x, y] or [x, y, z]")
@@ -241,6 +244,8 @@ def fingerprint_features(scene: Scene, rss: np.ndarray) -> np.ndarray:
 @register("knn")
 class FingerprintEstimator(Estimator):
     """
+    Fingerprint k-nearest-neighbours over a survey database (method ``knn``).
+
     Options: ``k`` (neighbours), ``survey`` (file; default: a model-generated grid), ``survey_step`` (grid
     spacing, default 1/100 of the longer side), ``samples_per_point`` (0 = the mean reading, else that many seeded
     noisy readings per point, also for survey files without readings), ``weighted`` (inverse-distance weights),
@@ -283,7 +288,7 @@ class FingerprintEstimator(Estimator):
 
     @property
     def calibration(self) -> np.ndarray:
-        """The calibrated term of full readings."""
+        """Return the calibrated term of full readings."""
         return self.calibrations.full
 
     def _generate(self, db: Survey, samples: int, seed: int) -> Survey:
@@ -296,8 +301,9 @@ class FingerprintEstimator(Estimator):
 
     def neighbours(self, rss: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """
-        Feature distances (over the present entries, normalised by their count) and survey indices of the k
-        nearest fingerprints, each (B, k).
+        Return the feature distances and survey indices of the k nearest fingerprints, each (B, k).
+
+        The distances run over the present entries, normalised by their count.
         """
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
@@ -319,7 +325,7 @@ class FingerprintEstimator(Estimator):
         return dist, idx
 
     def _subset_tree(self, pattern: np.ndarray) -> cKDTree | None:
-        """The tree over the dimensions ``pattern`` once that subset has come SUBSET_REPEATS times, else None."""
+        """Return the tree over the dimensions ``pattern`` once that subset has come SUBSET_REPEATS times, else None."""
         key = pattern.tobytes()
         tree = self._trees.get(key)
         if tree is not None:

@@ -203,6 +203,8 @@ class LocalizerNode(Node):
 
     def on_layout(self, msg: String) -> None:
         """
+        Check a layout message's size and hand it to the builder thread.
+
         Executor thread: only the size check; parsing and validation run on the builder thread (a big layout
         must not stall the readings), the newest text replacing one not yet started.
         """
@@ -269,8 +271,9 @@ class LocalizerNode(Node):
     # ---- building (builder thread) ----
     def _current_scene(self) -> Scene:
         """
-        The scene of the newest layout: being built, else serving, else the base (no layout yet). A layout
-        message not parsed yet does not count (its scene is not known).
+        Return the scene of the newest layout: being built, else serving, else the base (no layout yet).
+
+        A layout message not parsed yet does not count (its scene is not known).
         """
         with self._build_cond:
             wanted = [w for w in (self._request, self._building) if w is not None and isinstance(w[0], Scene)]
@@ -356,7 +359,11 @@ class LocalizerNode(Node):
                 self.warn("estimate", f"estimation failed on a batch of {len(readings)}: {exc}")
 
     def _fits(self, schema: ReadingSchema | None, names, values) -> bool:
-        """The message has usable entries under ``schema`` (UNPARSED: a layout being parsed, which may fit)."""
+        """
+        Check whether the message has usable entries under ``schema``.
+
+        UNPARSED: a layout being parsed, which may fit.
+        """
         if schema is None:
             return False
         if schema is UNPARSED:
@@ -410,7 +417,7 @@ class LocalizerNode(Node):
 
     # ---- diagnostics (executor thread) ----
     def publish_diagnostics(self, final: bool = False) -> None:
-        """The periodic status; ``final``: the last one, at a stop ("stopped ...")."""
+        """Publish the periodic status; ``final``: the last one, at a stop ("stopped ...")."""
         w = self.stats.take_window()
         s = self.stats
         active = self.active

@@ -58,6 +58,8 @@ STRIPE_CELLS = 8192  # grid cells whose path features are held at once while bui
 @register("lse")
 class LeastSquaresEstimator(Estimator):
     """
+    Least-squares multilateration estimator (``lse``; see the module docstring).
+
     Options: ``grid_step`` (default 1/100 of the longer side, at most 0.5 m on metre plans), ``refine``
     (Gauss-Newton below the grid step), ``iterations``, ``starts`` (best cells refined), ``walls`` (wall-aware
     apparent distances), ``block`` (cells per side of a fine branch-and-bound block; coarse blocks are 4x that),
@@ -129,6 +131,8 @@ class LeastSquaresEstimator(Estimator):
 
     def _neighbours(self, rows: slice = slice(None), index: np.ndarray | None = None) -> np.ndarray:
         """
+        Return the free 8-neighbours of grid points ``rows`` on the same side of every wall.
+
         (n, 8): the 8-neighbours of grid points ``rows`` that are free and on the same side of every wall (-1: none
         there). ``index``: the grid's dense point index, padded by one cell (built here if not given).
         """
@@ -145,8 +149,10 @@ class LeastSquaresEstimator(Estimator):
 
     def _build_blocks(self, block: int) -> None:
         """
-        The block tables of :class:`_BlockRanges`, built in stripes of grid columns (each with a one-column halo,
-        which the neighbourhood ranges of its edge cells read): the memory of one stripe's features at a time.
+        Build the block tables of :class:`_BlockRanges`, in stripes of grid columns.
+
+        Each stripe has a one-column halo, which the neighbourhood ranges of its edge cells read; the memory holds
+        one stripe's features at a time.
         """
         grid, scene = self.grid, self.scene
         nx, ny = grid.shape
@@ -238,7 +244,7 @@ class LeastSquaresEstimator(Estimator):
 
     def best_cells(self, rss: np.ndarray, k: int, mask: np.ndarray | None = None) -> np.ndarray:
         """
-        The k cells of lowest S for each reading, (B, k) (in no particular order).
+        Return the k cells of lowest S for each reading, (B, k) (in no particular order).
 
         Open floors: S everywhere by one matrix product. With walls: best-first branch and bound over a two-level
         tree of cell blocks, whose interval [min f_lo r, max f_hi r] over the block bounds S of every cell in it
@@ -318,8 +324,9 @@ class LeastSquaresEstimator(Estimator):
 
     def _terms(self, x, d, floored, lo, hi, weight=None):
         """
-        Residuals e_i (B, L), their Jacobian d e_i / dx (B, L, 2) and S (B,) at x with factor ranges lo, hi
-        (absent readings, ``weight`` 0, give no residual).
+        Return the residuals e_i (B, L), their Jacobian d e_i / dx (B, L, 2) and S (B,) at x.
+
+        The factor ranges are lo, hi; absent readings (``weight`` 0) give no residual.
         """
         v = x[:, None, :] - self.beacon_xy[None]
         dist = self._slant_distance(x)
@@ -338,10 +345,11 @@ def _normal_equations(e: np.ndarray, jac: np.ndarray) -> tuple[np.ndarray, np.nd
 
 class _Blocks:
     """
-    A two-level tree of square cell blocks (``block`` and 4 * ``block`` cells a side) with per-beacon bounds
-    [min f_lo r, max f_hi r] on the apparent distance over each block, for a best-first branch and bound.
-    ``cells[j]``: the grid points of fine block j (in key order), ``fine_lo`` / ``fine_hi`` (fine blocks, L) its
-    bounds, ``ranges(j)``: its cells' [f_lo r, f_hi r], (n_j, L) each.
+    A two-level tree of square cell blocks for a best-first branch and bound.
+
+    The blocks have ``block`` and 4 * ``block`` cells a side, with per-beacon bounds [min f_lo r, max f_hi r] on
+    the apparent distance over each block. ``cells[j]``: the grid points of fine block j (in key order),
+    ``fine_lo`` / ``fine_hi`` (fine blocks, L) its bounds, ``ranges(j)``: its cells' [f_lo r, f_hi r], (n_j, L) each.
     """
 
     def __init__(self, grid, block: int, cells: list[np.ndarray], fine_lo: np.ndarray, fine_hi: np.ndarray, ranges):
@@ -355,7 +363,7 @@ class _Blocks:
 
     @classmethod
     def of_cells(cls, grid, block: int, range_lo: np.ndarray, range_hi: np.ndarray) -> "_Blocks":
-        """The tree over dense (G, L) range tables."""
+        """Build the tree over dense (G, L) range tables."""
         ix, iy = grid.cell_index[:, 0], grid.cell_index[:, 1]
         cells, fine = _group((ix // block) * (-(-grid.shape[1] // block)) + iy // block)
         fine_lo = np.minimum.reduceat(range_lo[fine[0]], fine[1], axis=0)  # (fine blocks, L)
@@ -413,9 +421,10 @@ def _interval_residual(lo, hi, d, floored):
 def _neighbourhood_range(factor: np.ndarray, neighbours: np.ndarray, rows: slice = slice(None)
                          ) -> tuple[np.ndarray, np.ndarray]:
     """
-    Min and max of each cell's per-beacon factor over itself and its 8 neighbours on the same side of every wall,
-    for the cells ``rows`` of ``factor`` (P, L); ``neighbours`` (rows, 8): their neighbours' rows of ``factor``
-    (-1: none).
+    Return the min and max of each cell's per-beacon factor over its neighbourhood.
+
+    The neighbourhood is the cell itself and its 8 neighbours on the same side of every wall, for the cells ``rows``
+    of ``factor`` (P, L); ``neighbours`` (rows, 8): their neighbours' rows of ``factor`` (-1: none).
 
     A neighbour across a wall is left out: it sees (nearly) every beacon through one wall more or less, and would
     make the interval tolerate anything along walls.
@@ -433,6 +442,8 @@ def _neighbourhood_range(factor: np.ndarray, neighbours: np.ndarray, rows: slice
 
 class _BlockRanges:
     """
+    Range tables kept per fine block for the beacons below the cap.
+
     Per fine block: its cells and, for the beacons below the cap anywhere in it, their capped [f_lo r, f_hi r]
     (n_j, L_j); every other pair's range is the cap.
     """
@@ -479,7 +490,7 @@ class _BlockRanges:
         return lo, hi
 
     def rows(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The ranges of arbitrary grid points, (n, L) each."""
+        """Return the ranges of arbitrary grid points, (n, L) each."""
         lo, hi = np.tile(self.cap, (len(cells), 1)), np.tile(self.cap, (len(cells), 1))
         for i, c in enumerate(np.asarray(cells).tolist()):
             j, slot = self.block_of[c], self.slot_of[c]

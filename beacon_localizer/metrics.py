@@ -1,6 +1,8 @@
 """
-Localization error metrics (ROS-free): position errors, their summary statistics, covariance calibration and
-the pairing of recorded poses with the ground truth of the measurement they came from.
+Localization error metrics (ROS-free).
+
+Position errors, their summary statistics, covariance calibration and the pairing of recorded poses with the
+ground truth of the measurement they came from.
 
 Every function takes plain numpy arrays; :func:`evaluate_localizer` is what ``beacon bag-eval`` reports per pose
 topic. Distances are in the units of the positions (metres for metric plans, map units otherwise).
@@ -69,8 +71,10 @@ def ellipse_coverage(estimated: np.ndarray, covariance: np.ndarray, truth: np.nd
 
 def chi2_2_ppf(level: float) -> float:
     """
-    Quantile of the chi-square distribution with 2 degrees of freedom: an exponential of mean 2, so
-    ``ppf(p) = -2 ln(1 - p)`` (5.991 for p = 0.95); closed form instead of scipy.stats (0.7 s to import).
+    Return the quantile of the chi-square distribution with 2 degrees of freedom.
+
+    It is an exponential of mean 2, so ``ppf(p) = -2 ln(1 - p)`` (5.991 for p = 0.95); closed form instead of
+    scipy.stats (0.7 s to import).
     """
     return float(-2.0 * np.log1p(-level))
 
@@ -105,8 +109,9 @@ def summarize_errors(errors: np.ndarray, thresholds: Sequence[float] = DEFAULT_T
 @dataclass(frozen=True)
 class StampedPoses:
     """
-    Poses of one localizer topic as recorded: measurement stamps (ns), positions, x/y covariances and the bag
-    receive time (ns) of each pose.
+    Poses of one localizer topic as recorded.
+
+    Measurement stamps (ns), positions, x/y covariances and the bag receive time (ns) of each pose.
     """
 
     stamp: np.ndarray  # (N,) int64
@@ -125,7 +130,7 @@ class LocalizerReport:
     unmatched: int  # poses whose stamp has no ground truth (not counted in the errors)
 
     def to_dict(self) -> dict:
-        """The ``bag-eval --json`` entry of one topic (threshold keys written with ``%g``)."""
+        """Return the ``bag-eval --json`` entry of one topic (threshold keys written with ``%g``)."""
         e = self.errors
         latency = None if self.latency_median_ms is None else {"median": self.latency_median_ms,
                                                                "p95": self.latency_p95_ms}
@@ -184,8 +189,10 @@ def evaluate_localizer(poses: StampedPoses, truth_stamp: np.ndarray, truth_posit
 
 def pair_by_stamp(pose_stamp: np.ndarray, truth_stamp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
-    (pose rows, truth rows) of the poses whose stamp has a ground truth: the last pose of a repeated stamp (it
-    has heard the whole burst), the first truth; in the order of the poses' stamps' first appearance.
+    Pair the poses with the ground truth of their stamps.
+
+    Returns (pose rows, truth rows) of the poses whose stamp has a ground truth: the last pose of a repeated stamp
+    (it has heard the whole burst), the first truth; in the order of the poses' stamps' first appearance.
     """
     truth_index = _first_index(np.asarray(truth_stamp))
     pairs = [(i, truth_index[s]) for s, i in _last_index(np.asarray(pose_stamp)).items() if s in truth_index]
@@ -194,7 +201,7 @@ def pair_by_stamp(pose_stamp: np.ndarray, truth_stamp: np.ndarray) -> tuple[np.n
 
 
 def format_table(reports: dict[str, LocalizerReport], thresholds) -> str:
-    """The per-topic table of ``beacon bag-eval`` and the demo report: one row per pose topic."""
+    """Return the per-topic table of ``beacon bag-eval`` and the demo report: one row per pose topic."""
     def num(v, digits=3):
         return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
 

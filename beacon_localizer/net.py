@@ -50,7 +50,7 @@ class NetEstimator(Estimator):
 
     @property
     def sensor_model(self):
-        """The distribution of this net's estimates given the true position (None for older model files)."""
+        """Return the distribution of this net's estimates given the true position (None for older model files)."""
         return self.trained.sensor
 
     @property

@@ -42,8 +42,9 @@ VERSION = 1
 def beacons_hash(positions: np.ndarray, channel: np.ndarray, tx_power_db: np.ndarray,
                  heights: np.ndarray | None = None) -> str:
     """
-    SHA-256 over the beacons as a layout file stores them (positions to 1e-6, powers to 1e-4, heights to 1e-6
-    where set), in order.
+    Return the SHA-256 over the beacons as a layout file stores them, in order.
+
+    Positions are rounded to 1e-6, powers to 1e-4, heights to 1e-6 where set.
     """
     content = {
         "positions": np.round(np.asarray(positions, float).reshape(-1, 2), 6).tolist(),
@@ -56,7 +57,7 @@ def beacons_hash(positions: np.ndarray, channel: np.ndarray, tx_power_db: np.nda
 
 
 def profile_params(scene: Scene) -> dict:
-    """The propagation physics (every model parameter, not the profile's name)."""
+    """Return the propagation physics (every model parameter, not the profile's name)."""
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in scene.profile.summary().items() if k != "name"}
 
 

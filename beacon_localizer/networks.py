@@ -146,6 +146,8 @@ def _paper_body(spec: NetworkSpec) -> nn.Sequential:
 
 class Localizer(nn.Module):
     """
+    Network that maps RSS readings s to a position v_hat on the floor.
+
     v_hat = center + half_extent * body(standardize(transform(s))), or for a ``masked`` spec
     v_hat = center + half_extent * body([standardize(transform(s)) * m, m]).
 
@@ -168,8 +170,9 @@ class Localizer(nn.Module):
 
     def forward(self, rss: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """
-        Positions (B, 2) of readings ``rss`` (B, K); ``mask`` (B, K) bool / {0, 1}: the entries present (only a
-        ``masked`` network takes one; None: all present).
+        Return the positions (B, 2) of readings ``rss`` (B, K).
+
+        ``mask`` (B, K) bool / {0, 1}: the entries present (only a ``masked`` network takes one; None: all present).
         """
         rss = rss.to(self.center.dtype)
         if self.spec.masked:
@@ -191,8 +194,9 @@ class Localizer(nn.Module):
 def build_localizer(spec: NetworkSpec, width: float, height: float, *, seed: int = 0,
                     device: torch.device | str = "cpu") -> Localizer:
     """
-    A freshly initialised localizer for a ``width`` x ``height`` floor; the initial weights depend only on ``seed``
-    (the global torch RNG is forked, not disturbed).
+    Return a freshly initialised localizer for a ``width`` x ``height`` floor.
+
+    The initial weights depend only on ``seed`` (the global torch RNG is forked, not disturbed).
     """
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -202,9 +206,11 @@ def build_localizer(spec: NetworkSpec, width: float, height: float, *, seed: int
 
 def restrict_inputs(network: Localizer, entries) -> Localizer:
     """
-    A copy of ``network`` that takes only its input entries ``entries`` (in that order), for a masked network
-    trained with every other entry absent: the first layer's columns of the other entries' values and presences
-    (both 0 for an absent entry) are dropped, so the copy computes exactly what ``network`` does on such readings.
+    Return a copy of ``network`` that takes only its input entries ``entries`` (in that order).
+
+    For a masked network trained with every other entry absent: the first layer's columns of the other entries'
+    values and presences (both 0 for an absent entry) are dropped, so the copy computes exactly what ``network``
+    does on such readings.
     """
     if not network.spec.masked:
         raise ValueError("only a masked network can drop inputs")
@@ -228,8 +234,9 @@ def parameter_count(module: nn.Module) -> int:
 def predict(network: Localizer, rss: np.ndarray, mask: np.ndarray | None = None, *, batch: int = 65536
             ) -> np.ndarray:
     """
-    Positions (B, 2) float64 for RSS vectors (B, K) with presence ``mask`` (B, K) (None: all present); the one code
-    path shared by the planner and the estimator.
+    Return positions (B, 2) float64 for RSS vectors (B, K) with presence ``mask`` (B, K) (None: all present).
+
+    The one code path shared by the planner and the estimator.
     """
     network.eval()
     device = network.center.device

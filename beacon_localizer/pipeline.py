@@ -1,6 +1,8 @@
 """
-What a live localizer is built from (ROS-free): an estimator configuration, and the estimator (optionally inside
-the particle filter) built for one scene. The localizer node and bag replay build theirs the same way.
+What a live localizer is built from (ROS-free).
+
+An estimator configuration, and the estimator (optionally inside the particle filter) built for one scene. The
+localizer node and bag replay build theirs the same way.
 """
 from __future__ import annotations
 

@@ -52,8 +52,10 @@ TRUTH_COLOR = "black"
 # ---- colours and sizes ---------------------------------------------------------------------------------------------
 def channel_colors(channels: int) -> np.ndarray:
     """
-    (C, 4) RGBA per channel: the tab10 / tab20 qualitative colours when they suffice, else golden-ratio hue steps
-    (neighbouring channels stay far apart on the colour wheel).
+    Return (C, 4) RGBA colours, one per channel.
+
+    The tab10 / tab20 qualitative colours when they suffice, else golden-ratio hue steps (neighbouring channels
+    stay far apart on the colour wheel).
     """
     from matplotlib import colormaps
     if channels <= 10:
@@ -86,8 +88,9 @@ def face_colors(count: int, seed: int = 0) -> np.ndarray:
 def new_figure(panels: int = 1, *, size: tuple[float, float] = PANEL_SIZE, dpi: int = DEFAULT_DPI
                ) -> tuple[Figure, list[Axes]]:
     """
-    A figure of ``panels`` axes side by side, ``size`` inches each (the PNG is ``panels * w * dpi`` x ``h * dpi``
-    pixels).
+    Return a figure of ``panels`` axes side by side, ``size`` inches each.
+
+    The PNG is ``panels * w * dpi`` x ``h * dpi`` pixels.
     """
     if panels < 1:
         raise ValueError("a figure needs at least one panel")
@@ -98,7 +101,7 @@ def new_figure(panels: int = 1, *, size: tuple[float, float] = PANEL_SIZE, dpi: 
 
 
 def png_bytes(fig: Figure, dpi: int | None = None) -> bytes:
-    """The figure as PNG bytes at its own size (no tight cropping: the pixel size is what was asked for)."""
+    """Return the figure as PNG bytes at its own size (no tight cropping: the pixel size is what was asked for)."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi or fig.dpi)
     return buffer.getvalue()
@@ -224,7 +227,7 @@ def interpolate_errors(plan: FloorPlan, locations: np.ndarray, values: np.ndarra
 def draw_error_heatmap(ax: Axes, plan: FloorPlan, locations: np.ndarray, values: np.ndarray, *,
                        step: float | None = None, vmax: float | None = None, cmap: str = "viridis",
                        label: str = "RMSE", show_locations: bool = True):
-    """The interpolated map (a QuadMesh, returned) with a colour bar, optionally the test locations as dots."""
+    """Draw the interpolated map (a QuadMesh, returned) with a colour bar, optionally the test locations as dots."""
     xe, ye, grid = interpolate_errors(plan, locations, values, step)
     finite = np.asarray(values, dtype=float)
     finite = finite[np.isfinite(finite)]
@@ -274,8 +277,9 @@ def face_map_figure(plan: FloorPlan, face_map: FaceMap, layout: Layout | None = 
 def draw_error_cdf(ax: Axes, errors: Mapping[str, np.ndarray], *, units: str = "",
                    thresholds: Sequence[float] = ()) -> dict[str, object]:
     """
-    Empirical CDF ``F(e) = #{e_i <= e} / N`` of each named error set (one step line each, legend with the RMSE);
-    dashed verticals at ``thresholds``. Returns ``name -> Line2D``.
+    Draw the empirical CDF ``F(e) = #{e_i <= e} / N`` of each named error set.
+
+    One step line each, legend with the RMSE; dashed verticals at ``thresholds``. Returns ``name -> Line2D``.
     """
     lines = {}
     colors = method_colors(max(1, len(errors)))
@@ -334,6 +338,8 @@ def ellipse_axes(covariance: np.ndarray, level: float = 0.95) -> tuple[np.ndarra
 def draw_trajectory(ax: Axes, truth: np.ndarray | None, estimates: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
                     level: float = 0.95, max_ellipses: int = 150) -> dict[str, object]:
     """
+    Draw the ground truth and each method's estimates with their covariance ellipses.
+
     Ground truth as a black line, each method's estimates as dots and (every k-th, at most ``max_ellipses`` per
     method) its ``level`` covariance ellipses. ``estimates``: name -> (positions (N, 2), covariances (N, 2, 2)).
 
@@ -383,8 +389,10 @@ def trajectory_figure(plan: FloorPlan, truth: np.ndarray | None,
 def paired_errors(stamp: np.ndarray, position: np.ndarray, truth_stamp: np.ndarray, truth_position: np.ndarray
                   ) -> np.ndarray:
     """
-    Errors ``||p_hat - p||`` of the estimates whose stamp has a ground truth, paired as
-    :func:`beacon_localizer.metrics.evaluate_localizer` pairs them (:func:`~beacon_localizer.metrics.pair_by_stamp`).
+    Return the errors ``||p_hat - p||`` of the estimates whose stamp has a ground truth.
+
+    They are paired as :func:`beacon_localizer.metrics.evaluate_localizer` pairs them
+    (:func:`~beacon_localizer.metrics.pair_by_stamp`).
     """
     pose_rows, truth_rows = pair_by_stamp(stamp, truth_stamp)
     est = np.asarray(position, dtype=float).reshape(-1, 2)[pose_rows]
@@ -395,10 +403,12 @@ def paired_errors(stamp: np.ndarray, position: np.ndarray, truth_stamp: np.ndarr
 def demo_figures(run_dir: str | os.PathLike, scene, recordings: Mapping, reports: Mapping,
                  layouts: Mapping | None = None) -> dict[str, Path]:
     """
-    The ``beacon demo`` pictures in ``run_dir``: layout, trajectory vs estimates (95 % ellipses) per ground-truth
-    topic, error CDF of every pose topic. ``recordings``: truth topic -> LocalizationRecording; ``reports``: pose
-    topic -> LocalizerReport (only its keys are used); ``layouts``: truth topic -> the layout its localizers used
-    (default ``scene.layout``). Returns name -> PNG path.
+    Write the ``beacon demo`` pictures in ``run_dir``.
+
+    Layout, trajectory vs estimates (95 % ellipses) per ground-truth topic, error CDF of every pose topic.
+    ``recordings``: truth topic -> LocalizationRecording; ``reports``: pose topic -> LocalizerReport (only its keys
+    are used); ``layouts``: truth topic -> the layout its localizers used (default ``scene.layout``). Returns
+    name -> PNG path.
     """
     run_dir = Path(run_dir)
     out = {"layout": save_png(layout_figure(scene.plan, scene.layout), run_dir / "layout.png")}

@@ -1,6 +1,7 @@
 """
-CSV of RSS readings -> a rosbag2 bag that ``beacon replay`` and ``beacon bag-eval`` take as a recording
-(ROS-free; ``beacon import-readings``).
+CSV of RSS readings -> a rosbag2 bag that ``beacon replay`` and ``beacon bag-eval`` take as a recording.
+
+ROS-free; ``beacon import-readings``.
 
 Input: a UTF-8 text table, one reading per row::
 
@@ -103,8 +104,10 @@ _PROGRESS_ROWS = 1 << 16
 @dataclass(frozen=True)
 class ImportOptions:
     """
-    How to read the CSV and what to write. ``columns`` maps a field of :data:`FIELDS` to a header name or a
-    0-based position (a string of digits); unset fields use their default name (or position without header).
+    How to read the CSV and what to write.
+
+    ``columns`` maps a field of :data:`FIELDS` to a header name or a 0-based position (a string of digits); unset
+    fields use their default name (or position without header).
     """
 
     columns: dict[str, str] = field(default_factory=dict)
@@ -179,7 +182,7 @@ Progress = Callable[[float, str], None]
 # ---- stamps ---------------------------------------------------------------------------------------------------
 def parse_stamp_ns(text: str, ns_per_unit: int) -> int:
     """
-    A stamp cell -> integer nanoseconds, exactly (decimal arithmetic, half-even at the nanosecond).
+    Convert a stamp cell to integer nanoseconds, exactly (decimal arithmetic, half-even at the nanosecond).
 
     Raises ValueError with the reason (not a number, not finite, negative, past 2038).
     """
@@ -216,8 +219,10 @@ def _show(text: str, limit: int = 40) -> str:
 # ---- CSV reading ----------------------------------------------------------------------------------------------
 def _open_text(path: Path, max_bytes: int):
     """
-    The file opened for csv (BOM stripped), after the checks that keep a wrong file from becoming a traceback or
-    filling the memory: exists, regular, within the budget, not binary.
+    Open the file for csv (BOM stripped), after sanity checks.
+
+    The checks keep a wrong file from becoming a traceback or filling the memory: exists, regular, within the
+    budget, not binary.
     """
     if not path.exists():
         raise ConfigError(path, None, "file not found")
@@ -239,8 +244,9 @@ def _open_text(path: Path, max_bytes: int):
 
 def detect_delimiter(lines: Sequence[str]) -> str:
     """
-    The delimiter among comma, semicolon and tab that the first content line uses most (ties: that order);
-    a line with none of them (a single column) gives a comma.
+    Return the delimiter among comma, semicolon and tab that the first content line uses most (ties: that order).
+
+    A line with none of them (a single column) gives a comma.
     """
     for line in lines:
         if line.strip() and not line.lstrip().startswith("#"):
@@ -323,8 +329,10 @@ class _BadRow(Exception):
 def read_readings_csv(path: str | os.PathLike, schema: ReadingSchema, options: ImportOptions = ImportOptions(),
                       progress: Progress | None = None) -> ParsedReadings:
     """
-    Parse ``path`` (module doc: format and rules) against the entries of ``schema``. Streams the file; raises
-    :class:`ConfigError` (one line, ``file:line`` where it applies) for what makes the whole file unusable.
+    Parse ``path`` (module doc: format and rules) against the entries of ``schema``.
+
+    Streams the file; raises :class:`ConfigError` (one line, ``file:line`` where it applies) for what makes the
+    whole file unusable.
     """
     path = Path(path)
     source = str(path)
@@ -559,7 +567,7 @@ _POSE = struct.Struct("<7d")
 
 @lru_cache(maxsize=8)
 def _pose_frame(frame_id: str) -> bytes:
-    """The frame id string of a PoseStamped and the padding that aligns the pose's doubles after it."""
+    """Return the frame id string of a PoseStamped and the padding that aligns the pose's doubles after it."""
     buf = bytearray(_ENCAPSULATION + bytes(8))
     _cdr_string(buf, frame_id.encode())
     _cdr_pad(buf, 8)
@@ -596,8 +604,9 @@ def _reference_from(value: str, kind: str | None, base: Path | None, bag_parent:
 
 def layout_for_bag(layout: Layout, bag_parent: Path) -> Layout:
     """
-    The layout with its file references resolving from a bag in ``bag_parent`` (replay resolves a recorded
-    layout's relative references next to the bag).
+    Return the layout with its file references resolving from a bag in ``bag_parent``.
+
+    Replay resolves a recorded layout's relative references next to the bag.
     """
     base = Path(layout.source).parent if layout.source else None
     return replace(layout,
@@ -626,8 +635,9 @@ def check_target(out: Path, force: bool) -> None:
 
 def message_bounds(stamps: np.ndarray, entries: np.ndarray) -> np.ndarray:
     """
-    Where each RSS message of ``group`` mode begins in the stamp-sorted rows, plus ``len(stamps)`` at the end:
-    a new stamp starts a message, and so does an entry heard again at the same stamp.
+    Return where each RSS message of ``group`` mode begins in the stamp-sorted rows, plus ``len(stamps)`` at the end.
+
+    A new stamp starts a message, and so does an entry heard again at the same stamp.
     """
     n = len(stamps)
     new = np.ones(n, dtype=bool)
@@ -645,8 +655,9 @@ def message_bounds(stamps: np.ndarray, entries: np.ndarray) -> np.ndarray:
 
 def truth_indices(stamps: np.ndarray, position: np.ndarray | None, every_s: float) -> np.ndarray:
     """
-    Stamp-sorted rows that get a ground-truth pose: the first with a position at each distinct stamp, at most one
-    per ``every_s`` seconds when it is > 0.
+    Return the stamp-sorted rows that get a ground-truth pose.
+
+    The first with a position at each distinct stamp, at most one per ``every_s`` seconds when it is > 0.
     """
     if position is None:
         return np.zeros(0, dtype=np.int64)
@@ -703,8 +714,9 @@ def _rss_stream(stamps: np.ndarray, entries: np.ndarray, values: np.ndarray, bou
 def write_readings_bag(parsed: ParsedReadings, layout_text: str, out: Path, options: ImportOptions,
                        progress: Progress | None = None) -> tuple[int, int, int]:
     """
-    Write the bag (module doc: topics and order) atomically to ``out``; (reordered rows, RSS messages, truth
-    poses).
+    Write the bag (module doc: topics and order) atomically to ``out``.
+
+    Returns (reordered rows, RSS messages, truth poses).
     """
     if options.storage not in STORAGES:
         raise ConfigError("--storage", None, f"unknown storage {options.storage!r} (choose {', '.join(STORAGES)})")

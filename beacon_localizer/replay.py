@@ -99,7 +99,7 @@ def _check_type(bag: BagReader, topic: str, msgtype: str) -> None:
 
 def layout_schedule(rec: Recording, source: str, scene_for: Callable[[Layout], Scene], fallback: Scene | None
                     ) -> tuple[list[Scene], np.ndarray, list[str]]:
-    """The scene in force for every reading: (scenes, index (R,) into scenes, reasons for skipped layouts)."""
+    """Return the scene in force for every reading: (scenes, index (R,) into scenes, reasons for skipped layouts)."""
     scenes: list[Scene] = []
     times: list[int] = []
     skipped: list[str] = []
@@ -164,8 +164,9 @@ def localize(rec: Recording, scenes: Sequence[Scene], scene_index: np.ndarray,
              window_s: float = DEFAULT_WINDOW_S, publish_rate: float = 0.0, batch: int = DEFAULT_BATCH,
              progress: Callable[[float, str], None] | None = None) -> tuple[dict[str, ReplayedPoses], Counter]:
     """
-    Every method's poses over the recording, as the node would publish them; (method -> poses, drop counts of
-    the first method by cause).
+    Compute every method's poses over the recording, as the node would publish them.
+
+    Returns (method -> poses, drop counts of the first method by cause).
     """
     pipelines: dict[tuple[int, str], Pipeline] = {}
     distinct = {id(s): k for k, s in enumerate(scenes)}

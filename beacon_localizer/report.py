@@ -47,8 +47,9 @@ def check_report_target(out_dir: str | os.PathLike, flag: str = "--out") -> Path
 def write_report(out_dir: str | os.PathLike, summary: Mapping, figures: Mapping[str, FigureSource],
                  markdown: str, *, dpi: int | None = None, flag: str = "--out") -> Path:
     """
-    Write ``summary`` (JSON), ``markdown`` and ``figures`` (name -> Figure, or a callable making one, rendered
-    as ``<name>.png``) as the folder ``out_dir``, atomically. Returns the folder's path.
+    Write ``summary`` (JSON), ``markdown`` and ``figures`` as the folder ``out_dir``, atomically.
+
+    ``figures``: name -> Figure, or a callable making one, rendered as ``<name>.png``. Returns the folder's path.
 
     Callables are called inside the temporary folder's lifetime, so a figure that raises leaves no folder behind.
     """
@@ -122,7 +123,7 @@ def format_number(value, digits: int = 4) -> str:
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence], *, digits: int = 4) -> str:
-    """A GitHub-flavoured Markdown table; text columns left-aligned, numeric columns right-aligned."""
+    """Return a GitHub-flavoured Markdown table; text columns left-aligned, numeric columns right-aligned."""
     cells = [[format_number(v, digits) for v in row] for row in rows]
     numeric = [all(isinstance(row[i], (int, float, np.number)) or row[i] is None for row in rows) and bool(rows)
                for i in range(len(header))]
@@ -137,15 +138,17 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence], *, digits: i
 
 
 def figure_markdown(name: str, caption: str) -> str:
-    """The Markdown that shows figure ``name`` of the same report folder."""
+    """Return the Markdown that shows figure ``name`` of the same report folder."""
     return f"![{caption}]({name}.png)"
 
 
 # ---- standard reports ------------------------------------------------------------------------------------------------
 def write_evaluation_report(out_dir: str | os.PathLike, scene, result, *, flag: str = "--out") -> Path:
     """
-    The ``beacon evaluate --out DIR`` folder of one :class:`~beacon_localizer.evaluation.Evaluation` on ``scene``:
-    its ``to_dict()`` numbers with the inputs, a metrics table, and the layout, RMSE heat map and error CDF.
+    Write the ``beacon evaluate --out DIR`` report folder of one evaluation on ``scene``.
+
+    The folder of one :class:`~beacon_localizer.evaluation.Evaluation` on ``scene``: its ``to_dict()`` numbers with
+    the inputs, a metrics table, and the layout, RMSE heat map and error CDF.
     """
     from . import plots
 

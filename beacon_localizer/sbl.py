@@ -37,6 +37,8 @@ SUBSET_ROWS = 16  # ... or this many readings at once
 @register("sbl")
 class SequenceEstimator(Estimator):
     """
+    Sequence-based localization estimator (``sbl``; see the module docstring).
+
     Options: ``resolution`` (face-map cell size, floor units; default 1/200 of the longer side), ``box``
     ([xmin, ymin, xmax, ymax] in the map frame: ZOOM, map and estimates restricted to it), ``calibration_samples``
     (0 = none), ``seed``.
@@ -55,11 +57,11 @@ class SequenceEstimator(Estimator):
 
     @property
     def calibration(self) -> np.ndarray:
-        """The calibrated term of full readings."""
+        """Return the calibrated term of full readings."""
         return self.calibrations.full
 
     def subset_map(self, present: np.ndarray) -> FaceMap:
-        """The face map of the entries ``present`` (K,) alone (cached)."""
+        """Return the face map of the entries ``present`` (K,) alone (cached)."""
         key = np.asarray(present, dtype=bool).tobytes()
         found = self._subsets.get(key)
         if found is None:
@@ -71,7 +73,7 @@ class SequenceEstimator(Estimator):
         return found
 
     def _match(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
-        """The matched faces' centroids and spreads, without the calibrated term."""
+        """Return the matched faces' centroids and spreads, without the calibrated term."""
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
         if mask is None:

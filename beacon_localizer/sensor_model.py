@@ -69,8 +69,10 @@ class SensorModel:
 
 def fit_sensor_model(estimate, scene, step: float, samples: int, seed: int) -> SensorModel:
     """
-    Fit b and Sigma per cell of a ``step`` grid over the floor from ``samples`` seeded readings at every free cell
-    centre (fewer where READING_BUDGET says so); ``estimate`` maps readings (B, K) to an Estimate.
+    Fit b and Sigma per cell of a ``step`` grid over the floor.
+
+    The fit uses ``samples`` seeded readings at every free cell centre (fewer where READING_BUDGET says so);
+    ``estimate`` maps readings (B, K) to an Estimate.
     """
     import torch  # local: the rest of this module is numpy only
     grid = position_grid(scene.plan, step)

@@ -1,6 +1,8 @@
 """
-Localizing a stream of RSS messages as a live receiver delivers them (ROS-free): ``localizer_node`` and
-``beacon replay`` run the same :class:`StreamLocalizer`, so a bag replays exactly as the node localized it.
+Localizing a stream of RSS messages as a live receiver delivers them (ROS-free).
+
+``localizer_node`` and ``beacon replay`` run the same :class:`StreamLocalizer`, so a bag replays exactly as the
+node localized it.
 
 Messages are (names, values, stamp): any subset of the layout's entries, in any order, one reading or all
 (:class:`~beacon_sim.readings.ReadingSchema` drops bad entries one by one, counted by cause). A
@@ -65,8 +67,10 @@ class Output:
 
 class OdometryBuffer:
     """
-    The latest ``size`` odometry poses (stamp ns, x, y, yaw) in stamp order; the motion between two stamps in the
-    robot frame. Look-ups bisect the stamps (a replay holds a whole bag's odometry).
+    The latest ``size`` odometry poses (stamp ns, x, y, yaw) in stamp order.
+
+    Also the motion between two stamps in the robot frame. Look-ups bisect the stamps (a replay holds a whole bag's
+    odometry).
     """
 
     def __init__(self, size: int = 500):
@@ -84,7 +88,7 @@ class OdometryBuffer:
             del self._stamps[:-self.size], self._poses[:-self.size]
 
     def at(self, stamp_ns: int) -> tuple[float, float, float] | None:
-        """The latest pose stamped at or before ``stamp_ns`` (within ODOM_MATCH_S), else None."""
+        """Return the latest pose stamped at or before ``stamp_ns`` (within ODOM_MATCH_S), else None."""
         i = bisect.bisect_right(self._stamps, stamp_ns) - 1
         if i < 0 or i < len(self._stamps) - self.size or stamp_ns - self._stamps[i] > ODOM_MATCH_S * 1e9:
             return None
@@ -136,9 +140,10 @@ class ReadingWindow:
 
 class StreamLocalizer:
     """
-    One pipeline's estimates over a stream of messages (see the module docstring). ``counts`` collects what was
-    dropped, by cause (message-level ``malformed``, ``no_entries``, ``stale``, ``partial_unsupported`` and the
-    per-entry causes of :data:`beacon_sim.readings.DROP_CAUSES`).
+    One pipeline's estimates over a stream of messages (see the module docstring).
+
+    ``counts`` collects what was dropped, by cause (message-level ``malformed``, ``no_entries``, ``stale``,
+    ``partial_unsupported`` and the per-entry causes of :data:`beacon_sim.readings.DROP_CAUSES`).
     """
 
     def __init__(self, pipeline: Pipeline, odometry: OdometryBuffer | None = None, *,
@@ -166,7 +171,7 @@ class StreamLocalizer:
 
     # ---- one message ------------------------------------------------------------------------------------------
     def parse(self, message: Incoming) -> Reading | None:
-        """The message's usable entries, or None (counted) when it has none."""
+        """Return the message's usable entries, or None (counted) when it has none."""
         try:
             reading = self.schema.parse(message.names, message.values)
         except MalformedMessage as exc:
@@ -214,8 +219,10 @@ class StreamLocalizer:
 
     def _full_vectors(self, messages: Sequence[Incoming]) -> np.ndarray | None:
         """
-        The batch's readings (N, K) when every message is a whole, valid vector in layout order with stamps that
-        never go back: then the window after each message is that message (the common case, done in one go).
+        Return the batch's readings (N, K) when every message is a whole, valid vector, else None.
+
+        That is: every message in layout order, with stamps that never go back; then the window after each message
+        is that message (the common case, done in one go).
         """
         labels = self.schema.label_list
         k = self.schema.length
@@ -294,7 +301,7 @@ class StreamLocalizer:
         return out
 
     def _pose_update(self) -> list[tuple[Estimate, int]]:
-        """A pose measurement from the fresh readings within the window; they are used up."""
+        """Make a pose measurement from the fresh readings within the window; they are used up."""
         w = self.window
         mask = w.fresh & w.within(self.window_ns)
         w.fresh[:] = False

@@ -23,7 +23,7 @@ class SurveyPlan(NamedTuple):
     counts: np.ndarray  # (N,) int, fingerprints per region
 
     def labels(self) -> np.ndarray:
-        """The region name of every point."""
+        """Return the region name of every point."""
         return np.repeat(np.array(self.regions, dtype=object), self.counts)
 
 

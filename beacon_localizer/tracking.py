@@ -60,7 +60,7 @@ class ReadingMeasurement:
     mask: np.ndarray | None = None
 
     def merged(self, later: "ReadingMeasurement") -> "ReadingMeasurement":
-        """This reading with ``later``'s entries added (they replace this one's where both have them)."""
+        """Return this reading with ``later``'s entries added (they replace this one's where both have them)."""
         mine = np.ones(len(self.rss), bool) if self.mask is None else self.mask
         theirs = np.ones(len(later.rss), bool) if later.mask is None else later.mask
         rss = np.where(theirs, later.rss, self.rss)
@@ -71,9 +71,10 @@ class ReadingMeasurement:
 @dataclass(frozen=True)
 class PoseMeasurement:
     """
-    A position estimate ``mean`` (2,) with its covariance (2, 2), and the estimator's sensor model when it has
-    one (:class:`~beacon_localizer.sensor_model.SensorModel`: then the likelihood of a particle at v is the density
-    of this estimate given v, bias included, instead of N(v; mean, covariance)).
+    A position estimate ``mean`` (2,) with its covariance (2, 2), and the estimator's sensor model when it has one.
+
+    With a sensor model (:class:`~beacon_localizer.sensor_model.SensorModel`) the likelihood of a particle at v is
+    the density of this estimate given v, bias included, instead of N(v; mean, covariance).
     """
 
     mean: np.ndarray
@@ -92,6 +93,8 @@ SCAN_MERGE_S = 0.02  # a real advertisement reaches 10-11 receivers within ~10 m
 
 class ParticleFilter:
     """
+    Particle filter over the receiver's position and heading.
+
     Options: ``particles`` (N), ``seed``, ``max_speed`` (floor units / s, random walk without odometry),
     ``trans_noise`` (floor units / sqrt(s), relative), ``rot_noise`` (rad / sqrt(s), relative), ``resample_below``
     (ESS fraction), ``inject`` (share replaced by fresh draws at a resampling), ``outlier`` (eps of a pose
@@ -146,8 +149,9 @@ class ParticleFilter:
     # ---- the two entry points ---------------------------------------------------------------------------------
     def measurement(self, rss, mask=None) -> Measurement:
         """
-        The measurement this filter takes from a reading: the reading itself (likelihood estimators) or the
-        estimator's pose and covariance for it.
+        Return the measurement this filter takes from a reading.
+
+        The reading itself (likelihood estimators) or the estimator's pose and covariance for it.
         """
         rss = np.asarray(rss, dtype=np.float64).reshape(-1)
         mask = None if mask is None or np.all(mask) else np.asarray(mask, dtype=bool).reshape(-1)
@@ -159,9 +163,10 @@ class ParticleFilter:
 
     def step(self, rss, dt: float, odom=None, *, velocity=None, mask=None) -> Estimate:
         """
-        A reading ``dt`` seconds after the previous one (0: the same scan) with optional ``odom`` (dx, dy,
-        dtheta) or ``velocity`` (vx, vy, omega), both in the robot frame. Returns the (1, 2) mean and (1, 2, 2)
-        covariance.
+        Take a reading ``dt`` seconds after the previous one (0: the same scan).
+
+        With optional ``odom`` (dx, dy, dtheta) or ``velocity`` (vx, vy, omega), both in the robot frame. Returns the
+        (1, 2) mean and (1, 2, 2) covariance.
         """
         if velocity is not None:
             odom = np.asarray(velocity, dtype=np.float64) * float(dt)
@@ -171,9 +176,11 @@ class ParticleFilter:
     def update(self, measurement: Measurement, stamp: float, odom=None, *, context: Measurement | None = None
                ) -> Estimate:
         """
-        Take ``measurement`` made at ``stamp`` (seconds). ``odom``: the robot-frame motion since the current
-        scan's stamp (used when this measurement starts a new scan). ``context``: what to draw fresh particles from
-        at a resampling (default: what the current scan measured).
+        Take ``measurement`` made at ``stamp`` (seconds).
+
+        ``odom``: the robot-frame motion since the current scan's stamp (used when this measurement starts a new
+        scan). ``context``: what to draw fresh particles from at a resampling (default: what the current scan
+        measured).
         """
         stamp = float(stamp)
         if self.state is None or (self._first_scan and stamp <= self.scan_stamp + self.scan_merge):
@@ -193,8 +200,9 @@ class ParticleFilter:
 
     def resample_if_needed(self, context: Measurement | None) -> bool:
         """
-        Resample (and inject fresh draws from ``context``) when the effective sample size is below
-        ``resample_below`` N; True when it did.
+        Resample (and inject fresh draws from ``context``) when the effective sample size is below the threshold.
+
+        The threshold is ``resample_below`` N. Returns True when it did.
         """
         if self.effective_sample_size() >= self.resample_below * self.count:
             return False
@@ -232,8 +240,9 @@ class ParticleFilter:
 
     def _draws(self, measurement: Measurement, n: int) -> np.ndarray:
         """
-        ``n`` states drawn from what ``measurement`` says (uniform jitter in a posterior cell, or a Gaussian draw
-        of a pose; free space only), with random headings.
+        Draw ``n`` states from what ``measurement`` says, with random headings.
+
+        Uniform jitter in a posterior cell, or a Gaussian draw of a pose; free space only.
         """
         if isinstance(measurement, PoseMeasurement):
             pts = self._gaussian_draws(measurement, n)

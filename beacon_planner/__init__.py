@@ -6,6 +6,6 @@
 
 
 def planner_node_main() -> None:
-    """The ``planner_node`` executable: :func:`beacon_planner.planner_node.main`."""
+    """Run the ``planner_node`` executable: :func:`beacon_planner.planner_node.main`."""
     from beacon_sim.ros_env import run_entry_point
     run_entry_point("beacon_planner.planner_node")

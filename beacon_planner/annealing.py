@@ -44,10 +44,10 @@ class AnnealingProblem(Protocol[State]):
         """Cost of ``state`` (a proposal from the current state); does not change the current state."""
 
     def accept(self) -> None:
-        """The state of the last ``trial`` becomes current."""
+        """Make the state of the last ``trial`` current."""
 
     def propose(self, state: State, rng: np.random.Generator, step: float) -> State:
-        """A random neighbour of ``state``; ``step`` in (0, 1] scales the move size."""
+        """Return a random neighbour of ``state``; ``step`` in (0, 1] scales the move size."""
 
     # Optional: ``score() -> float``, the objective the best state is chosen by (default: the cost).
 

@@ -1,4 +1,6 @@
 """
+APEC's model and search for router sites and per-region survey fingerprint counts.
+
 APEC's model and search (Jin, Jia & Spanos, "APEC: Auto Planner for Efficient Configuration of Indoor Positioning
 System"): where to put K routers among M candidate sites and how many of N_tot survey fingerprints to take in each of
 N floor regions so that the expected, weighted confusion between neighbouring regions is smallest. ROS-free, numpy.
@@ -94,8 +96,10 @@ EXHAUSTIVE_LIMIT = 200_000_000  # pair-probability evaluations --exhaustive may 
 @dataclass(frozen=True)
 class ApecConfig:
     """
-    Search settings. ``fingerprints`` None means 4 per region. ``decouple`` 0 optimises every router set; None means
-    0 for the exhaustive search (the joint optimum) and 10 for the greedy one.
+    Search settings.
+
+    ``fingerprints`` None means 4 per region. ``decouple`` 0 optimises every router set; None means 0 for the
+    exhaustive search (the joint optimum) and 10 for the greedy one.
     """
 
     routers: int = 3  # K
@@ -267,8 +271,10 @@ def sample_in_region(shape: shapely.Geometry, count: int, rng: np.random.Generat
 
 def survey_points(shape: shapely.Geometry, count: int, rng: np.random.Generator) -> np.ndarray:
     """
-    ``count`` survey spots spread over ``shape``: k-means (seeded k-means++) centres of a dense grid, i.e. a
-    centroidal Voronoi partition of the region; a centre outside a non-convex region moves to its nearest grid point.
+    Return ``count`` survey spots spread over ``shape``.
+
+    The spots are the k-means (seeded k-means++) centres of a dense grid, i.e. a centroidal Voronoi partition of the
+    region; a centre outside a non-convex region moves to its nearest grid point.
     """
     dense = region_grid(shape, max(200, 20 * count))
     if count >= len(dense):
@@ -327,8 +333,9 @@ def router_dist2(problem: ApecProblem, routers) -> np.ndarray:
 
 def loss_from_dist2(problem: ApecProblem, dist2: np.ndarray, counts: np.ndarray, dim: int) -> np.ndarray:
     """
-    Eq. 11 for router sets given by their pair distances ``dist2`` (S, P) and allocations ``counts`` (A, N):
-    (S, A).
+    Return eq. 11 for router sets given by their pair distances and for allocations.
+
+    ``dist2``: pair distances (S, P); ``counts``: allocations (A, N). Returns (S, A).
     """
     counts = np.atleast_2d(counts)
     v_t, v_o = predictive_variances(counts[:, problem.pair_true], counts[:, problem.pair_other], problem.rho)
@@ -375,8 +382,9 @@ class Allocation:
 
 def compositions(total: int, parts: int, minimum: int = 1) -> np.ndarray:
     """
-    Every way to write ``total`` as ``parts`` ordered integers >= ``minimum``: (C(total - parts (1 - minimum) - 1,
-    parts - 1), parts), lexicographic (stars and bars).
+    Return every way to write ``total`` as ``parts`` ordered integers >= ``minimum``.
+
+    Shape (C(total - parts (minimum - 1) - 1, parts - 1), parts), lexicographic (stars and bars).
     """
     free = total - parts * minimum
     if free < 0:
@@ -399,7 +407,7 @@ def random_allocation(parts: int, total: int, rng: np.random.Generator) -> np.nd
 
 
 def exhaustive_allocation(problem: ApecProblem, routers, total: int, *, chunk: int = 4096) -> Allocation:
-    """The best of all C(N_tot - 1, N - 1) allocations for one router set (first one on ties)."""
+    """Return the best of all C(N_tot - 1, N - 1) allocations for one router set (first one on ties)."""
     start = time.perf_counter()
     sets = np.asarray(routers, dtype=int)[None]
     dist2 = router_dist2(problem, sets)
@@ -416,9 +424,11 @@ def exhaustive_allocation(problem: ApecProblem, routers, total: int, *, chunk: i
 def greedy_allocation(problem: ApecProblem, routers, total: int, *, batch: int = 1, candidates: int = 10,
                       rng: np.random.Generator | None = None) -> Allocation:
     """
-    APEC Greedy (Algorithm 1) for one router set: from one fingerprint per region, repeatedly add ``batch`` of them,
-    keeping the best of ``candidates`` random placements (multisets of regions drawn with replacement), or of all
-    placements when there are no more than ``candidates`` of them.
+    Run APEC Greedy (Algorithm 1) for one router set.
+
+    From one fingerprint per region, repeatedly add ``batch`` of them, keeping the best of ``candidates`` random
+    placements (multisets of regions drawn with replacement), or of all placements when there are no more than
+    ``candidates`` of them.
     """
     start = time.perf_counter()
     rng = rng if rng is not None else np.random.default_rng(0)
@@ -574,8 +584,10 @@ def simulate_actual_loss(problem: ApecProblem, routers, counts, rng: np.random.G
                          tests_per_region: int = 200, surveys: int = 1,
                          points: list[np.ndarray] | None = None) -> ActualLoss:
     """
-    Simulate the survey, classify fresh test fingerprints (uniform over each region) with 1-NN in RSS space, and
-    score eq. 12-13. ``surveys`` independent survey draws are averaged; ``points`` fixes the survey spots.
+    Simulate the survey and score eq. 12-13 on fresh test fingerprints.
+
+    The test fingerprints are uniform over each region and classified with 1-NN in RSS space. ``surveys``
+    independent survey draws are averaged; ``points`` fixes the survey spots.
     """
     n = problem.num_regions
     confusion = np.zeros((n, n))

@@ -102,8 +102,9 @@ class SearchState:
 
     def to_dict(self) -> dict:
         """
-        Plain data (lists, numbers, strings) for a ``weights_only`` checkpoint; the rng's 128-bit integers as
-        decimal strings.
+        Return plain data (lists, numbers, strings) for a ``weights_only`` checkpoint.
+
+        The rng's 128-bit integers are stored as decimal strings.
         """
         return {"sites": self.sites.tolist(), "channels": self.channels.tolist(),
                 "initial_score": self.initial_score, "score": self.score, "evaluations": self.evaluations,
@@ -169,8 +170,10 @@ class LayoutScorer:
     @torch.no_grad()
     def score(self, sites: np.ndarray, channels: np.ndarray) -> float:
         """
-        Posterior-mean RMSE of the layout (``sites`` candidate indices, 0-based ``channels``) on this round's
-        test readings; with ``robust`` K, the mean of that and the RMSE with K beacons dead.
+        Return the posterior-mean RMSE of the layout on this round's test readings.
+
+        ``sites`` are candidate indices, ``channels`` 0-based. With ``robust`` K, the score is the mean of that RMSE
+        and the RMSE with K beacons dead.
         """
         sites = np.asarray(sites, dtype=np.int64)
         channels = np.asarray(channels, dtype=np.int64)
@@ -212,8 +215,9 @@ class LayoutScorer:
 
     def _tables(self, sites: np.ndarray, channels: np.ndarray, columns: np.ndarray | None = None):
         """
-        The measurement model of the beacons at ``sites`` on ``channels`` and its tables over the scoring grid
-        (for the channels ``columns`` only, when given).
+        Build the measurement model of the beacons at ``sites`` on ``channels`` and its tables.
+
+        The tables are over the scoring grid (for the channels ``columns`` only, when given).
         """
         index = torch.as_tensor(sites, device=self.device)
         assignment = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
@@ -228,9 +232,11 @@ class LayoutScorer:
 
     def _readings(self, terms: torch.Tensor, sites: np.ndarray, channels: np.ndarray) -> torch.Tensor:
         """
-        Read of the layout at the test points from their path ``terms`` over every candidate site (unused
-        ones with an all-zero assignment row), from a re-seeded generator: each site keeps its random phase whatever
-        the layout, so layouts differ by placement, not luck.
+        Sample the layout's readings at the test points.
+
+        The readings come from the test points' path ``terms`` over every candidate site (unused ones with an
+        all-zero assignment row), from a re-seeded generator: each site keeps its random phase whatever the layout,
+        so layouts differ by placement, not luck.
         """
         index = torch.as_tensor(sites, device=self.device)
         full = torch.zeros((len(self.candidates), self.channels), dtype=torch.float64, device=self.device)
@@ -252,8 +258,9 @@ class LayoutScorer:
 
 def neighbour_table(candidates: np.ndarray, radius: float) -> list[np.ndarray]:
     """
-    For each candidate, the other candidates within ``radius`` candidate spacings (the smallest pairwise
-    distance).
+    Return, for each candidate, the other candidates within ``radius`` candidate spacings.
+
+    A candidate spacing is the smallest pairwise distance.
     """
     tree = cKDTree(candidates)
     spacing = float(tree.query(candidates, k=2)[0][:, 1].min()) if len(candidates) > 1 else 1.0
@@ -267,10 +274,12 @@ def search_layout(scorer: LayoutScorer, sites: np.ndarray, channels: np.ndarray,
                   report: Callable[[SearchState], None] | None = None,
                   resume: SearchState | None = None) -> SearchState:
     """
-    Greedy local search from (``sites``, ``channels``) until ``evaluations`` scores in all (None: no limit) or
-    ``should_stop()`` (a deadline, a cancel flag). ``report`` sees the state after every evaluation (the caller
-    checkpoints it); ``resume`` continues from such a state exactly as if the search had not stopped (``sites`` and
-    ``channels`` are then ignored). Deterministic for a given seed and evaluation count.
+    Run a greedy local search from (``sites``, ``channels``).
+
+    The search runs until ``evaluations`` scores in all (None: no limit) or ``should_stop()`` (a deadline, a cancel
+    flag). ``report`` sees the state after every evaluation (the caller checkpoints it); ``resume`` continues from
+    such a state exactly as if the search had not stopped (``sites`` and ``channels`` are then ignored).
+    Deterministic for a given seed and evaluation count.
     """
     cfg = scorer.config
     rng = np.random.default_rng([seed, 41])

@@ -27,7 +27,7 @@ _SITE_TOLERANCE = 1e-6  # relative to the floor's larger side: a beacon "is on" 
 
 
 def floorplan_hash(plan: FloorPlan) -> str:
-    """The ``floorplan_hash`` a layout records for ``plan``."""
+    """Return the ``floorplan_hash`` a layout records for ``plan``."""
     return plan.content_hash[:FLOORPLAN_HASH_CHARS]
 
 

@@ -10,6 +10,6 @@ Everything in this package except ``field_node`` and ``ros_interface`` is free o
 
 
 def field_node_main() -> None:
-    """The ``field_node`` executable: :func:`beacon_sim.field_node.main`."""
+    """Run the ``field_node`` executable: :func:`beacon_sim.field_node.main`."""
     from beacon_sim.ros_env import run_entry_point
     run_entry_point("beacon_sim.field_node")

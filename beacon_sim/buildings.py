@@ -19,8 +19,10 @@ MAX_BUILDING_SIDE = 2000.0  # metres: a synthetic floor beyond this is a typo, a
 def office_building_dict(width: float, height: float, *, room: float = 6.0, corridor: float = 3.0,
                          door: float = 1.0, candidate_spacing: float = 2.0, regions: bool = False) -> dict:
     """
-    The floor plan dict (our YAML format) of the synthetic office building described in the module docstring;
-    with ``regions`` every room (MED priority, SOME visits) and corridor (HIGH, OFTEN) is an APEC region.
+    Return the floor plan dict (our YAML format) of the synthetic office building.
+
+    The building is the one described in the module docstring; with ``regions`` every room (MED priority, SOME visits)
+    and corridor (HIGH, OFTEN) is an APEC region.
     """
     for name, value in (("width", width), ("height", height), ("room", room), ("corridor", corridor),
                         ("door", door), ("candidate_spacing", candidate_spacing)):
@@ -77,7 +79,11 @@ def office_building_dict(width: float, height: float, *, room: float = 6.0, corr
 
 
 def office_building(width: float, height: float, **options) -> FloorPlan:
-    """The synthetic office building as a validated :class:`FloorPlan` (options: see :func:`office_building_dict`)."""
+    """
+    Return the synthetic office building as a validated :class:`FloorPlan`.
+
+    Options: see :func:`office_building_dict`.
+    """
     data = office_building_dict(width, height, **options)
     return floorplan_from_dict(data, f"<building {data['name']}>")
 

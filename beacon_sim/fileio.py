@@ -14,7 +14,7 @@ from .errors import ConfigError
 
 
 def read_text(path: str | os.PathLike) -> str:
-    """The text of a file; a missing or unreadable file raises :class:`ConfigError`."""
+    """Return the text of a file; a missing or unreadable file raises :class:`ConfigError`."""
     path = Path(path)
     try:
         return path.read_text()
@@ -70,8 +70,10 @@ UMASK = _read_umask()  # read once at import: os.umask can only be read by setti
 
 def make_staging_dir(target: Path) -> Path:
     """
-    A hidden temporary folder next to ``target`` (same file system, for an atomic rename) with the usual
-    permissions (``mkdtemp`` makes 0700).
+    Make a hidden temporary folder next to ``target`` with the usual permissions.
+
+    The folder is on the same file system, for an atomic rename, and has the usual permissions (``mkdtemp`` makes
+    0700).
     """
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     staging.chmod(0o777 & ~UMASK)
@@ -84,8 +86,10 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 def plain_data(value: Any, *, finite: bool = False) -> Any:
     """
-    ``value`` as plain YAML/JSON types: mappings (str keys), lists (from tuples, sets, arrays), Python numbers (from
-    numpy scalars), strings (from paths). With ``finite``, NaN and inf become None (JSON has no NaN).
+    Return ``value`` as plain YAML/JSON types.
+
+    The types are mappings (str keys), lists (from tuples, sets, arrays), Python numbers (from numpy scalars), strings
+    (from paths). With ``finite``, NaN and inf become None (JSON has no NaN).
     """
     if isinstance(value, dict):
         return {str(k): plain_data(v, finite=finite) for k, v in value.items()}
@@ -107,7 +111,7 @@ def dump_yaml(data: Any) -> str:
 
 
 def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The arrays of an ``.npz`` file, read without pickle; a missing or unreadable file raises ConfigError."""
+    """Return the arrays of an ``.npz`` file, read without pickle; a missing or unreadable file raises ConfigError."""
     src = str(path)
     try:
         with np.load(path, allow_pickle=False) as data:

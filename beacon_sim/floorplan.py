@@ -110,15 +110,17 @@ class FloorPlan:
     # ---- derived geometry -------------------------------------------------------------------------------------
     @cached_property
     def segments(self) -> np.ndarray:
-        """All attenuating segments (walls, then obstacle edges), shape (S, 4)."""
+        """Return every attenuating segment (walls, then obstacle edges), shape (S, 4)."""
         edges = [self.walls] + [_polygon_edges(o.polygon) for o in self.obstacles]
         return np.concatenate(edges, axis=0) if edges else np.zeros((0, 4))
 
     @cached_property
     def segment_grid(self):
         """
-        The segments binned into cells (:class:`beacon_sim.geometry.SegmentGrid`) for short moves: 2 m on a metre
-        plan (moves up to 1 m use it: a robot's between two readings), else 1/64 of the longer side.
+        Return the segments binned into cells (:class:`beacon_sim.geometry.SegmentGrid`) for short moves.
+
+        The cells are 2 m on a metre plan (moves up to 1 m use it: a robot's between two readings), else 1/64 of the
+        longer side.
         """
         from .geometry import SegmentGrid  # geometry imports this module
         return SegmentGrid(self.segments, 2.0 if self.units == "m" else max(self.width, self.height) / 64.0)
@@ -130,7 +132,7 @@ class FloorPlan:
 
     @cached_property
     def free_space(self) -> shapely.Geometry:
-        """The floor minus the obstacles (walls are thin and do not remove area)."""
+        """Return the floor minus the obstacles (walls are thin and do not remove area)."""
         floor = shapely.box(0.0, 0.0, self.width, self.height)
         if self.obstacles:
             floor = floor.difference(shapely.union_all([shapely.Polygon(o.polygon) for o in self.obstacles]))
@@ -147,7 +149,7 @@ class FloorPlan:
         return np.asarray(points, dtype=float) - np.asarray(self.origin, dtype=float)
 
     def extent_text(self) -> str:
-        """The extent as a user sees it: ``30 x 20 extent``, or ``extent [-10, 20] x [-5, 15] (map frame)``."""
+        """Return the extent as a user sees it: ``30 x 20 extent``, or ``extent [-10, 20] x [-5, 15] (map frame)``."""
         if not any(self.origin):
             return f"{self.width:g} x {self.height:g} extent"
         (x0, y0), (x1, y1) = self.to_map((0.0, 0.0)), self.to_map((self.width, self.height))
@@ -215,8 +217,10 @@ class FloorPlan:
 # ---- loading ------------------------------------------------------------------------------------------------------
 def load_floorplan(path: str | Path, *, scale: float | None = None) -> FloorPlan:
     """
-    Load a YAML floor plan, a Nav2 map YAML (an ``image`` key: converted with the default import options) or an
-    NBP text map (``scale`` multiplies NBP coordinates; default 1/1000).
+    Load a YAML floor plan, a Nav2 map YAML or an NBP text map.
+
+    A Nav2 map YAML (an ``image`` key) is converted with the default import options; for an NBP text map ``scale``
+    multiplies the coordinates (default 1/1000).
     """
     path = Path(path)
     if path.suffix.lower() in (".yaml", ".yml"):
@@ -231,7 +235,7 @@ def load_floorplan(path: str | Path, *, scale: float | None = None) -> FloorPlan
 
 
 def is_map_yaml(data: object) -> bool:
-    """A Nav2 map_server YAML (``image`` + ``resolution``) rather than a floor plan (``extent``)."""
+    """Return whether ``data`` is a Nav2 map_server YAML (``image`` + ``resolution``), not a floor plan (``extent``)."""
     return isinstance(data, dict) and "image" in data and "extent" not in data
 
 
@@ -442,9 +446,10 @@ def _polygon_edges(poly: np.ndarray) -> np.ndarray:
 # ---- writing ------------------------------------------------------------------------------------------------------
 def floorplan_to_dict(plan: FloorPlan, *, digits: int = 9) -> dict:
     """
-    The YAML mapping :func:`floorplan_from_dict` reads back to the same geometry (coordinates rounded to
-    ``digits`` decimals). Candidates are written as ``grid`` when the plan has one (it reproduces the sites), else as
-    ``points``.
+    Return the YAML mapping :func:`floorplan_from_dict` reads back to the same geometry.
+
+    Coordinates are rounded to ``digits`` decimals. Candidates are written as ``grid`` when the plan has one (it
+    reproduces the sites), else as ``points``.
     """
     def num(v) -> float | int:
         v = round(float(v), digits)

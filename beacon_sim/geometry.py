@@ -83,7 +83,7 @@ def crossing_matrix(points, sites, segments, weights=None, *, dtype: torch.dtype
                     chunk_pairs: int = _CHUNK_PAIRS, grid: tuple[int, int] | None = None,
                     workers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """
-    Number of ``segments`` (W, 4) crossed by the straight path from each point (P, 2) to each site (L, 2).
+    Count the ``segments`` (W, 4) crossed by the straight path from each point (P, 2) to each site (L, 2).
 
     See the module docstring for the rule and the algorithm. Returns (count (P, L), summed ``weights`` (P, L)), both
     ``dtype``. ``grid`` = (bands, angular bins) overrides the polar grid (bands * bins <= 65536); ``workers`` threads
@@ -358,7 +358,7 @@ class _Sweep:
 
 
 def segment_box_tree(segments) -> shapely.STRtree:
-    """A shapely STRtree of the bounding boxes of ``segments`` (W, 4), for :func:`segments_cross_walls`."""
+    """Build a shapely STRtree of the bounding boxes of ``segments`` (W, 4), for :func:`segments_cross_walls`."""
     seg = np.asarray(segments, dtype=float).reshape(-1, 4)
     lo, hi = np.minimum(seg[:, :2], seg[:, 2:]), np.maximum(seg[:, :2], seg[:, 2:])
     return shapely.STRtree(shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]))
@@ -366,6 +366,8 @@ def segment_box_tree(segments) -> shapely.STRtree:
 
 class SegmentGrid:
     """
+    Segments binned into square cells of side ``cell``, for the short paths of a particle filter.
+
     Segments binned into square cells of side ``cell``: each segment is listed in every cell whose square, grown
     by ``cell`` / 2 on every side, meets the segment's bounding box. A path shorter than ``cell`` / 2 per axis lies
     inside its start's grown cell, so the segments it can cross are all listed there (a conservative test: the exact
@@ -398,8 +400,9 @@ class SegmentGrid:
 
     def candidates(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
-        (path index, segment index) pairs to test for the short paths p -> q, and the indices of the paths too
-        long (or starting outside the grid) for this index.
+        Return the (path index, segment index) pairs to test for the short paths p -> q, and the long paths.
+
+        The long paths are the indices of the paths too long (or starting outside the grid) for this index.
         """
         cell = np.floor((p - self.origin) / self.cell).astype(np.int64)
         short = (np.abs(q - p).max(1) <= 0.5 * self.cell) & (cell >= 0).all(1) & (cell[:, 0] < self.shape[0]) \
@@ -414,7 +417,7 @@ class SegmentGrid:
 
     @cached_property
     def tree(self) -> shapely.STRtree:
-        """The STRtree (:func:`segment_box_tree`) that the paths too long for the grid are tested with."""
+        """Return the STRtree of :func:`segment_box_tree` that the paths too long for the grid are tested with."""
         return segment_box_tree(self.segments)
 
 

@@ -69,7 +69,7 @@ class Layout:
 
     @property
     def beacon_ids(self) -> tuple[str, ...]:
-        """The id of every beacon: as given, else ``b<i>``."""
+        """Return the id of every beacon: as given, else ``b<i>``."""
         return self.ids if self.ids else default_ids(self.count)
 
     @property
@@ -77,7 +77,7 @@ class Layout:
         return self.heights is not None and bool(np.isfinite(self.heights).any())
 
     def subset(self, keep) -> "Layout":
-        """The layout of beacons ``keep`` (indices or a boolean mask), ids and heights kept with them."""
+        """Return the layout of beacons ``keep`` (indices or a boolean mask), ids and heights kept with them."""
         index = np.arange(self.count)[np.asarray(keep)]
         return replace(self, positions=self.positions[index], channel=self.channel[index],
                        tx_power_db=self.tx_power_db[index], ids=tuple(self.beacon_ids[i] for i in index),
@@ -100,7 +100,7 @@ class Layout:
         return p if p.is_absolute() or not self.source else Path(self.source).parent / p
 
     def in_plan_frame(self, plan: FloorPlan) -> "Layout":
-        """The layout with its positions in ``plan``'s frame: p_plan = p + origin_layout - origin_plan."""
+        """Return the layout with its positions in ``plan``'s frame: p_plan = p + origin_layout - origin_plan."""
         origin = tuple(float(v) for v in plan.origin)
         if self.origin is None:
             return replace(self, origin=origin)
@@ -241,7 +241,7 @@ def load_layout(path: str | Path) -> Layout:
 
 
 def layout_from_yaml(text: str, source: str = "layout message") -> Layout:
-    """A layout from its YAML text (the ``layout`` topic); text over the size budget is refused before parsing."""
+    """Parse a layout from its YAML text (the ``layout`` topic); text over the size budget is refused before parsing."""
     if len(text) > MAX_LAYOUT_BYTES:
         raise ConfigError(source, None, f"{len(text):,} bytes exceed a layout's budget of {MAX_LAYOUT_BYTES:,} "
                           f"(at most {MAX_LAYOUT_BEACONS:,} beacons)")

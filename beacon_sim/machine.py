@@ -18,7 +18,7 @@ ISA_VARIABLES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRU
 
 
 def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), else what the platform reports."""
+    """Return the CPU's model name (``/proc/cpuinfo``), else what the platform reports."""
     try:
         for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
             if line.lower().startswith("model name"):
@@ -29,15 +29,17 @@ def cpu_model() -> str:
 
 
 def fast_bfloat16_cpu() -> bool:
-    """The CPU has fast bfloat16 matrix products (AMX tiles or AVX512-BF16), as torch sees it."""
+    """Return whether the CPU has fast bfloat16 matrix products (AMX tiles or AVX512-BF16), as torch sees it."""
     return any(getattr(torch.cpu, name, lambda: False)() for name in ("_is_amx_tile_supported",
                                                                       "_is_avx512_bf16_supported"))
 
 
 def machine_facts(device: str = "cpu") -> dict:
     """
-    Plain data for a results file: cpu, cores, torch version, the ISA torch dispatches to, fast bf16, threads,
-    the ISA environment variables that are set, and the CUDA device name when ``device`` is one.
+    Return the machine's facts as plain data for a results file.
+
+    The facts are cpu, cores, torch version, the ISA torch dispatches to, fast bf16, threads, the ISA environment
+    variables that are set, and the CUDA device name when ``device`` is one.
     """
     # torch as a plain str: torch.load(weights_only=True) refuses a TorchVersion
     facts = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": str(torch.__version__),

@@ -1,4 +1,6 @@
 """
+Occupancy grids <-> floor plans: read, vectorise and rasterise Nav2 occupancy maps.
+
 Occupancy grids <-> floor plans: read a Nav2 map_server map (YAML + PGM/PNG), vectorise it into a
 :class:`~beacon_sim.floorplan.FloorPlan`, and rasterise a plan into the grid the field node publishes on ``map``.
 
@@ -86,8 +88,9 @@ class CellClass:
 @dataclass(frozen=True, eq=False)
 class OccupancyMap:
     """
-    A map as map_server loads it: ``cells`` (rows, cols) int8 in OccupancyGrid order (row 0 at the bottom),
-    values -1 (unknown) or 0..100.
+    A map as map_server loads it.
+
+    ``cells``: (rows, cols) int8 in OccupancyGrid order (row 0 at the bottom), values -1 (unknown) or 0..100.
     """
 
     cells: np.ndarray
@@ -137,8 +140,9 @@ class MapImportOptions:
 # ---- reading --------------------------------------------------------------------------------------------------------
 def read_map_yaml(path: str | Path, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> OccupancyMap:
     """
-    Load a Nav2 map YAML and its image with map_server's semantics; every bad field raises a one-line
-    :class:`ConfigError` naming the file and the field.
+    Load a Nav2 map YAML and its image with map_server's semantics.
+
+    Every bad field raises a one-line :class:`ConfigError` naming the file and the field.
     """
     return map_from_dict(read_yaml(path), path, max_pixels=max_pixels)
 
@@ -282,8 +286,9 @@ def _cell_table(*, len_table: int, channels: int, quantum: int, mode: str, negat
 def floorplan_from_occupancy(occ: OccupancyMap, options: MapImportOptions | None = None, *,
                              name: str | None = None) -> FloorPlan:
     """
-    The floor plan of a map (see the module docstring for the rules); ``meta["import"]`` records the options,
-    counts and timing.
+    Return the floor plan of a map (see the module docstring for the rules).
+
+    ``meta["import"]`` records the options, counts and timing.
     """
     opts = options or MapImportOptions()
     started = time.perf_counter()
@@ -382,7 +387,7 @@ def _num(v: float) -> float | int:
 
 
 def _ring(ring) -> list[list[float]]:
-    """A ring's vertices, without the closing repeat, as rounded YAML numbers."""
+    """Return a ring's vertices, without the closing repeat, as rounded YAML numbers."""
     xy = np.asarray(ring.coords)[:-1]
     return [[_num(x), _num(y)] for x, y in xy]
 
@@ -413,8 +418,9 @@ def remove_specks(classes: np.ndarray, min_cells: float) -> np.ndarray:
 
 def mask_outline(mask: np.ndarray) -> shapely.Geometry:
     """
-    The union of the True cells of ``mask`` (rows, cols), cell (r, c) = square [c, c+1] x [r, r+1], as a (Multi)
-    Polygon with holes whose edges are cell edges.
+    Return the union of the True cells of ``mask`` (rows, cols) as a (Multi)Polygon with holes.
+
+    Cell (r, c) = square [c, c+1] x [r, r+1]; the polygon's edges are cell edges.
 
     Runs: per row, a +1/-1 step of the zero-padded row marks where a run starts/ends; runs with the same columns in
     consecutive rows merge into one rectangle (a vertical wall is one box, not one per row), and GEOS unions the
@@ -441,9 +447,10 @@ def mask_outline(mask: np.ndarray) -> shapely.Geometry:
 
 def split_holes(poly: shapely.Polygon) -> list[shapely.Polygon]:
     """
-    Simple polygons (no holes) covering ``poly``: cut along the vertical line through a point inside the median
-    hole (by x), recursively. The line crosses that hole's interior, so each side has at least one hole fewer; median
-    cuts keep the recursion about log2(holes) deep.
+    Split ``poly`` into simple polygons (no holes) covering it.
+
+    Cut along the vertical line through a point inside the median hole (by x), recursively. The line crosses that
+    hole's interior, so each side has at least one hole fewer; median cuts keep the recursion about log2(holes) deep.
     """
     out, stack = [], [poly]
     while stack:
@@ -464,6 +471,8 @@ def split_holes(poly: shapely.Polygon) -> list[shapely.Polygon]:
 # ---- rasterising and writing maps -------------------------------------------------------------------------------
 def occupancy_cells(plan: FloorPlan, resolution: float) -> np.ndarray:
     """
+    Return the int8 occupancy grid of ``plan`` that the field node publishes on ``map``.
+
     (rows = ceil(H / res), cols = ceil(W / res)) int8 grid, row-major from the plan's corner (0, 0): a cell is
     occupied (100) when its centre lies in an obstacle or within half a cell across a wall (every wall is at least one
     cell thick), else free (0). This is what the field node publishes on ``map``.
@@ -497,17 +506,19 @@ class MapFiles:
 
 def write_map_yaml(plan: FloorPlan, resolution: float, path: str | Path) -> MapFiles:
     """
-    Write ``plan`` as a Nav2 map (YAML + PGM next to it) from :func:`occupancy_cells`, the grid the field node
-    publishes: the round trip of ``map`` through map_server's format.
+    Write ``plan`` as a Nav2 map (YAML + PGM next to it) from :func:`occupancy_cells`.
+
+    That is the grid the field node publishes: the round trip of ``map`` through map_server's format.
     """
     return write_cells(occupancy_cells(plan, resolution), resolution, path, origin=plan.origin)
 
 
 def write_cells(cells: np.ndarray, resolution: float, path: str | Path, *, origin=(0.0, 0.0)) -> MapFiles:
     """
-    Write OccupancyGrid-order ``cells`` as map_saver does in trinary mode: 0 (black) occupied, 254 free,
-    205 unknown, thresholds 0.65 / 0.196 (ROS's classic pair: 205 reads back as unknown, which 0.25 would call
-    free), the image ``<stem>.pgm`` beside the YAML (both written atomically).
+    Write OccupancyGrid-order ``cells`` as map_saver does in trinary mode.
+
+    0 (black) occupied, 254 free, 205 unknown, thresholds 0.65 / 0.196 (ROS's classic pair: 205 reads back as
+    unknown, which 0.25 would call free), the image ``<stem>.pgm`` beside the YAML (both written atomically).
     """
     from PIL import Image
 

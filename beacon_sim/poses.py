@@ -16,8 +16,10 @@ UNOBSERVED_VARIANCE = 1e6
 def pose_covariance(covariance_xy, *, yaw_variance: float = UNOBSERVED_VARIANCE,
                     planar_variance: float = UNOBSERVED_VARIANCE) -> np.ndarray:
     """
-    (36,) row-major 6 x 6: ``covariance_xy`` (2, 2), ``yaw_variance`` on yaw, ``planar_variance`` on z, roll and
-    pitch (0 where a planar robot knows them, e.g. odometry).
+    Return the (36,) row-major 6 x 6 pose covariance.
+
+    It holds ``covariance_xy`` (2, 2), ``yaw_variance`` on yaw, ``planar_variance`` on z, roll and pitch (0 where a
+    planar robot knows them, e.g. odometry).
     """
     cov = np.zeros((6, 6))
     cov[:2, :2] = np.asarray(covariance_xy, dtype=float).reshape(2, 2)

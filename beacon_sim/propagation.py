@@ -43,7 +43,7 @@ class BeaconTensors:
         return int(self.positions.shape[0])
 
     def to(self, device=None, dtype=None) -> "BeaconTensors":
-        """The same beacons on ``device`` / in ``dtype``, detached."""
+        """Return the same beacons on ``device`` / in ``dtype``, detached."""
         return BeaconTensors(*(None if t is None else t.detach().to(device=device, dtype=dtype)
                                for t in (self.positions, self.assignment, self.tx_power_db, self.heights)),
                              ids=self.ids)
@@ -60,8 +60,10 @@ class BeaconTensors:
 
 def slant_distance(features: PathFeatures, beacons: BeaconTensors, receiver_z: float) -> torch.Tensor:
     """
-    Distance from each receiver to each beacon, (P, L): the plan distance r, or sqrt(r^2 + (z_l - z_rx)^2) for
-    beacons with a height z_l (a beacon without one is taken at the receiver's height: the plan geometry).
+    Return the distance from each receiver to each beacon, (P, L).
+
+    It is the plan distance r, or sqrt(r^2 + (z_l - z_rx)^2) for beacons with a height z_l (a beacon without one is
+    taken at the receiver's height: the plan geometry).
     """
     d = features.distance
     if beacons.heights is None:
@@ -79,14 +81,15 @@ def vertical_offsets(beacons: BeaconTensors, receiver_z: float) -> torch.Tensor:
 
 def default_tx_power_db(model) -> float:
     """
-    The transmit power offset a newly placed beacon gets: the profile's ``tx_power_db`` (log-distance), 0 dB
-    (interference, whose powers are relative).
+    Return the transmit power offset a newly placed beacon gets.
+
+    That is the profile's ``tx_power_db`` (log-distance), 0 dB (interference, whose powers are relative).
     """
     return float(model.tx_power_db) if model.kind == "log_distance" else 0.0
 
 
 def one_hot(channels: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
-    """The hard assignment I (len(channels), count) of 0-based ``channels``: one 1 per row."""
+    """Return the hard assignment I (len(channels), count) of 0-based ``channels``: one 1 per row."""
     out = torch.zeros((len(channels), count), dtype=dtype, device=channels.device)
     if len(channels):
         out[torch.arange(len(channels), device=channels.device), channels] = 1.0
@@ -130,8 +133,10 @@ class InterferenceModel:
 
     def reading_bounds(self, beacons: BeaconTensors) -> tuple[torch.Tensor, torch.Tensor]:
         """
-        The physically possible range of each entry, (K,) low and high: a channel reading is a power, clipped by
-        the receiver at tau, so anything outside [0, tau] cannot come from this model's receiver.
+        Return the physically possible range of each entry, (K,) low and high.
+
+        A channel reading is a power, clipped by the receiver at tau, so anything outside [0, tau] cannot come from this
+        model's receiver.
         """
         k = self.num_channels(beacons)
         tol = 1e-6 * self.clip
@@ -155,8 +160,10 @@ class InterferenceModel:
 
     def path_terms(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
         """
-        The noise-free part of a reading per (point, site): the amplitudes a_l, (P, L). A trainer caches these for
-        a pool of locations and draws only the random phases and noise per step (:meth:`sample_from_terms`).
+        Return the noise-free part of a reading per (point, site): the amplitudes a_l, (P, L).
+
+        A trainer caches these for a pool of locations and draws only the random phases and noise per step
+        (:meth:`sample_from_terms`).
         """
         return self.amplitudes(features, beacons)
 
@@ -195,7 +202,9 @@ class InterferenceModel:
 @dataclass(frozen=True)
 class LogDistanceModel:
     """
-    Log-distance path loss with per-wall loss and Gaussian shadowing (Deora & Krishnamachari; Jin et al.)::
+    Log-distance path loss with per-wall loss and Gaussian shadowing (Deora & Krishnamachari; Jin et al.).
+
+    The reading of beacon l at location v::
 
         RSS_l(v) [dBm] = P_T,l - P_d0 - 10 eta log10(max(d, d_min) / d0) - wall_loss_db * walls(l, v) + N(0, sigma^2)
 
@@ -231,7 +240,7 @@ class LogDistanceModel:
 
     def reading_bounds(self, beacons: BeaconTensors) -> tuple[torch.Tensor, torch.Tensor]:
         """
-        The physically possible range of each beacon's reading, (L,) low and high, in dBm.
+        Return the physically possible range of each beacon's reading, (L,) low and high, in dBm.
 
         High: the strongest mean this beacon can give anywhere (at the closest distance the geometry allows,
         max(d_min, |z_l - z_rx|), no wall) plus :meth:`reading_margin_db`. Low: the sensitivity floor minus that
@@ -257,8 +266,10 @@ class LogDistanceModel:
 
     def beacon_terms(self, beacons: BeaconTensors, points: torch.Tensor | None, like: torch.Tensor):
         """
-        (offset_db, eta, residual or None) per beacon: the radio map's where it knows the beacon, else 0, the
-        profile's eta and no residual. eta is the scalar when nothing overrides it (the plain model's exact ops).
+        Return (offset_db, eta, residual or None) per beacon.
+
+        They are the radio map's where it knows the beacon, else 0, the profile's eta and no residual. eta is the scalar
+        when nothing overrides it (the plain model's exact ops).
         """
         if self.radio_map is None or beacons.ids is None:
             return 0.0, self.eta, None
@@ -268,7 +279,7 @@ class LogDistanceModel:
         return offset, self.eta if eta is None else eta, residual
 
     def mean(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
-        """The noise-free reading (mean in dB, with the sensitivity floor applied)."""
+        """Return the noise-free reading (mean in dB, with the sensitivity floor applied)."""
         return self.apply_floor(self.mean_db(features, beacons))
 
     def sample(self, features: PathFeatures, beacons: BeaconTensors, generator: torch.Generator | None = None
@@ -276,14 +287,16 @@ class LogDistanceModel:
         return self.sample_from_terms(self.path_terms(features, beacons), beacons.assignment, generator)
 
     def path_terms(self, features: PathFeatures, beacons: BeaconTensors) -> torch.Tensor:
-        """The noise-free part of a reading per (point, beacon): the mean RSS in dB before the floor, (P, L)."""
+        """Return the noise-free part of a reading per (point, beacon): the mean RSS in dB before the floor, (P, L)."""
         return self.mean_db(features, beacons)
 
     def sample_from_terms(self, mu: torch.Tensor, assignment: torch.Tensor | None = None,
                           generator: torch.Generator | None = None) -> torch.Tensor:
         """
-        A reading from the mean ``mu`` (P, L) dB: mu + N(0, sigma^2), then the sensitivity floor. Each beacon is its
-        own channel, so ``assignment`` is not used (it is taken for the same call shape as the interference model).
+        Sample a reading from the mean ``mu`` (P, L) dB: mu + N(0, sigma^2), then the sensitivity floor.
+
+        Each beacon is its own channel, so ``assignment`` is not used (it is taken for the same call shape as the
+        interference model).
         """
         noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device) * self.sigma_db
         return self.apply_floor(mu + noise)
@@ -293,8 +306,9 @@ class LogDistanceModel:
 
     def distance_from_rss(self, rss_db: torch.Tensor, tx_power_db: torch.Tensor, eta=None) -> torch.Tensor:
         """
-        Inverse of the wall-free mean: d = d0 * 10^((P_T - P_d0 - RSS) / (10 eta)), the (slant) distance
-        (``eta`` per beacon where a radio map gives one, else the profile's).
+        Invert the wall-free mean: d = d0 * 10^((P_T - P_d0 - RSS) / (10 eta)), the (slant) distance.
+
+        ``eta`` is per beacon where a radio map gives one, else the profile's.
         """
         eta = self.eta if eta is None else eta
         return self.d0 * torch.pow(10.0, (tx_power_db - self.p_d0_db - rss_db) / (10.0 * eta))

@@ -62,9 +62,10 @@ class RadioMap:
     def terms(self, ids, points: torch.Tensor | None, like: torch.Tensor
               ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """
-        (offset (L,), eta (L,) or None when every beacon uses the profile's, residual (P, L) or None) for
-        beacons ``ids`` at receiver ``points`` (P, 2); zeros / NaN for beacons the map does not know. ``like``
-        gives dtype and device.
+        Return the radio map's terms for beacons ``ids`` at receiver ``points`` (P, 2).
+
+        The terms are (offset (L,), eta (L,) or None when every beacon uses the profile's, residual (P, L) or None);
+        zeros / NaN for beacons the map does not know. ``like`` gives dtype and device.
         """
         rows, known = self.columns(ids)
         opts = dict(dtype=like.dtype, device=like.device)
@@ -101,7 +102,11 @@ class RadioMap:
                 + (1 - fx) * fy * g[x0, y1] + fx * fy * g[x1, y1])
 
     def peak_db(self, ids) -> np.ndarray:
-        """The largest correction (offset + max residual) per beacon ``ids``, 0 for unknown ones: bounds readings."""
+        """
+        Return the largest correction (offset + max residual) per beacon ``ids``, 0 for unknown ones.
+
+        It bounds readings.
+        """
         rows, known = self.columns(ids)
         out = np.zeros(len(rows))
         if known.any():

@@ -28,7 +28,7 @@ def channel_labels(count: int) -> tuple[str, ...]:
 
 
 def entry_labels(scene) -> tuple[str, ...]:
-    """The name of each RSS entry of ``scene``: its beacons' ids (log-distance) or ``ch<i>`` (interference)."""
+    """Return the name of each RSS entry of ``scene``: its beacons' ids (log-distance) or ``ch<i>`` (interference)."""
     if scene.profile.kind == "interference":
         return channel_labels(scene.rss_length)
     return scene.layout.beacon_ids
@@ -36,8 +36,9 @@ def entry_labels(scene) -> tuple[str, ...]:
 
 class MalformedMessage(ValueError):
     """
-    The message as a whole cannot be read (names and values disagree, an unnamed vector of the wrong length,
-    no entries at all).
+    The message as a whole cannot be read.
+
+    It covers: names and values disagree, an unnamed vector of the wrong length, no entries at all.
     """
 
 
@@ -126,7 +127,7 @@ class ReadingSchema:
 
     @cached_property
     def label_list(self) -> list[str]:
-        """The labels as a list (a message's names compare against it)."""
+        """Return the labels as a list (a message's names compare against it)."""
         return list(self.labels)
 
     def _parse_one(self, name: str, value: float) -> Reading:

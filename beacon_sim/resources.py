@@ -28,8 +28,9 @@ def config_dir() -> Path:
 
 def resolve(value: str | os.PathLike, kind: str, *, base: Path | None = None, source: str | None = None) -> Path:
     """
-    A path as given (relative to ``base`` if set), or a shipped config by name (``office`` ->
-    floorplans/office.yaml).
+    Return a path as given (relative to ``base`` if set), or a shipped config by name.
+
+    A shipped name such as ``office`` gives floorplans/office.yaml.
 
     ``source`` names what supplied the value (a parameter, a file field) for the error message.
     """
@@ -54,8 +55,10 @@ def resolve(value: str | os.PathLike, kind: str, *, base: Path | None = None, so
 
 def interference_profile_for(units: str) -> str:
     """
-    The paper's interference settings in a floor's units: ``nbp_paper`` for the NBP maps' units (1 unit = the map
-    width), ``nbp_metric`` (the same model with 1 unit = 30 m) for floors in metres.
+    Return the paper's interference settings in a floor's units.
+
+    ``nbp_paper`` for the NBP maps' units (1 unit = the map width), ``nbp_metric`` (the same model with 1 unit =
+    30 m) for floors in metres.
     """
     return "nbp_metric" if units == "m" else "nbp_paper"
 
@@ -74,8 +77,10 @@ class Located:
 
     def reference(self, from_dir: Path) -> str:
         """
-        How a file in ``from_dir`` should name this input: the shipped name, else a relative path when the input
-        lies under ``from_dir`` (the pair moves together), else the absolute path.
+        Return how a file in ``from_dir`` should name this input.
+
+        That is the shipped name, else a relative path when the input lies under ``from_dir`` (the pair moves together),
+        else the absolute path.
         """
         if self.shipped:
             return self.shipped
@@ -99,7 +104,7 @@ INPUT_KINDS = ("floorplan", "propagation", "layout")
 
 
 def find_input(value: str) -> Path:
-    """An existing file, else the first shipped config of that name (floor plan, then profile, then layout)."""
+    """Return an existing file, else the first shipped config of that name (floor plan, then profile, then layout)."""
     path = Path(value).expanduser()
     if path.is_file():
         return path

@@ -52,8 +52,9 @@ from .poses import UNOBSERVED_VARIANCE, pose_covariance  # noqa: E402
 # ---- QoS ----------------------------------------------------------------------------------------------------------
 def stream_qos(depth: int = 10) -> QoSProfile:
     """
-    Measurement streams (rss, ground_truth, odom, pose): RELIABLE + VOLATILE, so reliable and best-effort
-    subscribers both match.
+    Return the QoS of the measurement streams (rss, ground_truth, odom, pose).
+
+    The profile is RELIABLE + VOLATILE, so reliable and best-effort subscribers both match.
     """
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
@@ -76,7 +77,7 @@ def rss_to_msg(values: np.ndarray, labels: Sequence[str], stamp: Time, frame_id:
 
 
 def rss_from_msg(msg: JointState) -> np.ndarray:
-    """The reading as float64 (K,); raises ValueError when names and values disagree in length."""
+    """Return the reading as float64 (K,); raises ValueError when names and values disagree in length."""
     values = np.asarray(msg.position, dtype=np.float64)
     if msg.name and len(msg.name) != len(values):
         raise ValueError(f"RSS message has {len(msg.name)} names but {len(values)} values")
@@ -133,7 +134,11 @@ def pose_stamped(x: float, y: float, yaw: float, stamp: Time, frame_id: str) -> 
 
 def pose_with_covariance(x: float, y: float, yaw: float, covariance_xy: np.ndarray, stamp: Time, frame_id: str,
                          *, yaw_variance: float = UNOBSERVED_VARIANCE) -> PoseWithCovarianceStamped:
-    """A planar pose estimate with the suite's covariance convention (:func:`beacon_sim.poses.pose_covariance`)."""
+    """
+    Build a planar pose estimate with the suite's covariance convention.
+
+    The convention is :func:`beacon_sim.poses.pose_covariance`.
+    """
     msg = PoseWithCovarianceStamped(header=Header(stamp=stamp, frame_id=frame_id))
     msg.pose.pose = make_pose(x, y, yaw)
     msg.pose.covariance = array.array("d", pose_covariance(covariance_xy, yaw_variance=yaw_variance).tobytes())
@@ -144,8 +149,10 @@ def odometry_msg(x: float, y: float, yaw: float, twist: Sequence[float], stamp: 
                  child_frame_id: str, *, pose_variance: Sequence[float] = (0.0, 0.0, 0.0),
                  twist_variance: Sequence[float] = (0.0, 0.0, 0.0)) -> Odometry:
     """
-    Planar odometry: pose in ``frame_id``, ``twist`` = (vx, vy, wz) in ``child_frame_id``; variances for
-    (x, y, yaw) of the pose and (vx, vy, wz) of the twist.
+    Build a planar odometry message.
+
+    Pose in ``frame_id``, ``twist`` = (vx, vy, wz) in ``child_frame_id``; variances for (x, y, yaw) of the pose and
+    (vx, vy, wz) of the twist.
     """
     msg = Odometry(header=Header(stamp=stamp, frame_id=frame_id), child_frame_id=child_frame_id)
     msg.pose.pose = make_pose(x, y, yaw)
@@ -175,9 +182,10 @@ def pose_from_msg(msg: Odometry | PoseStamped | PoseWithCovarianceStamped) -> Pl
 
 def occupancy_grid(plan: FloorPlan, resolution: float, stamp: Time, frame_id: str) -> OccupancyGrid:
     """
-    :func:`occupancy_cells` as an OccupancyGrid. ``info.origin`` is ``plan.origin``: the map-frame position of the
-    plan's (0, 0) corner (a Nav2 map's origin, [0, 0] for the shipped plans), so the grid, the markers and every pose
-    agree in the map frame.
+    Return :func:`occupancy_cells` as an OccupancyGrid.
+
+    ``info.origin`` is ``plan.origin``: the map-frame position of the plan's (0, 0) corner (a Nav2 map's origin,
+    [0, 0] for the shipped plans), so the grid, the markers and every pose agree in the map frame.
     """
     cells = occupancy_cells(plan, resolution)
     msg = OccupancyGrid(header=Header(stamp=stamp, frame_id=frame_id))
@@ -190,7 +198,7 @@ def occupancy_grid(plan: FloorPlan, resolution: float, stamp: Time, frame_id: st
 
 
 def channel_color(channel: int, alpha: float = 1.0) -> ColorRGBA:
-    """A distinct saturated colour per channel (golden-ratio hue steps keep neighbouring channels apart)."""
+    """Return a distinct saturated colour per channel (golden-ratio hue steps keep neighbouring channels apart)."""
     r, g, b = colorsys.hsv_to_rgb((channel * 0.6180339887) % 1.0, 0.85, 0.95)
     return ColorRGBA(r=r, g=g, b=b, a=alpha)
 
@@ -203,6 +211,8 @@ def beacon_marker_size(plan: FloorPlan, tx_power_db: np.ndarray) -> np.ndarray:
 
 def scene_markers(plan: FloorPlan, layout: Layout | None, stamp: Time, frame_id: str) -> MarkerArray:
     """
+    Build the markers of the scene.
+
     DELETEALL, then walls (grey lines), obstacle outlines (brown), one sphere + label per beacon (colour = channel,
     size = tx power). Sent whole on every layout change, so a swap never leaves stale beacons.
     """
@@ -297,7 +307,7 @@ class ParamSpec:
         return d
 
     def check(self, value: Any) -> Any:
-        """The value with the declared type, or ConfigError('parameter <name>: <reason>')."""
+        """Return the value with the declared type, or raise ConfigError('parameter <name>: <reason>')."""
         src = f"parameter {self.name}"
         want = type(self.default)
         if want is float and isinstance(value, int) and not isinstance(value, bool):

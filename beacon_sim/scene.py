@@ -75,7 +75,7 @@ def load_scene(floorplan: str | Path | None = None, propagation: str | Path | No
                layout: str | Path | Layout | None = None, *, scale: float | None = None,
                receiver_z: float | None = None, sources: tuple[str, str, str] | None = None) -> Scene:
     """
-    The one scene resolver of every node and command: resolve and cross-check.
+    Resolve and cross-check a scene: the one scene resolver of every node and command.
 
     Unset floor plan / profile come from the layout's own references (relative to the layout file), then the
     defaults: the ``office`` floor and the paper's interference settings in the floor's units
@@ -109,7 +109,7 @@ def load_scene(floorplan: str | Path | None = None, propagation: str | Path | No
 
 
 def with_receiver_z(profile: Profile, receiver_z: float) -> Profile:
-    """The profile with its receiver at height ``receiver_z`` (floor units above the floor)."""
+    """Return the profile with its receiver at height ``receiver_z`` (floor units above the floor)."""
     if not (math.isfinite(receiver_z) and 0.0 <= receiver_z <= MAX_HEIGHT):
         raise ConfigError("receiver_z", None, f"must be a height in [0, {MAX_HEIGHT:g}], got {receiver_z!r}")
     return replace(profile, model=replace(profile.model, receiver_z=float(receiver_z)))
@@ -117,7 +117,7 @@ def with_receiver_z(profile: Profile, receiver_z: float) -> Profile:
 
 def default_layout(plan: FloorPlan, profile: Profile, target: int | None = None) -> Layout:
     """
-    A planner-free layout: a regular gx x gy grid of beacons snapped to the nearest free candidate sites.
+    Build a planner-free layout: a regular gx x gy grid of beacons snapped to the nearest free candidate sites.
 
     ``gx * gy`` is close to ``target`` (default: 2 C for an interference profile with C channels, 8 for log-distance)
     with ``gx / gy`` close to the plan's aspect ratio. Channels are spread greedily: each beacon in turn takes the

@@ -1,8 +1,8 @@
-"""
+r"""
 The simulated beacon field without ROS: what a robot's receiver measures, and how a real scanner delivers it.
 
 :class:`FieldSimulator` turns tick times (and the built-in trajectory, or poses from elsewhere) into measurements,
-odometry and ground truth; ``field_node`` publishes them. Noise comes from ``torch.Generator``\\ s seeded from
+odometry and ground truth; ``field_node`` publishes them. Noise comes from ``torch.Generator``\ s seeded from
 ``seed``: the same seed and the same sequence of tick times give the same numbers.
 
 A real scanner (:class:`ReceptionConfig`) does not deliver one complete vector per tick:
@@ -45,8 +45,9 @@ def seeded_generator(seed: int, stream: int) -> torch.Generator:
 @dataclass(frozen=True)
 class ReceptionConfig:
     """
-    How the scanner delivers readings (see the module docstring). The defaults are an ideal receiver: every
-    reading of every beacon, one vector per tick.
+    How the scanner delivers readings (see the module docstring).
+
+    The defaults are an ideal receiver: every reading of every beacon, one vector per tick.
     """
 
     detection: float = 1.0
@@ -74,6 +75,8 @@ class ReceptionConfig:
 @dataclass(frozen=True)
 class Scan:
     """
+    Readings taken together, with the true pose then.
+
     Readings taken together: ``values`` of RSS entries ``entries`` at ``offset`` seconds from the tick, with the
     true pose then.
     """
@@ -122,8 +125,9 @@ class FieldSimulator:
 
     def _set_lifetimes(self) -> None:
         """
-        Death time of every beacon (seconds; inf: never): 0 for the dead ones, exponential with the failure
-        rate for the others.
+        Set the death time of every beacon (seconds; inf: never).
+
+        It is 0 for the dead ones, exponential with the failure rate for the others.
         """
         layout = self.scene.layout
         ids = layout.beacon_ids
@@ -165,7 +169,11 @@ class FieldSimulator:
         return self.scene.sample_rss(np.asarray(position, dtype=float).reshape(1, 2), self._rss_gen)[0]
 
     def tick(self, t: float, pose: tuple[float, float, float] | None = None) -> Tick:
-        """The measurement at time ``t`` (s) at ``pose`` (x, y, yaw), or on the trajectory when ``pose`` is None."""
+        """
+        Return the measurement at time ``t`` (s) at ``pose`` (x, y, yaw).
+
+        When ``pose`` is None, the measurement is taken on the trajectory.
+        """
         position, yaw = self._pose(t, pose)
         rss = self.measure(position)
         if self.reception.ideal and self.reception.publish_mode == "vector":
@@ -184,7 +192,11 @@ class FieldSimulator:
         return np.array(pose[:2], dtype=float), float(pose[2])
 
     def _scans(self, t: float, pose, position: np.ndarray, yaw: float, rss: np.ndarray) -> tuple[Scan, ...]:
-        """What the scanner delivers at tick ``t`` (see the module docstring); ``rss`` is the tick's full reading."""
+        """
+        Return what the scanner delivers at tick ``t`` (see the module docstring).
+
+        ``rss`` is the tick's full reading.
+        """
         cfg, scene = self.reception, self.scene
         k = scene.rss_length
         alive = self.alive(t)

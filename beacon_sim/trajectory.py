@@ -97,7 +97,7 @@ class Trajectory:
         return self.length / self.speed
 
     def legs(self) -> tuple[np.ndarray, np.ndarray]:
-        """(starts (N, 2), ends (N, 2)) of the straight legs."""
+        """Return (starts (N, 2), ends (N, 2)) of the straight legs."""
         return self.vertices[:-1], self.vertices[1:]
 
     def state(self, t) -> TrajectoryState:

@@ -108,7 +108,7 @@ def check_number(value: Any, source: str, field: str, *, minimum: float | None =
 
 
 def number_array(value: Any, source: str, field: str, shape: tuple[int | None, ...]) -> np.ndarray:
-    """A nested list of finite numbers with the given shape (``None`` = any length)."""
+    """Return ``value``, a nested list of finite numbers with the given shape (``None`` = any length), as an array."""
     try:
         if isinstance(value, (str, bytes, dict)) or value is None:
             raise TypeError

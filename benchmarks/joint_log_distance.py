@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def grid_with_at_least(plan, profile, count: int):
-    """The smallest default grid layout with at least ``count`` beacons."""
+    """Return the smallest default grid layout with at least ``count`` beacons."""
     from beacon_sim.scene import default_layout
 
     target = count

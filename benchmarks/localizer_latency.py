@@ -184,6 +184,8 @@ def ros_env(domain: int) -> dict:
 
 def blast(layout_path: Path, rate: float, seconds: float, seed: int, per_beacon: bool = False) -> int:
     """
+    Publish mode: publish readings on ``rss`` at ``rate`` msg/s and print a JSON summary.
+
     Publish mode: wait for a subscriber on ``rss``, publish at ``rate`` msg/s for ``seconds`` (with
     ``per_beacon``, each message one beacon's reading), print a JSON summary (sent, seconds, first/last stamp)
     and exit.
@@ -237,6 +239,8 @@ def blast(layout_path: Path, rate: float, seconds: float, seed: int, per_beacon:
 def node_throughput(scene: Scene, method: str, rates: list[float], seconds: float, folder: Path,
                     domain: int, per_beacon: bool = False, publish_rate: float = 0.0) -> list[dict]:
     """
+    Measure whether ``localizer_node`` keeps up with readings published at each of ``rates``.
+
     With ``publish_rate`` > 0 the node publishes at most that many poses per second of stamp time, so "keeps up"
     means: nothing dropped, the queue drains, and the last pose carries the last reading's stamp (every reading
     was taken in); otherwise every reading must get its pose.

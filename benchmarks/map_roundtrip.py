@@ -1,4 +1,6 @@
 """
+Nav2 map round trip of the shipped office, and the import time of a 250 m x 250 m map.
+
 Nav2 map round trip: the shipped office -> the field node's ``map`` cells -> PGM/YAML -> ``import-map`` -> wall
 crossings, and the import time of a 250 m x 250 m map at 0.05 m (5000 x 5000 cells).
 

@@ -144,8 +144,10 @@ def train_net(folder: Path, iterations: int) -> Path:
 
 def ready_after(log: Path, wall0: float) -> float:
     """
-    Seconds from ``wall0`` to the localizer's first INFO line (``[INFO] [<wall s>] [name]: <method> on ...``),
-    logged when its imports, scene and first build are done; nan if absent.
+    Return the seconds from ``wall0`` to the localizer's first INFO line.
+
+    The line (``[INFO] [<wall s>] [name]: <method> on ...``) is logged when its imports, scene and first build are done;
+    nan if absent.
     """
     for line in log.read_text(errors="replace").splitlines():
         if line.startswith("[INFO] ["):

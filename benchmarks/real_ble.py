@@ -70,7 +70,7 @@ def truth_at(walk: dict, times: np.ndarray) -> np.ndarray:
 
 
 def latest_before(stamps: np.ndarray, positions: np.ndarray, times: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """The last published position at or before each time (``fallback`` before the first)."""
+    """Return the last published position at or before each time (``fallback`` before the first)."""
     idx = np.searchsorted(stamps, times, side="right") - 1
     out = np.where(idx[:, None] >= 0, positions[np.maximum(idx, 0)], fallback[None])
     return out
@@ -109,8 +109,9 @@ def run_stream(scene, method: str, walk: dict, args, model_path: str = "") -> tu
 
 def strongest(scene, walk: dict, window: float) -> tuple[np.ndarray, np.ndarray, float]:
     """
-    The position of the beacon with the strongest reading among the latest readings within ``window``; readings
-    the calibrated profile cannot produce are dropped, as the localizer drops them (:class:`ReadingSchema`).
+    Return the position of the beacon with the strongest reading among the latest readings within ``window``.
+
+    Readings the calibrated profile cannot produce are dropped, as the localizer drops them (:class:`ReadingSchema`).
     """
     from beacon_sim.readings import ReadingSchema
     layout = scene.layout

@@ -50,8 +50,10 @@ REG_LINES = {"low": "fixed:0.01", "high": "fixed:0.05"}
 
 def line_name(method: str, reg: str) -> str:
     """
-    The Table I line of a run: ``joint`` (annealed penalty), ``joint-low`` / ``joint-high`` (REG_LINES), or
-    ``joint-fixed:L`` for another fixed lambda; handcrafted layouts are their method.
+    Return the Table I line of a run.
+
+    ``joint`` (annealed penalty), ``joint-low`` / ``joint-high`` (REG_LINES), or ``joint-fixed:L`` for another fixed
+    lambda; handcrafted layouts are their method.
     """
     if method != "joint" or reg.startswith("anneal"):
         return method
@@ -62,7 +64,7 @@ def line_name(method: str, reg: str) -> str:
 
 
 def evaluate(out_dir: Path, plan, profile, locations: int, samples: int, seed: int, method: str = "net") -> dict:
-    """The paper's metrics on ``locations`` x ``samples`` fresh readings (beacon_localizer.evaluation)."""
+    """Compute the paper's metrics on ``locations`` x ``samples`` fresh readings (beacon_localizer.evaluation)."""
     from beacon_localizer.base import build_estimator
     from beacon_localizer.evaluation import evaluate as monte_carlo
     from beacon_sim.layout import load_layout

@@ -339,7 +339,7 @@ def cell(text: str) -> tuple[int, str]:
 
 
 def budget_dict(budget: Budget) -> dict:
-    """The budget as JSON-able data: per-cell dicts keyed "N" or "N:method"."""
+    """Return the budget as JSON-able data: per-cell dicts keyed "N" or "N:method"."""
     result = dataclasses.asdict(budget)
     for key, value in result.items():
         if isinstance(value, dict):

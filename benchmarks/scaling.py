@@ -107,8 +107,10 @@ def measure(job: dict) -> dict:
 
 def _measure_joint(job: dict, scene, pts, base: float) -> dict:
     """
-    The joint planner on the building for ``job['minutes']``: its precompute (everything but the training
-    budget), ms per training iteration, beacons, and the bayes RMSE of its layout on the benchmark's readings.
+    Measure the joint planner on the building for ``job['minutes']``.
+
+    It reports its precompute (everything but the training budget), ms per training iteration, beacons, and the bayes
+    RMSE of its layout on the benchmark's readings.
     """
     import tempfile
 

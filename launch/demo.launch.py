@@ -1,4 +1,4 @@
-"""
+r"""
 The demo node graph for a full ROS 2 Jazzy install: ``ros2 launch beacon_localization demo.launch.py``.
 
 It describes the same graph as ``config/graphs/demo.yaml`` (what ``beacon demo`` runs without ROS installed; a test
@@ -7,7 +7,7 @@ start for want of a model; the rest runs) and a regular log-distance grid. For t
 
     beacon plan --method joint --floorplan office --propagation nbp_metric --minutes 3 --out plan_joint
     beacon plan --method grid --floorplan office --propagation log_distance --beacons 10 --channels 10 --out plan_ld
-    ros2 launch beacon_localization demo.launch.py layout:=$PWD/plan_joint/layout.yaml \\
+    ros2 launch beacon_localization demo.launch.py layout:=$PWD/plan_joint/layout.yaml \
         model:=$PWD/plan_joint/model.pt ld_layout:=$PWD/plan_ld/layout.yaml bag:=$PWD/demo_bag
 """
 import os

@@ -22,7 +22,7 @@ _domains = itertools.count(1 + (os.getpid() * 7) % 90)
 
 @pytest.fixture
 def ros_domain(monkeypatch) -> int:
-    """A fresh ROS_DOMAIN_ID (1..100) for this test, exported to child processes."""
+    """Return a fresh ROS_DOMAIN_ID (1..100) for this test, exported to child processes."""
     domain = 1 + (next(_domains) - 1) % 100
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
     return domain

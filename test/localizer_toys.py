@@ -32,6 +32,8 @@ def log_distance_scene(sigma_db: float = 0.0, *, walls: bool = True, beacons: np
 def interference_scene(*, walls: bool = True, shared: bool = True, noise_var: float = 1e-4, clip: float = 1.0
                        ) -> Scene:
     """
+    Build Schaff et al.'s interference scene on the 10 m room.
+
     Schaff et al.'s model on the 10 m room (1 model unit = 10 m): 4 channels with two beacons each (``shared``),
     or 8 channels with one beacon each (then a reading is a_l^2 plus small noise: nearly deterministic).
     """

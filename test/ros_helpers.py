@@ -38,7 +38,7 @@ ENTRY_MODULES = {"field_node": "beacon_sim.field_node", "planner_node": "beacon_
 
 
 def node_command(executable: str) -> list[str]:
-    """The installed console script next to this interpreter, else ``python -m <module>``."""
+    """Return the installed console script next to this interpreter, else ``python -m <module>``."""
     script = Path(sys.executable).parent / executable
     if script.is_file() and os.access(script, os.X_OK):
         return [str(script)]
@@ -49,7 +49,7 @@ def node_command(executable: str) -> list[str]:
 
 
 def write_params(path: Path, params: dict[str, Any]) -> Path:
-    """A ROS 2 parameter file applying ``params`` to any node (``/**:``)."""
+    """Write a ROS 2 parameter file applying ``params`` to any node (``/**:``)."""
     path.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}, sort_keys=False))
     return path
 
@@ -163,6 +163,8 @@ class Graph:
     def publish_until(self, publisher, make_msg: Callable[[], Any], condition: Callable[[], bool],
                       period: float = 0.1, timeout: float = WAIT_S) -> bool:
         """
+        Publish ``make_msg()`` every ``period`` s until ``condition()`` holds.
+
         Publish ``make_msg()`` every ``period`` s until ``condition()`` holds: for streams (poses, RSS), where
         the first messages after matching may still be dropped while the other side finishes discovery.
         """
@@ -184,6 +186,8 @@ class Graph:
 
     def wait_for_matched(self, endpoint, count: int = 1, timeout: float = WAIT_S) -> bool:
         """
+        Wait until a publisher of ours has ``count`` matched subscriptions.
+
         Until a publisher of ours has ``count`` matched subscriptions (or a subscription ``count`` matched
         publishers). Stronger than the graph counts: a message published after this is delivered (reliable).
         """
@@ -209,7 +213,7 @@ class Graph:
 
 @pytest.fixture
 def ros_graph(ros_domain):
-    """A :class:`Graph` on this test's domain, closed whatever happens. Import it into a test module to use it."""
+    """Yield a :class:`Graph` on this test's domain, closed whatever happens. Import it into a test module to use it."""
     graph = Graph(domain_id=ros_domain)
     try:
         yield graph
@@ -219,7 +223,7 @@ def ros_graph(ros_domain):
 
 # ---- reading messages back ---------------------------------------------------------------------------------------
 def stamp_of(msg) -> int:
-    """A stamped message's header stamp in nanoseconds."""
+    """Return a stamped message's header stamp in nanoseconds."""
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
@@ -232,6 +236,6 @@ def xy_of(msg):
 
 
 def covariance_of(msg):
-    """The 6 x 6 covariance of a PoseWithCovarianceStamped."""
+    """Return the 6 x 6 covariance of a PoseWithCovarianceStamped."""
     import numpy as np
     return np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)

@@ -1,4 +1,6 @@
 """
+Tests of the APEC planner.
+
 APEC: pairwise LDA/QDA error probabilities vs Monte Carlo, the predictive variances vs a hierarchical simulation,
 the expected loss, greedy vs exhaustive search, the planner's output files and bad-input errors.
 """
@@ -99,6 +101,8 @@ def test_qda_tends_to_lda_as_the_variances_meet():
 
 def test_predictive_variance_matches_hierarchical_simulation():
     """
+    Predictive variances match a hierarchical simulation.
+
     Theta ~ N(0, sigma^2 [[1, rho], [rho, 1]]), survey means ~ N(theta, sigma^2 / n); a new fingerprint of region m
     minus the posterior mean of theta_m (Gaussian conditioning, computed here with plain linear algebra).
     """

@@ -1,4 +1,6 @@
 """
+Tests of ``beacon bag-eval``.
+
 ``beacon bag-eval`` on synthetic bags written with rosbags (known errors, covariances, latencies, drops) and on
 bags that are not readable.
 """
@@ -183,6 +185,8 @@ def test_truncated_bag_is_a_one_line_error(tmp_path, capsys, storage, suffix):
 
 def test_a_truncated_split_costs_only_that_split_with_one_warning(tmp_path, capsys):
     """
+    A truncated split costs only that split, with one warning.
+
     Four splits, the third cut short: bag-eval runs on the rest (plus what the cut file still holds) and says so
     in one warning line naming the file.
     """

@@ -1,4 +1,6 @@
 """
+Tests of the ``bayes`` estimator.
+
 ``bayes``: the measurement likelihood against scipy's densities (Gaussian with a censored floor, moment-matched
 gamma with a censored clip), grid vs arbitrary-point evaluation, noise-free recovery, 95 % ellipse coverage on noisy
 data, and the paper's Map 1 / handcrafted B benchmark.
@@ -106,6 +108,8 @@ def test_options_are_checked():
 @pytest.mark.slow
 def test_map1_handcrafted_b_matches_the_paper(nbp_maps, nbp_layouts):
     """
+    Map 1 with handcrafted B matches the paper.
+
     Schaff et al. Table I: handcrafted B on Map 1 has RMSE 0.0811 (their network); the model's own posterior
     mean on a 100 x 70 grid gets about 0.08.
     """

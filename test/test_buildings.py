@@ -1,4 +1,6 @@
 """
+Tests of the synthetic office buildings.
+
 Synthetic office buildings: the walls the module docstring counts, doors that connect every room to its
 corridor, regions that tile the floor, and bad sizes refused.
 """

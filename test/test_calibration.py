@@ -277,6 +277,8 @@ def test_calibrate_from_a_recorded_walk_with_ground_truth(office, tmp_path, caps
 
 def test_knn_and_calibration_read_a_histogram_survey_alike(office, tmp_path):
     """
+    Knn and calibration read a histogram survey alike.
+
     One reader of the histogram format: knn's fingerprint means are calibration's per-point means where a
     beacon was heard, the lowest bin where it never was; a bad file is refused by both with the same field.
     """

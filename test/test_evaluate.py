@@ -1,4 +1,6 @@
 """
+Tests of the Monte Carlo evaluation and ``beacon evaluate``.
+
 Monte Carlo evaluation (beacon_localizer.evaluation) and ``beacon evaluate``: metric formulas against hand-made
 errors, exact localization on noise-free data, seeds, Ctrl-C and one-line errors.
 """
@@ -113,6 +115,8 @@ def test_constant_estimator_errors_are_distances_to_its_point(square):
 # ---- real estimators -----------------------------------------------------------------------------------------------
 def test_lse_is_exact_on_noise_free_open_floor(square):
     """
+    Lse is exact on a noise-free open floor.
+
     Noise-free log-distance in open space: every reading inverts to the exact distance, so multilateration is
     exact up to rounding (the Gauss-Newton refinement converges to the true point).
     """

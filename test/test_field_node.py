@@ -27,7 +27,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 
 def resolve_scene(floorplan=None, propagation=None, layout=None) -> Scene:
-    """The field node's scene: load_scene, and the default grid layout when none is given."""
+    """Return the field node's scene: load_scene, and the default grid layout when none is given."""
     scene = load_scene(floorplan, propagation, layout)
     return scene if scene.layout is not None else scene.with_layout(default_layout(scene.plan, scene.profile))
 

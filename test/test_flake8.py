@@ -1,4 +1,6 @@
 """
+Run flake8 over the package, its tests, benchmarks and launch file.
+
 flake8 over the package, its tests, benchmarks and launch file with the project's configuration (setup.cfg
 [flake8]), through ament_flake8 as the ament_python template's test_flake8.py runs it.
 """

@@ -181,7 +181,7 @@ def test_content_hash_follows_geometry_only(tmp_path):
 
 
 def _edit(path_and_value):
-    """BASE with one change: ('a.b.c', value) sets a nested key (list indices allowed), value None deletes it."""
+    """Return BASE with one change: ('a.b.c', value) sets a nested key (list indices allowed), value None deletes it."""
     data = copy.deepcopy(BASE)
     keys, value = path_and_value
     *parents, last = keys.split(".")

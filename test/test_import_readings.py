@@ -1,4 +1,6 @@
 """
+Tests of ``beacon import-readings``.
+
 ``beacon import-readings``: CSV readings -> a bag read back message by message; column, delimiter and unit
 options; counted drops and one-line errors; and a simulated walk imported, replayed with tracking and evaluated.
 """
@@ -34,6 +36,8 @@ IDS = ["c4:7c:8d:6a:01:02", "b1", "hall-east", "b3"]  # b1 and b3: the default i
 @pytest.fixture
 def layout_path(tmp_path) -> Path:
     """
+    Write four beacons in the 40 m open square and a quiet log-distance profile next to the layout.
+
     Four beacons in the 40 m open square, two with ids of their own, and a quiet log-distance profile next to
     the layout (a relative reference the bag must keep resolvable).
     """
@@ -318,6 +322,8 @@ WALK_SPEED = 1.0  # m/s
 
 def walk_csv(path: Path, layout_path: Path, seconds: float = 28.0) -> np.ndarray:
     """
+    Write the readings of a walk along a line across the square.
+
     Read of a walk along a line across the square, each beacon heard at its own stamp from where the walker
     is at that moment; (N, 2) true positions of the rows.
     """

@@ -1,4 +1,6 @@
 """
+Tests of the joint planner on log-distance profiles.
+
 The joint planner on log-distance profiles: every candidate site a potential beacon whose reading a relaxed
 presence gate lets through, the network restricted exactly to the chosen sites, and a short run that places beacons
 and localizes with them.

@@ -1,4 +1,6 @@
 """
+Tests of the ``knn`` estimator.
+
 ``knn``: noise-free recovery on a model survey grid, the log-power feature domain, survey files (YAML, NPZ, the
 APEC planner's survey plan), seeded noisy databases, option errors and the calibrated covariance.
 """

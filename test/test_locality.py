@@ -1,4 +1,6 @@
 """
+Tests of the estimators on large floors.
+
 Estimators on large floors: ``bayes``'s tiled tables and branch and bound over tiles give the dense posterior,
 ``lse``'s capped block tables give the dense least-squares fit.
 

@@ -1,4 +1,6 @@
 """
+Tests of localizer_node.
+
 localizer_node: the ROS-free pieces in-process, and the node as a real subprocess over DDS on the test's domain
 (fed by field_node, or by RSS the test publishes).
 """
@@ -42,7 +44,7 @@ from localizer_toys import single_torch_thread  # noqa: F401 - autouse fixture
 
 @pytest.fixture(scope="module")
 def office(tmp_path_factory):
-    """The office plan with a 1 dB log-distance profile and two layouts (9 and 12 beacons) on candidate sites."""
+    """Write the office plan with a 1 dB log-distance profile and two layouts (9 and 12 beacons) on candidate sites."""
     folder = tmp_path_factory.mktemp("office")
     (folder / "quiet1.yaml").write_text(yaml.safe_dump({"model": "log_distance", "name": "quiet1", "sigma_db": 1.0,
                                                         "eta": 2.2, "wall_loss_db": 5.0}))
@@ -292,6 +294,8 @@ def test_layout_from_the_topic_malformed_rss_and_a_live_swap(ros_graph, tmp_path
 @pytest.mark.timeout(120)
 def test_tracking_steps_the_seeded_particle_filter_in_stamp_order(ros_graph, tmp_path, office):
     """
+    Tracking steps the seeded particle filter in stamp order.
+
     A burst of readings along a trajectory, no odometry: the node's poses are exactly those of the same seeded
     filter stepped in-process through the same readings (dt from the stamps, batching notwithstanding).
     """

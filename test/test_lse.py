@@ -1,4 +1,6 @@
 """
+Tests of the ``lse`` estimator.
+
 ``lse``: distance inversion, the grid cost against its definition, exact noise-free recovery (open room and with a
 wall), the one-sided floor term, the Gauss-Newton covariance against Monte-Carlo spread, and the profile check.
 """

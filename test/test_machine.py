@@ -23,6 +23,8 @@ def test_facts_are_those_of_this_process():
 
 def test_an_avx2_emulation_is_seen_and_recorded():
     """
+    An AVX2 emulation is seen and recorded.
+
     ATEN_CPU_CAPABILITY=avx2 makes torch dispatch to its AVX2 kernels (how an AVX2-only CPU runs); the facts
     say so, with the variable, so a number measured that way is labelled.
     """

@@ -1,4 +1,6 @@
 """
+Tests of a floor plan whose corner is not the map frame's origin.
+
 A floor plan whose corner is not the map frame's origin (every Nav2 map that slam_toolbox writes): layouts,
 surveys, readings CSVs, bags, poses, ground truth and markers are in the map frame, the plan's geometry relative to
 its corner. The test data are made in the plan frame and shifted by the test itself (p_map = p_plan + ORIGIN), so a
@@ -40,6 +42,8 @@ def layout_yaml(positions_map: np.ndarray, floorplan: str, propagation: str) -> 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory):
     """
+    Import a Nav2 map of the office with its corner at ORIGIN, with a profile and 9 beacons.
+
     A Nav2 map of the office with its corner at ORIGIN, imported; a 1 dB profile; 9 beacons given in map
     coordinates (the office's plan-frame sites + ORIGIN).
     """
@@ -95,8 +99,9 @@ def test_markers_and_the_map_agree_in_the_map_frame(site):
 
 def test_survey_calibration_replay_and_knn_in_the_map_frame(site, tmp_path, capsys):
     """
-    The README walkthrough on a map with an origin: a survey and a walk given in map coordinates calibrate the
-    model and localize the walk in map coordinates.
+    The README walkthrough on a map with an origin.
+
+    A survey and a walk given in map coordinates calibrate the model and localize the walk in map coordinates.
     """
     folder = site["folder"]
     scene = load_scene(layout=folder / "layout.yaml")
@@ -174,8 +179,9 @@ def test_planners_write_map_coordinates(tmp_path, capsys, method, extra):
 @pytest.mark.timeout(120)
 def test_nodes_publish_ground_truth_and_poses_in_the_map_frame(site, ros_graph, tmp_path):
     """
-    field_node and localizer_node over DDS on the moved map: ground truth walks inside the map-frame extent and
-    the poses follow it there.
+    field_node and localizer_node over DDS on the moved map.
+
+    Ground truth walks inside the map-frame extent and the poses follow it there.
     """
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 
@@ -202,7 +208,7 @@ def test_nodes_publish_ground_truth_and_poses_in_the_map_frame(site, ros_graph, 
 
 
 def test_boxes_a_user_gives_are_in_the_map_frame(site):
-    """bayes' and sbl's ``box`` and NU-SBL's --zoom boxes: map coordinates in, the plan-frame box inside."""
+    """Bayes' and sbl's ``box`` and NU-SBL's --zoom boxes: map coordinates in, the plan-frame box inside."""
     from beacon_localizer.bayes import GridBayesEstimator
     from beacon_planner.nusbl import parse_zones
     scene = load_scene(layout=site["folder"] / "layout.yaml")

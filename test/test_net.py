@@ -1,4 +1,6 @@
 """
+Tests of the ``net`` estimator.
+
 The ``net`` estimator: loads what the joint planner / train_localizer wrote, refuses mismatches, calibrated
 ellipses.
 """
@@ -190,9 +192,11 @@ def test_batch_norm_network_round_trips_through_model_pt(tmp_path):
 
 def test_a_masked_net_localizes_partial_readings_with_honest_ellipses(tmp_path):
     """
-    Trained with random presence masks, one network serves full and partial readings: with 2 of 5 beacons
-    absent it is worse than with all five but far better than the centroid, and its partial-reading covariance
-    factor keeps the 95 % ellipses near 95 %. A network trained on full readings only refuses partial ones.
+    Trained with random presence masks, one network serves full and partial readings.
+
+    With 2 of 5 beacons absent it is worse than with all five but far better than the centroid, and its
+    partial-reading covariance factor keeps the 95 % ellipses near 95 %. A network trained on full readings only
+    refuses partial ones.
     """
     scene = five_beacon_scene(tmp_path)
     train_localizer(scene, tiny_config(600), out_dir=tmp_path)

@@ -1,4 +1,6 @@
 """
+Tests of the NU-SBL planner.
+
 NU-SBL planner: grid Max-Area against exact face polygons (bisectors, Apollonius circles, a wall), the incremental
 rank-vector hash against a full recomputation, the annealing schedule, optimisation and ZOOM on toy cases, the
 mean-error objective against the ``sbl`` estimator, and bad input.
@@ -42,6 +44,8 @@ def plan_with_wall(width=20.0, height=10.0, wall=(10.0, 0.0, 10.0, 10.0)):
 
 def exact_faces(pos, power, eta, box, walls=()) -> list:
     """
+    Cut the exact faces out of ``box`` by the equal-RSS loci and the walls.
+
     Faces cut out of ``box`` by every pair's equal-RSS locus, |v - b_i| / |v - b_j| = 10^((P_i - P_j) / (10 eta))
     (the perpendicular bisector for equal powers, else the Apollonius circle), and by the ``walls``; shapely
     polygonize. Slivers of concurrent loci (< 1e-6) are not faces.
@@ -90,6 +94,8 @@ def test_unequal_power_max_area_matches_the_apollonius_arrangement(seed):
 
 def test_two_beacons_6db_apart_split_the_floor_at_the_apollonius_circle():
     """
+    Two beacons 6 dB apart split the floor at the Apollonius circle.
+
     Hand-derived: k = 10^(6/20) ~ 1.995; the weaker beacon at (6, 5) owns the disc of centre
     (b0 - k^2 b1)/(1 - k^2) and radius k |b0 - b1| / (k^2 - 1), wholly inside the 10 m room.
     """
@@ -104,6 +110,8 @@ def test_two_beacons_6db_apart_split_the_floor_at_the_apollonius_circle():
 
 def test_a_wall_cuts_faces_and_the_wall_free_case_does_not():
     """
+    A wall cuts faces and the wall-free case does not.
+
     Two equal beacons in the left half of a 20 x 10 floor. Without a wall the face of the right beacon runs from
     x = 5 to the far end (150 m^2); a full-height wall at x = 10 cuts it into 50 + 100 m^2 (both paths into the
     right half cross the wall, so the ranking there is unchanged, but the face stops at the wall).
@@ -173,6 +181,8 @@ def test_largest_face_is_the_face_maps_largest_face(walls):
 @pytest.mark.parametrize("optimize", ["power", "position"])
 def test_a_targeted_move_puts_an_equal_rss_locus_through_the_point(optimize):
     """
+    A targeted move puts an equal-RSS locus through the point.
+
     Without walls, after the move the changed beacon and a beacon next to it in the ranking at the point receive
     equal RSS there; a power move changes one power, a position move slides one beacon along the ray from the
     point.
@@ -274,6 +284,8 @@ def test_annealing_reduces_max_area_and_the_same_seed_gives_the_same_layout(opti
 
 def test_targeted_moves_shrink_max_area_further_on_a_toy_case():
     """
+    Targeted moves shrink Max-Area further on a toy case.
+
     Eight beacons on a 10 m floor, powers only from a collinear start: with half the moves aimed at the largest
     face, the same number of moves ends lower, for each of three seeds, and a seed reproduces its layout.
     """
@@ -308,6 +320,8 @@ def test_refinement_anneals_the_best_layout_on_a_grid_twice_as_fine():
 # ---- minimax polish ----------------------------------------------------------------------------------------------
 def test_soft_face_area_and_its_gradient_match_the_bisector_by_hand():
     """
+    The soft face area and its gradient match the bisector by hand.
+
     Beacons at (3, 5) and (7, 5) in the 10 m room, equal power: beacon 0's face is x < 5, area 50. Moving either
     beacon by dx along x moves the bisector by dx / 2: dA/dx_0 = dA/dx_1 = 10 / 2 = 5, and dA/dy = 0 (the bisector
     turns about (5, 5)). Raising P_0 by dP shifts the locus at (5, y), where d_0 = d_1 = D, D^2 = 4 + (y - 5)^2, by
@@ -332,6 +346,8 @@ def test_soft_face_area_and_its_gradient_match_the_bisector_by_hand():
 @pytest.mark.parametrize("optimize", ["position", "power", "joint"])
 def test_polish_shrinks_the_largest_face_and_is_deterministic(optimize):
     """
+    The polish shrinks the largest face and is deterministic.
+
     Four collinear beacons: the largest faces are the strips between the bisectors (exact polygons). The polish
     moves every beacon at once and never keeps a step the grid does not confirm: Max-Area falls on its grid and on
     the exact arrangement, positions stay on the floor and powers in bounds, and a rerun gives the same layout.
@@ -359,6 +375,8 @@ def test_polish_shrinks_the_largest_face_and_is_deterministic(optimize):
 
 def test_polish_after_annealing_keeps_beacons_in_free_space_and_stops_on_request():
     """
+    With a wall the polish still only keeps grid-confirmed steps and no beacon leaves the free space.
+
     With a wall the polish still only keeps grid-confirmed steps (faces do not connect through the wall) and no
     beacon leaves the free space; ``report`` returning True stops it after that step, the best layout kept.
     """
@@ -379,6 +397,8 @@ def test_polish_after_annealing_keeps_beacons_in_free_space_and_stops_on_request
 
 def test_optimise_ends_with_the_polish():
     """
+    Optimisation ends with the polish.
+
     ``polish_steps`` runs the polish on each restart's annealed layout: the result is the best polished layout,
     scored on the polish grid (a quarter of the anneal grid's cell), no worse there than the unpolished one.
     """

@@ -1,4 +1,6 @@
 """
+Tests of the Nav2 map import.
+
 Nav2 map import (beacon_sim.occupancy, ``beacon import-map``): map_server semantics, vectorising, bad input, and
 the round trip office -> the field node's ``map`` cells -> PGM/YAML -> import -> wall crossings.
 """
@@ -28,7 +30,7 @@ OFFICE = config_dir() / "floorplans" / "office.yaml"
 
 def write_map(folder: Path, pixels: np.ndarray, *, mode: str | None = None, image: str = "map.pgm",
               **fields) -> Path:
-    """A map YAML + image from ``pixels`` (rows from the top, as in the image file)."""
+    """Write a map YAML + image from ``pixels`` (rows from the top, as in the image file)."""
     Image.fromarray(np.asarray(pixels, np.uint8)).save(folder / image)
     meta = {"image": image, "resolution": 0.1, "origin": [0.0, 0.0, 0.0], "negate": 0, "occupied_thresh": 0.65,
             "free_thresh": 0.196, **fields}
@@ -40,7 +42,7 @@ def write_map(folder: Path, pixels: np.ndarray, *, mode: str | None = None, imag
 
 
 def occ_map(classes_top_down: list[str], resolution: float = 0.1) -> OccupancyMap:
-    """A map from rows of '#' (occupied), '.' (free), '?' (unknown), written top row first like an image."""
+    """Build a map from rows of '#' (occupied), '.' (free), '?' (unknown), written top row first like an image."""
     value = {"#": OCCUPIED, ".": FREE, "?": UNKNOWN}
     cells = np.array([[value[ch] for ch in row] for row in classes_top_down], np.int8)[::-1]
     return OccupancyMap(np.ascontiguousarray(cells), resolution, (0.0, 0.0, 0.0), source="hand.yaml")
@@ -248,6 +250,8 @@ def test_cli_errors_are_one_line_and_exit_2(tmp_path, capsys):
 # ---- the round trip ------------------------------------------------------------------------------------------------
 def test_office_round_trip_through_the_field_nodes_map(tmp_path, capsys):
     """
+    The office round-trips through the field node's map with the same wall crossings.
+
     Agreement (see :func:`crossing_agreement`): per (point, site) pair, ``c`` = walls the office path crosses,
     ``c'`` = occupied regions the imported path traverses. Required: line of sight, ``(c > 0) == (c' > 0)``, on
     >= 99 % of pairs. The exact count differs only where a path passes within a wall's thickness of a wall end or a

@@ -1,4 +1,6 @@
 """
+Tests of readings as scanners deliver them.
+
 Readings as scanners deliver them: named subsets, bad entries dropped one by one, beacon ids and heights, and
 every estimator on partial readings (against the same estimator built for the present beacons alone).
 """
@@ -63,6 +65,8 @@ def test_bad_ids_and_heights_name_the_field(beacons, field, message):
 
 def test_log_distance_with_heights_uses_the_slant_distance():
     """
+    Log-distance with heights uses the slant distance.
+
     Hand-derived: beacon 2.5 m up, receiver 1.0 m up, 4 m apart on the plan: d = sqrt(16 + 1.5^2) = 4.2720 m,
     RSS = 0 - 37 - 22 log10(4.2720) = -50.874 dBm (no wall, eta 2.2).
     """
@@ -209,8 +213,10 @@ def test_subset_face_map_equals_the_map_of_the_present_beacons():
 
 def test_partial_readings_get_honest_covariances():
     """
-    Sbl and knn calibrate their covariance term per count of present entries: the 95 % ellipses of readings with
-    3 of 8 entries hold about 95 % of the errors, although those errors are much larger than with all 8.
+    Sbl and knn calibrate their covariance term per count of present entries.
+
+    The 95 % ellipses of readings with 3 of 8 entries hold about 95 % of the errors, although those errors are
+    much larger than with all 8.
     """
     scene = log_distance_scene(4.0, sensitivity_db=-85.0)
     points = scene.plan.sample_free(1500, np.random.default_rng(3))
@@ -243,8 +249,9 @@ def test_calibration_with_present_entries_draws_that_many():
 
 def test_matching_a_new_subset_on_the_full_map_equals_its_own_map():
     """
-    A subset seen once is matched on the full map directly (no map built for it); the answer is the one its own
-    subset map gives, for every pattern.
+    A subset seen once is matched on the full map directly (no map built for it).
+
+    The answer is the one its own subset map gives, for every pattern.
     """
     scene = log_distance_scene(3.0)
     sbl = build_estimator("sbl", scene, resolution=0.1, calibration_samples=0)

@@ -1,4 +1,6 @@
 """
+Tests of the pictures.
+
 Pictures: PNG sizes, the artists drawn (beacon markers per channel, walls, faces, ellipses) and the numbers behind
 them (interpolation, CDF steps, ellipse axes, stamp pairing) against hand-derived values.
 """

@@ -37,7 +37,7 @@ LAYOUT_TEXT = "beacons: []  # test layout\n"
 
 
 def spawn(args: list[str], log: Path) -> subprocess.Popen:
-    """A child process with the whole environment (ROS_DOMAIN_ID from the ros_domain fixture) and a log file."""
+    """Start a child process with the whole environment (ROS_DOMAIN_ID from the ros_domain fixture) and a log file."""
     fh = open(log, "wb")
     try:
         return subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, env=dict(os.environ))
@@ -116,7 +116,11 @@ def read_killed_bag(bag: Path, ns: str = "") -> tuple[dict, list[tuple[str, int,
 
 
 def real_type_hash(msgtype: str) -> str:
-    """The RIHS01 hash rosidl generated for ``msgtype`` (share/<pkg>/msg/<Type>.json of the installed package)."""
+    """
+    Return the RIHS01 hash rosidl generated for ``msgtype``.
+
+    Read from share/<pkg>/msg/<Type>.json of the installed package.
+    """
     from ament_index_python.packages import get_package_share_directory
     pkg, kind, name = msgtype.split("/")
     info = json.loads((Path(get_package_share_directory(pkg)) / kind / f"{name}.json").read_text())
@@ -125,6 +129,8 @@ def real_type_hash(msgtype: str) -> str:
 
 def mcap_records(path: Path) -> list[tuple[int, bytes]]:
     """
+    Read (opcode, body) of the top-level records of an MCAP file.
+
     (opcode, body) of the top-level records of an MCAP file (a plain reading of the MCAP spec, independent of
     the code under test); stops at the end of the file or at a record cut short.
     """
@@ -184,7 +190,7 @@ def by_topic(messages):
 
 
 def expected_content(topic: str, entry: dict):
-    """What the publisher put in message ``entry`` of ``topic`` (see publisher_main)."""
+    """Return what the publisher put in message ``entry`` of ``topic`` (see publisher_main)."""
     i, stamp = entry["i"], entry["stamp"]
     if topic == "/layout":
         return LAYOUT_TEXT
@@ -208,6 +214,8 @@ def recorded_content(topic: str, msg):
 
 def check_bag_against_publisher(bag: Path, pub_log: Path, ns: str, messages=None):
     """
+    Check the bag against the publisher's log.
+
     Every recorded message is one the publisher sent, per topic in order with no gap or duplicate; returns the
     connections and, per topic, the publisher-log entries of the recorded messages. ``messages``: (connections,
     messages) already read (default: :func:`read_bag`).
@@ -239,7 +247,7 @@ def ros_env(ros_domain, tmp_path, monkeypatch):
 
 @pytest.fixture
 def ns() -> str:
-    """A namespace of this test's own: parallel test runs that happen to share the DDS domain stay apart."""
+    """Return a namespace of this test's own: parallel test runs that happen to share the DDS domain stay apart."""
     return f"/t{uuid.uuid4().hex[:10]}"
 
 
@@ -259,6 +267,8 @@ def string_payloads(n: int, pad: int = 0) -> list[bytes]:
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_writer_on_disk_is_always_a_valid_bag(tmp_path, storage):
     """
+    The writer on disk is always a valid bag.
+
     What a SIGKILL would leave at each point (a copy of the bag directory taken while the writer is open): a
     metadata.yaml naming the one storage file, and every message written before the last flush, no more.
     """
@@ -462,6 +472,8 @@ def test_interrupt_mid_write_keeps_everything_up_to_the_signal(ros_env, ns, stor
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_sigkill_keeps_everything_up_to_the_last_flush(ros_env, ns, storage):
     """
+    SIGKILL keeps everything up to the last flush.
+
     No split (the default): the one storage file is unfinished after a SIGKILL, yet every message up to the last
     flush reads back (one warning naming the file), gap-free, and at most about flush_seconds is lost.
     """
@@ -601,6 +613,8 @@ def test_play_republishes_bytes_with_scaled_timing_and_clock(ros_env, ns):
 
 def publisher_main(argv: list[str]) -> int:
     """
+    Publish ``count`` rounds of rss/ground_truth/pose/pose_net at ``rate`` Hz and log every message.
+
     Publish ``count`` (0: until SIGINT/SIGTERM) rounds of rss/ground_truth/pose/pose_net at ``rate`` Hz after
     the layout (latched) and once every topic has a subscriber; log every message (index, stamp) as JSON lines.
     """

@@ -1,4 +1,6 @@
 """
+Tests of ``beacon replay``.
+
 ``beacon replay`` on synthetic bags written here with rosbags: RSS simulated from a known layout along a known
 path, ground truth with the same stamps, the layout on its topic (swapped mid-bag in one test).
 """
@@ -81,6 +83,8 @@ def simulate(layouts: list[Layout], points: np.ndarray, switch: int | None = Non
 
 def write_bag(path, readings, points, layout_events=(), *, with_rss=True, storage="mcap", bad_names=()):
     """
+    Write a synthetic bag of readings, ground truth and layouts.
+
     ``layout_events``: (index of the reading it precedes, Layout). Bag time = stamp + 2 ms. Readings at the indices
     ``bad_names`` get one name too few.
     """
@@ -191,6 +195,8 @@ def test_layout_swap_mid_bag_uses_the_layout_in_force(tmp_path, capsys, profile)
 
 def test_partial_and_bad_readings_as_the_node_takes_them(tmp_path, capsys, profile):
     """
+    Partial and bad readings are handled as the node takes them.
+
     A named subset is localized from its entries (with the window's latest of the others, as the node does); a
     reading whose every entry is unusable, or whose names and values disagree, is skipped and counted.
     """
@@ -277,6 +283,8 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys, profile):
 
 def test_one_beacon_messages_replay_like_the_vectors_they_came_from(tmp_path, capsys, profile):
     """
+    One-beacon messages replay like the vectors they came from.
+
     A bag of one-beacon messages (each vector sent as bursts of single readings sharing its stamp): replay gives
     a pose per message, the last of each stamp is the vector's pose (bayes, and bayes tracked), and bag-eval scores
     the bursts by those last poses.

@@ -1,4 +1,6 @@
 """
+Tests of the report folders, the Markdown helpers, ``beacon compare`` and ``beacon show``.
+
 Report folders (whole or nothing, replacing only earlier reports), the Markdown helpers, ``beacon compare`` and
 ``beacon show``.
 """

@@ -1,4 +1,6 @@
 """
+Tests of the SBL face map and the ``sbl`` estimator.
+
 SBL face map and the ``sbl`` estimator: face counts against the bisector / Apollonius arrangements, the popcount
 Kendall matcher against a brute-force count, ZOOM, NU-SBL loci, walls, and noise-free recovery.
 """
@@ -45,6 +47,8 @@ def bound_unequal(n: int) -> float:
 
 def bisector_face_count(pos: np.ndarray, size: float) -> int:
     """
+    Count the faces of the perpendicular-bisector arrangement inside the open box.
+
     Faces of the perpendicular-bisector arrangement inside the open box, by Euler's formula for lines in a convex
     region: 1 + (lines meeting the box) + sum over interior vertices of (lines through it - 1).
     """
@@ -74,6 +78,8 @@ def bisector_face_count(pos: np.ndarray, size: float) -> int:
 
 def apollonius_face_count(pos: np.ndarray, power_db: np.ndarray, eta: float, size: float) -> int:
     """
+    Count the faces cut out of the box by the equal-RSS loci.
+
     Faces cut out of the box by the equal-RSS loci |v - b_i| / |v - b_j| = 10^((P_i - P_j) / (10 eta)) (circles,
     or lines for equal powers), via shapely polygonize. Concurrent loci meet in numerical slivers (< 1e-6 m^2 for
     1024-gon circles), which are not faces.

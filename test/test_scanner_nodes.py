@@ -1,4 +1,6 @@
 """
+Tests of readings as scanners deliver them, across real processes over real DDS.
+
 Readings as scanners deliver them, across real processes over real DDS: one-beacon messages give the poses of the
 vectors they came from (with and without tracking), and beacons dying mid-run do not stop the poses.
 """
@@ -42,6 +44,8 @@ def office(tmp_path_factory):
 
 def _field_start_ns(log: str) -> int:
     """
+    Return the field node's t = 0 as a stamp, read from its log.
+
     The field node's t = 0 as a stamp, from the first ``[INFO] [<wall s>] [field_node]: beacon(s) ... stopped
     transmitting at t = <t> s`` line of its log (ROS's default console format).
     """
@@ -57,6 +61,8 @@ def _cov(msg) -> np.ndarray:
 @pytest.mark.timeout(150)
 def test_one_beacon_messages_give_the_poses_of_their_vectors(ros_graph, tmp_path, office):
     """
+    One-beacon messages give the poses of their vectors.
+
     Vectors along a path, each sent as one-beacon messages (a burst sharing the vector's stamp, in shuffled
     order): the last pose a localizer publishes for each stamp is the pose of the vector, for bayes alone and for
     bayes inside the particle filter.
@@ -115,6 +121,8 @@ def test_one_beacon_messages_give_the_poses_of_their_vectors(ros_graph, tmp_path
 @pytest.mark.timeout(150)
 def test_beacons_dying_mid_run_do_not_stop_the_poses(ros_graph, tmp_path, office):
     """
+    Beacons dying mid-run do not stop the poses.
+
     field_node as a BLE scanner (one message per reading, 90 % detection, one beacon dead from the start, the
     others failing at seeded times): the localizer keeps publishing honest poses after the deaths.
     """

@@ -1,4 +1,6 @@
 """
+Tests of readings as scanners deliver them, end to end without ROS.
+
 Readings as scanners deliver them, end to end without ROS: the simulator's reception model (detection, packaging,
 dead beacons), the stream localizer's window / publish rate / tracking, and evaluation with missing readings and
 dead beacons.
@@ -161,6 +163,8 @@ def test_publish_rate_limits_poses_by_stamp_time_and_a_jump_restarts():
 
 def test_tracked_pose_estimators_use_every_reading_once():
     """
+    Lse inside the filter, fed one beacon at a time, uses every reading once.
+
     Lse inside the filter, fed one beacon at a time: a pose measurement each time all beacons have reported
     again, or an entry reports twice (a beacon missed the round).
     """

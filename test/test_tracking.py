@@ -1,4 +1,6 @@
 """
+Tests of the particle filter on the bayes likelihood.
+
 Particle filter on the bayes likelihood: consistency along a noisy track (odometry and random walk), walls stop
 particles, seeded replay, resampling, and the estimator check.
 """
@@ -22,7 +24,11 @@ SPEED = 0.5  # m/s along the loop
 
 
 def loop_track(steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """A circle of radius 1.4 m round (5, 7.8), above the end of the toy wall: positions (T, 2), headings (T,)."""
+    """
+    Return a circle of radius 1.4 m round (5, 7.8), above the end of the toy wall.
+
+    Positions (T, 2), headings (T,).
+    """
     angle = SPEED * DT * np.arange(steps) / 1.4
     return np.column_stack([5 + 1.4 * np.cos(angle), 7.8 + 1.4 * np.sin(angle)]), angle + math.pi / 2
 
@@ -132,8 +138,9 @@ def test_systematic_resampling_below_half_the_particles(bayes):
                                              ("sbl", {"resolution": 0.1})])
 def test_any_estimator_tracks_through_its_pose_and_covariance(method, options):
     """
-    An estimator without a likelihood feeds its estimate and calibrated covariance in as a pose measurement:
-    with odometry the track beats the single estimates, and its ellipses stay honest.
+    An estimator without a likelihood feeds its estimate and calibrated covariance in as a pose measurement.
+
+    With odometry the track beats the single estimates, and its ellipses stay honest.
     """
     scene = log_distance_scene(sigma_db=4.0)
     est = build_estimator(method, scene, **options)
@@ -152,8 +159,10 @@ def test_any_estimator_tracks_through_its_pose_and_covariance(method, options):
 
 def test_readings_one_beacon_at_a_time_give_the_track_of_whole_vectors(bayes):
     """
-    The likelihood of a vector is the product of its entries': one-beacon measurements sharing a stamp, then the
-    next stamp, weigh the particles as the vectors do (the first scan starts the same, split or not).
+    The likelihood of a vector is the product of its entries'.
+
+    One-beacon measurements sharing a stamp, then the next stamp, weigh the particles as the vectors do (the first
+    scan starts the same, split or not).
     """
     scene, est = bayes
     truth, heading = loop_track(20)
@@ -176,6 +185,8 @@ def test_readings_one_beacon_at_a_time_give_the_track_of_whole_vectors(bayes):
 @pytest.mark.parametrize("inject", [0.0, 0.05])
 def test_a_cloud_locked_on_a_wrong_heading_recovers_by_sensor_resetting(bayes, inject):
     """
+    A cloud locked on a wrong heading recovers by sensor resetting.
+
     Every particle starts at the right place but facing backwards: the odometry then drives the cloud away from
     the robot. Fresh posterior draws at each resampling (inject > 0) bring the track back; without them it is lost.
     """
@@ -216,6 +227,8 @@ class Shifted:
 
 def test_a_sensor_model_takes_an_estimators_bias_out_of_the_track(bayes):
     """
+    A sensor model takes an estimator's bias out of the track.
+
     The fitted bias of a shifted estimator is its shift plus the plain one's bias (same seeded readings), and a
     filter given that sensor model tracks the robot, while one that trusts the estimates follows them off by the
     shift.

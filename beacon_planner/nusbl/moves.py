@@ -1,7 +1,9 @@
 """
-The layouts being annealed: :class:`BeaconState` (positions and transmit powers of the n beacons) and the annealer's
-moves of one beacon, :class:`MoveSet` (random moves of its position or power, and moves aimed at a cell of the largest
-face, :meth:`MoveSet.toward`), with :func:`reflect` folding a move back into its bounds.
+The layouts being annealed and the annealer's moves of one beacon.
+
+:class:`BeaconState` holds the positions and transmit powers of the n beacons; :class:`MoveSet` makes the moves of
+one beacon (random moves of its position or power, and moves aimed at a cell of the largest face,
+:meth:`MoveSet.toward`), with :func:`reflect` folding a move back into its bounds.
 """
 from __future__ import annotations
 
@@ -39,8 +41,10 @@ class BeaconState:
 @dataclass(frozen=True)
 class MoveSet:
     """
-    Random moves of one beacon: its position (Gaussian, std ``step * position_step``, resampled until it lands in
-    the free space), its power (Gaussian, std ``step * power_step``, reflected into ``bounds``), or either (joint).
+    Random moves of one beacon.
+
+    A move changes its position (Gaussian, std ``step * position_step``, resampled until it lands in the free space),
+    its power (Gaussian, std ``step * power_step``, reflected into ``bounds``), or either (joint).
     """
 
     plan: FloorPlan
@@ -72,11 +76,13 @@ class MoveSet:
     def toward(self, state: BeaconState, rng: np.random.Generator, point: np.ndarray, rss: np.ndarray,
                step: float) -> BeaconState:
         """
-        A move that cuts the face around ``point`` (mean dB ``rss`` (n,) there): a random beacon k and a beacon
-        j next to it in the ranking at ``point`` are made equal there, so their equal-RSS locus passes through it.
-        k gains d = rss_j - rss_k dB at ``point``: its power rises by d (else j's falls by d, if k's would leave the
-        bounds), or it moves along the ray from ``point`` to distance |b_k - point| 10^(-d / (10 eta)) (exact without
-        walls). A move that would leave the bounds or the free space is a random move instead.
+        Return a move that cuts the face around ``point``.
+
+        ``rss`` (n,) is the mean dB at ``point``. A random beacon k and a beacon j next to it in the ranking at
+        ``point`` are made equal there, so their equal-RSS locus passes through it. k gains d = rss_j - rss_k dB at
+        ``point``: its power rises by d (else j's falls by d, if k's would leave the bounds), or it moves along the
+        ray from ``point`` to distance |b_k - point| 10^(-d / (10 eta)) (exact without walls). A move that would
+        leave the bounds or the free space is a random move instead.
         """
         n = state.count
         k = int(rng.integers(n))

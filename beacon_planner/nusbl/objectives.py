@@ -1,9 +1,10 @@
 """
-The annealer's objectives on a face-map grid: :class:`FaceAreaObjective` (Max-Area, updated incrementally through the
-rank hashes, plus a p-norm of the face areas) and :class:`MeanErrorObjective` (the Monte Carlo SBL error under
-fading, with common random numbers), over the shared grid state of ``_GridObjective``; :class:`NusblProblem` joins an
-objective and a :class:`~beacon_planner.nusbl.moves.MoveSet` into the problem :func:`beacon_planner.annealing.anneal`
-solves.
+The annealer's objectives on a face-map grid and the problem it solves.
+
+:class:`FaceAreaObjective` (Max-Area, updated incrementally through the rank hashes, plus a p-norm of the face areas)
+and :class:`MeanErrorObjective` (the Monte Carlo SBL error under fading, with common random numbers) work over the
+shared grid state of ``_GridObjective``; :class:`NusblProblem` joins an objective and a
+:class:`~beacon_planner.nusbl.moves.MoveSet` into the problem :func:`beacon_planner.annealing.anneal` solves.
 """
 from __future__ import annotations
 
@@ -27,8 +28,10 @@ from .ranks import SiteColumns, hash_change, pair_keys, rank_hash
 
 class _GridObjective:
     """
-    Shared state of the face-map objectives: the grid (and its wall-free neighbour pairs) of the face map, the mean
-    RSS rows (n, G) of the current layout, and the trial bookkeeping of :class:`AnnealingProblem`.
+    Shared state of the face-map objectives.
+
+    It holds the grid (and its wall-free neighbour pairs) of the face map, the mean RSS rows (n, G) of the current
+    layout, and the trial bookkeeping of :class:`AnnealingProblem`.
     """
 
     def __init__(self, plan: FloorPlan, model: LogDistanceModel, resolution: float, box: Box | None = None):
@@ -51,14 +54,15 @@ class _GridObjective:
                 for k in state.changed(self.state)]
 
     def face_map(self, state: BeaconState) -> FaceMap:
-        """The full face map of ``state`` on this grid (for reporting)."""
+        """Return the full face map of ``state`` on this grid (for reporting)."""
         return faces_from_values(self.grid, self.pairs, self.grid_columns.matrix(state).T)
 
 
 class FaceAreaObjective(_GridObjective):
     """
-    Max-Area of a layout on a grid of cell size ``resolution`` over ``box`` (ZOOM) or the whole floor, updated
-    incrementally (module docstring).
+    Max-Area of a layout on a grid, updated incrementally (module docstring).
+
+    The grid has cell size ``resolution`` and covers ``box`` (ZOOM) or the whole floor.
 
     The annealer's cost adds a smooth term to the largest face area A_max (floor units squared)::
 
@@ -125,8 +129,10 @@ class FaceAreaObjective(_GridObjective):
 
     def max_area_of(self, h: np.ndarray) -> np.ndarray:
         """
-        Set :attr:`max_area` to the largest face area of hashes ``h``: groups of equal hash, split into connected
-        faces largest group first. Returns the cells per group.
+        Set :attr:`max_area` to the largest face area of hashes ``h``.
+
+        The faces are the groups of equal hash, split into connected faces largest group first. Returns the cells per
+        group.
         """
         codes, counts = self._largest(h)
         self.max_area = len(codes) * self.grid.cell_area
@@ -151,7 +157,7 @@ class FaceAreaObjective(_GridObjective):
         return best, counts
 
     def _largest_component(self, cells: np.ndarray) -> np.ndarray:
-        """The largest connected face among ``cells`` (grid points of one rank vector), as a subset of them."""
+        """Return the largest connected face among ``cells`` (grid points of one rank vector), as a subset of them."""
         if self._open_floor:  # no segment can separate neighbours: 8-connected labelling of the cells' bounding box
             index = self.grid.cell_index[cells]
             low = index.min(0)
@@ -176,10 +182,11 @@ class FaceAreaObjective(_GridObjective):
 
 class MeanErrorObjective(_GridObjective):
     """
-    Expected SBL localization error (floor units) under the profile's fading, by Monte Carlo with common random
-    numbers: ``points`` sample positions uniform over the free space of the box and ``draws`` standard-normal RSS
-    draws each, fixed by ``seed``. Each layout's estimate of a draw is the centroid of the Kendall-nearest face
-    (:meth:`FaceMap.match`); the cost is the mean distance to the true position.
+    Expected SBL localization error (floor units) under the profile's fading, by Monte Carlo.
+
+    The Monte Carlo uses common random numbers: ``points`` sample positions uniform over the free space of the box and
+    ``draws`` standard-normal RSS draws each, fixed by ``seed``. Each layout's estimate of a draw is the centroid of
+    the Kendall-nearest face (:meth:`FaceMap.match`); the cost is the mean distance to the true position.
     """
 
     def __init__(self, plan: FloorPlan, model: LogDistanceModel, resolution: float, box: Box | None = None, *,
@@ -222,7 +229,7 @@ class MeanErrorObjective(_GridObjective):
         self._pending = None
 
     def score(self) -> float:
-        """The mean error of the last reset or trial (the cost itself)."""
+        """Return the mean error of the last reset or trial (the cost itself)."""
         return self.mean_error
 
     def _error(self, values: np.ndarray, point_values: np.ndarray) -> float:
@@ -254,7 +261,7 @@ class NusblProblem:
         self.objective.accept()
 
     def propose(self, state: BeaconState, rng: np.random.Generator, step: float) -> BeaconState:
-        """A random move, or (a share ``target`` of them) one aimed at a random cell of the largest face."""
+        """Return a random move, or (a share ``target`` of them) one aimed at a random cell of the largest face."""
         if self.target and rng.random() < self.target:
             cells = self.objective.largest_face()
             cell = int(cells[rng.integers(len(cells))])

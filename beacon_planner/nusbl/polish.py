@@ -1,7 +1,9 @@
 """
-The minimax polish after annealing: :func:`polish` shrinks the largest faces together by trust-region linear programs
-that move all beacons at once, over the smoothed, differentiable face areas of :func:`soft_face_area`, each step
-confirmed on a fine grid; :class:`PolishConfig` holds its settings and :class:`PolishResult` its outcome.
+The minimax polish after annealing.
+
+:func:`polish` shrinks the largest faces together by trust-region linear programs that move all beacons at once, over
+the smoothed, differentiable face areas of :func:`soft_face_area`, each step confirmed on a fine grid;
+:class:`PolishConfig` holds its settings and :class:`PolishResult` its outcome.
 """
 from __future__ import annotations
 
@@ -24,8 +26,10 @@ from .objectives import FaceAreaObjective
 def soft_face_area(plan: FloorPlan, model: LogDistanceModel, state: BeaconState, ranking: np.ndarray,
                    points: np.ndarray, spacing: float, *, width: float = 0.5) -> tuple[float, np.ndarray, np.ndarray]:
     """
-    Smoothed area of the face with beacon order ``ranking`` (n,), strongest first, over sample ``points`` (P, 2)
-    on a lattice of ``spacing``, and its gradient with respect to the positions (n, 2) and powers (n,)::
+    Return the smoothed area of the face with beacon order ``ranking`` and its gradient.
+
+    ``ranking`` (n,) is strongest first. The area is taken over sample ``points`` (P, 2) on a lattice of ``spacing``,
+    the gradient with respect to the positions (n, 2) and powers (n,)::
 
         A(b, P) = h^2 sum_v prod_k s(D_k(v) / (w h |grad_v D_k(v)|)),   D_k = RSS_sigma_k - RSS_sigma_k+1
 
@@ -62,9 +66,11 @@ def soft_face_area(plan: FloorPlan, model: LogDistanceModel, state: BeaconState,
 @dataclass(frozen=True)
 class PolishConfig:
     """
-    The minimax polish (:func:`polish`): ``steps`` linear programs at most, faces down to ``face_share`` of the
-    largest (at most ``max_faces``) in each, a trust region starting at ``radius`` (metres for positions, dB for
-    powers) and ending the polish below ``min_radius``.
+    Settings of the minimax polish (:func:`polish`).
+
+    ``steps`` linear programs at most, faces down to ``face_share`` of the largest (at most ``max_faces``) in each,
+    a trust region starting at ``radius`` (metres for positions, dB for powers) and ending the polish below
+    ``min_radius``.
     """
 
     steps: int = 20

@@ -1,8 +1,10 @@
 """
-Incremental mean RSS and rank hashing: :class:`SiteColumns` keeps the power-free mean dB of recently used beacon
-sites at fixed points, :func:`rank_hash` hashes each point's rank vector as the XOR of the random keys
-(:func:`pair_keys`) of the beacon pairs i < j with RSS_i >= RSS_j, and :func:`hash_change` gives what a move of one
-beacon XORs in; :func:`torch_threads` runs the annealer's many small tensor calls on one thread.
+Incremental mean RSS and rank hashing.
+
+:class:`SiteColumns` keeps the power-free mean dB of recently used beacon sites at fixed points, :func:`rank_hash`
+hashes each point's rank vector as the XOR of the random keys (:func:`pair_keys`) of the beacon pairs i < j with
+RSS_i >= RSS_j, and :func:`hash_change` gives what a move of one beacon XORs in; :func:`torch_threads` runs the
+annealer's many small tensor calls on one thread.
 """
 from __future__ import annotations
 
@@ -23,9 +25,10 @@ _PAIR_KEY_SEED = 0x5B1  # fixed: the hash keys are an implementation detail, not
 
 class SiteColumns:
     """
-    Mean dB at fixed ``points`` from one beacon at a given site and power. The power-free part of the mean (path
-    loss and walls, the model's ``mean_db`` at 0 dBm) of recently used sites is kept, so a power change or a
-    rejected move costs no geometry: RSS_l = P_l + mean_db(site, 0 dBm).
+    Mean dB at fixed ``points`` from one beacon at a given site and power.
+
+    The power-free part of the mean (path loss and walls, the model's ``mean_db`` at 0 dBm) of recently used sites is
+    kept, so a power change or a rejected move costs no geometry: RSS_l = P_l + mean_db(site, 0 dBm).
     """
 
     def __init__(self, plan: FloorPlan, model: LogDistanceModel, points: np.ndarray, *, cache_mb: float = 64.0):
@@ -62,8 +65,10 @@ class SiteColumns:
 @contextmanager
 def torch_threads(count: int):
     """
-    Run with ``count`` torch intra-op threads: the annealer makes thousands of calls on small tensors, where
-    the OpenMP fork/join of a second thread costs more than it saves (47x per log10 of 10^4 values, measured).
+    Run with ``count`` torch intra-op threads.
+
+    The annealer makes thousands of calls on small tensors, where the OpenMP fork/join of a second thread costs more
+    than it saves (47x per log10 of 10^4 values, measured).
     """
     before = torch.get_num_threads()
     torch.set_num_threads(count)
@@ -96,8 +101,9 @@ def rank_hash(values: np.ndarray, keys: np.ndarray) -> np.ndarray:
 
 def hash_change(values: np.ndarray, k: int, new_row: np.ndarray, keys: np.ndarray) -> np.ndarray:
     """
-    What to XOR into :func:`rank_hash` when row ``k`` of ``values`` becomes ``new_row``: the keys of the pairs
-    (k, j) whose order flips, (P,).
+    Return what to XOR into :func:`rank_hash` when row ``k`` of ``values`` becomes ``new_row``.
+
+    That is the keys of the pairs (k, j) whose order flips, (P,).
 
     With lo, hi the smaller and larger of the old and new value at a point, the bit v_k >= v_j (j > k) flips iff
     lo < v_j <= hi, and the bit v_j >= v_k (j < k) iff lo <= v_j < hi.

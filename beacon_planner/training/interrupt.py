@@ -1,6 +1,8 @@
 """
-Ctrl-C during training: ``_DeferredInterrupt`` turns the first SIGINT in the main thread into a flag the trainer
-checks between steps (so it stops cleanly and checkpoints), and lets a second one interrupt at once.
+Ctrl-C during training.
+
+``_DeferredInterrupt`` turns the first SIGINT in the main thread into a flag the trainer checks between steps (so it
+stops cleanly and checkpoints), and lets a second one interrupt at once.
 """
 from __future__ import annotations
 
@@ -10,8 +12,10 @@ import threading
 
 class _DeferredInterrupt:
     """
-    Turns the first Ctrl-C into a flag checked between steps (a second one interrupts at once). Only in the main
-    thread; elsewhere (a ROS executor thread) it does nothing and the caller's cancel flag is the way to stop.
+    Turns the first Ctrl-C into a flag checked between steps (a second one interrupts at once).
+
+    Only in the main thread; elsewhere (a ROS executor thread) it does nothing and the caller's cancel flag is the way
+    to stop.
     """
 
     def __init__(self):

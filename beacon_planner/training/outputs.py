@@ -1,7 +1,9 @@
 """
-Finishing a run: the held-out readings (:func:`heldout_set`) and :func:`rmse`, the calibrated model
-(:func:`finish_model`: covariance table, its factors for partial readings, held-out RMSE, sensor model), and the
-artifacts next to the layout: the training record in the model's metadata (:func:`training_record`), training.csv
+Finishing a run: held-out readings, the calibrated model and the artifacts next to the layout.
+
+The held-out readings come from :func:`heldout_set` and are scored with :func:`rmse`; the calibrated model comes from
+:func:`finish_model` (covariance table, its factors for partial readings, held-out RMSE, sensor model); the artifacts
+next to the layout are the training record in the model's metadata (:func:`training_record`), training.csv
 (:func:`write_history_csv`) and training.png (:func:`plot_training`).
 """
 from __future__ import annotations
@@ -35,8 +37,10 @@ SENSOR_STEP = 2.0  # cells of the net's sensor model, in estimator grid steps (o
 
 def heldout_set(scene: Scene, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """
-    ``count`` fresh locations and one RSS sample each, drawn from ``seed`` through the scene's own float64 model
-    (the path live data takes). Returns (points (count, 2), rss (count, K)).
+    Draw ``count`` fresh locations and one RSS sample each.
+
+    They are drawn from ``seed`` through the scene's own float64 model (the path live data takes). Returns
+    (points (count, 2), rss (count, K)).
     """
     points = scene.plan.sample_free(count, np.random.default_rng([seed, 7]))
     gen = torch.Generator()

@@ -1,8 +1,10 @@
 """
-What each training step draws its batch from: the :class:`SamplePool` of training locations with their noise-free
-path terms to the sites (built once by :func:`build_pool`), the soft placement :class:`SiteWeights` (softmax over "no
-beacon" and the channels per site, and its argmax layout), and the random masks of a batch's readings: entries absent
-(:func:`random_presence`) and beacons dead (:func:`beacon_dropout`).
+What each training step draws its batch from.
+
+That is the :class:`SamplePool` of training locations with their noise-free path terms to the sites (built once by
+:func:`build_pool`), the soft placement :class:`SiteWeights` (softmax over "no beacon" and the channels per site, and
+its argmax layout), and the random masks of a batch's readings: entries absent (:func:`random_presence`) and beacons
+dead (:func:`beacon_dropout`).
 """
 from __future__ import annotations
 
@@ -20,9 +22,11 @@ from beacon_sim.propagation import BeaconTensors, PropagationModel
 @dataclass(frozen=True)
 class SamplePool:
     """
-    Training locations (P, 2) and the noise-free part of their readings from the L sites, ``model.path_terms``
-    (P, L): amplitudes for the interference model, stored in float16 (0.05 % relative; a reading's noise is far
-    larger), or mean dB for log-distance, in float32. Per step only the random phases and noise are drawn.
+    Training locations (P, 2) and the noise-free part of their readings from the L sites.
+
+    That part is ``model.path_terms`` (P, L): amplitudes for the interference model, stored in float16 (0.05 %
+    relative; a reading's noise is far larger), or mean dB for log-distance, in float32. Per step only the random
+    phases and noise are drawn.
     """
 
     points: torch.Tensor  # (P, 2) float32
@@ -41,8 +45,10 @@ class SamplePool:
 def build_pool(plan: FloorPlan, model: PropagationModel, sites: BeaconTensors, count: int, seed: int, *,
                device="cpu", chunk: int = 4096, report: Callable[[float], None] | None = None) -> SamplePool:
     """
-    ``count`` locations uniform over the free space (numpy generator seeded by ``seed``) with their path terms to
-    ``sites`` (positions and transmit powers; the assignment plays no part).
+    Build a pool of ``count`` locations uniform over the free space with their path terms to ``sites``.
+
+    The locations come from a numpy generator seeded by ``seed``; of ``sites`` only the positions and transmit powers
+    count (the assignment plays no part).
     """
     points = plan.sample_free(count, np.random.default_rng(seed))
     positions = sites.positions.detach().cpu().numpy()
@@ -71,8 +77,10 @@ class SiteWeights(torch.nn.Module):
 
     def scores(self, alpha: float) -> torch.Tensor:
         """
-        (L, C+1) alpha * w_l, with ``presence_bias`` added to every channel option (a prior that the temperature
-        does not scale; an interference site with C channels has log C of it by counting, and no bias).
+        Return (L, C+1) alpha * w_l, with ``presence_bias`` added to every channel option.
+
+        The bias is a prior that the temperature does not scale (an interference site with C channels has log C of it
+        by counting, and no bias).
         """
         s = alpha * self.weight
         if self.presence_bias:
@@ -94,11 +102,13 @@ class SiteWeights(torch.nn.Module):
 
     def sample_presence(self, alpha: float, rows: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """
-        Presence draws m (rows, L) in {0, 1}, m_l ~ Bernoulli(p_l) with p = :meth:`presence`, and the sum over
-        sites of log P(m) per row (rows,), differentiable in w: the score-function (REINFORCE) estimator of how much a
-        site is worth, since d E[e] / d logit_l = E[(e - b)(m_l - p_l)] for a reading's error e and any baseline b.
-        (Gradients through the network's presence input instead, relaxed or straight through, measured on the office
-        a site's worth at 1 % of the count penalty's pull, and every gate closed.)
+        Return presence draws m (rows, L) and the sum over sites of log P(m) per row (rows,).
+
+        m is in {0, 1}, m_l ~ Bernoulli(p_l) with p = :meth:`presence`; the sum is differentiable in w: the
+        score-function (REINFORCE) estimator of how much a site is worth, since d E[e] / d logit_l =
+        E[(e - b)(m_l - p_l)] for a reading's error e and any baseline b. (Gradients through the network's presence
+        input instead, relaxed or straight through, measured on the office a site's worth at 1 % of the count
+        penalty's pull, and every gate closed.)
         """
         logit = self.presence_logit(alpha)
         u = torch.rand((rows, len(logit)), generator=generator, device=logit.device)
@@ -108,9 +118,10 @@ class SiteWeights(torch.nn.Module):
 
     def hard(self, max_beacons: int | None = None, alpha: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
         """
-        (site indices, 0-based channels) of the argmax layout (with a presence prior: the sites more likely present
-        than not at temperature ``alpha``); with ``max_beacons`` only the sites where a channel beats "no beacon" by
-        the largest margin are kept.
+        Return (site indices, 0-based channels) of the argmax layout.
+
+        With a presence prior, the layout holds the sites more likely present than not at temperature ``alpha``; with
+        ``max_beacons`` only the sites where a channel beats "no beacon" by the largest margin are kept.
         """
         w = self.weight.detach()
         best = torch.argmax(self.scores(alpha).detach() if self.presence_bias else w, dim=1)
@@ -124,9 +135,10 @@ class SiteWeights(torch.nn.Module):
 def random_presence(rows: int, entries: int, fraction: float, generator: torch.Generator, *,
                     max_rate: float = 0.75) -> torch.Tensor:
     """
-    Presence masks (rows, entries) bool for training a masked localizer: a share ``fraction`` of the rows lose
-    each entry with a rate r ~ U(0, max_rate) drawn per row (the rest keep every entry); every row keeps at least
-    one entry (the one with the largest draw).
+    Draw presence masks (rows, entries) bool for training a masked localizer.
+
+    A share ``fraction`` of the rows lose each entry with a rate r ~ U(0, max_rate) drawn per row (the rest keep every
+    entry); every row keeps at least one entry (the one with the largest draw).
     """
     device = generator.device
     partial = torch.rand(rows, generator=generator, device=device) < fraction
@@ -139,9 +151,10 @@ def random_presence(rows: int, entries: int, fraction: float, generator: torch.G
 
 def beacon_dropout(rows: int, beacons: int, k: int, fraction: float, generator: torch.Generator) -> torch.Tensor:
     """
-    (rows, beacons) amplitude factors: a share ``fraction`` of the rows has ``k`` random beacons dead (0), the
-    rest all alive (1), so the network learns readings of a layout that lost beacons (the interference model: a
-    dead beacon's signal leaves its channel's sum).
+    Draw (rows, beacons) amplitude factors that kill random beacons in some rows.
+
+    A share ``fraction`` of the rows has ``k`` random beacons dead (0), the rest all alive (1), so the network learns
+    readings of a layout that lost beacons (the interference model: a dead beacon's signal leaves its channel's sum).
     """
     device = generator.device
     keys = torch.rand((rows, beacons), generator=generator, device=device)

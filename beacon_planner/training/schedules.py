@@ -1,7 +1,9 @@
 """
-The schedules of a run, as functions of the budget fraction f in [0, 1]: the softmax temperature
-(:class:`TemperatureSchedule`), the regularizer weight (:class:`RegSchedule`, parsed from ``--reg``) and the budget
-itself (:class:`Budget`: iterations and/or minutes, whichever ends first, and the fraction spent).
+The schedules of a run, as functions of the budget fraction f in [0, 1].
+
+They are the softmax temperature (:class:`TemperatureSchedule`), the regularizer weight (:class:`RegSchedule`, parsed
+from ``--reg``) and the budget itself (:class:`Budget`: iterations and/or minutes, whichever ends first, and the
+fraction spent).
 """
 from __future__ import annotations
 
@@ -25,6 +27,8 @@ class TemperatureSchedule:
 @dataclass(frozen=True)
 class RegSchedule:
     """
+    Regularizer weight lambda(f) and the regularizer R it weighs.
+
     lambda(f): ``fixed`` (weight), ``anneal`` (weight * decay^(periods * f)) or ``none``; R is the mean beacon
     probability (``reduction="mean"``, the authors' code) or the expected beacon count (``"sum"``).
     """

@@ -1,7 +1,9 @@
 """
-The training loop: :class:`Trainer` (joint placement + localizer, or the localizer for a fixed layout) steps, hardens
-the placement, runs the layout search, evaluates on a fixed held-out set into :class:`TrainingRow` rows, and writes,
-loads and checks its checkpoints against the run's fingerprint.
+The training loop.
+
+:class:`Trainer` (joint placement + localizer, or the localizer for a fixed layout) steps, hardens the placement,
+runs the layout search, evaluates on a fixed held-out set into :class:`TrainingRow` rows, and writes, loads and checks
+its checkpoints against the run's fingerprint.
 """
 from __future__ import annotations
 
@@ -57,8 +59,10 @@ class TrainingRow:
 
 class Trainer:
     """
-    Joint placement + localizer training (``site_positions`` = candidate sites, ``fixed=None``), or localizer
-    training for a fixed layout (``fixed`` = its hard BeaconTensors, ``site_positions`` = its beacon positions).
+    Joint placement + localizer training, or localizer training for a fixed layout.
+
+    Joint training has ``site_positions`` = candidate sites and ``fixed=None``; training for a fixed layout has
+    ``fixed`` = its hard BeaconTensors and ``site_positions`` = its beacon positions.
     """
 
     def __init__(self, plan: FloorPlan, model: PropagationModel, site_positions: np.ndarray, channels: int,
@@ -129,7 +133,11 @@ class Trainer:
 
     @property
     def search_summary(self) -> dict | None:
-        """The search's evaluations, scores and beacon count for records; ``finished`` False while under way."""
+        """
+        Return the search's evaluations, scores and beacon count for records.
+
+        ``finished`` is False while the search is under way.
+        """
         if self.search_result is not None:
             return {**self.search_result.summary(), "finished": True}
         if self.search_state is not None:
@@ -169,8 +177,10 @@ class Trainer:
 
     def search_evaluations(self) -> int | None:
         """
-        With an iteration-only budget the search is counted in evaluations (one costs about ten steps on an NBP
-        map), so a seed still fixes the result; with a time budget it runs until its share of the time is spent.
+        Return the search's budget in evaluations, or None with a time budget.
+
+        With an iteration-only budget the search is counted in evaluations (one costs about ten steps on an NBP map),
+        so a seed still fixes the result; with a time budget it runs until its share of the time is spent.
         """
         budget = self.config.budget
         if budget.minutes is not None:
@@ -180,10 +190,12 @@ class Trainer:
     def run_search(self, progress: Progress, should_stop: Callable[[], bool],
                    save: Callable[[], None] | None = None) -> None:
         """
-        Improve the hard layout with the Bayes-scored local search, from where a checkpoint left it if it was
-        under way. It is finished when its evaluations or its share of the budget are spent; stopped earlier
-        (Ctrl-C, cancel) it stays under way, with its best layout as the hard layout, and ``--resume`` continues
-        it. ``save`` (a checkpoint) runs every ``checkpoint_seconds`` while it searches.
+        Improve the hard layout with the Bayes-scored local search.
+
+        The search starts from where a checkpoint left it if it was under way. It is finished when its evaluations or
+        its share of the budget are spent; stopped earlier (Ctrl-C, cancel) it stays under way, with its best layout
+        as the hard layout, and ``--resume`` continues it. ``save`` (a checkpoint) runs every ``checkpoint_seconds``
+        while it searches.
         """
         cfg = self.config
         scorer = LayoutScorer(self.plan, self.model, self.sites.cpu().numpy().astype(float), self.channels,
@@ -216,15 +228,16 @@ class Trainer:
             self.search_state = state
 
     def _adopt(self, state: SearchState | SearchResult) -> None:
-        """The search's current layout becomes the hard layout (what the run outputs and checkpoints)."""
+        """Make the search's current layout the hard layout (what the run outputs and checkpoints)."""
         self.hard_sites = torch.as_tensor(state.sites, device=self.device)
         self.hard_channels = torch.as_tensor(state.channels, device=self.device)
 
     # ---- one step --------------------------------------------------------------------------------------------------
     def batch_loss(self, f: float) -> tuple[torch.Tensor, torch.Tensor]:
         """
-        (loss, mse) of one fresh batch at budget fraction ``f``, differentiable in the network and (before
-        hardening) the site weights.
+        Return (loss, mse) of one fresh batch at budget fraction ``f``.
+
+        Both are differentiable in the network and (before hardening) the site weights.
         """
         cfg, prof = self.config, self.config.profile
         index = torch.randint(self.pool.size, (prof.batch_size,), generator=self.generator, device=self.device)
@@ -318,8 +331,10 @@ class Trainer:
 
     def layout_network(self) -> Localizer:
         """
-        The network for the layout the run outputs: itself, or for gated training its restriction to the
-        layout's sites (exact: an absent entry's value and presence inputs are both 0, so its weights never act).
+        Return the network for the layout the run outputs.
+
+        That is the network itself, or for gated training its restriction to the layout's sites (exact: an absent
+        entry's value and presence inputs are both 0, so its weights never act).
         """
         if not self.gated:
             return self.network
@@ -439,7 +454,7 @@ class Trainer:
         self._checkpoint_cost = time.monotonic() - started
 
     def checkpoint_due(self, since: float, now: float) -> bool:
-        """A checkpoint is due ``now`` when the last was written at ``since`` (monotonic seconds)."""
+        """Return whether a checkpoint is due ``now`` when the last was written at ``since`` (monotonic seconds)."""
         every = max(self.config.checkpoint_seconds, CHECKPOINT_COST_FACTOR * self._checkpoint_cost)
         return now - since >= every
 
@@ -484,7 +499,7 @@ class Trainer:
 
 
 def _model_fields(model: PropagationModel) -> dict:
-    """The model's parameters, a radio map by its summary and a digest of its arrays (not the arrays)."""
+    """Return the model's parameters, a radio map by its summary and a digest of its arrays (not the arrays)."""
     out = {f.name: getattr(model, f.name) for f in fields(model)}
     radio_map = out.get("radio_map")
     if radio_map is not None:

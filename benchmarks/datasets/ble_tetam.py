@@ -34,7 +34,7 @@ HIST_BIN0_DBM = -100.0  # value i of a histogram is RSSI = -100 + i dBm (the dat
 
 
 def _section(text: str, key: str):
-    """The Python literal after ``key:`` up to the next top-level section."""
+    """Return the Python literal after ``key:`` up to the next top-level section."""
     start = text.index(key + ":") + len(key) + 1
     depth, i = 0, start
     while i < len(text):
@@ -76,9 +76,11 @@ def read_occupancy(path: Path) -> tuple[np.ndarray, float, tuple[float, float, f
 
 def write_map(grid: np.ndarray, cell: float, out: Path) -> None:
     """
-    map_server trinary map: PGM rows top = largest y; 0 (black) occupied, 254 free. The .occ cell centres start
-    at 0, so the true corner is at -cell / 2; the map puts its corner at the frame origin instead (obstacles shift by
-    half a cell, 0.1 m at 0.2 m cells) so that the floor plan's frame is the dataset's frame (layout, walks).
+    Write ``grid`` as a map_server trinary map to ``out``.
+
+    PGM rows top = largest y; 0 (black) occupied, 254 free. The .occ cell centres start at 0, so the true corner is at
+    -cell / 2; the map puts its corner at the frame origin instead (obstacles shift by half a cell, 0.1 m at 0.2 m
+    cells) so that the floor plan's frame is the dataset's frame (layout, walks).
     """
     image = np.where(grid[::-1] > 0, 0, 254).astype(np.uint8)
     h, w = image.shape
