@@ -2,9 +2,9 @@
 ``beacon plan --method M --floorplan F [--propagation P] [--beacons N] [--channels C] [--seed S] --out DIR``.
 
 The parser is built from the planner registry (:mod:`beacon_planner.base`): the common flags above, then each
-method's own flags (``add_arguments``) in a group of their own. A flag only has to be given for the method that owns
-it; giving another method's flag is an error. Two methods may declare the same flag (same destination); each keeps
-its own default.
+method's own options (:mod:`beacon_planner.options`) as flags in a group of their own. A flag only has to be given for
+the method that owns it; giving another method's flag is an error. Two methods may declare the same option (same
+type); each keeps its own default and checks.
 """
 from __future__ import annotations
 
@@ -12,6 +12,8 @@ import argparse
 from dataclasses import dataclass, field
 
 from beacon_planner.base import PlanRequest, check_channel_count, failure_report, load_planners, run_planner
+from beacon_planner.options import add_arguments as add_option_arguments
+from beacon_planner.options import flag, option_names
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import check_output_dir
 from beacon_sim.scene import with_receiver_z
@@ -21,59 +23,11 @@ from .common import (ProgressBar, add_floorplan_arguments, add_propagation_argum
 
 
 @dataclass
-class MethodOption:
-    dest: str
-    flag: str
-    default: object
-    required: bool
-
-
-@dataclass
 class MethodOptions:
-    """The flags each method declared: method -> options; flag owners for the 'wrong method' message."""
+    """The options each method declared: method -> names; option -> methods, for the 'wrong method' message."""
 
-    by_method: dict[str, list[MethodOption]] = field(default_factory=dict)
-    owners: dict[str, list[str]] = field(default_factory=dict)  # dest -> methods
-    flags: dict[str, str] = field(default_factory=dict)  # option string -> dest
-
-
-class _MethodArguments:
-    """
-    What a method's ``add_arguments`` sees: ``add_argument`` like a parser, recording the method's defaults.
-
-    Each flag is added to the real parser once with ``default=SUPPRESS``, so after parsing an attribute exists only if
-    the user gave the flag; the method's own default is filled in by :func:`method_options`.
-    """
-
-    def __init__(self, method: str, group: argparse._ArgumentGroup, table: MethodOptions):
-        self.method = method
-        self.group = group
-        self.table = table
-
-    def add_argument(self, *names: str, **kwargs):
-        probe = argparse.ArgumentParser(add_help=False).add_argument(*names, **kwargs)  # dest and default, as argparse
-        if not probe.option_strings:
-            raise TypeError(f"planner {self.method!r}: method arguments must be --flags, got {names}")
-        known = [self.table.flags[s] for s in probe.option_strings if s in self.table.flags]
-        if known and any(d != probe.dest for d in known):
-            raise TypeError(f"planner {self.method!r}: {names} clashes with another method's flag")
-        if not known:
-            real = dict(kwargs, default=argparse.SUPPRESS)
-            real.pop("required", None)
-            if probe.required:
-                real["help"] = f"{kwargs.get('help', '')} (required for --method {self.method})".strip()
-            self.group.add_argument(*names, **real)
-            self.table.flags.update({s: probe.dest for s in probe.option_strings})
-        self.table.by_method.setdefault(self.method, []).append(
-            MethodOption(probe.dest, probe.option_strings[-1], probe.default, probe.required))
-        self.table.owners.setdefault(probe.dest, []).append(self.method)
-        return probe
-
-    def add_argument_group(self, *args, **kwargs) -> "_MethodArguments":
-        return self  # one group per method is enough
-
-    def __getattr__(self, name):
-        return getattr(self.group, name)
+    by_method: dict[str, list[str]] = field(default_factory=dict)
+    owners: dict[str, list[str]] = field(default_factory=dict)
 
 
 def register(subparsers) -> None:
@@ -101,31 +55,34 @@ def register(subparsers) -> None:
                              "them), with the method's own localizer; recorded in the layout's metadata")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    table = MethodOptions()
-    for name in methods:
-        spec = planners[name]
-        if spec.add_arguments is not None:
-            group = parser.add_argument_group(f"--method {name}")
-            spec.add_arguments(_MethodArguments(name, group, table))
+    table = add_method_options(parser, {name: planners[name].options for name in methods})
     parser.set_defaults(func=handle, method_table=table)
 
 
+def add_method_options(parser: argparse.ArgumentParser, options: dict[str, type | None]) -> MethodOptions:
+    """Add each method's option flags (method -> options dataclass) in a group of its own; a flag two methods share
+    is added once."""
+    table = MethodOptions()
+    for name, cls in options.items():
+        if cls is not None:
+            add_option_arguments(cls, parser.add_argument_group(f"--method {name}"), skip=set(table.owners))
+            table.by_method[name] = option_names(cls)
+            for option in table.by_method[name]:
+                table.owners.setdefault(option, []).append(name)
+    return table
+
+
 def method_options(args: argparse.Namespace, method: str, table: MethodOptions) -> dict:
-    """The options of ``method``: given flags, else the method's defaults. Other methods' flags raise ConfigError."""
-    own = {o.dest: o for o in table.by_method.get(method, [])}
+    """
+    Return the options of ``method`` the user gave.
+
+    The method checks them and fills in its defaults; another method's flags raise ConfigError.
+    """
+    own = set(table.by_method.get(method, []))
     for dest in vars(args):
         if dest in table.owners and dest not in own:
-            flag = next(s for s, d in table.flags.items() if d == dest)
-            raise ConfigError(flag, None, f"applies to --method {', '.join(table.owners[dest])}, not {method}")
-    options = {}
-    for dest, opt in own.items():
-        if hasattr(args, dest):
-            options[dest] = getattr(args, dest)
-        elif opt.required:
-            raise ConfigError(opt.flag, None, f"required for --method {method}")
-        else:
-            options[dest] = opt.default
-    return options
+            raise ConfigError(flag(dest), None, f"applies to --method {', '.join(table.owners[dest])}, not {method}")
+    return {dest: getattr(args, dest) for dest in sorted(own) if hasattr(args, dest)}
 
 
 def handle(args: argparse.Namespace) -> int:

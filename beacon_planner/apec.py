@@ -32,13 +32,12 @@ The points are grouped by region in the listed order, so ``np.repeat(regions, co
 """
 from __future__ import annotations
 
-import argparse
 import io
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import atomic_write_bytes, atomic_write_text, dump_yaml
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.layout import Layout
@@ -47,6 +46,7 @@ from beacon_localizer.survey_plan import SURVEY_FORMAT
 
 from .apec_model import ApecConfig, ApecProblem, ApecSolution, build_problem, pair_probabilities, solve, survey_points
 from .base import PlanRequest, PlanResult, Progress, register
+from .options import option, options_from
 
 
 def survey_plan_dict(problem: ApecProblem, solution: ApecSolution, points: list[np.ndarray], *, floorplan: str,
@@ -102,53 +102,35 @@ def render_survey_png(plan: FloorPlan, routers: np.ndarray, counts: np.ndarray, 
 
 
 # ---- the planner ---------------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    d = ApecConfig()
-    g = parser.add_argument_group("apec")
-    g.add_argument("--routers", type=int, metavar="K", help=f"routers to place (default: --beacons, else {d.routers})")
-    g.add_argument("--fingerprints", type=int, metavar="N_TOT", help="survey fingerprints in total, >= one per region "
-                                                                     "(default: 4 per region)")
-    g.add_argument("--exhaustive", action="store_true", default=None,
-                   help="APEC Exhaustive: every router set x every allocation (small problems only)")
-    g.add_argument("--rho", type=float, help=f"neighbourhood GP correlation in [0, 1) (default {d.rho})")
-    g.add_argument("--batch", type=int, metavar="b", help=f"greedy: fingerprints added per step (default {d.batch})")
-    g.add_argument("--candidates", type=int, metavar="B",
-                   help=f"greedy: random candidates per step (default {d.candidates})")
-    g.add_argument("--decouple", type=int, metavar="TOP", help="optimise fingerprints only for the TOP router sets "
-                                                               "ranked with a uniform allocation; 0 = all (default "
-                                                               "10 for greedy, 0 with --exhaustive)")
-    g.add_argument("--max-router-sets", type=int, metavar="S", help=f"sample this many router sets when C(M, K) is "
-                                                                    f"larger (default {d.max_router_sets})")
+@dataclass(frozen=True)
+class ApecOptions:
+    """The APEC options users give; defaults are :class:`ApecConfig`'s (which also checks the ranges)."""
+
+    routers: int | None = option(None, f"routers to place (default: --beacons, else {ApecConfig.routers})",
+                                 metavar="K")
+    fingerprints: int | None = option(None, "survey fingerprints in total, >= one per region (default: 4 per region)",
+                                      metavar="N_TOT")
+    exhaustive: bool = option(False, "APEC Exhaustive: every router set x every allocation (small problems only)")
+    rho: float = option(ApecConfig.rho, "neighbourhood GP correlation in [0, 1)")
+    batch: int = option(ApecConfig.batch, "greedy: fingerprints added per step", metavar="b")
+    candidates: int = option(ApecConfig.candidates, "greedy: random candidates per step", metavar="B")
+    decouple: int | None = option(None, "optimise fingerprints only for the TOP router sets ranked with a uniform "
+                                  "allocation; 0 = all (default 10 for greedy, 0 with --exhaustive)", metavar="TOP")
+    max_router_sets: int = option(ApecConfig.max_router_sets, "sample this many router sets when C(M, K) is larger",
+                                  metavar="S")
 
 
 def config_from_request(request: PlanRequest) -> ApecConfig:
-    """Apecconfig from ``request.options`` (parsed flags or node parameters; missing/None = default)."""
-    opts = request.options or {}
-    d = ApecConfig()
-
-    def pick(key: str, default, kind):
-        value = opts.get(key)
-        if value is None:
-            return default
-        if kind is bool:
-            if not isinstance(value, bool):
-                raise ConfigError(f"--{key.replace('_', '-')}", None, f"expected true/false, got {value!r}")
-            return value
-        if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
-            raise ConfigError(f"--{key.replace('_', '-')}", None, f"expected an integer, got {value!r}")
-        if kind is float and (isinstance(value, bool) or not isinstance(value, (int, float))):
-            raise ConfigError(f"--{key.replace('_', '-')}", None, f"expected a number, got {value!r}")
-        return kind(value)
-
-    return ApecConfig(routers=pick("routers", request.beacons or d.routers, int),
-                      fingerprints=pick("fingerprints", None, int), rho=pick("rho", d.rho, float),
-                      batch=pick("batch", d.batch, int), candidates=pick("candidates", d.candidates, int),
-                      decouple=pick("decouple", d.decouple, int), exhaustive=pick("exhaustive", False, bool),
-                      max_router_sets=pick("max_router_sets", d.max_router_sets, int), seed=int(request.seed))
+    """ApecConfig from ``request.options`` (parsed flags or node parameters; missing/None = default)."""
+    opts = options_from(ApecOptions, request.options)
+    routers = opts.routers if opts.routers is not None else request.beacons or ApecConfig.routers
+    return ApecConfig(routers=routers, fingerprints=opts.fingerprints,
+                      rho=opts.rho, batch=opts.batch, candidates=opts.candidates, decouple=opts.decouple,
+                      exhaustive=opts.exhaustive, max_router_sets=opts.max_router_sets, seed=int(request.seed))
 
 
 @register("apec", "APEC: routers + fingerprint survey plan minimising neighbour confusion (log_distance profiles)",
-          add_arguments, default_propagation="log_distance")
+          ApecOptions, default_propagation="log_distance")
 def plan_apec(request: PlanRequest, progress: Progress) -> PlanResult:
     config = config_from_request(request)
     problem = build_problem(request.plan, request.profile, rho=config.rho, region_samples=config.region_samples)

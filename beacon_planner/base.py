@@ -7,7 +7,6 @@ writes the same ``layout.yaml`` (atomically) into ``request.out_dir``.
 """
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -62,7 +61,7 @@ class PlannerSpec:
     name: str
     function: Callable[[PlanRequest, Progress], PlanResult]
     help: str
-    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None  # method-specific CLI flags
+    options: type | None = None  # the method's options dataclass (beacon_planner.options): flags, node keys, checks
     default_propagation: str = "nbp_paper"  # profile used when the user names none
 
     def propagation_for(self, units: str) -> str:
@@ -75,10 +74,9 @@ class PlannerSpec:
 PLANNERS: dict[str, PlannerSpec] = {}
 
 
-def register(name: str, help: str, add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
-             default_propagation: str = "nbp_paper"):
+def register(name: str, help: str, options: type | None = None, default_propagation: str = "nbp_paper"):
     def deco(fn):
-        PLANNERS[name] = PlannerSpec(name, fn, help, add_arguments, default_propagation)
+        PLANNERS[name] = PlannerSpec(name, fn, help, options, default_propagation)
         return fn
     return deco
 

@@ -12,8 +12,8 @@ with channels so that beacons sharing a channel are far apart (:func:`assign_cha
 """
 from __future__ import annotations
 
-import argparse
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -25,6 +25,7 @@ from beacon_sim.layout import Layout
 
 from .base import PlanRequest, PlanResult, Progress, register
 from .nbp_text import floorplan_hash, layout_from_cells
+from .options import option, options_from
 
 PATTERN_CHANNELS = 8  # the handcrafted patterns use channels 0..7
 _WEIGHT_CAP = 1e6  # co-channel energy weight of a pair much closer than the current bottleneck
@@ -274,20 +275,18 @@ def _layout_fields(request: PlanRequest) -> dict:
                 floorplan_hash=floorplan_hash(request.plan), origin=request.plan.origin)
 
 
-def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--snap", choices=["candidates", "free"], default="candidates",
-                        help="put the grid points on distinct candidate sites (candidates, default) or leave them "
-                             "where the lattice puts them in free space (free)")
+@dataclass(frozen=True)
+class GridOptions:
+    snap: str = option("candidates", "put the grid points on distinct candidate sites (candidates) or leave them "
+                       "where the lattice puts them in free space (free)", choices=("candidates", "free"))
 
 
-@register("grid", "regular grid of --beacons N over the free space, channels spread apart", _add_grid_arguments)
+@register("grid", "regular grid of --beacons N over the free space, channels spread apart", GridOptions)
 def plan_grid(request: PlanRequest, progress: Progress) -> PlanResult:
     if request.beacons is None:
         raise ConfigError("--beacons", None, "the grid method needs a beacon count")
     plan, channels = request.plan, request.channel_count
-    snap = request.options.get("snap", "candidates")
-    if snap not in ("candidates", "free"):
-        raise ConfigError("snap", None, f"must be 'candidates' or 'free', got {snap!r}")
+    snap = options_from(GridOptions, request.options).snap
     progress(0.0, "lattice")
     points = regular_grid(plan, request.beacons)
     if snap == "candidates":

@@ -17,7 +17,6 @@ and ``checkpoint.pt`` (what ``--resume`` continues from). Every file is written 
 """
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -34,101 +33,80 @@ from beacon_sim.scene import Scene
 from .base import NullProgress, PlanRequest, PlanResult, Progress, register
 from .layout_search import SearchConfig
 from .nbp_text import floorplan_hash
+from .options import option, options_from
 from .training import (CHECKPOINT_SECONDS, PROFILES, Budget, RegSchedule, TrainConfig, Trainer, TrainingRow,
                        finish_model, plot_training, precision_name, training_record, write_history_csv)
 
 DEFAULT_MINUTES = 15.0
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The joint planner's flags. Flags another method already added (shared names) are left as they are."""
-    def add(*flags, **kwargs):
-        try:
-            parser.add_argument(*flags, **kwargs)
-        except argparse.ArgumentError:
-            pass
+@dataclass(frozen=True)
+class JointOptions:
+    """The joint planner's options (also ``--train-net``'s); None: the profile's default, as each help says."""
 
-    add("--reg", default=None, metavar="fixed:L|anneal[:L0]|none",
-        help="beacon penalty lambda * (expected beacon count / candidate sites), as in the authors' code: a fixed "
-             "lambda, annealed from L0 (default 0.2) by x0.25 per tenth of the budget (the paper's schedule, "
-             "default), or none")
-    add("--minutes", type=float, default=None, metavar="M",
-        help=f"wall-clock training budget (default {DEFAULT_MINUTES:g} unless --iterations is given); the one-off "
-             "wall-crossing precompute of the training locations comes on top")
-    add("--iterations", type=int, default=None, metavar="N",
-        help="iteration budget (reproducible: same seed, same result)")
-    add("--train-net", action="store_true",
-        help="train the neural localizer (model.pt) for the layout; implied by --method joint")
-    add("--profile", default=None, choices=sorted(PROFILES),
-        help="localizer/optimiser settings: fast (2-core CPU, default) or paper (Schaff et al.)")
-    add("--device", default=None, metavar="DEV", help="torch device for training, e.g. cpu (default) or cuda")
-    add("--precision", default=None, choices=["auto", "float32", "bfloat16"],
-        help="training arithmetic: bfloat16 autocast is ~3x faster where the hardware has it (auto, default)")
-    add("--hard-fraction", type=float, default=None, metavar="F",
-        help="budget fraction at which the layout is frozen to its argmax (default 0.3; profile paper: 0.9)")
-    add("--search", type=float, default=None, metavar="F",
-        help="budget fraction of the Bayes-scored layout search right after freezing (default 0.4; profile "
-             "paper: 0, the paper's recipe)")
-    add("--input-dropout", type=float, default=None, metavar="F",
-        help="share of training readings with random entries absent, so that the network localizes partial "
-             "readings (missed scans, dead beacons) too (default 0.5; profile paper: 0, full readings only)")
-    add("--robust", type=int, default=None, metavar="K",
-        help="place for beacons that die: the layout search scores the mean of the intact RMSE and the RMSE with "
-             "K beacons dead (every single one for K = 1), and the network trains with K beacons dead in a quarter "
-             "of its readings after the layout is frozen (default 0: intact only)")
-    add("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings)")
-    add("--checkpoint-seconds", type=float, default=None, metavar="S",
-        help=f"write OUT/checkpoint.pt every S seconds of training and search, from the start (default "
-             f"{CHECKPOINT_SECONDS:g}): what a kill can lose")
+    reg: str = option("anneal", "beacon penalty lambda * (expected beacon count / candidate sites), as in the "
+                      "authors' code: fixed:L, anneal[:L0] (from L0 = 0.2 by x0.25 per tenth of the budget, the "
+                      "paper's schedule) or none", metavar="fixed:L|anneal[:L0]|none")
+    minutes: float | None = option(None, f"wall-clock training budget (default {DEFAULT_MINUTES:g} unless "
+                                   "--iterations is given); the one-off wall-crossing precompute of the training "
+                                   "locations comes on top", metavar="M", minimum=0.0)
+    iterations: int | None = option(None, "iteration budget (reproducible: same seed, same result)", metavar="N",
+                                    minimum=1)
+    train_net: bool = option(False, "train the neural localizer (model.pt) for the layout; implied by --method joint")
+    profile: str = option("fast", "localizer/optimiser settings: fast (2-core CPU) or paper (Schaff et al.)",
+                          metavar="{fast,paper}")  # checked against PROFILES when used: tests register more
+    device: str = option("cpu", "torch device for training, e.g. cpu or cuda", metavar="DEV")
+    precision: str = option("auto", "training arithmetic: bfloat16 autocast is ~3x faster where the hardware has it",
+                            choices=("auto", "float32", "bfloat16"))
+    hard_fraction: float | None = option(None, "budget fraction at which the layout is frozen to its argmax "
+                                         "(default 0.3; profile paper: 0.9)", metavar="F", minimum=0.0, maximum=1.0)
+    search: float | None = option(None, "budget fraction of the Bayes-scored layout search right after freezing "
+                                  "(default 0.4; profile paper: 0, the paper's recipe)", metavar="F", minimum=0.0,
+                                  maximum=1.0)
+    input_dropout: float | None = option(None, "share of training readings with random entries absent, so that the "
+                                         "network localizes partial readings (missed scans, dead beacons) too "
+                                         "(default 0.5; profile paper: 0, full readings only)", metavar="F",
+                                         minimum=0.0, maximum=1.0)
+    robust: int = option(0, "place for beacons that die: the layout search scores the mean of the intact RMSE and "
+                         "the RMSE with K beacons dead (every single one for K = 1), and the network trains with K "
+                         "beacons dead in a quarter of its readings after the layout is frozen (0: intact only)",
+                         metavar="K", minimum=0, maximum=8)
+    resume: bool = option(False, "continue from OUT/checkpoint.pt (same settings)")
+    checkpoint_seconds: float = option(CHECKPOINT_SECONDS, "write OUT/checkpoint.pt every S seconds of training and "
+                                       "search, from the start: what a kill can lose", metavar="S", minimum=0.1,
+                                       maximum=86400.0)
 
 
 def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None = None) -> TrainConfig:
-    """A :class:`TrainConfig` from parsed flags (``request.options``); bad values raise ConfigError naming the flag."""
-    profile_name = options.get("profile") or "fast"
-    if profile_name not in PROFILES:
-        raise ConfigError("--profile", None, f"must be one of {', '.join(sorted(PROFILES))}, got {profile_name!r}")
-    iterations, minutes = options.get("iterations"), options.get("minutes")
-    budget = Budget(iterations=iterations, minutes=minutes if (minutes or iterations) else DEFAULT_MINUTES)
-    device = str(options.get("device") or "cpu")
+    """A :class:`TrainConfig` from ``request.options`` (checked as :class:`JointOptions`); errors name the flag."""
+    opts = options_from(JointOptions, options)
+    if opts.profile not in PROFILES:
+        raise ConfigError("--profile", None, f"must be one of {', '.join(sorted(PROFILES))}, got {opts.profile!r}")
+    budget = Budget(iterations=opts.iterations,
+                    minutes=opts.minutes if (opts.minutes or opts.iterations) else DEFAULT_MINUTES)
     try:
-        dev = torch.device(device)
+        dev = torch.device(opts.device)
     except (RuntimeError, ValueError):
-        raise ConfigError("--device", None, f"not a torch device: {device!r}") from None
+        raise ConfigError("--device", None, f"not a torch device: {opts.device!r}") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device", None, f"{device}: CUDA is not available on this machine")
+        raise ConfigError("--device", None, f"{opts.device}: CUDA is not available on this machine")
     if max_beacons is not None and max_beacons < 1:
         raise ConfigError("--beacons", None, f"must be >= 1, got {max_beacons}")
-    paper = profile_name == "paper"
-    hard = _fraction(options.get("hard_fraction"), 0.9 if paper else 0.3, "--hard-fraction")
-    search = _fraction(options.get("search"), 0.0 if paper else 0.4, "--search")
+    paper = opts.profile == "paper"
+
+    def profile_default(value, fast: float, paper_value: float) -> float:
+        return (paper_value if paper else fast) if value is None else value
+
+    hard = profile_default(opts.hard_fraction, 0.3, 0.9)
+    search = profile_default(opts.search, 0.4, 0.0)
     if hard + search > 1.0:
         raise ConfigError("--search", None, f"--hard-fraction {hard:g} + --search {search:g} exceed the budget (1)")
-    dropout = _fraction(options.get("input_dropout"), 0.0 if paper else 0.5, "--input-dropout")
-    every = options.get("checkpoint_seconds")
-    every = CHECKPOINT_SECONDS if every is None else every
-    if isinstance(every, bool) or not isinstance(every, (int, float)) or not 0.1 <= every <= 86400:
-        raise ConfigError("--checkpoint-seconds", None, f"must be a number of seconds from 0.1 to 86400, got "
-                                                        f"{every!r}")
-    robust = options.get("robust") or 0
-    if isinstance(robust, bool) or not isinstance(robust, int) or not 0 <= robust <= 8:
-        raise ConfigError("--robust", None, f"must be an integer from 0 to 8 (dead beacons), got {robust!r}")
-    return TrainConfig(profile=PROFILES[profile_name], budget=budget, reg=RegSchedule.parse(options.get("reg") or
-                                                                                            "anneal"),
+    return TrainConfig(profile=PROFILES[opts.profile], budget=budget, reg=RegSchedule.parse(opts.reg),
                        hard_fraction=hard, search_fraction=search, max_beacons=max_beacons, seed=int(seed),
-                       device=device, precision=options.get("precision") or "auto", input_dropout=dropout,
-                       robust=robust, search=replace(SearchConfig(), robust=robust),
-                       checkpoint_seconds=float(every))
-
-
-def _fraction(value, default: float, flag: str) -> float:
-    value = default if value is None else value
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(flag, None, f"must be a number in [0, 1], got {value!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise ConfigError(flag, None, f"must be in [0, 1], got {value:g}")
-    return value
+                       device=opts.device, precision=opts.precision,
+                       input_dropout=profile_default(opts.input_dropout, 0.5, 0.0), robust=opts.robust,
+                       search=replace(SearchConfig(), robust=opts.robust),
+                       checkpoint_seconds=float(opts.checkpoint_seconds))
 
 
 @dataclass
@@ -197,7 +175,7 @@ def train_for_layout(request: PlanRequest, layout: Layout, progress: Progress | 
     scene = Scene(request.plan, request.profile, layout)
     config = config_from_options(request.options, request.seed)
     result = train_localizer(scene, config, progress=progress, out_dir=request.out_dir,
-                             resume=bool(request.options.get("resume")))
+                             resume=options_from(JointOptions, request.options).resume)
     final = replace(layout, model="model.pt").with_metadata(net_rmse=round(result.rmse, 6),
                                                             net_complete=result.complete)
     final.save(request.out_dir / "layout.yaml")
@@ -205,7 +183,7 @@ def train_for_layout(request: PlanRequest, layout: Layout, progress: Progress | 
                       {"net_rmse": result.rmse, "net_complete": result.complete})
 
 
-@register("joint", "Schaff et al.: joint softmax placement + neural localizer (writes model.pt)", add_arguments)
+@register("joint", "Schaff et al.: joint softmax placement + neural localizer (writes model.pt)", JointOptions)
 def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
     plan, profile = request.plan, request.profile
     if profile.kind == "interference":
@@ -223,7 +201,7 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
     out.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(plan, profile.model, plan.candidates, channels, config, report=_progress_reporter(progress))
     checkpoint = out / "checkpoint.pt"
-    if request.options.get("resume"):
+    if options_from(JointOptions, request.options).resume:
         trainer.load_checkpoint(checkpoint)
     complete = trainer.run(progress, checkpoint)
     sites, chans = (t.cpu().numpy() for t in trainer.current_hard_layout())
@@ -241,7 +219,7 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
                "machine": describe_machine(machine_facts(config.device))}
     layout = layout.with_metadata(heldout_rmse=round(trained.heldout["rmse"], 6), iterations=trainer.iteration,
                                   training_seconds=round(trainer.seconds, 1), complete=complete,
-                                  profile=config.profile.name, reg=request.options.get("reg") or "anneal")
+                                  profile=config.profile.name, reg=options_from(JointOptions, request.options).reg)
     progress(1.0, f"{layout.count} beacons, held-out RMSE {trained.heldout['rmse']:.4f}", beacons=layout.count,
              rmse=trained.heldout["rmse"])
     return PlanResult(layout, artifacts, summary)

@@ -1,8 +1,8 @@
 """
 Plan runs, ROS-free: what ``planner_node`` runs on its worker thread, usable (and tested) without ROS.
 
-* Parameters -> a plan request: :func:`method_options` turns the node's ``options`` YAML (keys named like the
-  method's ``beacon plan`` flags) into the method's parsed options, :func:`build_job` the node's parameters into a
+* Parameters -> a plan request: :func:`method_options` checks the node's ``options`` YAML (keys: the method's
+  declared options, :mod:`beacon_planner.options`) and budget parameters, :func:`build_job` the node's parameters into a
   :class:`PlanJob` (floor plan, profile, request, output folder).
 * The worker: :class:`PlanRun` runs one job on a daemon thread and is its :class:`~beacon_planner.base.Progress`;
   ``cancel`` keeps the best result, ``abort`` discards it (:class:`RunAborted` at the next progress report);
@@ -10,7 +10,6 @@ Plan runs, ROS-free: what ``planner_node`` runs on its worker thread, usable (an
 """
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import tempfile
@@ -29,6 +28,7 @@ from beacon_sim.propagation import load_profile
 from beacon_sim.resources import locate
 
 from .base import PlanRequest, PlanResult, check_channel_count, load_planners, run_planner
+from .options import option_names, options_from
 
 PLANNERS = load_planners()
 BUDGET_PARAMS = ("minutes", "iterations")  # node parameters that feed a method option of the same name
@@ -37,46 +37,15 @@ REQUEST_PARAMS = ("floorplan", "floorplan_scale", "propagation", "method", "beac
 
 
 # ---- parameters -> a plan request (ROS-free) ----------------------------------------------------------------------
-class _OptionParser(argparse.ArgumentParser):
-    """The method's own ``beacon plan`` flags; argparse's complaints become ConfigErrors."""
-
-    def __init__(self, method: str):
-        super().__init__(prog=f"{method} options", add_help=False, allow_abbrev=False)
-        self.source = "parameter options"
-
-    def error(self, message: str):
-        raise ConfigError(self.source, None, message)
-
-
-def _option_tokens(action: argparse.Action, key: str, value: Any) -> list[str]:
-    """Command-line tokens that give ``action`` the YAML ``value``."""
-    flag = action.option_strings[-1]
-    if action.nargs == 0:  # store_true / store_false / store_const: the flag stands for one value
-        if not isinstance(value, bool):
-            raise ConfigError("parameter options", key, f"expected true or false, got {value!r}")
-        flag_means = action.const if isinstance(action.const, bool) else True
-        return [flag] if value == flag_means else []
-    if isinstance(value, dict):
-        raise ConfigError("parameter options", key, f"expected a value or a list, got a mapping {value!r}")
-    many = action.nargs not in (None, "?")
-    if isinstance(value, list):
-        if not many:
-            raise ConfigError("parameter options", key, f"expected a single value, got the list {value!r}")
-        repeats = value if value and all(isinstance(v, list) for v in value) else [value]
-        if len(repeats) > 1 and not isinstance(action, argparse._AppendAction):
-            raise ConfigError("parameter options", key, f"takes one list, got {value!r}")
-        return [t for group in repeats for t in [flag, *(str(v) for v in group)]]
-    return [flag, str(value)] if many else [f"{flag}={value}"]  # --flag=VALUE: a value may start with '-'
-
-
 def method_options(method: str, text: str = "", budget: Mapping[str, Any] | None = None) -> dict:
     """
-    ``request.options`` for ``method`` from the ``options`` parameter (a YAML/JSON mapping) and the budget
-    parameters (name -> value; None / 0 = unset), the way ``beacon plan`` builds it from flags: every option the
-    method declares, given values checked by the method's own argparse types and choices, the others at their
-    defaults. Keys may be spelled like the flags (``max-router-sets``) or like the option (``max_router_sets``).
+    Return ``request.options`` for ``method`` from the ``options`` parameter and the budget parameters.
 
-    Unknown keys, bad values and a budget parameter for a method without that budget raise ConfigError.
+    ``text`` is a YAML/JSON mapping whose keys are the method's options (:mod:`beacon_planner.options`), spelled like
+    the flags (``max-router-sets``) or like the option (``max_router_sets``); ``budget`` maps node parameter names
+    to values (None / 0 = unset). Every value is checked against the method's declaration now, so a bad parameter is
+    refused when it is set, not when the run starts. Unknown keys, bad values and a budget parameter for a method
+    without that budget raise ConfigError naming the parameter.
     """
     spec = PLANNERS.get(method)
     if spec is None:
@@ -87,41 +56,37 @@ def method_options(method: str, text: str = "", budget: Mapping[str, Any] | None
         given = {}
     if not isinstance(given, dict):
         raise ConfigError("parameter options", None, f"expected a mapping of option: value, got {given!r}")
-    parser = _OptionParser(method)
-    if spec.add_arguments is not None:
-        spec.add_arguments(parser)
-    # parser._actions holds the actions of every group too (the list is shared).
-    actions = {a.dest: a for a in parser._actions if a.option_strings}
-    required = [dest for dest, a in actions.items() if a.required]
-    for a in actions.values():
-        a.required = False  # checked below, against the keys given, with a clearer message
-    values = vars(parser.parse_args([]))
+    names = option_names(spec.options)
+    values: dict[str, Any] = {}
     seen: dict[str, str] = {}
     for key, value in given.items():
         dest = str(key).lstrip("-").replace("-", "_")
-        if dest not in actions:
-            known = ", ".join(sorted(actions)) or "none"
+        if dest not in names:
             raise ConfigError("parameter options", str(key), f"not an option of method {method} (its options: "
-                              f"{known})")
+                              f"{', '.join(names) or 'none'})")
         if dest in seen:
             raise ConfigError("parameter options", str(key), f"given twice (also as {seen[dest]!r})")
         seen[dest] = str(key)
-        if value is None:
-            continue  # null: the method's default
-        parser.source = f"parameter options: {key}"
-        values[dest] = getattr(parser.parse_args(_option_tokens(actions[dest], str(key), value)), dest)
+        if value is not None:  # null: the method's default
+            values[dest] = value
     for name, value in (budget or {}).items():
         if not value:
             continue
-        if name not in actions:
+        if name not in names:
             raise ConfigError(f"parameter {name}", None, f"method {method} has no {name} budget (set it to 0)")
         if name in seen:
             raise ConfigError("parameter options", seen[name], f"{name} is also set by parameter {name}: give it "
                                                                "once")
         values[name] = value
-    for dest in required:
-        if dest not in seen and not (budget or {}).get(dest):
-            raise ConfigError("parameter options", dest, f"required for method {method}")
+    try:
+        options_from(spec.options, values) if spec.options is not None else None
+    except ConfigError as exc:  # it names the flag: name the parameter (or options key) the value came from
+        name = exc.source[2:].replace("-", "_") if exc.source.startswith("--") else None
+        if name in seen:
+            raise ConfigError(f"parameter options: {seen[name]}", exc.field, exc.message) from None
+        if name in (budget or {}):
+            raise ConfigError(f"parameter {name}", exc.field, exc.message) from None
+        raise
     return values
 
 

@@ -35,7 +35,7 @@ CASES = [
     (None, None, ["plan", "--method", "nope", "--out", "OUT"], ["--method", "invalid choice"]),
     (None, None, ["evaluate", "--locations", "-3"], ["--locations"]),
     (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--checkpoint-seconds", "0", "--out", "OUT"],
-     ["--checkpoint-seconds", "0.1 to 86400"]),
+     ["--checkpoint-seconds", "must be in [0.1, 86400], got 0"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "bayes", "--locality", "sometimes"],
      ["--locality", "invalid choice"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "sbl", "--locality", "true"],

@@ -25,7 +25,7 @@ BEACON = Path(sys.executable).parent / "beacon"
 
 
 def run_beacon(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    """The installed console script, as a user runs it."""
+    """Run the installed console script, as a user runs it."""
     return subprocess.run([str(BEACON), *map(str, args)], capture_output=True, text=True, timeout=120, cwd=cwd)
 
 
@@ -219,23 +219,31 @@ def test_plan_rejects_another_methods_flag_and_bad_numbers(tmp_path, capsys):
 
 
 def test_method_flags_keep_their_own_defaults_when_shared():
+    from dataclasses import dataclass
+
+    from beacon_planner.options import option, options_from
+
+    @dataclass(frozen=True)
+    class Fast:
+        steps: int = option(10, "steps", minimum=1)
+
+    @dataclass(frozen=True)
+    class Slow:
+        steps: int = option(1000, "steps", minimum=100)
+        deep: bool = option(False, "go deep")
+
     parser = argparse.ArgumentParser()
-    table = cmd_plan.MethodOptions()
-    for method, default in (("fast", 10), ("slow", 1000)):
-        args = cmd_plan._MethodArguments(method, parser.add_argument_group(method), table)
-        args.add_argument("--steps", type=int, default=default)
-    args = cmd_plan._MethodArguments("slow", parser.add_argument_group("slow2"), table)
-    args.add_argument("--deep", action="store_true")
-    args.add_argument("--layers", type=int, required=True)
-    assert cmd_plan.method_options(parser.parse_args([]), "fast", table) == {"steps": 10}
-    given = parser.parse_args(["--layers", "3"])
-    assert cmd_plan.method_options(given, "slow", table) == {"steps": 1000, "deep": False, "layers": 3}
+    table = cmd_plan.add_method_options(parser, {"fast": Fast, "slow": Slow})
+    assert cmd_plan.method_options(parser.parse_args([]), "fast", table) == {}
+    assert options_from(Fast).steps == 10 and options_from(Slow).steps == 1000  # each its own default
     given = parser.parse_args(["--steps", "5"])
     assert cmd_plan.method_options(given, "fast", table) == {"steps": 5}
-    with pytest.raises(Exception, match="--layers: required for --method slow"):
-        cmd_plan.method_options(given, "slow", table)
+    assert options_from(Fast, {"steps": 5}).steps == 5
+    with pytest.raises(Exception, match="--steps: must be >= 100, got 5"):  # and its own checks
+        options_from(Slow, cmd_plan.method_options(given, "slow", table))
     with pytest.raises(Exception, match="--deep: applies to --method slow, not fast"):
         cmd_plan.method_options(parser.parse_args(["--deep"]), "fast", table)
+    assert "(default 10)" in parser.format_help()  # help from the declaration, with its default
 
 
 # ---- import-layout -------------------------------------------------------------------------------------------------

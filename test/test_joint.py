@@ -1,4 +1,6 @@
 """
+Tests of joint placement + inference (Schaff et al.).
+
 Joint placement + inference (Schaff et al.): the soft model, the schedules, short training runs, artifacts,
 resume.
 """
@@ -61,7 +63,7 @@ def single_torch_thread():
 
 
 def centroid_rmse(points: np.ndarray) -> float:
-    """The no-information baseline: always answer the mean position."""
+    """Return the no-information baseline: always answer the mean position."""
     return rmse(points, np.broadcast_to(points.mean(0), points.shape))
 
 
@@ -164,6 +166,8 @@ def test_regularizer_lowers_the_expected_beacon_count():
 
 def test_the_beacon_penalty_means_the_same_on_a_floor_in_metres():
     """
+    The beacon penalty means the same on a floor in metres.
+
     The same floor at 30x the size (with the profile's length_scale to match) prunes the same way: the loss
     measures errors in floor widths, the unit of the paper's lambda.
     """
@@ -280,9 +284,9 @@ def test_bad_requests_are_config_errors(tmp_path, tiny_profile):
 
 def test_flags_parse_into_the_config():
     import argparse
+    from beacon_planner.options import add_arguments
     parser = argparse.ArgumentParser()
-    joint.add_arguments(parser)
-    joint.add_arguments(parser)  # a second registration of shared flags is harmless
+    add_arguments(joint.JointOptions, parser)
     args = parser.parse_args(["--reg", "fixed:0.05", "--iterations", "40", "--profile", "paper", "--resume"])
     config = joint.config_from_options(vars(args), seed=3)
     assert config.reg.kind == "fixed" and config.reg.weight == 0.05
@@ -293,6 +297,8 @@ def test_flags_parse_into_the_config():
 
 def test_a_killed_joint_plan_resumes_from_its_last_checkpoint(tmp_path):
     """
+    A killed joint plan resumes from its last checkpoint.
+
     SIGKILL (no chance to save) a ``beacon plan --method joint`` seconds into training: the time-based
     checkpoint is there from the first seconds on, and ``--resume`` finishes the run from it.
     """

@@ -1,4 +1,6 @@
 """
+Tests of planner_node.
+
 planner_node: options and requests from parameters, the worker run in-process, and the node as a real subprocess
 over DDS (with field_node picking its layout up live).
 """
@@ -45,27 +47,33 @@ candidates: {grid: [6, 5]}
 
 # ---- options and requests ---------------------------------------------------------------------------------------
 def test_method_options_are_the_method_flags_typed_and_defaulted():
-    assert method_options("grid") == {"snap": "candidates"}
+    from beacon_planner.apec import ApecOptions
+    from beacon_planner.apec_model import ApecConfig
+    from beacon_planner.options import options_from
+    assert method_options("grid") == {}  # the method fills in its defaults
     assert method_options("grid", "{snap: free}") == {"snap": "free"}
     assert method_options("grid", '{"snap": "free"}') == {"snap": "free"}  # JSON is YAML
     apec = method_options("apec", "{max-router-sets: 50, exhaustive: true, rho: 0.25, batch: null}")
-    assert apec["max_router_sets"] == 50 and apec["exhaustive"] is True and apec["rho"] == 0.25
-    assert apec["batch"] is None and apec["routers"] is None  # not given / null: the method's default
-    assert method_options("apec", "{exhaustive: false}")["exhaustive"] is None  # a store_true flag left out
+    assert apec == {"max_router_sets": 50, "exhaustive": True, "rho": 0.25}  # null: the method's default
+    full = options_from(ApecOptions, apec)
+    assert full.batch == ApecConfig.batch and full.routers is None and full.max_router_sets == 50
+    assert method_options("apec", "{exhaustive: false}") == {"exhaustive": False}
     joint = method_options("joint", "{reg: 'fixed:0.1'}", {"minutes": 0.0, "iterations": 30})
-    assert joint["iterations"] == 30 and joint["minutes"] is None and joint["reg"] == "fixed:0.1"
+    assert joint == {"iterations": 30, "reg": "fixed:0.1"}  # a budget parameter 0: unset
     zoom = method_options("nu-sbl", "{zoom: [[0, 0, 10, 10], [1, 1, 5, 5]], power_min: -10}")["zoom"]
-    assert zoom == [["0", "0", "10", "10"], ["1", "1", "5", "5"]]  # as argparse gives `--zoom` twice
+    assert zoom == [[0, 0, 10, 10], [1, 1, 5, 5]]  # as `--zoom` twice (parse_zones reads numbers and strings)
 
 
 @pytest.mark.parametrize("method, text, budget, expected", [
     ("grid", "{snapp: free}", None, "parameter options: snapp: not an option of method grid (its options: snap)"),
-    ("grid", "{snap: nowhere}", None, "parameter options: snap: argument --snap: invalid choice: 'nowhere'"),
-    ("apec", "{rho: abc}", None, "parameter options: rho: argument --rho: invalid float value: 'abc'"),
-    ("apec", "{routers: 2.5}", None, "parameter options: routers: argument --routers: invalid int value: '2.5'"),
+    ("grid", "{snap: nowhere}", None, "parameter options: snap: expected one of candidates, free, got 'nowhere'"),
+    ("apec", "{rho: abc}", None, "parameter options: rho: expected a finite number, got 'abc'"),
+    ("apec", "{routers: 2.5}", None, "parameter options: routers: expected an integer, got 2.5"),
+    ("joint", "{robust: 9}", None, "parameter options: robust: must be in [0, 8], got 9"),
+    ("nu-sbl", "{target-moves: 1.5}", None, "parameter options: target-moves: must be in [0, 1], got 1.5"),
     ("apec", "{exhaustive: 1}", None, "parameter options: exhaustive: expected true or false, got 1"),
     ("grid", "[snap, free]", None, "parameter options: expected a mapping of option: value"),
-    ("grid", "{snap: [free]}", None, "parameter options: snap: expected a single value"),
+    ("grid", "{snap: [free]}", None, "parameter options: snap: expected a string, got ['free']"),
     ("grid", "{snap: [", None, "parameter options: line 1: invalid YAML"),
     ("apec", "{max_router_sets: 5, max-router-sets: 6}", None, "max-router-sets: given twice"),
     ("grid", "", {"iterations": 5}, "parameter iterations: method grid has no iterations budget"),
@@ -119,8 +127,9 @@ def test_planner_errors_name_node_parameters():
 @dataclass(frozen=True)
 class SteppedJob:
     """
-    A planner that reports ``steps`` progress points, each after ``gate`` lets it, stopping when cancelled;
-    its layout has as many beacons as steps completed (so an early stop is visible).
+    A planner that reports ``steps`` progress points, each after ``gate`` lets it, stopping when cancelled.
+
+    Its layout has as many beacons as steps completed (so an early stop is visible).
     """
 
     request: PlanRequest

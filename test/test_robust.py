@@ -1,4 +1,6 @@
 """
+Tests of placement that survives dead beacons.
+
 Placement that survives dead beacons: the layout search's failure term, beacon dropout in training, the joint
 planner's --robust flag, and every planner's --failures report.
 """
@@ -28,6 +30,8 @@ def scorer():
 
 def test_a_failure_costs_a_lean_layout_more_than_a_redundant_one(scorer):
     """
+    A failure costs a lean layout more than a redundant one.
+
     Three beacons: each is crucial. Six (the three, each with a near twin on another channel): one can die. The
     robust score (mean of intact and single-failure RMSE) is above the intact one, and rises more for the lean.
     """
@@ -47,6 +51,8 @@ def test_a_failure_costs_a_lean_layout_more_than_a_redundant_one(scorer):
 
 def test_the_failure_term_is_the_mean_over_single_failures(scorer):
     """
+    The failure term is the mean over single failures.
+
     With robust 1, score = (intact + failed) / 2, where failed is the RMSE over the readings of each group with
     its one beacon dead: rebuilt here from the same pieces for a five-beacon layout.
     """
@@ -113,7 +119,7 @@ def test_joint_with_robust_and_every_planner_reports_failures(tmp_path, capsys):
                  "--json"]) == 0
     f = json.loads(capsys.readouterr().out)["summary"]["failures"]
     assert f["estimator"] == "knn" and f["sets"] == 3 and f["worst_rmse"] >= f["mean_rmse"]
-    for bad, message in ((["--method", "joint", "--robust", "-1"], "--robust: must be an integer from 0 to 8"),
+    for bad, message in ((["--method", "joint", "--robust", "-1"], "--robust: must be in [0, 8], got -1"),
                          (["--method", "grid", "--failures", "9"], "--failures: must leave a beacon")):
         code = main(["plan", "--floorplan", "office", "--beacons", "4", "--out", str(tmp_path / "bad"), "--quiet"]
                     + bad)

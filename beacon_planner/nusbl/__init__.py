@@ -1,6 +1,8 @@
 """
-``nu-sbl``: beacon positions and non-uniform transmit powers for sequence-based localization (Deora &
-Krishnamachari, "Harnessing Non-Uniform Transmit Power Levels for Improved Sequence Based Localization").
+``nu-sbl``: beacon positions and non-uniform transmit powers for sequence-based localization.
+
+After Deora & Krishnamachari, "Harnessing Non-Uniform Transmit Power Levels for Improved Sequence Based
+Localization".
 
 SBL locates a receiver to a *face*: a connected region of the floor where the order of the mean RSS values of the n
 beacons is the same (:mod:`beacon_localizer.facemap`). The planner shrinks the faces:
@@ -37,7 +39,7 @@ mean RSS columns and rank hashing), :mod:`~.objectives` (Max-Area, mean error, t
 """
 from __future__ import annotations
 
-from .config import (OBJECTIVES, OPTIMIZE, POLISH_MAX_CELLS, NusblConfig, Zone, add_arguments, check_profile,
+from .config import (OBJECTIVES, OPTIMIZE, POLISH_MAX_CELLS, NusblConfig, NusblOptions, Zone, check_profile,
                      config_from_request, parse_zones, zones_from_file)
 from .moves import BeaconState, MoveSet, reflect
 from .objectives import FaceAreaObjective, MeanErrorObjective, NusblProblem
@@ -46,7 +48,7 @@ from .polish import PolishConfig, PolishResult, polish, soft_face_area
 from .ranks import SiteColumns, hash_change, pair_keys, rank_hash, torch_threads
 
 __all__ = ["OBJECTIVES", "OPTIMIZE", "POLISH_MAX_CELLS", "BeaconState", "FaceAreaObjective", "MeanErrorObjective",
-           "MoveSet", "NusblConfig", "NusblProblem", "PolishConfig", "PolishResult", "SiteColumns", "Zone",
-           "add_arguments", "build_objective", "check_profile", "config_from_request", "hash_change", "optimise",
-           "pair_keys", "parse_zones", "plan_nusbl", "polish", "random_state", "rank_hash", "reflect",
-           "soft_face_area", "start_state", "torch_threads", "zones_from_file"]
+           "MoveSet", "NusblConfig", "NusblOptions", "NusblProblem", "PolishConfig", "PolishResult", "SiteColumns",
+           "Zone", "build_objective", "check_profile", "config_from_request", "hash_change", "optimise", "pair_keys",
+           "parse_zones", "plan_nusbl", "polish", "random_state", "rank_hash", "reflect", "soft_face_area",
+           "start_state", "torch_threads", "zones_from_file"]

@@ -2,16 +2,14 @@
 The planner's settings: :class:`NusblConfig` (with its annealing, refinement and polish schedules), validated from a
 request's options by :func:`config_from_request` (:func:`check_profile` insists on a log_distance profile), the ZOOM
 zones (:class:`Zone`, from ``--zoom`` boxes or a zones file: :func:`parse_zones`, :func:`zones_from_file`) and the
-method's CLI flags (:func:`add_arguments`).
+method's options (:class:`NusblOptions`: its flags, node keys and checks, see :mod:`beacon_planner.options`).
 """
 from __future__ import annotations
 
-import argparse
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 
 from beacon_localizer.grids import Box, box_from_map
 from beacon_sim.errors import ConfigError
@@ -22,6 +20,7 @@ from beacon_sim.validate import Fields
 
 from ..annealing import Schedule
 from ..base import PlanRequest
+from ..options import option, options_from
 from .polish import PolishConfig
 
 OPTIMIZE = ("power", "position", "joint")
@@ -79,28 +78,6 @@ class NusblConfig:
         return PolishConfig(steps=self.polish_steps, resolution=resolution)
 
 
-def _flag(key: str) -> str:
-    return f"--{key.replace('_', '-')}"
-
-
-def _option(options: dict, key: str, default, kind):
-    value = options.get(key)
-    if value is None:
-        return default
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-            raise ConfigError(_flag(key), None, f"expected an integer, got {value!r}")
-        return int(value)
-    if kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-                or not math.isfinite(float(value)):
-            raise ConfigError(_flag(key), None, f"expected a finite number, got {value!r}")
-        return float(value)
-    if not isinstance(value, str):
-        raise ConfigError(_flag(key), None, f"expected a string, got {value!r}")
-    return value
-
-
 def check_profile(profile: Profile) -> LogDistanceModel:
     if profile.kind != "log_distance":
         raise ConfigError(profile.source or profile.name, "model",
@@ -109,45 +86,58 @@ def check_profile(profile: Profile) -> LogDistanceModel:
     return profile.model
 
 
+@dataclass(frozen=True)
+class NusblOptions:
+    """The options users give (defaults: :class:`NusblConfig`'s; ``None``: derived, as each help says)."""
+
+    optimize: str = option(NusblConfig.optimize, "what the annealer changes: power (of the --topology), position "
+                           "(equal power) or joint", choices=OPTIMIZE)
+    objective: str = option(NusblConfig.objective, "max-area (largest SBL face) or mean-error (Monte Carlo SBL error "
+                            "under the profile's fading)", choices=OBJECTIVES)
+    zoom: list | None = option(None, "ZOOM zone: re-optimise the powers for Max-Area inside this map-frame box "
+                               "(repeatable), or a zones YAML file (zones: [[x0, y0, x1, y1], ...] or zones: {grid: "
+                               "[nx, ny]})", metavar=("X0|FILE", "Y0 X1 Y1"), nargs="+", repeat=True)
+    power_min: float | None = option(None, "lowest transmit power (default: the profile's tx_power_bounds_db)",
+                                     metavar="DB")
+    power_max: float | None = option(None, "highest transmit power (default: the profile's tx_power_bounds_db)",
+                                     metavar="DB")
+    iterations: int = option(NusblConfig.iterations, "annealing moves per restart", minimum=1)
+    restarts: int = option(NusblConfig.restarts, "annealing runs, the first from the topology", minimum=1)
+    resolution: float | None = option(None, "face-map cell size (default 1/200 of the longer side)", metavar="STEP",
+                                      minimum=0.0, exclusive=True)
+    topology: str = option(NusblConfig.topology, "start: a regular grid of --beacons N, or a layout file (fixed "
+                           "positions for --optimize power)", metavar="grid|LAYOUT")
+    smoothing: float = option(NusblConfig.smoothing, "max-area: the annealer minimises A_max + p-norm of the face "
+                              "areas (0: A_max alone)", metavar="P", minimum=0.0)
+    target_moves: float = option(NusblConfig.target_moves, "max-area: share of the moves aimed at the largest face "
+                                 "(a beacon and its rank neighbour made equal at a random cell of it, by power or by "
+                                 "moving the beacon)", metavar="SHARE", minimum=0.0, maximum=1.0)
+    refine_iterations: int = option(NusblConfig.refine_iterations, "max-area: then anneal the best layout K moves "
+                                    "more on a grid twice as fine, with small moves", metavar="K", minimum=0)
+    polish_steps: int = option(NusblConfig.polish_steps, "max-area: then shrink the largest faces together, all "
+                               "beacons moving at once, by up to K trust-region linear programs (0: off)",
+                               metavar="K", minimum=0)
+    polish_resolution: float | None = option(None, "face grid of the polish (default: a quarter of --resolution)",
+                                             metavar="STEP", minimum=0.0, exclusive=True)
+    error_points: int = option(NusblConfig.error_points, "mean-error: Monte Carlo positions", minimum=1)
+    error_draws: int = option(NusblConfig.error_draws, "mean-error: fading draws per position", minimum=1)
+
+
 def config_from_request(request: PlanRequest) -> NusblConfig:
     """Validate :class:`NusblConfig` from ``request.options`` (parsed flags or node parameters; None = default)."""
     model = check_profile(request.profile)
-    opts = request.options or {}
-    d = NusblConfig()
-    optimize = _option(opts, "optimize", d.optimize, str)
-    if optimize not in OPTIMIZE:
-        raise ConfigError("--optimize", None, f"expected one of {', '.join(OPTIMIZE)}, got {optimize!r}")
-    objective = _option(opts, "objective", d.objective, str)
-    if objective not in OBJECTIVES:
-        raise ConfigError("--objective", None, f"expected one of {', '.join(OBJECTIVES)}, got {objective!r}")
-    low = _option(opts, "power_min", float(model.tx_power_bounds_db[0]), float)
-    high = _option(opts, "power_max", float(model.tx_power_bounds_db[1]), float)
+    opts = options_from(NusblOptions, request.options)
+    low = float(model.tx_power_bounds_db[0]) if opts.power_min is None else opts.power_min
+    high = float(model.tx_power_bounds_db[1]) if opts.power_max is None else opts.power_max
     if low > high:
         raise ConfigError("--power-min", None, f"{low:g} dB is above --power-max {high:g} dB")
-    smoothing = _option(opts, "smoothing", d.smoothing, float)
-    if smoothing < 0:
-        raise ConfigError("--smoothing", None, f"must be >= 0, got {smoothing:g}")
-    target_moves = _option(opts, "target_moves", d.target_moves, float)
-    if not 0.0 <= target_moves <= 1.0:
-        raise ConfigError("--target-moves", None, f"must be in [0, 1], got {target_moves:g}")
-    resolution = _option(opts, "resolution", None, float)
-    if resolution is not None and resolution <= 0:
-        raise ConfigError("--resolution", None, f"must be > 0, got {resolution:g}")
-    polish_resolution = _option(opts, "polish_resolution", None, float)
-    if polish_resolution is not None and polish_resolution <= 0:
-        raise ConfigError("--polish-resolution", None, f"must be > 0, got {polish_resolution:g}")
-    ints = {}
-    for key, default, minimum in (("iterations", d.iterations, 1), ("restarts", d.restarts, 1),
-                                  ("error_points", d.error_points, 1), ("error_draws", d.error_draws, 1),
-                                  ("refine_iterations", d.refine_iterations, 0),
-                                  ("polish_steps", d.polish_steps, 0)):
-        ints[key] = _option(opts, key, default, int)
-        if ints[key] < minimum:
-            raise ConfigError(_flag(key), None, f"must be >= {minimum}, got {ints[key]}")
-    config = NusblConfig(optimize=optimize, objective=objective, power_bounds=(low, high), resolution=resolution,
-                         smoothing=smoothing, target_moves=target_moves, polish_resolution=polish_resolution,
-                         topology=_option(opts, "topology", d.topology, str), seed=int(request.seed),
-                         zones=parse_zones(request.plan, opts.get("zoom")), **ints)
+    polish_resolution = opts.polish_resolution
+    config = NusblConfig(optimize=opts.optimize, objective=opts.objective, power_bounds=(low, high),
+                         resolution=opts.resolution, smoothing=opts.smoothing, target_moves=opts.target_moves,
+                         polish_resolution=polish_resolution, topology=opts.topology, seed=int(request.seed),
+                         zones=parse_zones(request.plan, opts.zoom), iterations=opts.iterations,
+                         restarts=opts.restarts, error_points=opts.error_points, error_draws=opts.error_draws,
+                         refine_iterations=opts.refine_iterations, polish_steps=opts.polish_steps)
     if polish_resolution is not None and request.plan.width * request.plan.height / polish_resolution ** 2 \
             > POLISH_MAX_CELLS:
         raise ConfigError("--polish-resolution", None, f"{polish_resolution:g} gives more than {POLISH_MAX_CELLS:,} "
@@ -238,48 +228,3 @@ def zones_from_file(plan: FloorPlan, path) -> list[Zone]:
     if not zones:
         raise f.error("zones", "no zone given")
     return zones
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    d = NusblConfig()
-    parser.add_argument("--optimize", choices=OPTIMIZE, default=d.optimize,
-                        help="what the annealer changes: power (of the --topology), position (equal power) or joint "
-                             f"(default {d.optimize})")
-    parser.add_argument("--objective", choices=OBJECTIVES, default=d.objective,
-                        help="max-area (largest SBL face) or mean-error (Monte Carlo SBL error under the profile's "
-                             f"fading) (default {d.objective})")
-    parser.add_argument("--zoom", nargs="+", action="append", metavar=("X0|FILE", "Y0 X1 Y1"),
-                        help="ZOOM zone: re-optimise the powers for Max-Area inside this map-frame box (repeatable), "
-                             "or a zones YAML file (zones: [[x0, y0, x1, y1], ...] or zones: {grid: [nx, ny]})")
-    parser.add_argument("--power-min", type=float, metavar="DB", help="lowest transmit power (default: the "
-                                                                      "profile's tx_power_bounds_db)")
-    parser.add_argument("--power-max", type=float, metavar="DB", help="highest transmit power (default: the "
-                                                                      "profile's tx_power_bounds_db)")
-    parser.add_argument("--iterations", type=int, default=d.iterations, help=f"annealing moves per restart "
-                                                                             f"(default {d.iterations})")
-    parser.add_argument("--restarts", type=int, default=d.restarts, help="annealing runs, the first from the "
-                                                                         f"topology (default {d.restarts})")
-    parser.add_argument("--resolution", type=float, metavar="STEP", help="face-map cell size (default 1/200 of the "
-                                                                         "longer side)")
-    parser.add_argument("--topology", default=d.topology, metavar="grid|LAYOUT",
-                        help="start: a regular grid of --beacons N, or a layout file (fixed positions for "
-                             "--optimize power)")
-    parser.add_argument("--smoothing", type=float, default=d.smoothing, metavar="P",
-                        help="max-area: the annealer minimises A_max + p-norm of the face areas (0: A_max alone) "
-                             f"(default {d.smoothing:g})")
-    parser.add_argument("--target-moves", type=float, default=d.target_moves, metavar="SHARE",
-                        help="max-area: share of the moves aimed at the largest face (a beacon and its rank "
-                             "neighbour made equal at a random cell of it, by power or by moving the beacon) "
-                             f"(default {d.target_moves:g})")
-    parser.add_argument("--refine-iterations", type=int, default=d.refine_iterations, metavar="K",
-                        help="max-area: then anneal the best layout K moves more on a grid twice as fine, with small "
-                             f"moves (default {d.refine_iterations})")
-    parser.add_argument("--polish-steps", type=int, default=d.polish_steps, metavar="K",
-                        help="max-area: then shrink the largest faces together, all beacons moving at once, by up to "
-                             f"K trust-region linear programs (default {d.polish_steps}; 0: off)")
-    parser.add_argument("--polish-resolution", type=float, metavar="STEP",
-                        help="face grid of the polish (default: a quarter of --resolution)")
-    parser.add_argument("--error-points", type=int, default=d.error_points,
-                        help=f"mean-error: Monte Carlo positions (default {d.error_points})")
-    parser.add_argument("--error-draws", type=int, default=d.error_draws,
-                        help=f"mean-error: fading draws per position (default {d.error_draws})")

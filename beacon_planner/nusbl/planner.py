@@ -1,8 +1,10 @@
 """
-The ``nu-sbl`` planner: :func:`optimise` anneals a layout from its start (:func:`start_state`, the ``--topology``)
-and random restarts (:func:`random_state`) on the objective of :func:`build_objective`, refines and polishes each
-restart's best, and :func:`plan_nusbl`, registered as ``nu-sbl``, runs it for the layout and then for each ZOOM zone's
-power vector and writes the layout with its metadata.
+The ``nu-sbl`` planner.
+
+:func:`optimise` anneals a layout from its start (:func:`start_state`, the ``--topology``) and random restarts
+(:func:`random_state`) on the objective of :func:`build_objective`, refines and polishes each restart's best, and
+:func:`plan_nusbl`, registered as ``nu-sbl``, runs it for the layout and then for each ZOOM zone's power vector and
+writes the layout with its metadata.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ from ..annealing import AnnealResult, anneal
 from ..base import PlanRequest, PlanResult, Progress, register
 from ..handcrafted import regular_grid
 from ..nbp_text import floorplan_hash
-from .config import NusblConfig, add_arguments, config_from_request
+from .config import NusblConfig, NusblOptions, config_from_request
 from .moves import BeaconState, MoveSet
 from .objectives import FaceAreaObjective, MeanErrorObjective, NusblProblem
 from .polish import polish
@@ -31,8 +33,10 @@ from .ranks import torch_threads
 
 def start_state(request: PlanRequest, config: NusblConfig) -> BeaconState:
     """
-    The search's first state: the ``--topology`` (a regular grid, or a layout file's beacons) at equal power (the
-    profile's default power folded into the bounds), or at the layout file's powers for power/joint optimisation.
+    Return the search's first state, built from the ``--topology``.
+
+    The state is the ``--topology`` (a regular grid, or a layout file's beacons) at equal power (the profile's
+    default power folded into the bounds), or at the layout file's powers for power/joint optimisation.
     """
     plan, model = request.plan, request.profile.model
     low, high = config.power_bounds
@@ -59,7 +63,11 @@ def start_state(request: PlanRequest, config: NusblConfig) -> BeaconState:
 
 def random_state(plan: FloorPlan, start: BeaconState, optimize: str, bounds: tuple[float, float],
                  rng: np.random.Generator) -> BeaconState:
-    """A restart's start: what is optimised drawn uniformly (free space / power bounds), the rest as in ``start``."""
+    """
+    Return a restart's start.
+
+    What is optimised is drawn uniformly (free space / power bounds), the rest is as in ``start``.
+    """
     n = start.count
     positions = start.positions if optimize == "power" else plan.sample_free(n, rng)
     power = start.power_db if optimize == "position" else rng.uniform(*bounds, size=n)
@@ -145,7 +153,7 @@ def _round(x: float) -> float:
 
 @register("nu-sbl", "NU-SBL (Deora & Krishnamachari): anneal beacon positions and/or transmit powers to shrink the "
                     "largest SBL face; ZOOM power vectors per zone (log_distance profiles)",
-          add_arguments, default_propagation="sbl_paper")
+          NusblOptions, default_propagation="sbl_paper")
 def plan_nusbl(request: PlanRequest, progress: Progress) -> PlanResult:
     config = config_from_request(request)
     plan, model = request.plan, request.profile.model
