@@ -1,4 +1,5 @@
-"""``recorder_node``: records topics into a rosbag2 (version 9) directory that stays readable if interrupted.
+"""
+``recorder_node``: records topics into a rosbag2 (version 9) directory that stays readable if interrupted.
 
 Parameters (see ``config/nodes/recorder_node.yaml``):
 
@@ -10,19 +11,24 @@ Parameters (see ``config/nodes/recorder_node.yaml``):
 * ``storage`` (``mcap`` | ``sqlite3``), ``poll_seconds`` (graph polling period).
 * ``flush_seconds`` (default 1.0): everything received is made durable this often (MCAP: the open chunk is written
   and the file fsync'ed; sqlite3: a commit) and ``metadata.yaml`` rewritten, which bounds what a SIGKILL loses.
+  The bag is written, flushed, split and closed by a thread of its own: a slow fsync (tens to hundreds of ms on a
+  busy disk) holds up only that thread, never the executor that takes the messages from DDS.
 * ``split_seconds`` / ``split_bytes`` (default 0 = no split: one storage file, like ``ros2 bag record``): start a
   new storage file once the open one spans this much bag time / holds this many bytes (rosbag2's
   ``--max-bag-duration`` / ``--max-bag-size``).
 
 Messages are written as received (raw CDR) with the middleware's reception time as the bag time (the node clock
 instead with ``use_sim_time``) and the publisher's source timestamp as MCAP's publish time; each topic's type hash
-is the one its publishers report, as rosbag2 records it. SIGINT/SIGTERM finalize the bag and exit 0. SIGKILL keeps
-every message received before the last flush (at most ``flush_seconds``, plus however long the executor held the
-flush timer up, is lost); the bag reads back with a warning naming the unfinished file. Bad parameters print one
-line on stderr and exit 2.
+is the one its publishers report, as rosbag2 records it. SIGINT/SIGTERM finalize the bag and exit 0, after taking
+what is still on its way of the messages sent before the signal (see :func:`_drain`). SIGKILL keeps every message
+received before the last flush (at most ``flush_seconds``, plus however long a slow disk held the writer up, is
+lost); the bag reads back with a warning naming the unfinished file. Bad parameters print one line on stderr and
+exit 2.
 """
 from __future__ import annotations
 
+import os
+import queue
 import signal
 import sys
 import threading
@@ -38,6 +44,7 @@ from beacon_sim.ros_env import ensure_ros_environment, run_entry_point
 
 DEFAULT_TOPICS = ("rss", "ground_truth", "pose", "layout", "odom")
 SUBSCRIPTION_DEPTH = 1000  # a recorder must not drop bursts; history does not affect QoS compatibility
+MAX_BACKLOG_BYTES = 512 * 2 ** 20  # handed to the writer and not yet written: beyond this the executor waits
 
 
 @dataclass(frozen=True)
@@ -56,7 +63,7 @@ def default_output() -> str:
 
 
 def offered_qos(profile):
-    """rclpy QoSProfile (as reported for a publisher) -> rosbags Qos for the bag's ``offered_qos_profiles``."""
+    """Rclpy QoSProfile (as reported for a publisher) -> rosbags Qos for the bag's ``offered_qos_profiles``."""
     from .bagio import make_qos
     return make_qos(profile.history.value, profile.depth, profile.reliability.value, profile.durability.value,
                     profile.deadline.nanoseconds, profile.lifespan.nanoseconds, profile.liveliness.value,
@@ -64,8 +71,12 @@ def offered_qos(profile):
 
 
 def type_hash(infos, msgtype: str) -> str | None:
-    """The type hash every publisher of ``msgtype`` reports (rosbag2's ``type_description_hash_for_topic``): None
-    when none reports one (the bag then takes the Jazzy definition's), "" when they disagree."""
+    """
+    Return the type hash every publisher of ``msgtype`` reports.
+
+    As rosbag2's ``type_description_hash_for_topic``: None when none reports one (the bag then takes the Jazzy
+    definition's), "" when they disagree.
+    """
     hashes = {str(i.topic_type_hash) for i in infos
               if i.topic_type == msgtype and getattr(i.topic_type_hash, "version", 0) > 0}
     if not hashes:
@@ -81,6 +92,109 @@ def request_qos(offers):
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SUBSCRIPTION_DEPTH,
                       reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+class BagWriterThread:
+    """
+    The thread that writes the bag, so that slow fsyncs never hold up the executor.
+
+    Once started it owns a :class:`~beacon_localizer.bagio.SplitBagWriter`: it does, in order, what the executor
+    hands over (writes, and :meth:`call` for anything else) and flushes every ``flush_seconds``, so that the fsyncs
+    of flushes, splits and the close block this thread only. :meth:`close` writes what is left and finalizes the bag.
+    """
+
+    def __init__(self, bag, flush_seconds: float):
+        self.bag = bag
+        self.flush_seconds = flush_seconds
+        self.error: BaseException | None = None
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._backlog = 0  # bytes handed over, not yet written
+        self._room = threading.Condition()
+        self._closing = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bag_writer", daemon=True)
+
+    def start(self) -> "BagWriterThread":
+        self._thread.start()
+        return self
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def write(self, topic: str, timestamp: int, data: bytes, publish_time: int) -> None:
+        with self._room:
+            while self._backlog > MAX_BACKLOG_BYTES and self.alive:  # the disk cannot keep up: DDS queues instead
+                self._room.wait(0.1)
+            self._backlog += len(data)
+        self._queue.put((topic, timestamp, data, publish_time))
+
+    def call(self, fn, *args):
+        """
+        Run ``fn(*args)`` in the writer thread, after everything handed over before.
+
+        Waits for it, returns its result or raises its exception.
+        """
+        done, outcome = threading.Event(), {}
+
+        def run():
+            try:
+                outcome["value"] = fn(*args)
+            except BaseException as exc:  # handed back to the caller
+                outcome["error"] = exc
+            finally:
+                done.set()
+
+        self._queue.put(run)
+        while not done.wait(0.1):
+            if not self.alive:
+                raise RuntimeError("the bag writer has stopped") from self.error
+        if "error" in outcome:
+            raise outcome["error"]
+        return outcome.get("value")
+
+    def close(self) -> None:
+        """
+        Write everything handed over, finalize the bag and wait for that.
+
+        No flush before: the close makes it all durable. Raises what made the writer fail, if anything did.
+        """
+        self._closing.set()
+        self._queue.put(None)
+        self._thread.join()
+        if self.error is not None:
+            raise self.error
+
+    def _run(self) -> None:
+        period = self.flush_seconds
+        next_flush = time.monotonic() + period
+        try:
+            while True:
+                try:
+                    item = self._queue.get(timeout=max(0.0, next_flush - time.monotonic()))
+                except queue.Empty:
+                    item = ()
+                if item is None:
+                    break
+                if callable(item):
+                    item()
+                elif item:
+                    self.bag.write(*item)
+                    with self._room:
+                        self._backlog -= len(item[2])
+                        self._room.notify()
+                if time.monotonic() >= next_flush and not self._closing.is_set():
+                    self.bag.flush()
+                    next_flush = max(next_flush + period, time.monotonic())
+        except BaseException as exc:  # raised again by close() in the main thread
+            self.error = exc
+        finally:
+            try:
+                self.bag.close()
+            except BaseException as exc:
+                if self.error is None:
+                    self.error = exc
+            with self._room:
+                self._room.notify_all()
 
 
 def _make_node_class():
@@ -122,14 +236,16 @@ def _make_node_class():
             self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
             self.bag = SplitBagWriter(self.config.output, self.config.storage, split_seconds=self.config.split_seconds,
                                       split_bytes=self.config.split_bytes).open()
+            self.writer = BagWriterThread(self.bag, self.config.flush_seconds).start()
+            self.received = 0  # messages taken from DDS
+            self.heard: dict[str, tuple[float, int]] = {}  # topic -> (monotonic time taken, source timestamp in ns)
             self.pending = {self.resolve_topic_name(t): t for t in self.config.topics}
             self.recorded: dict[str, object] = {}
             self._ignored: set[str] = set()
             self.get_logger().info(f"recording {', '.join(self.pending)} to {self.config.output} "
                                    f"({self.config.storage})")
             self._discover()
-            self.create_timer(self.config.poll_seconds, self._discover)
-            self.create_timer(self.config.flush_seconds, self.bag.flush)
+            self._poll_timer = self.create_timer(self.config.poll_seconds, self._discover)
 
         def _read_config(self) -> RecorderConfig:
             get = lambda name: self.get_parameter(name).value  # noqa: E731
@@ -164,7 +280,8 @@ def _make_node_class():
             offers = [i.qos_profile for i in infos if i.topic_type == msgtype]
             try:
                 cls = message_class(msgtype)
-                self.bag.add_topic(name, msgtype, [offered_qos(o) for o in offers], type_hash(infos, msgtype))
+                self.writer.call(self.bag.add_topic, name, msgtype, [offered_qos(o) for o in offers],
+                                 type_hash(infos, msgtype))
             except ConfigError as exc:
                 if name not in self._ignored:
                     self.get_logger().error(f"{name}: not recorded: {exc}")
@@ -179,32 +296,98 @@ def _make_node_class():
 
         def _on_message(self, topic: str, data: bytes, info: dict) -> None:
             stamp = self.get_clock().now().nanoseconds if self._use_sim_time else info["received_timestamp"]
-            self.bag.write(topic, stamp, data, info.get("source_timestamp") or stamp)
+            source = info.get("source_timestamp") or 0
+            self.writer.write(topic, stamp, data, source or stamp)
+            self.received += 1
+            self.heard[topic] = (time.monotonic(), source or info["received_timestamp"])
 
-        def close_bag(self) -> None:
-            self.bag.close()
+        def stop_timers(self) -> None:
+            self._poll_timer.cancel()
+
+        def take_all(self) -> None:
+            """
+            Take what DDS holds for every recorded topic, until its queue is empty (at most a queue's depth).
+
+            Each take is the executor's ``_take_subscription``: this tells an empty queue from a busy one.
+            """
+            for topic, sub in list(self.recorded.items()):
+                for _ in range(SUBSCRIPTION_DEPTH):
+                    with sub.handle:
+                        got = sub.handle.take_message(sub.msg_type, sub.raw)
+                    if got is None:
+                        break
+                    self._on_message(topic, *got)
+
+        def settled(self, since_ns: int, quiet_s: float) -> bool:
+            """
+            Tell whether every topic has nothing left in flight from before ``since_ns``.
+
+            True when each has delivered a message sent at or after ``since_ns`` (wall clock; a publisher's messages
+            come in order, so none sent before can still come), or has been silent for ``quiet_s`` (meaningful right
+            after :meth:`take_all`: an untaken backlog is no silence).
+            """
+            now = time.monotonic()
+            return all(source >= since_ns or now - taken >= quiet_s for taken, source in self.heard.values())
+
+        def close_bag(self, note: str = "") -> None:
+            self.writer.close()
             self.get_logger().info(f"closed {self.config.output}: {self.bag.message_count} messages in "
-                                   f"{len(self.bag.files)} file(s)")
+                                   f"{len(self.bag.files)} file(s){note}")
 
     return RecorderNode
 
 
-DRAIN_S = 0.5  # after a stop, messages already received by DDS are still written for at most this long
+DRAIN_S = 0.5  # after a stop, messages sent before it are still taken for at most this long
+QUIET_S = 0.2  # a topic silent this long (DDS queues empty) has nothing in flight: tolerates a descheduled publisher
 
 
-def _drain(executor, node) -> None:
-    """Write what DDS has already received when the stop comes (a backlog after a slow flush): take messages
-    until two rounds bring none, for at most ``DRAIN_S``."""
-    deadline = time.monotonic() + DRAIN_S
-    idle = 0
-    while idle < 2 and time.monotonic() < deadline:
-        before = node.bag.message_count
-        executor.spin_once(timeout_sec=0.01)
-        idle = idle + 1 if node.bag.message_count == before else 0
+def _drain(node, since_ns: int) -> tuple[int, float]:
+    """
+    Take, after a stop at ``since_ns`` (wall clock), what DDS holds or still receives of the messages sent before it.
+
+    That is a backlog, and messages in flight (a publisher or this process descheduled on a loaded machine). Takes
+    until every topic has delivered a message sent at or after the stop (by its source timestamp: a publisher on
+    another host whose clock runs ahead ends this early) or, its DDS queue empty, has been silent for ``QUIET_S``;
+    for at most ``DRAIN_S``. Timers no longer run (the close makes everything durable). Returns (messages taken,
+    seconds).
+    """
+    node.stop_timers()
+    start, received = time.monotonic(), node.received
+    while True:
+        node.take_all()
+        if node.settled(since_ns, QUIET_S) or time.monotonic() - start >= DRAIN_S:
+            return node.received - received, time.monotonic() - start
+        time.sleep(0.002)
+
+
+def _note_signals(stop: threading.Event, stopped_at: list[int]) -> None:
+    """
+    Make SIGINT/SIGTERM set ``stop`` and note the wall-clock time when the signal came.
+
+    The main thread runs Python
+    signal handlers only once the executor's wait returns (up to 0.1 s later, often at the next message: it would
+    count as sent before the stop); a thread woken through ``signal.set_wakeup_fd`` notes the time as it comes.
+    """
+    def handler(*_):
+        stopped_at.append(time.time_ns())
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+    wake_read, wake_write = os.pipe()
+    os.set_blocking(wake_write, False)
+    signal.set_wakeup_fd(wake_write)
+
+    def watch():
+        while os.read(wake_read, 1):
+            handler()
+
+    threading.Thread(target=watch, name="signal_watch", daemon=True).start()
 
 
 def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
+    stopped_at: list[int] = []  # wall clock of the signal, in ns (the earliest counts)
     ensure_ros_environment()
     import rclpy
     from rclpy.exceptions import ParameterException
@@ -219,11 +402,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         print(f"recorder_node: error: bad ROS arguments ({exc})".splitlines()[0], file=sys.stderr)
         return 2
-    node = None
+    node, note = None, ""
     # From here on signals only raise a flag: the bag is finalized by the main loop, never from inside a write.
     # (Before, as the console script runs it, a stop ends the process at once: there is no bag yet.)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    _note_signals(stop, stopped_at)
     try:
         try:
             node = _make_node_class()()
@@ -235,12 +417,14 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        while not stop.is_set() and rclpy.ok():
+        while not stop.is_set() and rclpy.ok() and node.writer.alive:
             executor.spin_once(timeout_sec=0.1)
-        _drain(executor, node)
+        if node.writer.alive:
+            taken, seconds = _drain(node, min(stopped_at, default=time.time_ns()))
+            note = f" ({taken} taken in the {seconds:.2f} s after the stop)"
     finally:
         if node is not None:
-            node.close_bag()
+            node.close_bag(note)
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
