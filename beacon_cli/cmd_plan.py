@@ -60,8 +60,11 @@ def register(subparsers) -> None:
 
 
 def add_method_options(parser: argparse.ArgumentParser, options: dict[str, type | None]) -> MethodOptions:
-    """Add each method's option flags (method -> options dataclass) in a group of its own; a flag two methods share
-    is added once."""
+    """
+    Add each method's option flags in a group of its own.
+
+    ``options`` maps method -> options dataclass; a flag two methods share is added once.
+    """
     table = MethodOptions()
     for name, cls in options.items():
         if cls is not None:

@@ -1,6 +1,8 @@
 """
-The ``apec`` planner: router layout + fingerprint survey plan (Jin, Jia & Spanos). The math is in
-:mod:`beacon_planner.apec_model`; this module is the glue: options, output files, the survey-plan format.
+The ``apec`` planner: router layout + fingerprint survey plan (Jin, Jia & Spanos).
+
+The math is in :mod:`beacon_planner.apec_model`; this module is the glue: options, output files, the survey-plan
+format.
 
 ``beacon plan --method apec --propagation log_distance --routers 3 --fingerprints 15`` writes into the output folder:
 
@@ -66,7 +68,7 @@ def survey_plan_dict(problem: ApecProblem, solution: ApecSolution, points: list[
 
 def render_survey_png(plan: FloorPlan, routers: np.ndarray, counts: np.ndarray, points: list[np.ndarray], *,
                       title: str = "") -> bytes:
-    """The survey plan as a PNG: walls, regions (shaded by priority), routers, survey spots, count circles."""
+    """Render the survey plan as a PNG: walls, regions (shaded by priority), routers, survey spots, count circles."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -121,7 +123,7 @@ class ApecOptions:
 
 
 def config_from_request(request: PlanRequest) -> ApecConfig:
-    """ApecConfig from ``request.options`` (parsed flags or node parameters; missing/None = default)."""
+    """Apecconfig from ``request.options`` (parsed flags or node parameters; missing/None = default)."""
     opts = options_from(ApecOptions, request.options)
     routers = opts.routers if opts.routers is not None else request.beacons or ApecConfig.routers
     return ApecConfig(routers=routers, fingerprints=opts.fingerprints,

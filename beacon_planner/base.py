@@ -20,7 +20,11 @@ from beacon_sim.resources import interference_profile_for
 
 
 def check_channel_count(profile: Profile, channels: int | None, flag: str = "--channels") -> None:
-    """An interference profile fixes the channel count; a different ``--channels`` is a user error, said early."""
+    """
+    Check ``channels`` against the profile early.
+
+    An interference profile fixes the channel count; a different ``--channels`` is a user error, said early.
+    """
     fixed = getattr(profile.model, "channels", None) if profile.kind == "interference" else None
     if channels is not None and fixed is not None and channels != fixed:
         raise ConfigError(flag, None, f"{channels} channels, but profile {profile.name} has {fixed} (pick a profile "
@@ -65,7 +69,11 @@ class PlannerSpec:
     default_propagation: str = "nbp_paper"  # profile used when the user names none
 
     def propagation_for(self, units: str) -> str:
-        """The default profile on a floor in ``units``: the paper's interference settings follow the floor's units."""
+        """
+        Return the default profile on a floor in ``units``.
+
+        The paper's interference settings follow the floor's units.
+        """
         if self.default_propagation == "nbp_paper":
             return interference_profile_for(units)
         return self.default_propagation
@@ -95,8 +103,10 @@ FAILURE_ESTIMATORS = {"nu-sbl": "sbl", "apec": "knn"}  # each method's own local
 def failure_report(method: str, result: PlanResult, request: PlanRequest, dead: int, *, locations: int = 500,
                    samples: int = 4, max_sets: int = 64) -> dict:
     """
-    How the plan's layout localizes when ``dead`` beacons die, with the method's own localizer: intact RMSE and the
-    mean and worst RMSE over the sets of dead beacons (:func:`beacon_localizer.evaluation.evaluate_failures`).
+    Report how the plan's layout localizes when ``dead`` beacons die.
+
+    Uses the method's own localizer: intact RMSE and the mean and worst RMSE over the sets of dead beacons
+    (:func:`beacon_localizer.evaluation.evaluate_failures`).
     """
     from beacon_localizer.base import build_estimator
     from beacon_localizer.evaluation import evaluate, evaluate_failures

@@ -1,6 +1,5 @@
 """
-Handcrafted layouts: a regular grid of N beacons (``grid``) and Schaff et al.'s two baselines (``grid-a``,
-``grid-b``).
+Handcrafted layouts: a regular grid of N beacons (``grid``) and Schaff et al.'s two baselines (``grid-a``, ``grid-b``).
 
 ``grid-a`` / ``grid-b`` are fixed patterns on the floor plan's candidate grid (NX x NY). On the paper's 25 x 25 grid
 they are exactly the authors' layouts (``handcrafted_a.txt``: 544 beacons, ``handcrafted_b.txt``: 180 beacons); on other

@@ -1,6 +1,7 @@
 """
-``joint``: Schaff et al.'s joint optimisation of beacon placement and a neural localizer, and localizer training
-for any fixed layout (``--train-net``).
+``joint``: Schaff et al.'s joint optimisation of beacon placement and a neural localizer.
+
+The module also does localizer training for any fixed layout (``--train-net``).
 
 The method (objective and schedules in :mod:`beacon_planner.training`): every candidate site holds a softmax over
 "no beacon" and the C channels; the soft interference model turns training locations into RSS vectors, a network
@@ -78,7 +79,11 @@ class JointOptions:
 
 
 def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None = None) -> TrainConfig:
-    """A :class:`TrainConfig` from ``request.options`` (checked as :class:`JointOptions`); errors name the flag."""
+    """
+    Build a :class:`TrainConfig` from ``request.options``.
+
+    The options are checked as :class:`JointOptions`; errors name the flag.
+    """
     opts = options_from(JointOptions, options)
     if opts.profile not in PROFILES:
         raise ConfigError("--profile", None, f"must be one of {', '.join(sorted(PROFILES))}, got {opts.profile!r}")
@@ -168,6 +173,8 @@ def train_localizer(scene: Scene, config: TrainConfig | None = None, *, options:
 
 def train_for_layout(request: PlanRequest, layout: Layout, progress: Progress | None = None) -> PlanResult:
     """
+    Train a localizer for ``layout`` (``--train-net``).
+
     ``--train-net`` after any planner (or for ``--layout FILE``): train model.pt for ``layout`` in
     ``request.out_dir`` and rewrite ``layout.yaml`` there with its ``model`` field set.
     """

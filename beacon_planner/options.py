@@ -41,17 +41,21 @@ class Option:
 
 
 def option(default: Any, help: str, **spec) -> Any:
-    """Declare a user option as a dataclass field: ``rho: float = option(0.5, "GP correlation", minimum=0)``."""
+    """
+    Declare a user option as a dataclass field.
+
+    For example: ``rho: float = option(0.5, "GP correlation", minimum=0)``.
+    """
     return dataclasses.field(default=default, metadata={"option": Option(help, **spec)})
 
 
 def flag(name: str) -> str:
-    """The ``beacon plan`` flag of option ``name``."""
+    """Return the ``beacon plan`` flag of option ``name``."""
     return f"--{name.replace('_', '-')}"
 
 
 def _kind(annotation: Any) -> type | None:
-    """The value type of an annotation: ``int``, ``float``, ``bool``, ``str``; None for anything else (raw)."""
+    """Return the value type of an annotation: ``int``, ``float``, ``bool``, ``str``; None for anything else (raw)."""
     args = [a for a in typing.get_args(annotation) if a is not type(None)] or [annotation]
     kinds = [a for a in args if a in (bool, int, float, str)]
     return kinds[0] if len(kinds) == 1 else None
@@ -140,8 +144,10 @@ def check_value(name: str, value: Any, opt: Option, kind: type | None) -> Any:
 
 def options_from(cls: type, given: Mapping[str, Any] | None = None, **settings) -> Any:
     """
-    An instance of ``cls`` from ``given`` (option name -> value; None or absent: the default), every value checked
-    against its declaration; ``settings`` fill fields that are not options (a seed). Unknown names raise ConfigError.
+    Build an instance of ``cls`` from ``given``, every value checked against its declaration.
+
+    ``given`` maps option name -> value (None or absent: the default); ``settings`` fill fields that are not options
+    (a seed). Unknown names raise ConfigError.
     """
     declared = {f.name: (opt, kind) for f, opt, kind in option_fields(cls)}
     values = {}

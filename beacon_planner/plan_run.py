@@ -98,8 +98,10 @@ def default_output_dir(node_name: str) -> Path:
 
 def _reference(value: str, kind: str, param: str):
     """
-    (path, how a layout names it): a shipped name stays a name, anything else becomes an absolute path, so the
-    layout message resolves on any node of this host.
+    Return (path, how a layout names it) for ``value``.
+
+    A shipped name stays a name, anything else becomes an absolute path, so the layout message resolves on any node
+    of this host.
     """
     try:
         where = locate(value, kind)
@@ -125,7 +127,7 @@ class PlanJob:
 
 
 def build_job(params: Mapping[str, Any], output_dir: Path) -> PlanJob:
-    """The run the node parameters describe (``output_dir`` when the parameter is empty); ConfigError when bad."""
+    """Build the run the node parameters describe (``output_dir`` when the parameter is empty); ConfigError when bad."""
     method = params["method"]
     if method not in PLANNERS:
         raise ConfigError("parameter method", None, f"unknown planner {method!r}")
@@ -151,7 +153,7 @@ def build_job(params: Mapping[str, Any], output_dir: Path) -> PlanJob:
 
 
 def published_layout(layout: Layout, out_dir: Path) -> Layout:
-    """The saved layout with its ``model`` path absolute (a relative one is relative to the layout file)."""
+    """Return the saved layout with its ``model`` path absolute (a relative one is relative to the layout file)."""
     if layout.model and not Path(layout.model).is_absolute():
         return replace(layout, model=str((Path(out_dir) / layout.model).resolve()))
     return layout
@@ -159,7 +161,9 @@ def published_layout(layout: Layout, out_dir: Path) -> Layout:
 
 def node_error_text(exc: BaseException) -> str:
     """
-    One line for a failed run. Planners name their inputs as ``beacon plan`` flags (``--beacons``); here those are
+    Return one line for a failed run.
+
+    Planners name their inputs as ``beacon plan`` flags (``--beacons``); here those are
     parameters (or keys of ``options``).
     """
     if isinstance(exc, ConfigError):

@@ -87,9 +87,11 @@ def _text(value: Any) -> str:
 
 def diagnostic_status(name: str, status: RunStatus | None, output_dir: str = "") -> DiagnosticStatus:
     """
-    The node's one DiagnosticStatus: level by state (failed: ERROR, stopped early: WARN), the message, and
-    key/values state, run, method, fraction, elapsed_s, eta_s ('' while unknown), the planner's own values, and
-    beacons / layout when done or error when failed.
+    Build the node's one DiagnosticStatus.
+
+    Level by state (failed: ERROR, stopped early: WARN), the message, and key/values state, run, method, fraction,
+    elapsed_s, eta_s ('' while unknown), the planner's own values, and beacons / layout when done or error when
+    failed.
     """
     if status is None:
         return DiagnosticStatus(level=DiagnosticStatus.OK, name=name, message="idle: call replan to plan",
@@ -237,7 +239,9 @@ class PlannerNode(Node):
     # ---- shutdown ----
     def on_stop(self) -> None:
         """
-        Call by run_node after the stop signal, before destroy: stop the run, then the last /diagnostics
+        Stop the run, then publish the last /diagnostics.
+
+        Called by run_node after the stop signal, before destroy: stop the run, then the last /diagnostics
         (the run aborted, with its checkpoint, or finished).
         """
         self._abort_current()

@@ -17,7 +17,7 @@ IMPORT_KEYS = {
 }
 ROS_PACKAGES = {"rclpy", "std_msgs", "geometry_msgs", "sensor_msgs", "nav_msgs", "visualization_msgs",
                 "diagnostic_msgs", "std_srvs", "rosgraph_msgs", "rcl_interfaces", "builtin_interfaces",
-                "ament_index_python", "launch", "launch_ros", "ros2launch", "ament_flake8"}
+                "ament_index_python", "launch", "launch_ros", "ros2launch", "ament_flake8", "ament_pep257"}
 # Keys of ros/rosdistro rosdep/python.yaml this package uses (checked against rosdistro of 2026-08-22); a key
 # outside this list makes `rosdep install` fail, as `python3-rosbags` did.
 ROSDEP_PYTHON_KEYS = {"python3-numpy", "python3-torch", "python3-shapely", "python3-scipy", "python3-yaml",

@@ -1,4 +1,6 @@
 """
+The nu-sbl planner's settings, zones and options.
+
 The planner's settings: :class:`NusblConfig` (with its annealing, refinement and polish schedules), validated from a
 request's options by :func:`config_from_request` (:func:`check_profile` insists on a log_distance profile), the ZOOM
 zones (:class:`Zone`, from ``--zoom`` boxes or a zones file: :func:`parse_zones`, :func:`zones_from_file`) and the
@@ -58,8 +60,10 @@ class NusblConfig:
 
     def refine_schedule(self) -> Schedule:
         """
-        The refinement from the best layout: one run, moves a tenth of full size falling to 1/100, started
-        cool (the average uphill probe accepted with probability 0.2) and cooled 100-fold.
+        Return the schedule of the refinement from the best layout.
+
+        One run, moves a tenth of full size falling to 1/100, started cool (the average uphill probe accepted with
+        probability 0.2) and cooled 100-fold.
         """
         return Schedule(iterations=self.refine_iterations, restarts=1, initial_acceptance=0.2, final_ratio=1e-2,
                         first_step=0.1, min_step=0.01)
@@ -69,8 +73,10 @@ class NusblConfig:
 
     def polish_config(self, plan: FloorPlan) -> PolishConfig:
         """
-        The polish on ``polish_resolution``, by default a quarter of the anneal grid's cell (but no finer than
-        :data:`POLISH_MAX_CELLS` cells over the floor).
+        Return the polish settings on ``polish_resolution``.
+
+        The resolution is by default a quarter of the anneal grid's cell (but no finer than :data:`POLISH_MAX_CELLS`
+        cells over the floor).
         """
         resolution = self.polish_resolution
         if resolution is None:

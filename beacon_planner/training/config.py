@@ -1,4 +1,6 @@
 """
+What a training run is configured with.
+
 What a run is configured with: the network, optimiser and sampling settings of a :class:`TrainingProfile` (the
 shipped ones in :data:`PROFILES`: ``fast`` and ``paper``), the whole :class:`TrainConfig` (its fingerprint is what a
 ``--resume`` must match) and the checkpoint constants (file format, interval and its stretch with the cost of a write).
@@ -92,6 +94,8 @@ class TrainConfig:
 
     def autocast_dtype(self) -> torch.dtype | None:
         """
+        Return the autocast dtype of training steps: bfloat16 or None (float32).
+
         bfloat16 when asked, or with ``auto`` on hardware with fast bf16 matmuls (CPU AMX / AVX512-BF16, CUDA
         with bf16): about 3x faster steps for the 512-wide MLP on such a CPU. Evaluation always runs in float32.
         """
@@ -113,7 +117,7 @@ class TrainConfig:
         return self.pool_size if self.pool_size is not None else self.profile.pool_size
 
     def fingerprint(self) -> dict:
-        """What must match for --resume to continue a checkpoint (everything that shapes the numbers)."""
+        """Return what must match for --resume to continue a checkpoint (everything that shapes the numbers)."""
         out = asdict(self)
         for key in ("device", "checkpoint_seconds", "evaluations", "calibration_points", "test_points"):
             out.pop(key)
