@@ -191,34 +191,42 @@ def test_planners_write_map_coordinates(tmp_path, capsys, method, extra):
 
 
 @pytest.mark.timeout(120)
-def test_nodes_publish_ground_truth_and_poses_in_the_map_frame(site, ros_graph, tmp_path):
+def test_nodes_take_and_publish_poses_in_the_map_frame(site, ros_graph, tmp_path):
     """
-    field_node and localizer_node over DDS on the moved map.
+    Check field_node and localizer_node over DDS on the moved map: poses in, ground truth and estimates out.
 
-    Ground truth walks inside the map-frame extent and the poses follow it there.
+    The robot's pose comes from a topic in map coordinates, at points whose x is negative: read as plan coordinates
+    they would be off the floor. The ground truth repeats them, and the localizer's poses land next to them.
     """
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 
-    from beacon_sim.ros_interface import stream_qos
+    from beacon_sim.ros_interface import pose_stamped, stream_qos
 
     layout = str(site["folder"] / "layout.yaml")
     g = ros_graph
     truth = g.collect(PoseStamped, "ground_truth", stream_qos(500))
     poses = g.collect(PoseWithCovarianceStamped, "pose", stream_qos(500))
+    robot = g.publisher(PoseStamped, "robot/pose", stream_qos())
+    points = {"hall": np.array([5.0, 10.0]), "east room": np.array([24.0, 14.0])}  # plan frame, free
     with NodeProcess("localizer_node", tmp_path, params={"layout": layout, "method": "bayes"}) as loc, \
-            NodeProcess("field_node", tmp_path, params={"layout": layout, "rate": 20.0, "seed": 4}) as field:
-        def paired() -> list:
-            at = {stamp_of(t): xy_of(t) for t in truth}
-            return [(xy_of(p), at[stamp_of(p)]) for p in list(poses) if stamp_of(p) in at]
+            NodeProcess("field_node", tmp_path, params={"layout": layout, "rate": 20.0, "seed": 4,
+                                                        "pose_topic": "robot/pose", "pose_type": "pose_stamped"}) \
+            as field:
+        assert g.wait_for_matched(robot), field.output()
+        for name, plan_xy in points.items():
+            at = plan_xy + ORIGIN
+            assert at[0] < 0 or name != "hall"
 
-        assert g.spin_until(lambda: len(paired()) >= 25, timeout=40), loc.output() + field.output()
-    pairs = paired()
-    est, true = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
-    plan = load_scene(layout=layout).plan
-    # The trajectory keeps clear of walls in the plan frame: unshifted, a third of it would be off the floor.
-    assert plan.is_free(true - ORIGIN).all() and not plan.is_free(true).all(), true
-    errors = np.linalg.norm(est - true, axis=1)
-    assert np.sqrt(np.mean(errors ** 2)) < 1.0, errors
+            def near(count: int = 5) -> list:
+                seen = {stamp_of(t) for t in truth if np.allclose(xy_of(t), at)}
+                return [xy_of(p) for p in list(poses) if stamp_of(p) in seen][-count:]
+
+            def stream():
+                return pose_stamped(at[0], at[1], 0.0, g.node.get_clock().now().to_msg(), "map")
+
+            assert g.publish_until(robot, stream, lambda: len(near()) >= 5, timeout=40), loc.output() + field.output()
+            errors = np.linalg.norm(np.array(near()) - at, axis=1)
+            assert errors.max() < 1.5, (name, errors)  # 1 dB, 9 beacons; unconverted: 13 m or off the floor
 
 
 def test_boxes_a_user_gives_are_in_the_map_frame(site):
