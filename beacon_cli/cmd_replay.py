@@ -54,7 +54,7 @@ from beacon_localizer.bagio import POSE_TYPE, STORAGES, BagReader, SplitBagWrite
 from beacon_localizer.base import load_estimators
 from beacon_localizer.evaluation import check_method_options
 from beacon_localizer.metrics import DEFAULT_THRESHOLDS, evaluate_localizer
-from beacon_localizer.pipeline import EstimatorConfig, build_pipeline
+from beacon_localizer.pipeline import TRACKERS, EstimatorConfig, build_pipeline
 from beacon_localizer.replay import (DEFAULT_BATCH, POSE_PREFIX, Recording, Replay, ReplayedPoses, layout_schedule,
                                      localize, read_recording)
 from beacon_localizer.stream import DEFAULT_WINDOW_S
@@ -98,7 +98,10 @@ def register(subparsers) -> None:
     p.add_argument("--batch", type=positive_int, default=DEFAULT_BATCH, help="readings per estimate call "
                                                                              "(default %(default)s)")
     p.add_argument("--tracking", action="store_true",
-                   help="wrap each method in the particle filter, as localizer_node's tracking parameter")
+                   help="wrap each method in a tracker, as localizer_node's tracking parameter")
+    p.add_argument("--tracker", choices=TRACKERS, default="particles",
+                   help="tracking: the particle filter (particles, default; follows odometry) or the exact Bayes "
+                        "filter on the estimator's grid (grid)")
     p.add_argument("--window", type=non_negative_float, default=DEFAULT_WINDOW_S, metavar="S",
                    help="seconds of readings an estimate uses, as the node's window (default %(default)s)")
     p.add_argument("--publish-rate", type=non_negative_float, default=0.0, metavar="HZ",
@@ -200,7 +203,7 @@ def replay_bag(args: argparse.Namespace, bag: BagReader, progress=None) -> tuple
               file=sys.stderr)
 
     def make_pipeline(method: str, scene: Scene):
-        config = EstimatorConfig(method=method, tracking=args.tracking, k=given["k"] or 4,
+        config = EstimatorConfig(method=method, tracking=args.tracking, tracker=args.tracker, k=given["k"] or 4,
                                  grid_step=given["grid_step"] or 0.0, particles=args.particles,
                                  model_path=given["model_path"] or "", device=given["device"] or "cpu",
                                  seed=args.seed, locality=given["locality"] or "auto")

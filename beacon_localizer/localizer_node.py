@@ -65,7 +65,8 @@ from beacon_sim.ros_interface import (ParamSpec, ThrottledWarning, declare_param
                                       stamp_ns, stream_qos)
 from beacon_sim.scene import Scene, load_scene
 
-from .pipeline import ESTIMATOR_FIELDS, LOCALITY, METHODS, EstimatorConfig, Pipeline, build_pipeline, check_config
+from .pipeline import (ESTIMATOR_FIELDS, LOCALITY, METHODS, TRACKERS, EstimatorConfig, Pipeline, build_pipeline,
+                       check_config)
 from .stream import DEFAULT_WINDOW_S, Incoming, OdometryBuffer, PendingQueue, Statistics, StreamLocalizer
 
 from builtin_interfaces.msg import Time  # noqa: E402 - after ros_interface, which prepares the ROS environment
@@ -96,8 +97,10 @@ PARAMS = (
               read_only=True),
     ParamSpec("method", "bayes", "Localizer (changing it rebuilds the estimator off the callback thread)",
               choices=METHODS),
-    ParamSpec("tracking", False, "Wrap the estimator in the particle filter (every reading updates it at its own "
-                                 "stamp), using odom when it comes"),
+    ParamSpec("tracking", False, "Wrap the estimator in a tracker (every reading updates it at its own stamp)"),
+    ParamSpec("tracker", "particles", "tracking: particles (the particle filter, using odom when it comes) or grid "
+                                      "(an exact Bayes filter on the estimator's grid; random-walk motion only)",
+              choices=TRACKERS),
     ParamSpec("window", DEFAULT_WINDOW_S, "Seconds: an estimate uses the latest reading of each beacon within this "
                                           "long of the newest (0: the newest stamp's readings only)",
               minimum=0.0, maximum=3600.0),

@@ -29,11 +29,13 @@ from beacon_sim.scene import Scene
 
 from .base import Estimator, build_estimator, load_estimators
 from .evaluation import estimator_options
+from .grid_filter import GridFilter
 from .tracking import ParticleFilter
 
 METHODS = ("net", "sbl", "lse", "knn", "bayes")
-ESTIMATOR_FIELDS = ("method", "tracking", "k", "grid_step", "particles", "max_speed", "model_path", "device", "seed",
-                    "locality")
+ESTIMATOR_FIELDS = ("method", "tracking", "tracker", "k", "grid_step", "particles", "max_speed", "model_path", "device",
+                    "seed", "locality")
+TRACKERS = ("particles", "grid")  # tracking: the particle filter (follows odometry) or the grid HMM (exact, no heading)
 LOCALITY = ("auto", "true", "false")  # bayes, lse: local tables on large floors (see their docstrings)
 
 
@@ -43,6 +45,7 @@ class EstimatorConfig:
 
     method: str = "bayes"
     tracking: bool = False
+    tracker: str = "particles"
     k: int = 4
     grid_step: float = 0.0  # 0: the method's default
     particles: int = 2000
@@ -62,7 +65,9 @@ class EstimatorConfig:
                                  locality=self.locality)
 
     def describe(self) -> str:
-        return f"{self.method}{' + particle filter' if self.tracking else ''}"
+        if not self.tracking:
+            return self.method
+        return f"{self.method} + {'grid filter' if self.tracker == 'grid' else 'particle filter'}"
 
 
 def check_config(scene: Scene, config: EstimatorConfig) -> None:
@@ -74,6 +79,8 @@ def check_config(scene: Scene, config: EstimatorConfig) -> None:
     if config.method == "lse" and scene.profile.kind != "log_distance":
         raise ConfigError("parameter method", None, f"lse needs a log_distance profile, {scene.profile.name} is "
                                                     f"{scene.profile.kind} (use bayes, knn or sbl)")
+    if config.tracker not in TRACKERS:
+        raise ConfigError("parameter tracker", None, f"{config.tracker!r} is not one of {', '.join(TRACKERS)}")
 
 
 def default_max_speed(scene: Scene) -> float:
@@ -89,7 +96,7 @@ class Pipeline:
     scene: Scene
     config: EstimatorConfig
     estimator: Estimator
-    tracker: ParticleFilter | None
+    tracker: ParticleFilter | GridFilter | None
     schema: ReadingSchema
     build_seconds: float
 
@@ -104,7 +111,10 @@ def build_pipeline(scene: Scene, config: EstimatorConfig) -> Pipeline:
     start = time.perf_counter()
     estimator = build_estimator(config.method, scene, **config.options())
     tracker = None
-    if config.tracking:
+    if config.tracking and config.tracker == "grid":
+        tracker = GridFilter(estimator, max_speed=config.max_speed or default_max_speed(scene),
+                             grid_step=config.grid_step or None)
+    elif config.tracking:
         tracker = ParticleFilter(estimator, particles=config.particles, seed=config.seed,
                                  max_speed=config.max_speed or default_max_speed(scene))
     return Pipeline(scene, config, estimator, tracker, ReadingSchema.for_scene(scene), time.perf_counter() - start)

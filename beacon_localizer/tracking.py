@@ -105,6 +105,26 @@ Measurement = ReadingMeasurement | PoseMeasurement
 SCAN_MERGE_S = 0.02  # a real advertisement reaches 10-11 receivers within ~10 ms (ble_tetam): one scan
 
 
+def pose_log_likelihood(pose: PoseMeasurement, xy: np.ndarray, outlier: float, log_uniform: float) -> np.ndarray:
+    """
+    Return log p(pose | v) at the points ``xy`` (P, 2).
+
+    p(v) = (1 - eps) N(v; mu, Sigma) + eps / A_free (``log_uniform`` = -log A_free), or the sensor model's density
+    in place of the Gaussian.
+    """
+    if pose.sensor is not None:
+        gauss = pose.sensor.log_density(pose.mean, xy)
+    else:
+        cov = 0.5 * (pose.covariance + pose.covariance.T) + CHI2_SAFE * np.eye(2)
+        inv = np.linalg.inv(cov)
+        d = xy - pose.mean[None]
+        gauss = -0.5 * np.einsum("ni,ij,nj->n", d, inv, d) - math.log(2 * math.pi) - 0.5 * math.log(
+            max(np.linalg.det(cov), 1e-300))
+    if outlier <= 0:
+        return gauss
+    return np.logaddexp(math.log1p(-outlier) + gauss, math.log(outlier) + log_uniform)
+
+
 class ParticleFilter:
     """
     Particle filter over the receiver's position and heading.
@@ -291,17 +311,7 @@ class ParticleFilter:
         if isinstance(measurement, ReadingMeasurement):
             mask = None if measurement.mask is None else measurement.mask[None]
             return self.estimator.log_likelihood_at(measurement.rss[None], xy, mask)[0].cpu().numpy()
-        if measurement.sensor is not None:
-            gauss = measurement.sensor.log_density(measurement.mean, xy)
-        else:
-            cov = 0.5 * (measurement.covariance + measurement.covariance.T) + CHI2_SAFE * np.eye(2)
-            inv = np.linalg.inv(cov)
-            d = xy - measurement.mean[None]
-            gauss = -0.5 * np.einsum("ni,ij,nj->n", d, inv, d) - math.log(2 * math.pi) - 0.5 * math.log(
-                max(np.linalg.det(cov), 1e-300))
-        if self.outlier <= 0:
-            return gauss
-        return np.logaddexp(math.log1p(-self.outlier) + gauss, math.log(self.outlier) + self._log_uniform)
+        return pose_log_likelihood(measurement, xy, self.outlier, self._log_uniform)
 
     # ---- prediction and resampling ----------------------------------------------------------------------------
     def _predict(self, dt: float, odom: np.ndarray | None) -> None:

@@ -26,9 +26,10 @@ Benchmark: localization on a real BLE installation (ble_tetam: 12 fixed sensors,
    truth interpolated at that time (2-D error).
 
 Methods: ``centroid`` (the free area's centroid, the floor anyone must beat), ``strongest`` (the position of the
-sensor with the strongest reading in the window), bayes, bayes + tracking, knn (on the survey's fingerprint means),
-lse, sbl, net (trained on the calibrated model for ``--net-minutes``; 0 skips it). Per walk and pooled: mean,
-median, RMSE, p90 error (m), estimate count, latency (mean processing time per published pose, ms).
+sensor with the strongest reading in the window), bayes, bayes + tracking (the particle filter), bayes + grid (the
+grid filter), knn (on the survey's fingerprint means), lse, sbl, net (trained on the calibrated model for
+``--net-minutes``; 0 skips it). Per walk and pooled: mean, median, RMSE, p90 error (m), estimate count, latency (mean
+processing time per published pose, ms).
 
 Goals (pooled, five walks): the best method <= 1.0 m mean, <= 1.8 m p90, <= 5 ms per estimate; bayes + tracking is
 that method or within 10 % of it.
@@ -56,7 +57,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 DATA = ROOT.parent / "shared" / "reference" / "ble_tetam"
 EVAL_START_S, EVAL_STEP_S = 1.0, 0.5
 GOAL_MEAN, GOAL_P90, GOAL_MS, GOAL_TRACKING = 1.0, 1.8, 5.0, 1.10
-METHODS = ("bayes", "bayes+tracking", "knn", "lse", "sbl", "net", "net+tracking")
+METHODS = ("bayes", "bayes+tracking", "bayes+grid", "knn", "lse", "sbl", "net", "net+tracking")
 
 
 def read_walk(path: Path) -> dict:
@@ -95,9 +96,10 @@ def run_stream(scene, method: str, walk: dict, args, model_path: str = "") -> tu
     from beacon_localizer.pipeline import EstimatorConfig, build_pipeline
     from beacon_localizer.stream import Incoming, StreamLocalizer
 
-    base, _, tracked = method.partition("+")
-    config = EstimatorConfig(method=base, tracking=bool(tracked), particles=args.particles, seed=args.seed,
-                             model_path=model_path, k=args.k, max_speed=args.max_speed)
+    base, _, tracked = method.partition("+")  # tracking: the particle filter; grid: the grid filter
+    config = EstimatorConfig(method=base, tracking=bool(tracked), tracker="grid" if tracked == "grid" else "particles",
+                             particles=args.particles, seed=args.seed, model_path=model_path, k=args.k,
+                             max_speed=args.max_speed)
     if base == "knn":  # on the survey's fingerprints, which EstimatorConfig has no field for: built here, once
         from beacon_localizer.knn import FingerprintEstimator
         from beacon_localizer.pipeline import Pipeline

@@ -321,8 +321,8 @@ def test_one_beacon_messages_replay_like_the_vectors_they_came_from(tmp_path, ca
                 msg = T["sensor_msgs/msg/JointState"](header=header(stamp, "robot"), name=[f"b{e}"],
                                                       position=values[[e]], velocity=np.zeros(0), effort=np.zeros(0))
                 writer.write(rss, stamp + 2 + k, store.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
-    for extra in ([], ["--tracking", "--particles", "300"]):
-        table, out = tmp_path / f"poses{len(extra)}.csv", tmp_path / f"out{len(extra)}"
+    for run, extra in enumerate(([], ["--tracking", "--particles", "300"], ["--tracking", "--tracker", "grid"])):
+        table, out = tmp_path / f"poses{run}.csv", tmp_path / f"out{run}"
         assert main(["replay", str(bag), "--method", "bayes", "--csv", str(table), "--out", str(out), "--quiet"]
                     + extra) == 0
         capsys.readouterr()
@@ -333,7 +333,8 @@ def test_one_beacon_messages_replay_like_the_vectors_they_came_from(tmp_path, ca
             last[int(r["stamp"])] = np.array([float(r["x"]), float(r["y"])])
         from beacon_localizer.pipeline import EstimatorConfig, build_pipeline
         from beacon_localizer.stream import Incoming, OdometryBuffer, StreamLocalizer
-        config = EstimatorConfig(tracking=bool(extra), particles=300)
+        config = EstimatorConfig(tracking=bool(extra), particles=300, tracker=extra[-1] if "grid" in extra else
+                                 "particles")
         want = StreamLocalizer(build_pipeline(load_scene(layout=layout), config), OdometryBuffer()).process(
             [Incoming([], v, T0 + i * STEP, 0) for i, v in enumerate(readings)])
         for w in want:

@@ -13,8 +13,10 @@
 
     # Estimator
     method: bayes          # net | sbl | lse | knn | bayes  (lse: log_distance profiles only; net: needs model.pt)
-    tracking: false        # wrap the estimator in the particle filter: every reading updates it at its own stamp
-                           # (bayes by its likelihood, the others by their pose and covariance); uses odom if published
+    tracking: false        # wrap the estimator in a tracker: every reading updates it at its own stamp
+                           # (bayes by its likelihood, the others by their pose and covariance)
+    tracker: particles     # particles (the particle filter; uses odom if published) | grid (exact Bayes filter on
+                           # the estimator's grid, random-walk motion, no odometry)
     window: 1.0            # seconds: an estimate uses the latest reading of each beacon within this long of the
                            # newest (0: only the newest stamp's readings); with tracking: what a pose measurement of
                            # net/lse/sbl/knn is made from
