@@ -40,7 +40,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.sparse as sp
 
 from beacon_sim.geometry import segments_cross_walls
 
@@ -52,12 +51,15 @@ STAY_Q = 0.2  # probability of moving to each allowed neighbour in one walk step
 MAX_WALK_STEPS = 400  # a longer gap is well mixed anyway (about 20 cells of standard deviation)
 
 
-def walk_matrix(grid: PositionGrid, plan, q: float = STAY_Q) -> sp.csr_matrix:
+def walk_matrix(grid: PositionGrid, plan, q: float = STAY_Q):
     """
     Build the lazy random walk P between 4-neighbouring free cells of ``grid`` (G x G, symmetric, rows sum to 1).
 
-    A move is allowed when both cells are free and the segment between their centres crosses no wall.
+    A move is allowed when both cells are free and the segment between their centres crosses no wall. Returns a
+    scipy.sparse CSR matrix (imported here: the localizer node's start-up does not pay for it).
     """
+    import scipy.sparse as sp
+
     dense = grid.dense(np.arange(grid.count), fill=-1)
     rows, cols = [], []
     for di, dj in ((1, 0), (0, 1)):
