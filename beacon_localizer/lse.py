@@ -66,7 +66,8 @@ from .grids import check_positive, physical_step, position_grid
 _CHUNK = 1 << 22  # (batch x grid x beacons) entries materialised at once
 DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` keeps dense tables
 LOCAL_CAP = 4.0  # apparent distances capped at this many floor distances (see the module docstring)
-STRIPE_CELLS = 8192  # grid cells whose path features are held at once while building the block tables
+STRIPE_CELLS = 2048  # grid cells whose path features are held at once while building the block tables
+BATCH_ROWS = 256  # readings fitted at once: the fit's (rows x starts x beacons) arrays stay ~25 MB on 288 beacons
 
 
 @register("lse")
@@ -291,6 +292,11 @@ class LeastSquaresEstimator(Estimator):
 
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
+        if len(rss) > BATCH_ROWS:  # each row's fit is its own: chunks bound the memory, not the result
+            mask = presence_mask(rss, mask)
+            parts = [self.estimate(rss[s:s + BATCH_ROWS], None if mask is None else mask[s:s + BATCH_ROWS])
+                     for s in range(0, len(rss), BATCH_ROWS)]
+            return Estimate(np.concatenate([p.position for p in parts]), np.concatenate([p.covariance for p in parts]))
         n_b = len(rss)
         k = min(self.starts if self.refine else 1, self.grid.count)
         d, floored, weight = self._inputs(rss, mask)
