@@ -164,40 +164,55 @@ class LeastSquaresEstimator(Estimator):
 
     def _build_blocks(self, block: int) -> None:
         """
-        Build the block tables of :class:`_BlockRanges`, in stripes of grid columns.
+        Build the block tables of :class:`_BlockRanges`, in tiles of whole coarse blocks.
 
-        Each stripe has a one-column halo, which the neighbourhood ranges of its edge cells read; the memory holds
-        one stripe's features at a time.
+        Each tile has a one-cell halo, which the neighbourhood ranges of its edge cells read; the memory holds one
+        tile's features at a time. A column stripe's fine blocks are stored in key order, as the dense tables are.
         """
         grid, scene = self.grid, self.scene
         nx, ny = grid.shape
-        col = grid.cell_index[:, 0]
-        col_start = np.searchsorted(col, np.arange(nx + 1))  # grid points are x-major
         big = 4 * block
-        width = big * max(1, round(STRIPE_CELLS / (big * ny)))  # stripes hold whole coarse blocks
-        index = np.pad(grid.dense(np.arange(grid.count), fill=-1), 1, constant_values=-1)
-        key = (col // block) * (-(-ny // block)) + grid.cell_index[:, 1] // block
+        tile_rows = big * max(1, round(STRIPE_CELLS / (big * big)))  # tiles big columns wide, whole coarse blocks
+        dense = grid.dense(np.arange(grid.count), fill=-1)
+        index = np.pad(dense, 1, constant_values=-1)
+        col, row = grid.cell_index[:, 0], grid.cell_index[:, 1]
+        key = (col // block) * (-(-ny // block)) + row // block
         store = _BlockRanges(grid.count, scene.rss_length)
         self._cell_ambiguous = np.zeros(grid.count, dtype=bool)
+        local = np.full(grid.count, -1, dtype=np.int64)
         cap = None
-        for a in range(0, nx, width):
-            b = min(a + width, nx)
-            own0, own1 = col_start[a], col_start[b]
-            ext0, ext1 = col_start[max(a - 1, 0)], col_start[min(b + 1, nx)]
-            distance, factor = self._factors(scene.features(grid.points[ext0:ext1]))
-            if cap is None:
-                floor = torch.full((scene.rss_length,), float(scene.model.sensitivity_db), dtype=torch.float64)
-                cap = LOCAL_CAP * self.scene.model.distance_from_rss(floor, self._tx_power, self._eta).numpy()
-            own = slice(own0 - ext0, own1 - ext0)
-            near = self._neighbours(slice(own0, own1), index)  # in halo coordinates below (-1: none)
-            lo, hi = _neighbourhood_range(factor, np.where(near >= 0, near - ext0, -1), own)
-            self._cell_ambiguous[own0:own1] = (lo < hi).any(1)
-            range_lo = np.minimum(lo * distance[own], cap)
-            range_hi = np.minimum(hi * distance[own], cap)
-            cells, starts = _group(key[own0:own1])[1]
-            store.add_blocks(np.split(cells + own0, starts[1:]), np.split(range_lo[cells], starts[1:]),
-                             np.split(range_hi[cells], starts[1:]), cap)
-            distance = factor = lo = hi = range_lo = range_hi = None
+        for a in range(0, nx, big):
+            b = min(a + big, nx)
+            parts = []
+            for r0 in range(0, ny, tile_rows):
+                r1 = min(r0 + tile_rows, ny)
+                own = dense[a:b, r0:r1].reshape(-1)
+                own = own[own >= 0]  # x-major, like the grid's points
+                if not len(own):
+                    continue
+                ext = dense[max(a - 1, 0):min(b + 1, nx), max(r0 - 1, 0):min(r1 + 1, ny)].reshape(-1)
+                ext = np.sort(ext[ext >= 0])
+                local[ext] = np.arange(len(ext))
+                distance, factor = self._factors(scene.features(grid.points[ext]))
+                if cap is None:
+                    floor = torch.full((scene.rss_length,), float(scene.model.sensitivity_db), dtype=torch.float64)
+                    cap = LOCAL_CAP * self.scene.model.distance_from_rss(floor, self._tx_power, self._eta).numpy()
+                near = self._neighbours(own, index)  # grid indices (-1: none); all inside the halo
+                mine = local[own]
+                lo, hi = _neighbourhood_range(factor, np.where(near >= 0, local[np.maximum(near, 0)], -1), mine)
+                self._cell_ambiguous[own] = (lo < hi).any(1)
+                parts.append((own, np.minimum(lo * distance[mine], cap), np.minimum(hi * distance[mine], cap)))
+                local[ext] = -1
+                distance = factor = lo = hi = None
+            if not parts:
+                continue
+            own = np.concatenate([p[0] for p in parts])
+            order, starts = _group(key[own])[1]
+            range_lo = np.concatenate([p[1] for p in parts])[order]
+            range_hi = np.concatenate([p[2] for p in parts])[order]
+            store.add_blocks(np.split(own[order], starts[1:]), np.split(range_lo, starts[1:]),
+                             np.split(range_hi, starts[1:]), cap)
+            parts = range_lo = range_hi = None
             release_free_memory()
         self._store = store
         self._blocks = _Blocks(grid, block, store.cells, store.fine_lo(), store.fine_hi(), store.ranges)
@@ -493,10 +508,14 @@ class _BlockRanges:
             self._fine_hi.append(h.max(0))
 
     def fine_lo(self) -> np.ndarray:
-        return np.stack(self._fine_lo)
+        """Return the fine blocks' lower bounds (blocks, L); the per-block pieces are released (taken once)."""
+        out, self._fine_lo = np.stack(self._fine_lo), []
+        return out
 
     def fine_hi(self) -> np.ndarray:
-        return np.stack(self._fine_hi)
+        """Return the fine blocks' upper bounds (blocks, L); the per-block pieces are released (taken once)."""
+        out, self._fine_hi = np.stack(self._fine_hi), []
+        return out
 
     @property
     def stored_pairs(self) -> int:

@@ -173,8 +173,12 @@ class _Sweep:
         self.a, self.b = segments[:, :2], segments[:, 2:]
         self.d = self.b - self.a
         self.len2 = (self.d * self.d).sum(1)
-        side = np.sign(self.d[:, 0, None] * (others[None, :, 1] - self.a[:, 1, None])
-                       - self.d[:, 1, None] * (others[None, :, 0] - self.a[:, 0, None])).astype(np.int8)  # (W, O)
+        side = np.empty((n_w, n_o), np.int8)  # (W, O), in slices of walls: float64 (W, O) temporaries were ~4x its size
+        step = max(1, _CHUNK_PAIRS // max(n_o, 1))
+        for w0 in range(0, n_w, step):
+            d, a = self.d[w0:w0 + step], self.a[w0:w0 + step]
+            side[w0:w0 + step] = np.sign(d[:, 0, None] * (others[None, :, 1] - a[:, 1, None])
+                                         - d[:, 1, None] * (others[None, :, 0] - a[:, 0, None]))
         self.has_pos, self.has_neg = (side > 0).any(1), (side < 0).any(1)
         # far_side[(centre side < 0) * W*O + w*O + o]: is `o` on the other side of wall w than the centre
         self.far_side = np.stack([side < 0, side > 0]).reshape(-1)
