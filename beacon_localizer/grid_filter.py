@@ -45,7 +45,7 @@ from beacon_sim.geometry import segments_cross_walls
 
 from .base import Estimate, Estimator
 from .grids import PositionGrid, check_positive, physical_step, position_grid
-from .tracking import SCAN_MERGE_S, PoseMeasurement, ReadingMeasurement, pose_log_likelihood
+from .tracking import SCAN_MERGE_S, ReadingMeasurement, measurement_of, pose_log_likelihood
 
 STAY_Q = 0.2  # probability of moving to each allowed neighbour in one walk step (4 neighbours: 0.2 stays)
 MAX_WALK_STEPS = 400  # a longer gap is well mixed anyway (about 20 cells of standard deviation)
@@ -118,14 +118,8 @@ class GridFilter:
         return self.belief
 
     def measurement(self, rss, mask=None):
-        """Return the measurement this filter takes from a reading: the reading, or the estimator's pose for it."""
-        rss = np.asarray(rss, dtype=np.float64).reshape(-1)
-        mask = None if mask is None or np.all(mask) else np.asarray(mask, dtype=bool).reshape(-1)
-        if self.by_likelihood:
-            return ReadingMeasurement(rss, mask)
-        est = self.estimator.estimate(rss[None], None if mask is None else mask[None])
-        sensor = getattr(self.estimator, "sensor_model", None) if mask is None else None  # fitted on full readings
-        return PoseMeasurement(est.position[0], est.covariance[0], sensor)
+        """Return the measurement this filter takes from a reading (:func:`.tracking.measurement_of`)."""
+        return measurement_of(self.estimator, self.by_likelihood, rss, mask)
 
     def update(self, measurement, stamp: float, odom=None, *, context=None) -> Estimate:
         """

@@ -105,6 +105,22 @@ Measurement = ReadingMeasurement | PoseMeasurement
 SCAN_MERGE_S = 0.02  # a real advertisement reaches 10-11 receivers within ~10 ms (ble_tetam): one scan
 
 
+def measurement_of(estimator: Estimator, by_likelihood: bool, rss, mask=None) -> Measurement:
+    """
+    Return the measurement a tracker takes from a reading.
+
+    The reading itself for an estimator with a likelihood, else the estimator's pose and covariance for it (with its
+    sensor model, which is fitted on full readings, for a full reading).
+    """
+    rss = np.asarray(rss, dtype=np.float64).reshape(-1)
+    mask = None if mask is None or np.all(mask) else np.asarray(mask, dtype=bool).reshape(-1)
+    if by_likelihood:
+        return ReadingMeasurement(rss, mask)
+    est = estimator.estimate(rss[None], None if mask is None else mask[None])
+    sensor = getattr(estimator, "sensor_model", None) if mask is None else None
+    return PoseMeasurement(est.position[0], est.covariance[0], sensor)
+
+
 def pose_log_likelihood(pose: PoseMeasurement, xy: np.ndarray, outlier: float, log_uniform: float) -> np.ndarray:
     """
     Return log p(pose | v) at the points ``xy`` (P, 2).
@@ -182,18 +198,8 @@ class ParticleFilter:
 
     # ---- the two entry points ---------------------------------------------------------------------------------
     def measurement(self, rss, mask=None) -> Measurement:
-        """
-        Return the measurement this filter takes from a reading.
-
-        The reading itself (likelihood estimators) or the estimator's pose and covariance for it.
-        """
-        rss = np.asarray(rss, dtype=np.float64).reshape(-1)
-        mask = None if mask is None or np.all(mask) else np.asarray(mask, dtype=bool).reshape(-1)
-        if self.by_likelihood:
-            return ReadingMeasurement(rss, mask)
-        est = self.estimator.estimate(rss[None], None if mask is None else mask[None])
-        sensor = getattr(self.estimator, "sensor_model", None) if mask is None else None  # fitted on full readings
-        return PoseMeasurement(est.position[0], est.covariance[0], sensor)
+        """Return the measurement this filter takes from a reading (:func:`measurement_of`)."""
+        return measurement_of(self.estimator, self.by_likelihood, rss, mask)
 
     def step(self, rss, dt: float, odom=None, *, velocity=None, mask=None) -> Estimate:
         """
