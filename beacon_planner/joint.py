@@ -98,7 +98,11 @@ def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None
 
     The options are checked as :class:`JointOptions`; errors name the flag.
     """
-    opts = options_from(JointOptions, options)
+    return train_config(options_from(JointOptions, options), seed, max_beacons=max_beacons)
+
+
+def train_config(opts: JointOptions, seed: int = 0, *, max_beacons: int | None = None) -> TrainConfig:
+    """Build a :class:`TrainConfig` from checked :class:`JointOptions` (the profile-dependent defaults filled in)."""
     if opts.profile not in PROFILES:
         raise ConfigError("--profile", None, f"must be one of {', '.join(sorted(PROFILES))}, got {opts.profile!r}")
     budget = Budget(iterations=opts.iterations,
@@ -194,9 +198,9 @@ def train_for_layout(request: PlanRequest, layout: Layout, progress: Progress | 
     """
     layout = layout.validate(request.plan, request.profile)
     scene = Scene(request.plan, request.profile, layout)
-    config = config_from_options(request.options, request.seed)
-    result = train_localizer(scene, config, progress=progress, out_dir=request.out_dir,
-                             resume=options_from(JointOptions, request.options).resume)
+    opts = options_from(JointOptions, request.options)
+    config = train_config(opts, request.seed)
+    result = train_localizer(scene, config, progress=progress, out_dir=request.out_dir, resume=opts.resume)
     final = replace(layout, model="model.pt").with_metadata(net_rmse=round(result.rmse, 6),
                                                             net_complete=result.complete)
     final.save(request.out_dir / "layout.yaml")
@@ -217,12 +221,13 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
             raise ConfigError("--channels", None, f"a log_distance profile ({profile.name}) has one entry per beacon, "
                                                   f"not channels: leave --channels out")
         channels = 1
-    config = config_from_options(request.options, request.seed, max_beacons=request.beacons)
+    opts = options_from(JointOptions, request.options)
+    config = train_config(opts, request.seed, max_beacons=request.beacons)
     out = Path(request.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(plan, profile.model, plan.candidates, channels, config, report=_progress_reporter(progress))
     checkpoint = out / "checkpoint.pt"
-    if options_from(JointOptions, request.options).resume:
+    if opts.resume:
         trainer.load_checkpoint(checkpoint)
     complete = trainer.run(progress, checkpoint)
     sites, chans = (t.cpu().numpy() for t in trainer.current_hard_layout())
@@ -240,7 +245,7 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
                "machine": describe_machine(machine_facts(config.device))}
     layout = layout.with_metadata(heldout_rmse=round(trained.heldout["rmse"], 6), iterations=trainer.iteration,
                                   training_seconds=round(trainer.seconds, 1), complete=complete,
-                                  profile=config.profile.name, reg=options_from(JointOptions, request.options).reg)
+                                  profile=config.profile.name, reg=opts.reg)
     progress(1.0, f"{layout.count} beacons, held-out RMSE {trained.heldout['rmse']:.4f}", beacons=layout.count,
              rmse=trained.heldout["rmse"])
     return PlanResult(layout, artifacts, summary)

@@ -93,7 +93,8 @@ def method_options(method: str, text: str = "", budget: Mapping[str, Any] | None
                                                                "once")
         values[name] = value
     try:
-        options_from(spec.options, values) if spec.options is not None else None
+        if spec.options is not None:
+            options_from(spec.options, values)
     except ConfigError as exc:  # it names the flag: name the parameter (or options key) the value came from
         name = exc.source[2:].replace("-", "_") if exc.source.startswith("--") else None
         if name in seen:
