@@ -112,6 +112,10 @@ def test_bad_surveys_and_options_raise_config_errors(tmp_path):
     wrong.write_text("format: something_else\npoints: [[1, 1]]\n")
     with pytest.raises(ConfigError, match="format"):
         load_survey(wrong)
+    columns = tmp_path / "columns.yaml"  # named rss columns: one id per column, as calibration reads them
+    columns.write_text("format: beacon_localization/survey\npoints: [[1, 1]]\nrss: [[-60, -70]]\nbeacons: [b0]\n")
+    with pytest.raises(ConfigError, match=r"columns.yaml: beacons: expected one beacon id per rss column \(2\)"):
+        load_survey(columns)
     with pytest.raises(ConfigError, match="k = 9"):
         build_estimator("knn", scene, survey=Survey(np.full((4, 2), 1.0)), k=9)
     with pytest.raises(ConfigError, match="k"):
