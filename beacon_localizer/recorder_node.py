@@ -51,7 +51,7 @@ from dataclasses import dataclass
 from functools import partial
 
 from beacon_sim.errors import ConfigError
-from beacon_sim.ros_env import ensure_ros_environment, run_entry_point
+from beacon_sim.ros_env import ensure_ros_environment, init_ros, release_participant, run_entry_point
 
 # Heavy imports (rosbags, rclpy) happen in main() after the signal handlers are up, so that a SIGINT during start-up
 # still ends in a clean exit instead of a KeyboardInterrupt traceback.
@@ -406,13 +406,12 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.exceptions import ParameterException
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
 
     from .bagio import typestore
 
     typestore()  # load the message definitions before any message can arrive
     try:
-        rclpy.init(args=argv if argv is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+        init_ros(argv)
     except Exception as exc:
         print(f"recorder_node: error: bad ROS arguments ({exc})".splitlines()[0], file=sys.stderr)
         return 2
@@ -423,6 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         try:
             node = _make_node_class()()
+            release_participant()
         except ConfigError as exc:
             print(f"recorder_node: error: {exc}", file=sys.stderr)
             return 2

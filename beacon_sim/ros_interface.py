@@ -38,7 +38,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from .errors import ConfigError
-from .ros_env import ensure_ros_environment
+from .ros_env import ensure_ros_environment, init_ros, release_participant
 
 ensure_ros_environment()  # before rclpy is imported: the wheels read these at import and init
 
@@ -51,7 +51,6 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 SetParametersResult)
 from rclpy.exceptions import ParameterException  # noqa: E402
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
-from rclpy.signals import SignalHandlerOptions  # noqa: E402
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import ColorRGBA, Header, String  # noqa: E402
@@ -403,7 +402,7 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
     """
     ensure_ros_environment()
     try:
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        init_ros(args)
     except Exception as exc:  # noqa: BLE001 - rcl reports unusable --ros-args as RCLError/RuntimeError
         print(f"{program}: command line: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
         return 2
@@ -431,6 +430,7 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
 
     try:
         node = factory()
+        release_participant()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         spinner = threading.Thread(target=spin, name="executor", daemon=True)

@@ -284,6 +284,61 @@ def test_on_stop_publishes_a_last_message_that_arrives(tmp_path, ros_graph):
     assert ticks >= 3 and [m.data for m in received[-2:-1]] == [f"tick {ticks}"]  # the last tick, then the bye
 
 
+# A node module whose import takes seconds (torch's 1.7 s on this project's CPU), run as the console scripts run theirs.
+_SLOW_IMPORT_NODE = '''
+import sys, time
+print("importing", flush=True)
+time.sleep(float(sys.argv[1]))
+from beacon_sim.ros_interface import run_node
+from rclpy.node import Node
+from std_msgs.msg import String
+
+class Ticker(Node):
+    def __init__(self):
+        super().__init__("ticker")
+        self.pub = self.create_publisher(String, "chatter", 10)
+        self.create_timer(0.05, lambda: self.pub.publish(String(data="tick")))
+        print("node up", flush=True)
+
+def main():
+    return run_node(Ticker, program="slow_import")
+'''
+
+
+@pytest.mark.ros
+def test_the_participant_is_discovered_during_the_node_imports_and_then_handed_over(tmp_path, ros_graph):
+    """run_entry_point makes the participant before the heavy imports; the placeholder leaves once the node is up."""
+    from std_msgs.msg import String
+    (tmp_path / "slow_import.py").write_text(_SLOW_IMPORT_NODE)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(Path(__file__).resolve().parent.parent),
+                                                        os.environ.get("PYTHONPATH", "")])}
+    code = "import sys; from beacon_sim.ros_env import run_entry_point; run_entry_point('slow_import')"
+    proc = subprocess.Popen([sys.executable, "-c", code, "4.0", "--ros-args", "-r", "__node:=renamed"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+
+    def names() -> list[str]:
+        return [name for name, _ in ros_graph.node.get_node_names_and_namespaces()]
+
+    try:
+        assert proc.stdout.readline().strip() == "importing"
+        # Seen while the module is still importing: the hidden placeholder, which the remap did not rename.
+        assert ros_graph.spin_until(lambda: "_slow_import_starting" in names(), 3.5), names()
+        assert proc.poll() is None and "renamed" not in names()
+        assert proc.stdout.readline().strip() == "node up"
+        # Then the node under its remapped name, alone: the placeholder is gone, the participant stays.
+        assert ros_graph.spin_until(lambda: "renamed" in names() and "_slow_import_starting" not in names(), 10), \
+            names()
+        assert names().count("renamed") == 1
+        received = ros_graph.collect(String, "chatter", 10)
+        assert ros_graph.wait_for_messages(received, 3)
+        proc.send_signal(signal.SIGINT)
+        out = proc.communicate(timeout=30)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "Traceback" not in out, out
+
+
 def test_live_and_replayed_poses_carry_the_same_covariance():
     """One convention (beacon_sim.poses): the node's message and replay's bag message of the same estimate agree."""
     from beacon_cli.cmd_replay import pose_message_bytes
