@@ -29,7 +29,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from beacon_localizer.base import build_estimator, load_estimators
+from beacon_localizer.base import build_estimator, estimator_names
 from beacon_localizer.evaluation import (DEFAULT_LOCATIONS, DEFAULT_SAMPLES, Evaluation, check_method_options,
                                          estimator_options, evaluate)
 from beacon_localizer.metrics import DEFAULT_THRESHOLDS
@@ -41,7 +41,7 @@ from .common import (ProgressBar, add_localizer_options, add_monte_carlo_argumen
 
 
 def register(subparsers) -> None:
-    methods = sorted(load_estimators())
+    methods = estimator_names()
     p = subparsers.add_parser("compare", help="side-by-side accuracy of several layouts x localizers",
                               description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--floorplan", required=True, metavar="F", help="floor plan shared by the layouts")

@@ -32,7 +32,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from beacon_localizer.base import build_estimator, load_estimators
+from beacon_localizer.base import build_estimator, estimator_names
 from beacon_localizer.evaluation import (DEFAULT_LOCATIONS, DEFAULT_SAMPLES, estimator_options, evaluate,
                                          evaluate_failures)
 from beacon_localizer.metrics import DEFAULT_THRESHOLDS
@@ -46,7 +46,7 @@ from .common import (ProgressBar, add_localizer_options, add_monte_carlo_argumen
 
 
 def register(subparsers) -> None:
-    methods = sorted(load_estimators())
+    methods = estimator_names()
     p = subparsers.add_parser("evaluate", help="Monte Carlo accuracy and latency of a localizer for a layout",
                               description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--layout", required=True, metavar="L", help="layout file (or shipped name)")

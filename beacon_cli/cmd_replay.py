@@ -51,7 +51,7 @@ from typing import Iterator
 import numpy as np
 
 from beacon_localizer.bagio import POSE_TYPE, STORAGES, BagReader, SplitBagWriter, make_qos, open_bag, typestore
-from beacon_localizer.base import load_estimators
+from beacon_localizer.base import estimator_names
 from beacon_localizer.evaluation import check_method_options
 from beacon_localizer.metrics import DEFAULT_THRESHOLDS, evaluate_localizer
 from beacon_localizer.pipeline import TRACKERS, EstimatorConfig, build_pipeline
@@ -73,7 +73,7 @@ STREAM_QOS = make_qos(history=1, depth=10, reliability=1, durability=2, deadline
 
 
 def register(subparsers) -> None:
-    methods = sorted(load_estimators())
+    methods = estimator_names()
     p = subparsers.add_parser("replay", help="run localizers offline over a bag's RSS; write poses to a bag or CSV",
                               description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("bag", metavar="BAG", help="rosbag2 directory (or a single .mcap / .db3 file)")

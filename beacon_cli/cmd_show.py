@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from beacon_localizer.base import build_estimator, load_estimators
+from beacon_localizer.base import build_estimator, estimator_names
 from beacon_localizer.evaluation import estimator_options, evaluate
 from beacon_localizer.facemap import build_face_map
 from beacon_localizer.grids import default_step
@@ -44,7 +44,7 @@ HEATMAP_SAMPLES = 10
 
 
 def register(subparsers) -> None:
-    methods = sorted(load_estimators())
+    methods = estimator_names()
     p = subparsers.add_parser("show", help="draw a floor plan / layout (+ error heat map, + face map) as a PNG",
                               description=__doc__.strip(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", metavar="FILE", help="floor plan or layout (file or shipped name)")

@@ -24,6 +24,7 @@ entry is present. Every estimator uses only the present entries of each row.
 """
 from __future__ import annotations
 
+import importlib
 import inspect
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -99,22 +100,38 @@ def register(name: str):
     return deco
 
 
+# Method -> the module whose import registers it. Imported one at a time, on demand: a node starting bayes does not
+# pay for sbl's scipy.stats (0.8 s of imports measured on this project's 2-core CPU).
+ESTIMATOR_MODULES = {"sbl": "sbl", "lse": "lse", "knn": "knn", "bayes": "bayes", "net": "net"}
+
+
+def estimator_names() -> list[str]:
+    """Every available method, without importing any estimator module."""
+    return sorted(set(ESTIMATOR_MODULES) | set(ESTIMATORS))
+
+
+def estimator_class(method: str) -> Callable[..., Estimator] | None:
+    """Return the class registered as ``method`` (importing only its module); None when there is no such method."""
+    if method not in ESTIMATORS and method in ESTIMATOR_MODULES:
+        importlib.import_module(f"beacon_localizer.{ESTIMATOR_MODULES[method]}")
+    return ESTIMATORS.get(method)
+
+
 def load_estimators() -> dict[str, Callable[..., Estimator]]:
-    import importlib
-    for module in ("sbl", "lse", "knn", "bayes", "net"):
-        importlib.import_module(f"beacon_localizer.{module}")
+    """Import every estimator module; the registry (method -> class)."""
+    for method in ESTIMATOR_MODULES:
+        estimator_class(method)
     return ESTIMATORS
 
 
 def build_estimator(method: str, scene: Scene, **options) -> Estimator:
-    estimators = load_estimators()
-    if method not in estimators:
+    cls = estimator_class(method)
+    if cls is None:
         raise ConfigError("method", None, f"unknown localizer method {method!r} "
-                          f"(available: {', '.join(sorted(estimators))})")
+                          f"(available: {', '.join(estimator_names())})")
     if scene.layout is not None and scene.layout.count == 0:
         raise ConfigError(scene.layout.source or "layout", "beacons", "the layout has no beacons: nothing to "
                           "localize from")
-    cls = estimators[method]
     accepted = inspect.signature(cls.__init__).parameters
     if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values()):
         unknown = sorted(set(options) - set(accepted))

@@ -247,7 +247,7 @@ class GridBayesEstimator(Estimator):
         # hundreds of beacons would cost ~0.1 s a reading.
         fine = scene.plan.units == "m" and (max(self.grid.cell) <= LOOKUP_MAX_CELL or self.tiled is not None)
         self.particle_lookup = fine if particle_lookup is None else bool(particle_lookup)
-        self._dense_index = _nearest_cell_index(self.grid) if self.particle_lookup else None
+        self._dense_index: np.ndarray | None = None  # made on the first lookup: untracked use never needs it
 
     def _tiled_inputs(self, rss, mask) -> tuple[torch.Tensor, torch.Tensor | None]:
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
@@ -302,6 +302,8 @@ class GridBayesEstimator(Estimator):
         nx, ny = self.grid.shape
         ix = np.clip(np.floor((points[:, 0] - x0) / self.grid.cell[0]).astype(np.int64), 0, nx - 1)
         iy = np.clip(np.floor((points[:, 1] - y0) / self.grid.cell[1]).astype(np.int64), 0, ny - 1)
+        if self._dense_index is None:  # scipy.ndimage's import alone is 0.6 s: not at start, only when tracking
+            self._dense_index = _nearest_cell_index(self.grid)
         return self._dense_index[ix, iy]
 
     def _exact_at(self, rss: np.ndarray, points: np.ndarray, mask) -> torch.Tensor:

@@ -27,7 +27,7 @@ from beacon_sim.errors import ConfigError
 from beacon_sim.readings import ReadingSchema
 from beacon_sim.scene import Scene
 
-from .base import Estimator, build_estimator, load_estimators
+from .base import Estimator, build_estimator, estimator_names
 from .evaluation import estimator_options
 from .grid_filter import GridFilter
 from .tracking import ParticleFilter
@@ -72,10 +72,9 @@ class EstimatorConfig:
 
 def check_config(scene: Scene, config: EstimatorConfig) -> None:
     """Cheap compatibility checks, so a parameter change that cannot work is refused at once (ConfigError)."""
-    estimators = load_estimators()
-    if config.method not in estimators:
+    if config.method not in estimator_names():
         raise ConfigError("parameter method", None, f"{config.method!r} is not available "
-                                                    f"(have: {', '.join(sorted(estimators))})")
+                                                    f"(have: {', '.join(estimator_names())})")
     if config.method == "lse" and scene.profile.kind != "log_distance":
         raise ConfigError("parameter method", None, f"lse needs a log_distance profile, {scene.profile.name} is "
                                                     f"{scene.profile.kind} (use bayes, knn or sbl)")
