@@ -45,7 +45,15 @@ sends them, the node estimating from its 1 s window) at ``--beacon-rate`` readin
 with ``publish_rate`` 20 Hz (then "keeps up" = nothing dropped, the queue drains, the last pose has the last
 reading's stamp).
 
-    python benchmarks/localizer_latency.py [--quick] [--no-node] [--reference DIR] [--out FILE]
+Start-up (goal: first pose <= 3 s after process start for bayes / sbl / lse on the office floor, <= 5 s for net):
+a field node publishes already (office floor: ``office_demo``, interference profile, for bayes / sbl / knn / net; a
+log-distance twin of it for lse, which needs one); each localizer is started ``--starts`` times as its console
+script, and the time from ``Popen`` to the first pose received here is recorded (imports, parameters, scene, the
+first build, discovery, the first reading), with the time to its first log line (everything but discovery and the
+first reading). ``net`` uses the tiny net of the latency part (its latency, not its accuracy, matters).
+
+    python benchmarks/localizer_latency.py [--quick] [--no-node] [--starts N] [--startup-only] [--reference DIR]
+                                           [--out FILE]
 
 Prints tables and writes JSON (default ``benchmarks/results/localizer_latency.json``). Timings are wall-clock on
 whatever else the machine runs: the JSON records the load average.
@@ -77,7 +85,7 @@ from beacon_planner.training import PROFILES, Budget, TrainConfig  # noqa: E402
 from beacon_sim.errors import ConfigError  # noqa: E402
 from beacon_sim.fileio import atomic_write_text  # noqa: E402
 from beacon_sim.layout import Layout, load_layout  # noqa: E402
-from beacon_sim.scene import Scene, find_floorplan, find_profile  # noqa: E402
+from beacon_sim.scene import Scene, default_layout, find_floorplan, find_profile, load_scene  # noqa: E402
 
 DEFAULT_REFERENCE = ROOT.parent / "shared" / "reference"
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "localizer_latency.json"
@@ -85,6 +93,7 @@ GOALS_MS = {"sbl": 1.0, "lse": 1.0, "net": 1.0, "bayes": 5.0}
 PARTIAL_FACTOR = 2.0  # goal: a half-subset reading's p50 within this factor of a full reading's
 DOMAIN_ID = 101  # outside the 1..100 the test fixtures hand out, so a test run alongside cannot cross-talk
 QUEUE_SIZE = 1000
+STARTUP_GOAL_S = {"bayes": 3.0, "sbl": 3.0, "lse": 3.0, "net": 5.0}  # first pose after process start
 
 
 # ---- scenes --------------------------------------------------------------------------------------------------------
@@ -347,6 +356,96 @@ def node_throughput(scene: Scene, method: str, rates: list[float], seconds: floa
 
 
 # ---- main ------------------------------------------------------------------------------------------------------------
+# ---- start-up --------------------------------------------------------------------------------------------------------
+def write_ld_layout(folder: Path) -> None:
+    """office_ld.yaml: a 16-beacon grid on the office floor under the log-distance profile (for lse)."""
+    default_layout(find_floorplan("office"), find_profile("log_distance"), 16).save(folder / "office_ld.yaml")
+
+
+def ready_after(log: Path, wall0: float) -> float:
+    """
+    Return the seconds from ``wall0`` to the localizer's first INFO line.
+
+    The line (``[INFO] [<wall s>] [name]: <method> on ...``) is logged when its imports, scene and first build are done;
+    nan if absent.
+    """
+    for line in log.read_text(errors="replace").splitlines():
+        if line.startswith("[INFO] ["):
+            try:
+                return float(line.split("] [", 1)[1].split("]", 1)[0]) - wall0
+            except (IndexError, ValueError):
+                break
+    return float("nan")
+
+
+def first_poses(env: dict, folder: Path, listener, starts: int, model: Path | None, log) -> list[dict]:
+    """
+    Start each localizer ``starts`` times beside a publishing field node: the seconds from ``Popen`` to its first pose.
+
+    Also the seconds to its first INFO line (imports, scene and first build done). Rows per method with p50 / p90 /
+    max and the goal.
+    """
+    from node_lifecycle import start, stop, summary  # the node-process helpers, shared with the shutdown figures
+
+    layouts = {"bayes": "office_demo", "sbl": "office_demo", "knn": "office_demo",
+               "lse": str(folder / "office_ld.yaml"), "net": "office_demo"}
+    fields = {"office_demo": start("field_node", env, folder, "field_if", {"layout": "office_demo", "rate": 10.0},
+                                   {"rss": "rss_if", "ground_truth": "truth_if"}),
+              "ld": start("field_node", env, folder, "field_ld", {"layout": layouts["lse"], "rate": 10.0},
+                          {"rss": "rss_ld", "ground_truth": "truth_ld"})}
+    rows = []
+    try:
+        time.sleep(3.0)  # the fields are up and publishing before any localizer starts
+        for method in ("bayes", "sbl", "lse", "knn", "net"):
+            if method == "net" and model is None:
+                continue
+            times, ready = [], []
+            for i in range(starts):
+                tag = f"loc_{method}_{i}"
+                params = {"layout": layouts[method], "method": method}
+                if method == "net":
+                    params["model_path"] = str(model)
+                poses = listener.poses(f"pose_{tag}")
+                rss = "rss_ld" if method == "lse" else "rss_if"
+                t0, wall0 = time.monotonic(), time.time()
+                proc = start("localizer_node", env, folder, tag, params, {"pose": f"pose_{tag}", "rss": rss})
+                ok = listener.spin_until(lambda: poses or proc.poll() is not None, 60.0) and poses
+                times.append(time.monotonic() - t0 if ok else float("inf"))
+                stop(proc)
+                ready.append(ready_after(folder / f"{tag}.log", wall0))
+                if not ok:
+                    log(f"  {method}: no pose; log: {(folder / f'{tag}.log').read_text()[-500:]}")
+            row = {"method": method, **summary(times), "ready_p50": round(float(np.median(ready)), 3),
+                   "goal_s": STARTUP_GOAL_S.get(method)}
+            row["meets_goal"] = None if row["goal_s"] is None else row["p50"] <= row["goal_s"]
+            rows.append(row)
+            goal = "" if row["goal_s"] is None else f"{row['goal_s']:>8g}"
+            meets = "" if row["meets_goal"] is None else ("  yes" if row["meets_goal"] else "  NO")
+            log(f"  {method:<8}{row['ready_p50']:>8.2f}{row['p50']:>8.2f}{row['p90']:>8.2f}{row['max']:>8.2f}"
+                f"{goal}{meets}")
+    finally:
+        for proc in fields.values():
+            stop(proc)
+    return rows
+
+
+def startup(folder: Path, domain: int, starts: int, iterations: int) -> list[dict]:
+    """Run the start-up part: a net trained briefly for ``net`` (none when ``iterations`` is 0), then first_poses."""
+    from node_lifecycle import Listener
+
+    write_ld_layout(folder)
+    model = train_tiny_net(load_scene(layout="office_demo"), folder / "startup_net", iterations) if iterations else None
+    env = ros_env(domain)
+    print(f"\nfirst pose after process start, s (office floor, {starts} starts each, a field node already publishing)")
+    print(f"  {'method':<8}{'ready':>8}{'p50':>8}{'p90':>8}{'max':>8}{'goal':>8}   (ready: p50 of the node's "
+          f"'<method> on <floor>' log line: imports, scene and first build done)")
+    listener = Listener(domain)
+    try:
+        return first_poses(env, folder, listener, starts, model, lambda line: print(line, flush=True))
+    finally:
+        listener.close()
+
+
 def print_latency_table(scene_name: str, rows: list[dict]) -> None:
     print(f"\n{scene_name}")
     header = (f"  {'method':<22}{'build s':>9}{'single p50':>12}{'p99':>9}{'batched p50':>13}{'p99':>9}"
@@ -385,6 +484,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--beacon-rate", type=float, default=2000.0, help="one-beacon messages per second into the node "
                     "(default 2000)")
+    ap.add_argument("--starts", type=int, default=None,
+                    help="start-up: starts per localizer method (5, quick 3; 0 skips the start-up part)")
+    ap.add_argument("--startup-only", action="store_true", help="run only the start-up part")
     ap.add_argument("--blast", type=float, default=None, help=argparse.SUPPRESS)  # publisher mode (internal)
     ap.add_argument("--per-beacon", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--layout", type=Path, default=None, help=argparse.SUPPRESS)
@@ -397,7 +499,9 @@ def main(argv: list[str] | None = None) -> int:
     batch = args.batch or (200 if q else 1000)
     repeats = args.repeats or (5 if q else 20)
     iterations = args.net_iterations if args.net_iterations is not None else (100 if q else 300)
-    result = {"benchmark": "localizer_latency", "quick": q, "goals_ms": GOALS_MS, "scenes": {}, "node": [],
+    starts = args.starts if args.starts is not None else (3 if q else 5)
+    result = {"benchmark": "localizer_latency", "quick": q, "goals_ms": GOALS_MS, "startup_goals_s": STARTUP_GOAL_S,
+              "scenes": {}, "node": [], "first_pose": [],
               "machine": {"cpus": os.cpu_count(), "loadavg_1m_start": round(os.getloadavg()[0], 2),
                           "torch_threads": torch.get_num_threads(), "python": platform.python_version(),
                           "numpy": np.__version__, "torch": torch.__version__}}
@@ -413,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        for name, scene in scenes:
+        for name, scene in ([] if args.startup_only else scenes):
             model = None
             if iterations > 0:
                 t0 = time.perf_counter()
@@ -436,7 +540,7 @@ def main(argv: list[str] | None = None) -> int:
             result["scenes"][name] = {"floorplan": scene.plan.name, "profile": scene.profile.name,
                                       "beacons": scene.layout.count, "rss_length": scene.rss_length,
                                       "methods": rows}
-        if not args.no_node:
+        if not args.no_node and not args.startup_only:
             rates = args.rates or ([200.0, 1000.0] if q else [200.0, 500.0, 1000.0, 2000.0])
             seconds = args.seconds or (3.0 if q else 5.0)
             print(f"\nlocalizer_node throughput, square40 n=16, {seconds:g} s per rate (3 processes)")
@@ -447,11 +551,15 @@ def main(argv: list[str] | None = None) -> int:
             for rate in (0.0, 20.0):  # a pose per message, and at 20 Hz as a navigation stack takes it
                 result["node"] += node_throughput(square_scene(), "bayes", [args.beacon_rate], seconds, folder,
                                                   args.domain, per_beacon=True, publish_rate=rate)
+        if starts > 0:
+            result["first_pose"] = startup(folder, args.domain, starts, iterations)
     result["machine"]["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
     misses = [f"{scene} {r['method']}: p50 {r['single_ms']['p50']:.3f} ms vs {r['goal_ms']:g} ms (x{r['goal_factor']})"
               for scene, s in result["scenes"].items() for r in s["methods"] if r.get("meets_goal") is False]
     misses += [f"{scene} {r['method']}: {r['partial_factor']}x the full reading's p50 (goal {PARTIAL_FACTOR:g}x)"
                for scene, s in result["scenes"].items() for r in s["methods"] if r.get("meets_partial_goal") is False]
+    misses += [f"start-up {r['method']}: first pose p50 {r['p50']:g} s vs {r['goal_s']:g} s"
+               for r in result["first_pose"] if r["meets_goal"] is False]
     slow = [f"{r['method']} at {r['rate']:g} msg/s" for r in result["node"] if not r["keeps_up"]]
     result["summary"] = {"missed_goals": misses, "node_falls_behind": slow}
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")

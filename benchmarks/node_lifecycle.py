@@ -13,14 +13,10 @@
 # limitations under the License.
 
 """
-Start-up and shutdown of the nodes as real processes: first pose after process start, exit after SIGINT.
+Shutdown of the nodes as real processes: exit after SIGINT (and the process helpers the start-up figures use).
 
-Start-up (issue goal: first pose <= 3 s after process start for bayes / sbl / lse on the office floor, <= 5 s for
-net). A field node runs already (office floor: ``office_demo``, interference profile, for bayes / sbl / knn / net;
-a log-distance twin of it for lse, which needs one); each localizer is started ``--starts`` times, and the time
-from ``Popen`` to the first pose received here is recorded (imports, parameters, scene, the first build,
-discovery, the first reading). ``net`` uses a network of the ``fast`` profile trained briefly here (its latency,
-not its accuracy, matters).
+The start-up figures (first pose after process start) are part of ``localizer_latency.py``, which runs its
+localizers through :func:`start` / :func:`stop` / :class:`Listener` here.
 
 Shutdown (issue goal: every node exits within 1 s of SIGINT, over 20 stops, its last diagnostics flushed): each
 node (field, localizer with traffic, planner, recorder) is started and sent SIGINT at seeded random moments from
@@ -29,7 +25,7 @@ time from the signal to the exit (p50 / p90 / max), exit codes, tracebacks, and 
 ``/diagnostics`` ("stopped ...") arrived, counted over the stops where its diagnostics had reached this process
 before the signal (a node stopped before discovery matched us cannot reach us).
 
-    python benchmarks/node_lifecycle.py [--quick] [--starts N] [--stops N] [--only startup|stop] [--out FILE]
+    python benchmarks/node_lifecycle.py [--quick] [--stops N] [--nodes NODE ...] [--out FILE]
 
 Prints tables and writes JSON (default ``benchmarks/results/node_lifecycle.json``). Wall-clock figures on whatever
 else the machine runs: run it alone; the JSON records the load average.
@@ -55,7 +51,6 @@ sys.path.insert(0, str(ROOT))
 
 from beacon_sim.fileio import atomic_write_text  # noqa: E402
 from beacon_sim.ros_env import ensure_ros_environment  # noqa: E402
-from beacon_sim.scene import default_layout, find_floorplan, find_profile, load_scene  # noqa: E402
 
 ensure_ros_environment()
 
@@ -67,7 +62,6 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "node_lifecycle.json"
 DOMAIN_ID = 102  # outside the 1..100 the test fixtures hand out
-FIRST_POSE_GOAL_S = {"bayes": 3.0, "sbl": 3.0, "lse": 3.0, "net": 5.0}
 STOP_GOAL_S = 1.0
 
 
@@ -145,76 +139,6 @@ def summary(values: list[float]) -> dict:
             "max": round(float(a.max()), 3)}
 
 
-def write_ld_layout(folder: Path) -> None:
-    """office_ld.yaml: a 16-beacon grid on the office floor under the log-distance profile (for lse)."""
-    default_layout(find_floorplan("office"), find_profile("log_distance"), 16).save(folder / "office_ld.yaml")
-
-
-def train_net(folder: Path, iterations: int) -> Path:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from localizer_latency import train_tiny_net
-    return train_tiny_net(load_scene(layout="office_demo"), folder / "net", iterations)
-
-
-def ready_after(log: Path, wall0: float) -> float:
-    """
-    Return the seconds from ``wall0`` to the localizer's first INFO line.
-
-    The line (``[INFO] [<wall s>] [name]: <method> on ...``) is logged when its imports, scene and first build are done;
-    nan if absent.
-    """
-    for line in log.read_text(errors="replace").splitlines():
-        if line.startswith("[INFO] ["):
-            try:
-                return float(line.split("] [", 1)[1].split("]", 1)[0]) - wall0
-            except (IndexError, ValueError):
-                break
-    return float("nan")
-
-
-def first_poses(env: dict, folder: Path, listener: Listener, starts: int, model: Path | None, log) -> list[dict]:
-    layouts = {"bayes": "office_demo", "sbl": "office_demo", "knn": "office_demo",
-               "lse": str(folder / "office_ld.yaml"), "net": "office_demo"}
-    fields = {"office_demo": start("field_node", env, folder, "field_if", {"layout": "office_demo", "rate": 10.0},
-                                   {"rss": "rss_if", "ground_truth": "truth_if"}),
-              "ld": start("field_node", env, folder, "field_ld", {"layout": layouts["lse"], "rate": 10.0},
-                          {"rss": "rss_ld", "ground_truth": "truth_ld"})}
-    rows = []
-    try:
-        time.sleep(3.0)  # the fields are up and publishing before any localizer starts
-        for method in ("bayes", "sbl", "lse", "knn", "net"):
-            if method == "net" and model is None:
-                continue
-            times, ready = [], []
-            for i in range(starts):
-                tag = f"loc_{method}_{i}"
-                params = {"layout": layouts[method], "method": method}
-                if method == "net":
-                    params["model_path"] = str(model)
-                poses = listener.poses(f"pose_{tag}")
-                rss = "rss_ld" if method == "lse" else "rss_if"
-                t0, wall0 = time.monotonic(), time.time()
-                proc = start("localizer_node", env, folder, tag, params, {"pose": f"pose_{tag}", "rss": rss})
-                ok = listener.spin_until(lambda: poses or proc.poll() is not None, 60.0) and poses
-                times.append(time.monotonic() - t0 if ok else float("inf"))
-                stop(proc)
-                ready.append(ready_after(folder / f"{tag}.log", wall0))
-                if not ok:
-                    log(f"  {method}: no pose; log: {(folder / f'{tag}.log').read_text()[-500:]}")
-            row = {"method": method, **summary(times), "ready_p50": round(float(np.median(ready)), 3),
-                   "goal_s": FIRST_POSE_GOAL_S.get(method)}
-            row["meets_goal"] = None if row["goal_s"] is None else row["p50"] <= row["goal_s"]
-            rows.append(row)
-            goal = "" if row["goal_s"] is None else f"{row['goal_s']:>8g}"
-            meets = "" if row["meets_goal"] is None else ("  yes" if row["meets_goal"] else "  NO")
-            log(f"  {method:<8}{row['ready_p50']:>8.2f}{row['p50']:>8.2f}{row['p90']:>8.2f}{row['max']:>8.2f}"
-                f"{goal}{meets}")
-    finally:
-        for proc in fields.values():
-            stop(proc)
-    return rows
-
-
 def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, log,
           nodes: list[str] | None = None) -> list[dict]:
     rng = np.random.default_rng(seed)
@@ -275,44 +199,25 @@ def stops(env: dict, folder: Path, listener: Listener, count: int, seed: int, lo
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="3 starts per method, 8 stops per node, no net")
-    ap.add_argument("--starts", type=int, default=None, help="starts per localizer method (5, quick 3)")
+    ap.add_argument("--quick", action="store_true", help="8 stops per node")
     ap.add_argument("--stops", type=int, default=None, help="stops per node (20, quick 8)")
-    ap.add_argument("--net-iterations", type=int, default=None, help="training steps of the net (300; 0: no net)")
     ap.add_argument("--domain", type=int, default=DOMAIN_ID, help="ROS_DOMAIN_ID of the runs")
     ap.add_argument("--seed", type=int, default=0, help="seed of the stop moments")
-    ap.add_argument("--only", choices=["startup", "stop"], default=None, help="run one of the two parts")
     ap.add_argument("--nodes", nargs="+", default=None, choices=["field_node", "localizer_node", "planner_node",
                                                                  "recorder_node"], help="stop only these nodes")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
     args = ap.parse_args(argv)
-    starts = args.starts or (3 if args.quick else 5)
     count = args.stops or (8 if args.quick else 20)
-    iterations = args.net_iterations if args.net_iterations is not None else (0 if args.quick else 300)
     env = {**os.environ, "ROS_DOMAIN_ID": str(args.domain), "PYTHONUNBUFFERED": "1"}
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                           "loadavg_1m_start": round(os.getloadavg()[0], 2)}}
     listener = Listener(args.domain)
     with tempfile.TemporaryDirectory(prefix="node_lifecycle_") as tmp:
-        folder = Path(tmp)
-        write_ld_layout(folder)
-        model = None
-        if iterations > 0 and args.only != "stop":
-            t0 = time.perf_counter()
-            model = train_net(folder, iterations)
-            print(f"trained the net for {iterations} iterations in {time.perf_counter() - t0:.1f} s", flush=True)
         try:
-            if args.only != "stop":
-                print(f"\nfirst pose after process start, s ({starts} starts each; a field node already publishing)")
-                print(f"  {'method':<8}{'ready':>8}{'p50':>8}{'p90':>8}{'max':>8}{'goal':>8}   (ready: p50 of the "
-                      f"node's '<method> on <floor>' log line: imports, scene and first build done)")
-                result["first_pose"] = first_poses(env, folder, listener, starts, model,
-                                                   lambda s: print(s, flush=True))
-            if args.only != "startup":
-                print(f"\nexit after SIGINT, s ({count} stops each, at seeded moments 0.2-5 s after start)")
-                print(f"  {'node':<16}{'p50':>8}{'p90':>8}{'max':>8}   codes  tracebacks  last diag  meets")
-                result["stop"] = stops(env, folder, listener, count, args.seed, lambda s: print(s, flush=True),
-                                       args.nodes)
+            print(f"exit after SIGINT, s ({count} stops each, at seeded moments 0.2-5 s after start)")
+            print(f"  {'node':<16}{'p50':>8}{'p90':>8}{'max':>8}   codes  tracebacks  last diag  meets")
+            result["stop"] = stops(env, Path(tmp), listener, count, args.seed, lambda s: print(s, flush=True),
+                                   args.nodes)
         finally:
             listener.close()
     result["machine"]["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
