@@ -32,6 +32,8 @@ and ``checkpoint.pt`` (what ``--resume`` continues from). Every file is written 
 """
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -40,7 +42,8 @@ import torch
 
 from beacon_localizer.netfile import TrainedModel
 from beacon_sim.errors import ConfigError
-from beacon_sim.layout import Layout
+from beacon_sim.floorplan import write_floorplan
+from beacon_sim.layout import Layout, load_layout
 from beacon_sim.machine import describe_machine, machine_facts
 from beacon_sim.propagation import default_tx_power_db
 from beacon_sim.scene import Scene
@@ -49,6 +52,7 @@ from .base import NullProgress, PlanRequest, PlanResult, Progress, register
 from .layout_search import SearchConfig
 from .nbp_text import floorplan_hash
 from .options import option, options_from
+from .zones import merge_zone_layouts, zone_grid
 from .training import (CHECKPOINT_SECONDS, PROFILES, Budget, RegSchedule, TrainConfig, Trainer, TrainingRow,
                        finish_model, plot_training, precision_name, training_record, write_history_csv)
 
@@ -87,6 +91,11 @@ class JointOptions:
                          "beacons dead in a quarter of its readings after the layout is frozen (0: intact only)",
                          metavar="K", minimum=0, maximum=8)
     resume: bool = option(False, "continue from OUT/checkpoint.pt (same settings)")
+    zones: float = option(0.0, "plan a large floor in zones of at most Z a side (floor units), each on its own part "
+                          "of the floor with its share of the budget, merged into one layout without a model.pt "
+                          "(localize it with bayes); 0: the whole floor at once", metavar="Z", minimum=0.0)
+    zone_overlap: float | None = option(None, "how far each zone sees beyond its own tile, floor units (default: a "
+                                        "quarter of --zones)", metavar="D", minimum=0.0)
     checkpoint_seconds: float = option(CHECKPOINT_SECONDS, "write OUT/checkpoint.pt every S seconds of training and "
                                        "search, from the start: what a kill can lose", metavar="S", minimum=0.1,
                                        maximum=86400.0)
@@ -222,6 +231,13 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
                                                   f"not channels: leave --channels out")
         channels = 1
     opts = options_from(JointOptions, request.options)
+    if opts.zones and (plan.width > opts.zones or plan.height > opts.zones):
+        return _plan_zones(request, progress, opts, channels)
+    return _plan_whole(request, progress, opts, channels)
+
+
+def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, channels: int) -> PlanResult:
+    plan, profile = request.plan, request.profile
     config = train_config(opts, request.seed, max_beacons=request.beacons)
     out = Path(request.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -249,3 +265,93 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
     progress(1.0, f"{layout.count} beacons, held-out RMSE {trained.heldout['rmse']:.4f}", beacons=layout.count,
              rmse=trained.heldout["rmse"])
     return PlanResult(layout, artifacts, summary)
+
+
+class _ZoneProgress:
+    """A zone's progress as a share of the whole run's: fraction = done + share * the zone's own fraction."""
+
+    def __init__(self, progress: Progress, done: float, share: float, label: str):
+        self.progress, self.done, self.share, self.label = progress, done, share, label
+
+    def __call__(self, fraction: float, message: str = "", **values) -> None:
+        self.progress(self.done + self.share * fraction, f"{self.label}: {message}")
+
+    def cancelled(self) -> bool:
+        return self.progress.cancelled()
+
+
+def _ref_for(ref: str, out: Path, folder: Path) -> str:
+    """Return ``ref`` (relative to ``out``) as seen from ``folder``; shipped names and absolute paths as they are."""
+    if not ref or Path(ref).is_absolute() or not (out / ref).exists():
+        return ref
+    return os.path.relpath(out / ref, folder)
+
+
+def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, channels: int) -> PlanResult:
+    """
+    Plan the floor zone by zone (:mod:`beacon_planner.zones`) and merge the zones' layouts.
+
+    Each zone is a whole joint plan of the cropped floor, with the budget shared by outer area (``--iterations``:
+    that many per zone), ``--beacons`` by core area, seed + zone index. ``--resume`` keeps every zone that has its
+    ``zone_layout.yaml`` and continues the first one that does not from its checkpoint.
+    """
+    plan = request.plan
+    overlap = opts.zone_overlap if opts.zone_overlap is not None else opts.zones / 4.0
+    zones = zone_grid(plan, opts.zones, overlap)
+    total = sum(z.outer_area for z in zones)
+    out = Path(request.out_dir)
+    minutes = opts.minutes or (None if opts.iterations else DEFAULT_MINUTES)
+    layouts: list[Layout | None] = []
+    rows, done, complete = [], 0.0, True
+    for zone in zones:
+        share = zone.outer_area / total
+        folder = out / "zones" / f"zone{zone.index:03d}"
+        saved = folder / "zone_layout.yaml"
+        label = f"zone {zone.index + 1}/{len(zones)}"
+        sub = plan.crop(zone.outer)
+        if opts.resume and saved.is_file():
+            layout = load_layout(saved)
+            rows.append({"zone": zone.index, "beacons": layout.count, "resumed": True})
+        elif progress.cancelled() or not complete:
+            complete = False
+            break
+        elif len(sub.candidates) == 0:
+            layout = None
+            rows.append({"zone": zone.index, "beacons": 0, "sites": 0})
+        else:
+            folder.mkdir(parents=True, exist_ok=True)
+            write_floorplan(sub, folder / "floorplan.yaml", header=f"zone {zone.index} of {plan.name}: outer box "
+                                                                   f"{zone.outer} of the plan frame")
+            options = {**request.options, "zones": 0.0, "zone_overlap": None,
+                       "resume": bool(opts.resume and (folder / "checkpoint.pt").is_file())}
+            if minutes:
+                options["minutes"] = minutes * share
+            core_share = (zone.core[2] - zone.core[0]) * (zone.core[3] - zone.core[1]) / (plan.width * plan.height)
+            beacons = None if request.beacons is None else max(1, math.ceil(request.beacons * core_share))
+            zone_request = replace(request, plan=sub, out_dir=folder, beacons=beacons, seed=request.seed + zone.index,
+                                   floorplan_ref="floorplan.yaml",
+                                   propagation_ref=_ref_for(request.propagation_ref, out, folder), options=options)
+            result = _plan_whole(zone_request, _ZoneProgress(progress, done, share, label),
+                                 options_from(JointOptions, options), channels)
+            layout = result.layout
+            complete = bool(result.summary["complete"])
+            if complete:
+                layout.validate(sub, request.profile).save(saved)
+            rows.append({"zone": zone.index, "sites": int(len(sub.candidates)), "beacons": layout.count,
+                         "kept": int(zone.holds(layout.in_plan_frame(plan).positions, plan).sum()),
+                         "heldout_rmse": result.summary["heldout_rmse"], "iterations": result.summary["iterations"],
+                         "training_seconds": result.summary["training_seconds"]})
+        layouts.append(layout)
+        done += share
+    merged = merge_zone_layouts(plan, zones[:len(layouts)], layouts, channels)
+    merged = replace(merged, floorplan=request.floorplan_ref, propagation=request.propagation_ref,
+                     floorplan_hash=floorplan_hash(plan))
+    merged = merged.with_metadata(zones=len(zones), zone_size=opts.zones, zone_overlap=overlap,
+                                  zones_planned=len(layouts), complete=complete, reg=opts.reg)
+    summary = {"beacons": merged.count, "iterations": sum(r.get("iterations", 0) for r in rows),
+               "training_seconds": round(sum(r.get("training_seconds", 0.0) for r in rows), 1), "zones": rows,
+               "complete": complete,
+               "machine": describe_machine(machine_facts(opts.device))}
+    progress(1.0, f"{merged.count} beacons from {len(layouts)} of {len(zones)} zones"
+                  + ("" if complete else " (interrupted: --resume continues)"), beacons=merged.count)
+    return PlanResult(merged, {"zones": out / "zones"}, summary)

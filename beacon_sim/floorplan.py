@@ -201,6 +201,40 @@ class FloorPlan:
             pts = pts[self.is_free(pts)]
         return pts, (nx, ny)
 
+    def crop(self, box: tuple[float, float, float, float]) -> "FloorPlan":
+        """
+        Return the part of the floor inside ``box`` = (x0, y0, x1, y1) (plan frame) as a floor plan of its own.
+
+        Walls and obstacles are clipped to the box (shapely), candidate sites in it kept (boundary included), every
+        coordinate shifted by (-x0, -y0), and the origin moved so that map-frame positions stay where they were:
+        origin_crop = origin + (x0, y0). Wall crossings of a path between two points of the box are those of the full
+        plan, since the box is convex. Regions and the candidate grid are not carried over.
+        """
+        x0, y0, x1, y1 = (float(v) for v in box)
+        if not (0.0 <= x0 < x1 <= self.width and 0.0 <= y0 < y1 <= self.height):
+            raise ValueError(f"crop box {box} is not inside the {self.width:g} x {self.height:g} floor")
+        rect = shapely.box(x0, y0, x1, y1)
+        shift = np.array([x0, y0, x0, y0])
+        walls, attenuation = np.zeros((0, 4)), np.zeros(0)
+        if len(self.walls):
+            clipped = shapely.intersection(shapely.linestrings(self.walls.reshape(-1, 2, 2)), rect)
+            keep = (shapely.get_type_id(clipped) == 1) & (shapely.length(clipped) > _EPS)  # 1: a LineString
+            ends = shapely.get_coordinates(clipped[keep]).reshape(-1, 4)  # a clipped straight segment: 2 points
+            walls, attenuation = ends - shift, self.wall_attenuation[keep]
+        obstacles = []
+        for o in self.obstacles:
+            part = shapely.Polygon(o.polygon).intersection(rect)
+            for poly in getattr(part, "geoms", [part]):
+                if isinstance(poly, shapely.Polygon) and poly.area > _EPS:
+                    obstacles.append(Obstacle(np.asarray(poly.exterior.coords)[:-1] - shift[:2], o.attenuation,
+                                              o.name))
+        c = self.candidates
+        inside = (c[:, 0] >= x0) & (c[:, 0] <= x1) & (c[:, 1] >= y0) & (c[:, 1] <= y1)
+        return FloorPlan(name=f"{self.name}[{x0:g}:{x1:g}, {y0:g}:{y1:g}]", width=x1 - x0, height=y1 - y0,
+                         walls=walls, wall_attenuation=attenuation, candidates=c[inside] - shift[:2],
+                         obstacles=tuple(obstacles), units=self.units, source=self.source, meta=dict(self.meta),
+                         origin=(self.origin[0] + x0, self.origin[1] + y0))
+
     @cached_property
     def content_hash(self) -> str:
         """SHA-256 over the geometry (extent, segments, attenuations, candidates): identifies a plan across files."""

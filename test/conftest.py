@@ -56,3 +56,16 @@ def nbp_layouts() -> Path:
     if not path.is_dir():
         pytest.skip("../shared/reference/nbp_layouts is not available")
     return path
+
+
+@pytest.fixture
+def one_thread_profile(monkeypatch):
+    """Return a function that registers a training profile for this test only; torch runs on one thread meanwhile."""
+    import torch
+
+    from beacon_planner.training import PROFILES
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield lambda profile: monkeypatch.setitem(PROFILES, profile.name, profile)
+    torch.set_num_threads(previous)

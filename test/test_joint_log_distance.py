@@ -28,7 +28,7 @@ import torch
 from beacon_localizer.base import build_estimator
 from beacon_localizer.networks import NetworkSpec, build_localizer, restrict_inputs
 from beacon_planner.base import PlanRequest, run_planner
-from beacon_planner.training import PROFILES, SiteWeights, TrainingProfile, heldout_set, rmse
+from beacon_planner.training import SiteWeights, TrainingProfile, heldout_set, rmse
 from beacon_sim.buildings import office_building
 from beacon_sim.layout import load_layout
 from beacon_sim.scene import Scene, find_profile
@@ -40,12 +40,8 @@ SMALL = TrainingProfile(name="small_ld", network={"kind": "mlp", "width": 64, "d
 
 
 @pytest.fixture(autouse=True)
-def small_profile(monkeypatch):
-    monkeypatch.setitem(PROFILES, "small_ld", SMALL)
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+def small_profile(one_thread_profile):
+    one_thread_profile(SMALL)
 
 
 def building():
