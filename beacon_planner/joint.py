@@ -92,8 +92,8 @@ class JointOptions:
                          metavar="K", minimum=0, maximum=8)
     resume: bool = option(False, "continue from OUT/checkpoint.pt (same settings)")
     zones: float = option(0.0, "plan a large floor in zones of at most Z a side (floor units), each on its own part "
-                          "of the floor with its share of the budget, merged into one layout without a model.pt "
-                          "(localize it with bayes); 0: the whole floor at once", metavar="Z", minimum=0.0)
+                          "of the floor with its share of the budget, merged into one layout without a net (no "
+                          "model.pt: localize it with bayes); 0: the whole floor at once", metavar="Z", minimum=0.0)
     zone_overlap: float | None = option(None, "how far each zone sees beyond its own tile, floor units (default: a "
                                         "quarter of --zones)", metavar="D", minimum=0.0)
     checkpoint_seconds: float = option(CHECKPOINT_SECONDS, "write OUT/checkpoint.pt every S seconds of training and "
@@ -236,7 +236,14 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
     return _plan_whole(request, progress, opts, channels)
 
 
-def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, channels: int) -> PlanResult:
+def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, channels: int, *,
+                with_model: bool = True) -> PlanResult:
+    """
+    Plan the whole floor of ``request`` at once.
+
+    ``with_model=False`` (a zone) skips what only the net needs: its held-out figures, sensor model and model.pt
+    (22 of a zone's 45 s measured on a 37 m zone); the held-out RMSE is then the trainer's last one.
+    """
     plan, profile = request.plan, request.profile
     config = train_config(opts, request.seed, max_beacons=request.beacons)
     out = Path(request.out_dir)
@@ -250,20 +257,27 @@ def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, ch
     power = default_tx_power_db(profile.model)
     layout = Layout(positions=plan.candidates[sites].reshape(-1, 2), channel=chans.astype(int),
                     tx_power_db=np.full(len(sites), power), channels=channels, floorplan=request.floorplan_ref,
-                    propagation=request.propagation_ref, floorplan_hash=floorplan_hash(plan), model="model.pt",
-                    origin=plan.origin)
+                    propagation=request.propagation_ref, floorplan_hash=floorplan_hash(plan),
+                    model="model.pt" if with_model else None, origin=plan.origin)
     scene = Scene(plan, profile, layout)
-    trained = finish_model(trainer.layout_network(), scene, config, training_record(config, trainer))
-    artifacts = _write_artifacts(out, trainer, trained, scene)
-    summary = {"beacons": layout.count, "heldout_rmse": trained.heldout["rmse"], "iterations": trainer.iteration,
+    if with_model:
+        trained = finish_model(trainer.layout_network(), scene, config, training_record(config, trainer))
+        artifacts = _write_artifacts(out, trainer, trained, scene)
+        heldout = float(trained.heldout["rmse"])
+    else:
+        artifacts = {"training_csv": out / "training.csv", "training_png": out / "training.png",
+                     "checkpoint": checkpoint}
+        write_history_csv(artifacts["training_csv"], trainer.history)
+        plot_training(artifacts["training_png"], trainer.history, plan, layout)
+        heldout = float(trainer.history[-1].heldout_rmse) if trainer.history else float("nan")
+    summary = {"beacons": layout.count, "heldout_rmse": heldout, "iterations": trainer.iteration,
                "training_seconds": round(trainer.seconds, 1), "complete": complete,
                "search": trainer.search_summary, "precision": precision_name(trainer.autocast),
                "machine": describe_machine(machine_facts(config.device))}
-    layout = layout.with_metadata(heldout_rmse=round(trained.heldout["rmse"], 6), iterations=trainer.iteration,
+    layout = layout.with_metadata(heldout_rmse=round(heldout, 6), iterations=trainer.iteration,
                                   training_seconds=round(trainer.seconds, 1), complete=complete,
                                   profile=config.profile.name, reg=opts.reg)
-    progress(1.0, f"{layout.count} beacons, held-out RMSE {trained.heldout['rmse']:.4f}", beacons=layout.count,
-             rmse=trained.heldout["rmse"])
+    progress(1.0, f"{layout.count} beacons, held-out RMSE {heldout:.4f}", beacons=layout.count, rmse=heldout)
     return PlanResult(layout, artifacts, summary)
 
 
@@ -332,7 +346,7 @@ def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, ch
                                    floorplan_ref="floorplan.yaml",
                                    propagation_ref=_ref_for(request.propagation_ref, out, folder), options=options)
             result = _plan_whole(zone_request, _ZoneProgress(progress, done, share, label),
-                                 options_from(JointOptions, options), channels)
+                                 options_from(JointOptions, options), channels, with_model=False)
             layout = result.layout
             complete = bool(result.summary["complete"])
             if complete:
