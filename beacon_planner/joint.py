@@ -92,8 +92,9 @@ class JointOptions:
                          metavar="K", minimum=0, maximum=8)
     resume: bool = option(False, "continue from OUT/checkpoint.pt (same settings)")
     zones: float = option(0.0, "plan a large floor in zones of at most Z a side (floor units), each on its own part "
-                          "of the floor with its share of the budget, merged into one layout without a net (no "
-                          "model.pt: localize it with bayes); 0: the whole floor at once", metavar="Z", minimum=0.0)
+                          "of the floor with its share of the budget and --reg's lambda per 100 candidate sites, "
+                          "merged into one layout without a net (no model.pt: localize it with bayes); 0: the whole "
+                          "floor at once", metavar="Z", minimum=0.0)
     zone_overlap: float | None = option(None, "how far each zone sees beyond its own tile, floor units (default: a "
                                         "quarter of --zones)", metavar="D", minimum=0.0)
     checkpoint_seconds: float = option(CHECKPOINT_SECONDS, "write OUT/checkpoint.pt every S seconds of training and "
@@ -281,6 +282,21 @@ def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, ch
     return PlanResult(layout, artifacts, summary)
 
 
+# A zone's penalty is the paper's (lambda * mean presence over the candidate sites) on a floor of this many sites:
+# with the paper's mean over a zone's own ~300-700 sites the push per site is too weak to close gates within a
+# zone's budget. Measured on 37.5 m crops of the synthetic offices (1 minute, 2-core CPU): anneal:0.2 kept 319 of 324
+# sites, anneal:0.66 (= 0.2 * 324 / 100) 93, anneal:0.8 76; the 30 x 15 m floor (98 sites) keeps 32 at 0.2.
+ZONE_REFERENCE_SITES = 100
+
+
+def zone_reg(reg: str, sites: int) -> str:
+    """Return the ``--reg`` of a zone of ``sites`` candidate sites: lambda scaled by sites / ZONE_REFERENCE_SITES."""
+    schedule = RegSchedule.parse(reg)
+    if schedule.kind == "none":
+        return reg
+    return f"{schedule.kind}:{schedule.weight * sites / ZONE_REFERENCE_SITES:.6g}"
+
+
 class _ZoneProgress:
     """A zone's progress as a share of the whole run's: fraction = done + share * the zone's own fraction."""
 
@@ -337,6 +353,7 @@ def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, ch
             write_floorplan(sub, folder / "floorplan.yaml", header=f"zone {zone.index} of {plan.name}: outer box "
                                                                    f"{zone.outer} of the plan frame")
             options = {**request.options, "zones": 0.0, "zone_overlap": None,
+                       "reg": zone_reg(opts.reg, len(sub.candidates)),
                        "resume": bool(opts.resume and (folder / "checkpoint.pt").is_file())}
             if minutes:
                 options["minutes"] = minutes * share
@@ -351,7 +368,8 @@ def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, ch
             complete = bool(result.summary["complete"])
             if complete:
                 layout.validate(sub, request.profile).save(saved)
-            rows.append({"zone": zone.index, "sites": int(len(sub.candidates)), "beacons": layout.count,
+            rows.append({"zone": zone.index, "sites": int(len(sub.candidates)), "reg": options["reg"],
+                         "beacons": layout.count,
                          "kept": int(zone.holds(layout.in_plan_frame(plan).positions, plan).sum()),
                          "heldout_rmse": result.summary["heldout_rmse"], "iterations": result.summary["iterations"],
                          "training_seconds": result.summary["training_seconds"]})

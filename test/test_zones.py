@@ -125,3 +125,10 @@ def test_a_zoned_joint_plan_merges_its_zones_and_resumes_zone_by_zone(tmp_path):
     resumed = run_planner("joint", _request(tmp_path / "b", resume=True))
     assert [z.get("resumed", False) for z in resumed.summary["zones"]] == [True, False]
     np.testing.assert_array_equal(resumed.layout.positions, result.layout.positions)
+
+
+def test_a_zones_penalty_is_lambda_per_hundred_candidate_sites():
+    from beacon_planner.joint import zone_reg
+    assert zone_reg("anneal", 324) == "anneal:0.648"  # the default lambda0 = 0.2, on 3.24 hundred sites
+    assert zone_reg("fixed:0.05", 200) == "fixed:0.1"
+    assert zone_reg("none", 500) == "none"
