@@ -375,6 +375,9 @@ def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, ch
                          "training_seconds": result.summary["training_seconds"]})
         layouts.append(layout)
         done += share
+    if not layouts:
+        raise ConfigError("--zones", None, "stopped before the first zone was planned: no layout to write "
+                                           "(--resume continues)")
     merged = merge_zone_layouts(plan, zones[:len(layouts)], layouts, channels)
     merged = replace(merged, floorplan=request.floorplan_ref, propagation=request.propagation_ref,
                      floorplan_hash=floorplan_hash(plan))
