@@ -25,7 +25,8 @@ baseline after the scene and the readings. Estimators at ``--step`` (0.5 m): ``b
 tiled branch and bound past 4M pairs), ``bayes-dense`` (``locality: false``, up to ``--dense-max-area``), ``lse``,
 and ``tracking`` (a particle filter of 2000 particles around bayes, fed one reading every 0.5 s along a walk down
 the first corridor: ms per step), and ``joint`` (the joint planner for ``--joint-minutes`` on floors up to
-``--joint-max-area``: "build" is its precompute, "ms" a training iteration, RMSE the bayes RMSE of its layout).
+``--joint-max-area``, in zones of ``--joint-zones`` on larger floors: "build" is its precompute, "ms" a training
+iteration, it/s the iterations per second of training within a zone, RMSE the bayes RMSE of its layout).
 Then the log-log slope of each cost against floor area.
 
 Goals (240 x 120 m, 288 beacons, 0.5 m): bayes <= 2 ms an estimate batched and <= 1 GB peak, RMSE no worse than the
@@ -138,7 +139,8 @@ def _measure_joint(job: dict, scene, pts, base: float) -> dict:
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         result = run_planner("joint", PlanRequest(scene.plan, scene.profile, scene.plan.name, "log_distance",
-                                                  Path(tmp), seed=job["seed"], options={"minutes": job["minutes"]}))
+                                                  Path(tmp), seed=job["seed"],
+                                                  options={"minutes": job["minutes"], "zones": job["zones"]}))
     wall = time.perf_counter() - start
     summary = result.summary
     planned = Scene(scene.plan, scene.profile, result.layout)
@@ -148,6 +150,7 @@ def _measure_joint(job: dict, scene, pts, base: float) -> dict:
             max(1, summary["iterations"]), "iterations": summary["iterations"],
             "it_per_s": summary["iterations"] / max(summary["training_seconds"], 1e-9),
             "beacons": result.layout.count, "sites": int(len(scene.plan.candidates)),
+            "zones": len(summary.get("zones", [])) or 1,
             "rmse_m": float(np.sqrt(((est.position - pts) ** 2).sum(1).mean())), "cells": int(len(pts)),
             "peak_mb": _peak_mb(), "above_baseline_mb": _peak_mb() - base, "tiled": False}
 
@@ -185,8 +188,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dense-max-area", type=float, default=30000.0,
                     help="largest floor (m^2) bayes-dense runs on (240 x 120 m needs ~4 GB)")
     ap.add_argument("--joint-minutes", type=float, default=1.0, help="the joint planner's training budget")
-    ap.add_argument("--joint-max-area", type=float, default=7200.0,
-                    help="largest floor (m^2) the joint planner runs on (240 x 120 m: 7200 sites, a 3.5 GB pool)")
+    ap.add_argument("--joint-zones", type=float, default=30.0,
+                    help="the joint planner's --zones: floors larger than this are planned in zones (0: whole)")
+    ap.add_argument("--joint-max-area", type=float, default=30000.0,
+                    help="largest floor (m^2) the joint planner runs on (without zones, 240 x 120 m has 7200 sites "
+                         "and a 3.5 GB pool)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "scaling.json")
@@ -214,12 +220,13 @@ def main(argv: list[str] | None = None) -> int:
             if name == "joint" and width * height > args.joint_max_area:
                 continue
             job = dict(width=width, height=height, estimator=name, step=args.step, readings=args.readings,
-                       seed=args.seed, threads=args.threads, minutes=args.joint_minutes)
+                       seed=args.seed, threads=args.threads, minutes=args.joint_minutes,
+                       zones=args.joint_zones)
             with ctx.Pool(1) as pool:
                 row[name] = pool.apply(measure, (job,))
             r = row[name]
             extra = (f"  ({r['iterations']} iterations, {r['it_per_s']:.1f} it/s, {r['beacons']} beacons of "
-                     f"{r['sites']} sites)" if name == "joint" else "")
+                     f"{r['sites']} sites, {r['zones']} zone(s))" if name == "joint" else "")
             print(f"  {row['size']:>12} {name:<12} build {r['build_s']:6.1f} s  {r['ms']:7.3f} ms  RMSE "
                   f"{r['rmse_m']:5.2f} m  peak {r['peak_mb']:6.0f} MB (+{r['above_baseline_mb']:.0f}){extra}",
                   flush=True)
