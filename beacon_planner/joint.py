@@ -345,9 +345,9 @@ def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, ch
         elif progress.cancelled() or not complete:
             complete = False
             break
-        elif len(sub.candidates) == 0:
+        elif len(sub.candidates) == 0 or sub.free_area <= 0.0:  # nothing to place, or nowhere to train
             layout = None
-            rows.append({"zone": zone.index, "beacons": 0, "sites": 0})
+            rows.append({"zone": zone.index, "beacons": 0, "sites": int(len(sub.candidates)), "skipped": True})
         else:
             folder.mkdir(parents=True, exist_ok=True)
             write_floorplan(sub, folder / "floorplan.yaml", header=f"zone {zone.index} of {plan.name}: outer box "

@@ -132,3 +132,14 @@ def test_a_zones_penalty_is_lambda_per_hundred_candidate_sites():
     assert zone_reg("anneal", 324) == "anneal:0.648"  # the default lambda0 = 0.2, on 3.24 hundred sites
     assert zone_reg("fixed:0.05", 200) == "fixed:0.1"
     assert zone_reg("none", 500) == "none"
+
+
+def test_a_zone_with_no_free_space_is_skipped_not_sampled_forever(tmp_path):
+    """A zone all inside an obstacle (a Nav2 map's unknown space) has sites but nowhere to draw readings."""
+    request = _request(tmp_path / "a")
+    plan = replace(request.plan, obstacles=(Obstacle(np.array([[15.0, 0.0], [36.0, 0.0], [36.0, 15.0], [15.0, 15.0]]),
+                                                     1.0, "unknown"),))
+    result = run_planner("joint", replace(request, plan=plan))
+    left, right = result.summary["zones"]
+    assert right["skipped"] and right["sites"] > 0 and left["beacons"] > 0
+    assert (result.layout.positions[:, 0] < 18.0).all()
