@@ -183,6 +183,9 @@ class FloorPlan:
 
     def sample_free(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """``n`` points uniformly distributed over the free space (rejection sampling, seeded by ``rng``)."""
+        if n > 0 and self.free_area <= 0.0:  # rejection sampling would never end
+            raise ConfigError(self.source or self.name, "obstacles", "the obstacles cover the whole floor: there is "
+                                                                     "no free space to place readings in")
         out = np.empty((0, 2))
         while len(out) < n:
             need = n - len(out)

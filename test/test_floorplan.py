@@ -22,7 +22,7 @@ import pytest
 import yaml
 
 from beacon_sim.errors import ConfigError
-from beacon_sim.floorplan import interior_grid, load_floorplan
+from beacon_sim.floorplan import floorplan_from_dict, interior_grid, load_floorplan
 from beacon_sim.resources import DEFAULTS, shipped
 from beacon_sim.scene import find_floorplan
 
@@ -259,3 +259,16 @@ def test_unknown_keys_invalid_yaml_and_missing_files(tmp_path):
         load_floorplan(tmp_path / "nowhere.yaml")
     with pytest.raises(ConfigError, match="scale applies only to NBP"):
         load_floorplan(_write(tmp_path, BASE), scale=2.0)
+
+
+def test_sampling_a_floor_without_free_space_is_an_error_not_a_hang():
+    """Files cannot say it (no candidate in free space is refused), but a crop of a Nav2 map's unknown space can."""
+    from dataclasses import replace
+
+    from beacon_sim.floorplan import Obstacle
+    plan = floorplan_from_dict({"name": "full", "extent": {"width": 10, "height": 5}, "candidates": {"grid": [2, 2]}},
+                               "full.yaml")
+    plan = replace(plan, obstacles=(Obstacle(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0], [0.0, 5.0]])),))
+    assert plan.free_area == 0.0
+    with pytest.raises(ConfigError, match="full.yaml: obstacles: the obstacles cover the whole floor"):
+        plan.sample_free(10, np.random.default_rng(0))
