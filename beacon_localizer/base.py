@@ -100,9 +100,9 @@ def register(name: str):
     return deco
 
 
-# Method -> the module whose import registers it. Imported one at a time, on demand: a node starting bayes does not
-# pay for sbl's scipy.stats (0.8 s of imports measured on this project's 2-core CPU).
-ESTIMATOR_MODULES = {"sbl": "sbl", "lse": "lse", "knn": "knn", "bayes": "bayes", "net": "net"}
+# The shipped methods, each registered by the import of the beacon_localizer module of its name. Imported one at a
+# time, on demand: a node starting bayes does not pay for sbl's and knn's scipy (0.8 s of imports measured).
+ESTIMATOR_MODULES = ("sbl", "lse", "knn", "bayes", "net")
 
 
 def estimator_names() -> list[str]:
@@ -113,7 +113,7 @@ def estimator_names() -> list[str]:
 def estimator_class(method: str) -> Callable[..., Estimator] | None:
     """Return the class registered as ``method`` (importing only its module); None when there is no such method."""
     if method not in ESTIMATORS and method in ESTIMATOR_MODULES:
-        importlib.import_module(f"beacon_localizer.{ESTIMATOR_MODULES[method]}")
+        importlib.import_module(f"beacon_localizer.{method}")
     return ESTIMATORS.get(method)
 
 

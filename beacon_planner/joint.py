@@ -154,12 +154,15 @@ class TrainResult:
         return float(self.model.heldout["rmse"])
 
 
-def _write_artifacts(out_dir: Path | None, trainer: Trainer, trained: TrainedModel, scene: Scene) -> dict[str, Path]:
+def _write_artifacts(out_dir: Path | None, trainer: Trainer, trained: TrainedModel | None,
+                     scene: Scene) -> dict[str, Path]:
+    """Write model.pt (unless ``trained`` is None: a zone), training.csv and training.png; return every path."""
     if out_dir is None:
         return {}
-    paths = {"model": out_dir / "model.pt", "training_csv": out_dir / "training.csv",
-             "training_png": out_dir / "training.png"}
-    trained.save(paths["model"])
+    paths = {"training_csv": out_dir / "training.csv", "training_png": out_dir / "training.png"}
+    if trained is not None:
+        paths = {"model": out_dir / "model.pt", **paths}
+        trained.save(paths["model"])
     write_history_csv(paths["training_csv"], trainer.history)
     plot_training(paths["training_png"], trainer.history, scene.plan, scene.layout)
     return {**paths, "checkpoint": out_dir / "checkpoint.pt"}
@@ -261,15 +264,12 @@ def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, ch
                     propagation=request.propagation_ref, floorplan_hash=floorplan_hash(plan),
                     model="model.pt" if with_model else None, origin=plan.origin)
     scene = Scene(plan, profile, layout)
-    if with_model:
-        trained = finish_model(trainer.layout_network(), scene, config, training_record(config, trainer))
-        artifacts = _write_artifacts(out, trainer, trained, scene)
+    trained = (finish_model(trainer.layout_network(), scene, config, training_record(config, trainer))
+               if with_model else None)
+    artifacts = _write_artifacts(out, trainer, trained, scene)
+    if trained is not None:
         heldout = float(trained.heldout["rmse"])
     else:
-        artifacts = {"training_csv": out / "training.csv", "training_png": out / "training.png",
-                     "checkpoint": checkpoint}
-        write_history_csv(artifacts["training_csv"], trainer.history)
-        plot_training(artifacts["training_png"], trainer.history, plan, layout)
         heldout = float(trainer.history[-1].heldout_rmse) if trainer.history else float("nan")
     summary = {"beacons": layout.count, "heldout_rmse": heldout, "iterations": trainer.iteration,
                "training_seconds": round(trainer.seconds, 1), "complete": complete,

@@ -38,6 +38,7 @@ from beacon_sim.floorplan import FloorPlan
 from beacon_sim.layout import Layout
 
 Box = tuple[float, float, float, float]  # x0, y0, x1, y1 in the plan frame
+MAX_ZONES = 10_000  # zones a tiling may have: each is a whole plan
 
 
 @dataclass(frozen=True)
@@ -84,9 +85,6 @@ def zone_grid(plan: FloorPlan, size: float, overlap: float) -> list[Zone]:
                      min(plan.height, core[3] + overlap))
             zones.append(Zone(len(zones), core, outer))
     return zones
-
-
-MAX_ZONES = 10_000
 
 
 def merge_zone_layouts(plan: FloorPlan, zones: list[Zone], layouts: list[Layout | None], channels: int) -> Layout:
