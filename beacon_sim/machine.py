@@ -42,8 +42,23 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+# oneDNN's instruction-set levels below AVX512_CORE_BF16 (``ONEDNN_MAX_CPU_ISA``): with one of them, bfloat16
+# products run emulated, slower than float32.
+SLOW_BF16_ONEDNN_ISAS = frozenset({"SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE",
+                                   "AVX512_CORE_VNNI"})
+
+
 def fast_bfloat16_cpu() -> bool:
-    """Return whether the CPU has fast bfloat16 matrix products (AMX tiles or AVX512-BF16), as torch sees it."""
+    """
+    Return whether bfloat16 matrix products are fast here (AMX tiles or AVX512-BF16), as torch runs them.
+
+    False also where the ISA variables cap torch below those instructions (``ONEDNN_MAX_CPU_ISA=AVX2``,
+    ``ATEN_CPU_CAPABILITY=avx2``): an emulated AVX2-only CPU then picks float32, as a real one would.
+    """
+    if os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper() in SLOW_BF16_ONEDNN_ISAS:
+        return False
+    if os.environ.get("ATEN_CPU_CAPABILITY", "").strip().lower() in ("default", "avx2"):
+        return False
     return any(getattr(torch.cpu, name, lambda: False)() for name in ("_is_amx_tile_supported",
                                                                       "_is_avx512_bf16_supported"))
 

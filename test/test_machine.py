@@ -22,7 +22,7 @@ import sys
 
 import torch
 
-from beacon_sim.machine import describe_machine, machine_facts
+from beacon_sim.machine import describe_machine, fast_bfloat16_cpu, machine_facts
 
 ISAS = {"DEFAULT", "NO AVX", "AVX2", "AVX512", "ZVECTOR", "VSX", "SVE256", "SVE512"}  # torch's CpuCapability names
 
@@ -49,3 +49,27 @@ def test_an_avx2_emulation_is_seen_and_recorded():
     facts = json.loads(out)
     assert facts["torch_cpu_isa"] in ("AVX2", "DEFAULT")  # DEFAULT on a CPU without AVX2 at all
     assert facts["isa_environment"] == {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
+    assert facts["fast_bfloat16"] is False  # whatever this CPU has: the emulated one has no fast bfloat16
+
+
+def test_auto_precision_follows_the_emulated_cpu(monkeypatch):
+    """
+    ``--precision auto`` picks float32 under an AVX2 emulation, as on a real AVX2-only CPU.
+
+    Capped to AVX2, oneDNN runs bfloat16 products emulated (slower than float32), so auto must not pick them, even on a
+    CPU that has AVX512-BF16.
+    """
+    from beacon_planner.training import TrainConfig
+
+    for name, value in (("ONEDNN_MAX_CPU_ISA", "AVX2"), ("ONEDNN_MAX_CPU_ISA", "avx512_core"),
+                        ("ATEN_CPU_CAPABILITY", "avx2")):
+        with monkeypatch.context() as patch:
+            patch.setenv(name, value)
+            assert fast_bfloat16_cpu() is False, (name, value)
+            assert TrainConfig(precision="auto").autocast_dtype() is None, (name, value)
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)
+    expected = torch.bfloat16 if fast_bfloat16_cpu() else None
+    assert TrainConfig(precision="auto").autocast_dtype() is expected
+    assert TrainConfig(precision="float32").autocast_dtype() is None
+    assert TrainConfig(precision="bfloat16").autocast_dtype() is torch.bfloat16

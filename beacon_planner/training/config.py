@@ -28,6 +28,7 @@ import torch
 
 from beacon_localizer.networks import NetworkSpec
 from beacon_sim.errors import ConfigError
+from beacon_sim.machine import fast_bfloat16_cpu
 
 from ..layout_search import SearchConfig
 from .schedules import Budget, RegSchedule, TemperatureSchedule
@@ -122,9 +123,7 @@ class TrainConfig:
         dev = torch.device(self.device)
         if dev.type == "cuda":
             return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-        fast = any(getattr(torch.cpu, name, lambda: False)() for name in ("_is_amx_tile_supported",
-                                                                          "_is_avx512_bf16_supported"))
-        return torch.bfloat16 if dev.type == "cpu" and fast else None
+        return torch.bfloat16 if dev.type == "cpu" and fast_bfloat16_cpu() else None
 
     @property
     def pool(self) -> int:
