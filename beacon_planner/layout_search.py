@@ -24,12 +24,12 @@ set of test readings,
 
 where the posterior lives on a grid of cells 1/50 of the floor's longer side (half the estimator's resolution: many
 readings on a coarse grid rank layouts better than few on a fine one, see SearchConfig) and uses the model's own
-measurement likelihood (:class:`beacon_localizer.bayes.MeasurementModel`); the readings come from the model's
-``sample_from_terms`` over all candidate sites with a generator re-seeded per evaluation (common random numbers:
-every site keeps its phases and every channel its noise whatever the layout, so two layouts' scores differ by the
-layout, not by luck). The
-network trained for a layout ends close to this estimator on it or below (Map 1 layouts, RMSE net / bayes: 0.0469 /
-0.0470, 0.0462 / 0.0476, 0.0368 / 0.0428), so a better score is a better planner output.
+measurement likelihood (:class:`beacon_localizer.bayes.MeasurementModel`); the readings come from one random draw
+per round of test readings over all candidate sites (the model's ``draw_from_terms``; common random numbers: every
+site keeps its phases and every channel its noise whatever the layout, so two layouts' scores differ by the layout,
+not by luck), of which a layout reads only its own sites' part. The network trained for a layout ends close to
+this estimator on it or below (Map 1 layouts, RMSE net / bayes: 0.0469 / 0.0470, 0.0462 / 0.0476, 0.0368 / 0.0428),
+so a better score is a better planner output.
 
 With ``robust`` = K > 0 a layout must also survive beacon failures: the score is the mean of the intact RMSE and
 the RMSE with K beacons dead, the second over the sets of K (every single beacon for K = 1; one seeded set per
@@ -171,6 +171,7 @@ class LayoutScorer:
                                                         device=self.device), everywhere)
         self.seed = seed
         self.round = 0
+        self._round_draw: tuple[int, tuple[torch.Tensor, ...]] | None = None  # (round, draw) of _draw
 
     def next_round(self) -> None:
         """Switch to the next slice of test points and draw seed."""
@@ -192,9 +193,9 @@ class LayoutScorer:
         sites = np.asarray(sites, dtype=np.int64)
         channels = np.asarray(channels, dtype=np.int64)
         part = self._test_slice()
-        terms, truth = self.all_terms[part], self.all_points[part]
+        truth = self.all_points[part]
         measurement, tables = self._tables(sites, channels)
-        intact = self._squared_errors(self._readings(terms, sites, channels), truth, measurement, tables)
+        intact = self._squared_errors(self._readings(sites, channels), truth, measurement, tables)
         k = self.config.robust
         if not k or len(sites) <= k:
             return math.sqrt(intact / len(truth))
@@ -207,10 +208,10 @@ class LayoutScorer:
         else:
             rng = np.random.default_rng([self.seed, 53, self.round])
             sets = [rng.choice(n, size=k, replace=False) for _ in range(n)]
-        alive = torch.ones(terms.shape, dtype=terms.dtype, device=self.device)
+        alive = torch.ones((len(truth), n), dtype=torch.float64, device=self.device)
         for g, dead in enumerate(sets):
-            alive[g::n, torch.as_tensor(sites[dead], device=self.device)] = 0.0
-        rss = self._readings(terms * alive, sites, channels)
+            alive[g::n, torch.as_tensor(dead, device=self.device)] = 0.0
+        rss = self._readings(sites, channels, alive)
         failed = 0.0
         for g, dead in enumerate(sets):
             keep = np.ones(n, dtype=bool)
@@ -244,21 +245,35 @@ class LayoutScorer:
         measurement = MeasurementModel(self.model, beacons, device=self.device)
         return measurement, measurement.tables(self.grid_features.columns(index))
 
-    def _readings(self, terms: torch.Tensor, sites: np.ndarray, channels: np.ndarray) -> torch.Tensor:
+    def _draw(self) -> tuple[torch.Tensor, ...]:
         """
-        Sample the layout's readings at the test points.
+        Return this round's random draw at the test points over every candidate site (drawn once per round).
 
-        The readings come from the test points' path ``terms`` over every candidate site (unused ones with an
-        all-zero assignment row), from a re-seeded generator: each site keeps its random phase whatever the layout,
-        so layouts differ by placement, not luck.
+        The generator is re-seeded per round: each site keeps its random phase whatever the layout (common random
+        numbers), so layouts differ by placement, not luck; and a layout's readings cost only its own beacons.
+        """
+        if self._round_draw is None or self._round_draw[0] != self.round:
+            generator = torch.Generator(device=self.device)
+            generator.manual_seed(self.seed * 1_000_003 + self.round)
+            self._round_draw = (self.round, self.model.draw_from_terms(self.all_terms[self._test_slice()],
+                                                                       self.channels, generator))
+        return self._round_draw[1]
+
+    def _readings(self, sites: np.ndarray, channels: np.ndarray, alive: torch.Tensor | None = None) -> torch.Tensor:
+        """
+        Return the layout's readings at this round's test points, from the round's draw.
+
+        ``alive`` (points, len(sites)) scales each beacon's signal per reading (0: dead; interference profiles): a
+        phasor is linear in its amplitude, so the draw's phasors are scaled.
         """
         index = torch.as_tensor(sites, device=self.device)
-        full = torch.zeros((len(self.candidates), self.channels), dtype=torch.float64, device=self.device)
-        full[index] = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
-        generator = torch.Generator(device=self.device)
-        generator.manual_seed(self.seed * 1_000_003 + self.round)
-        rss = self.model.sample_from_terms(terms, full, generator)
-        return rss[:, index] if self.model.kind == "log_distance" else rss  # there: one entry per beacon
+        assignment = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
+        draw = self._draw()
+        if alive is None:
+            return self.model.readings_from_draw(draw, assignment, index)
+        re_part, im_part, noise = draw
+        return self.model.readings_from_draw((re_part[:, index] * alive, im_part[:, index] * alive, noise),
+                                             assignment)
 
     def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, measurement: MeasurementModel,
                         tables) -> float:

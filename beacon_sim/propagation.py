@@ -184,13 +184,38 @@ class InterferenceModel:
     def sample_from_terms(self, amp: torch.Tensor, assignment: torch.Tensor, generator: torch.Generator | None = None,
                           *, clip: bool = True) -> torch.Tensor:
         """Eq. 4 from the amplitudes ``amp`` (P, L) and the assignment I (L, C): one noisy reading per point, (P, C)."""
+        return self.readings_from_draw(self.draw_from_terms(amp, assignment.shape[1], generator), assignment,
+                                       clip=clip)
+
+    def draw_from_terms(self, amp: torch.Tensor, channels: int, generator: torch.Generator | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """
+        Draw the random part of eq. 4 for readings on ``channels`` channels: the phasors and the receiver noise.
+
+        Returns (a_l cos phi_l, a_l sin phi_l), each (P, L), and (e1, e2), (2, P, C). Any layout of the L sites reads
+        from one draw (:meth:`readings_from_draw`): the draw a layout search keeps fixed to compare layouts by
+        placement alone. Draws for the same ``generator`` state are those of :meth:`sample_from_terms`.
+        """
         n_p, n_l = amp.shape
         phase = torch.rand((n_p, n_l), generator=generator, dtype=amp.dtype, device=amp.device) * (2 * math.pi)
-        noise = torch.randn((2, n_p, assignment.shape[1]), generator=generator, dtype=amp.dtype,
+        noise = torch.randn((2, n_p, channels), generator=generator, dtype=amp.dtype,
                             device=amp.device) * math.sqrt(self.noise_var)
-        assign = assignment.to(amp.dtype)
-        re = noise[0] + (amp * torch.cos(phase)) @ assign
-        im = noise[1] + (amp * torch.sin(phase)) @ assign
+        return amp * torch.cos(phase), amp * torch.sin(phase), noise
+
+    def readings_from_draw(self, draw: tuple[torch.Tensor, torch.Tensor, torch.Tensor], assignment: torch.Tensor,
+                           sites: torch.Tensor | None = None, *, clip: bool = True) -> torch.Tensor:
+        """
+        Return eq. 4's readings (P, C) from a draw of :meth:`draw_from_terms` and the assignment I.
+
+        With ``sites`` (indices into the draw's L sites), ``assignment`` (len(sites), C) places beacons at those sites
+        only: the readings of a layout of a few of the sites, at the cost of its own beacons.
+        """
+        re_part, im_part, noise = draw
+        if sites is not None:
+            re_part, im_part = re_part[:, sites], im_part[:, sites]
+        assign = assignment.to(re_part.dtype)
+        re = noise[0] + re_part @ assign
+        im = noise[1] + im_part @ assign
         s = re * re + im * im
         return torch.clamp(s, max=self.clip) if clip else s
 
@@ -312,8 +337,24 @@ class LogDistanceModel:
         Each beacon is its own channel, so ``assignment`` is not used (it is taken for the same call shape as the
         interference model).
         """
+        return self.readings_from_draw(self.draw_from_terms(mu, 1, generator))
+
+    def draw_from_terms(self, mu: torch.Tensor, channels: int = 1, generator: torch.Generator | None = None
+                        ) -> tuple[torch.Tensor]:
+        """
+        Draw the random part of readings at every one of the L sites of ``mu`` (P, L): (mu + N(0, sigma^2),).
+
+        The interference model's call shape (``channels`` is not used); :meth:`readings_from_draw` reads a layout of
+        some of the sites from it.
+        """
         noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device) * self.sigma_db
-        return self.apply_floor(mu + noise)
+        return (mu + noise,)
+
+    def readings_from_draw(self, draw: tuple[torch.Tensor], assignment: torch.Tensor | None = None,
+                           sites: torch.Tensor | None = None) -> torch.Tensor:
+        """Return the readings (P, L) of a draw, or (P, len(sites)) of beacons at ``sites`` only, floor applied."""
+        (rss,) = draw
+        return self.apply_floor(rss if sites is None else rss[:, sites])
 
     def apply_floor(self, rss: torch.Tensor) -> torch.Tensor:
         return rss if self.sensitivity_db is None else torch.clamp(rss, min=self.sensitivity_db)

@@ -161,6 +161,31 @@ def test_sampling_from_cached_path_terms_is_sampling_from_features():
     assert float(amp[0, 0]) == pytest.approx(math.sqrt(P0 * 10.0 / 0.2 ** 2))
 
 
+def test_a_layout_of_some_sites_reads_its_part_of_one_draw():
+    """
+    One draw over every site gives each layout of some of them its own sample.
+
+    A layout search scores many layouts on one draw: the readings of beacons at sites S must be those that
+    sample_from_terms gives for an assignment with beacons at S only, from the same generator state.
+    """
+    feats = features([0.1, 0.3, 0.5, 0.7, 0.9], walls=[0, 1, 2, 0, 1], rows=40)
+    sites = torch.tensor([3, 0, 4])
+    for model in (paper_model(), LogDistanceModel(sigma_db=4.0, sensitivity_db=-60.0)):
+        b = beacons([0, 1, 1, 0, 1], 2)
+        terms = model.path_terms(feats, b)
+        full = torch.zeros((5, 2), dtype=torch.float64)
+        full[sites, torch.tensor([1, 0, 1])] = 1.0
+        expected = model.sample_from_terms(terms, full, torch.Generator().manual_seed(4))
+        draw = model.draw_from_terms(terms, 2, torch.Generator().manual_seed(4))
+        got = model.readings_from_draw(draw, full[sites], sites)
+        if model.kind == "log_distance":
+            expected = expected[:, sites]  # one entry per beacon
+        assert got.shape == expected.shape
+        assert torch.allclose(got, expected, rtol=1e-6, atol=1e-12)
+        assert torch.equal(model.readings_from_draw(draw, full), expected if model.kind == "interference"
+                           else model.sample_from_terms(terms, full, torch.Generator().manual_seed(4)))
+
+
 def test_soft_assignment_is_differentiable():
     model = paper_model()
     feats = features([0.1, 0.3], rows=64)

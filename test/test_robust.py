@@ -73,13 +73,20 @@ def test_the_failure_term_is_the_mean_over_single_failures(scorer):
     sites, channels = np.array([0, 7, 22, 29, 14]), np.array([0, 1, 2, 3, 1])  # b1, b4 share a channel
     part = scorer._test_slice()
     terms, truth = scorer.all_terms[part], scorer.all_points[part]
-    intact = scorer._squared_errors(scorer._readings(terms, sites, channels), truth, *scorer._tables(sites, channels))
+    full = torch.zeros((terms.shape[1], scorer.channels), dtype=torch.float64)  # beacons at `sites`, zero elsewhere
+    full[torch.as_tensor(sites), torch.as_tensor(channels)] = 1.0
+
+    def readings(amplitudes):  # the scorer's common random numbers: its generator, seeded per round
+        generator = torch.Generator().manual_seed(scorer.seed * 1_000_003 + scorer.round)
+        return scorer.model.sample_from_terms(amplitudes, full, generator)
+
+    intact = scorer._squared_errors(readings(terms), truth, *scorer._tables(sites, channels))
     failed = 0.0
     n = len(sites)
     for j in range(n):
         alive = torch.ones_like(terms)
         alive[:, sites[j]] = 0.0
-        rss = scorer._readings(terms * alive, sites, channels)  # the same random numbers, beacon j silent
+        rss = readings(terms * alive)  # the same random numbers, beacon j silent
         keep = np.arange(n) != j
         # the reduced layout's own tables, in full: the scorer recomputes only the dead beacon's channel
         failed += scorer._squared_errors(rss[j::n], truth[j::n], *scorer._tables(sites[keep], channels[keep]))
