@@ -47,6 +47,7 @@ path features (:meth:`MeasurementModel.subset`), so one beacon's reading costs o
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -74,6 +75,7 @@ class LikelihoodTables:
     log_term: torch.Tensor  # coefficient of log s (interference: a - 1; log_distance: unused zeros)
     constant: torch.Tensor  # terms free of s for an uncensored reading
     censored: torch.Tensor  # log-probability of a reading at the floor / clip value
+    stacked: torch.Tensor = dataclasses.field(init=False, repr=False, compare=False)  # (P, 4K): the four side by side
 
     def with_columns(self, columns, other: "LikelihoodTables") -> "LikelihoodTables":
         """Return these tables with entries ``columns`` replaced by ``other``'s (P, len(columns))."""
@@ -87,6 +89,15 @@ class LikelihoodTables:
 
     def select(self, index) -> "LikelihoodTables":
         return LikelihoodTables(self.linear[index], self.log_term[index], self.constant[index], self.censored[index])
+
+    def __post_init__(self):
+        # The four tables live side by side in one (P, 4K) tensor (the fields are views into it), so that
+        # log_likelihood is one (B, 4K) x (4K, P) product and the tables are stored once.
+        stacked = torch.cat([self.linear, self.log_term, self.constant, self.censored], 1)
+        k = self.linear.shape[1]
+        object.__setattr__(self, "stacked", stacked)
+        for i, name in enumerate(("linear", "log_term", "constant", "censored")):
+            object.__setattr__(self, name, stacked[:, i * k:(i + 1) * k])
 
 
 class MeasurementModel:
@@ -166,7 +177,7 @@ class MeasurementModel:
         Log p(rss_b | point p), (B, P), for rss (B, K) with presence ``mask`` (B, K) (None: all present).
 
         Uncensored entries contribute  linear * s + log_term * log s + constant  (+ the Gaussian's -s^2 / (2 sigma^2)),
-        censored ones the tabled log-probability, absent ones nothing: up to four (B, K) x (K, P) products.
+        censored ones the tabled log-probability, absent ones nothing: one (B, 4K) x (4K, P) product.
         """
         s = torch.as_tensor(rss, dtype=torch.float64, device=self.device)
         entries = tables.linear.shape[1]  # 0 for a layout with no beacon at all: every point equally likely
@@ -179,14 +190,14 @@ class MeasurementModel:
             s = torch.where(present, s, torch.zeros((), dtype=s.dtype, device=s.device))
             cens = cens & present
             keep = (present & ~cens).to(torch.float64)
-        out = (keep * s) @ tables.linear.T + keep @ tables.constant.T
-        if bool(cens.any()):
-            out += cens.to(torch.float64) @ tables.censored.T
+        # One (B, 4K) x (4K, P) product instead of four: the (B, P) result is written once (the cost at K << P).
         if self.kind == "log_distance":
+            features = torch.cat([keep * s, torch.zeros_like(s), keep, cens.to(torch.float64)], 1)
+            out = features @ tables.stacked.T
             out -= (0.5 / self.sigma ** 2) * (keep * s * s).sum(1, keepdim=True)
-        else:
-            out += (keep * torch.log(s.clamp(min=1e-300))) @ tables.log_term.T
-        return out
+            return out
+        features = torch.cat([keep * s, keep * torch.log(s.clamp(min=1e-300)), keep, cens.to(torch.float64)], 1)
+        return features @ tables.stacked.T
 
 
 def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:
