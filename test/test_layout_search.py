@@ -180,6 +180,39 @@ def test_trainer_searches_after_hardening_and_outputs_the_searched_layout():
     assert off.search_result is None
 
 
+def test_a_slow_cpu_moves_search_budget_to_the_final_training(tmp_path):
+    """
+    Where steps are slow, the search hands budget to the final training.
+
+    With a 15-minute budget (hard at 0.3, search 0.4), the final training should get HARD_PHASE_STEPS steps at the
+    measured rate: 100 steps/s needs 0.22 of the budget (the configured 0.3 stands), 50 steps/s 0.44 (the search
+    shrinks to 0.256), 15 steps/s more than the search can give (it keeps half its share). The share is settled when
+    the layout is frozen, and a checkpoint keeps it.
+    """
+    from beacon_planner.training import Budget
+    from beacon_planner.training.trainer import HARD_PHASE_STEPS, MIN_SEARCH_SHARE
+    plan = tiny_plan()
+    model = find_profile("nbp_paper").model
+    config = replace(tiny_config(300), budget=Budget(minutes=15.0), search=SMALL)
+    trainer = Trainer(plan, model, plan.candidates, 8, config)
+    assert trainer.search_fraction == 0.4
+    for rate, expected in ((100.0, 0.4), (50.0, 1.0 - 0.3 - HARD_PHASE_STEPS / (50.0 * 900)),
+                           (15.0, MIN_SEARCH_SHARE * 0.4)):
+        trainer.seconds, trainer.iteration = 270.0, int(270 * rate)
+        assert trainer.adapted_search_fraction() == pytest.approx(expected), rate
+    assert 0.2 < 1.0 - 0.3 - HARD_PHASE_STEPS / (50.0 * 900) < 0.4  # the middle case is neither bound
+    trainer.harden()
+    assert trainer.search_fraction == pytest.approx(0.2) and trainer.search_summary is None
+    trainer.save_checkpoint(tmp_path / "checkpoint.pt")
+    resumed = Trainer(plan, model, plan.candidates, 8, config)
+    resumed.load_checkpoint(tmp_path / "checkpoint.pt")
+    assert resumed.search_fraction == pytest.approx(0.2)
+    both = replace(config, budget=Budget(iterations=300, minutes=15.0))  # an iteration budget: the same everywhere
+    counted = Trainer(plan, model, plan.candidates, 8, both)
+    counted.seconds, counted.iteration = 270.0, 4050
+    assert counted.adapted_search_fraction() == 0.4
+
+
 def test_search_flags_parse_and_bad_values_are_config_errors():
     config = joint.config_from_options({"iterations": 10, "search": 0.3, "hard_fraction": 0.4})
     assert config.search_fraction == 0.3 and config.hard_fraction == 0.4

@@ -107,7 +107,8 @@ def finish_model(network: Localizer, scene: Scene, config: TrainConfig, training
 def training_record(config: TrainConfig, trainer: Trainer) -> dict:
     return plain_data({"profile": asdict(config.profile), "budget": asdict(config.budget),
                        "temperature": asdict(config.temperature), "reg": asdict(config.reg),
-                       "hard_fraction": config.hard_fraction, "search_fraction": config.search_fraction,
+                       "hard_fraction": config.hard_fraction, "search_fraction": trainer.search_fraction,
+                       "configured_search_fraction": config.search_fraction,
                        "search": trainer.search_summary,
                        "seed": config.seed, "pool_size": config.pool,
                        "autocast": str(trainer.autocast), "precision": precision_name(trainer.autocast),

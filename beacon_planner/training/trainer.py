@@ -54,6 +54,12 @@ ROBUST_ROWS = 0.25
 # (1 / 2) the count penalty closed every gate before the network had learnt to use a site (0 beacons); a prior put
 # into the weights instead grows with the temperature and kept all 160.
 GATED_OPTIONS = 8
+# With a wall-clock budget the search gives up budget to the final training where steps are slow, so that the
+# localizer gets about this many steps on the searched layout. Map 1, bfloat16 on a 2-core AMD EPYC (~95 steps/s):
+# the network reached the search's bayes score (0.0337 against 0.0330) after 26k steps there; from scratch, 4.4k
+# float32 steps on that layout gave 0.0368. Fast CPUs keep the configured split.
+HARD_PHASE_STEPS = 20_000
+MIN_SEARCH_SHARE = 0.5  # the search keeps at least this share of its configured budget fraction
 
 
 @dataclass
@@ -132,6 +138,7 @@ class Trainer:
         self.history: list[TrainingRow] = []
         self._recent: list[tuple[float, float]] = []
         self.search_result: SearchResult | None = None  # the finished search
+        self.search_fraction = config.search_fraction  # the search's budget share, settled when hardening
         self.search_state: SearchState | None = None  # a search under way (checkpointed, resumed exactly)
         self._checkpoint_cost = 0.0  # seconds the last checkpoint took to write
 
@@ -143,19 +150,20 @@ class Trainer:
     @property
     def searched(self) -> bool:
         """No search is due: a fixed layout, the search switched off, or finished (a stopped one is under way)."""
-        return not self.joint or self.config.search_fraction <= 0 or self.search_result is not None
+        return not self.joint or self.search_fraction <= 0 or self.search_result is not None
 
     @property
     def search_summary(self) -> dict | None:
         """
-        Return the search's evaluations, scores and beacon count for records.
+        Return the search's evaluations, scores, beacon count and budget share for records.
 
         ``finished`` is False while the search is under way.
         """
+        share = {"budget_fraction": round(self.search_fraction, 4)}
         if self.search_result is not None:
-            return {**self.search_result.summary(), "finished": True}
+            return {**self.search_result.summary(), "finished": True, **share}
         if self.search_state is not None:
-            return {**self.search_state.result().summary(), "finished": False}
+            return {**self.search_state.result().summary(), "finished": False, **share}
         return None
 
     @property
@@ -188,6 +196,24 @@ class Trainer:
         self.hard_sites, self.hard_channels = self.site_weights.hard(self.config.max_beacons,
                                                                      self.config.temperature.at(self.fraction))
         self.site_weights.weight.requires_grad_(False)
+        self.search_fraction = self.adapted_search_fraction()
+
+    def adapted_search_fraction(self) -> float:
+        """
+        Return the search's budget share for the step rate measured so far.
+
+        With a wall-clock budget, the final training (after the search) should get ``HARD_PHASE_STEPS`` steps at the
+        rate of the steps so far; where the configured split gives it fewer (a CPU without fast bfloat16 runs ~3x
+        fewer), the search hands over budget, keeping at least ``MIN_SEARCH_SHARE`` of its share. An iteration
+        budget splits by iterations, the same on every CPU: there the configured split stands.
+        """
+        cfg = self.config
+        share = cfg.search_fraction
+        if share <= 0 or cfg.budget.minutes is None or cfg.budget.iterations is not None or self.seconds <= 0:
+            return share
+        rate = self.iteration / self.seconds
+        wanted_final = HARD_PHASE_STEPS / (rate * 60.0 * cfg.budget.minutes)
+        return float(min(share, max(MIN_SEARCH_SHARE * share, 1.0 - cfg.hard_fraction - wanted_final)))
 
     def search_evaluations(self) -> int | None:
         """
@@ -199,7 +225,7 @@ class Trainer:
         budget = self.config.budget
         if budget.minutes is not None:
             return None
-        return max(1, round(self.config.search_fraction * budget.iterations / 10))
+        return max(1, round(self.search_fraction * budget.iterations / 10))
 
     def run_search(self, progress: Progress, should_stop: Callable[[], bool],
                    save: Callable[[], None] | None = None) -> None:
@@ -233,7 +259,7 @@ class Trainer:
                               seed=cfg.seed, max_beacons=cfg.max_beacons, evaluations=evaluations,
                               should_stop=should_stop, report=report, resume=self.search_state)
         self._adopt(state)
-        end = cfg.hard_fraction + cfg.search_fraction
+        end = cfg.hard_fraction + self.search_fraction
         spent = (state.evaluations >= evaluations) if evaluations is not None else self.fraction >= end
         if spent or len(state.sites) == 0:
             self.search_result, self.search_state = state.result(), None
@@ -394,7 +420,7 @@ class Trainer:
         with _DeferredInterrupt() as interrupt:
             while self.fraction < 1.0 and not progress.cancelled() and not interrupt.requested:
                 if self.hardened and not self.searched:  # before a step, so a resumed search continues exactly
-                    end = cfg.hard_fraction + cfg.search_fraction
+                    end = cfg.hard_fraction + self.search_fraction
 
                     def stop_search() -> bool:
                         self.seconds = base_seconds + (time.monotonic() - start)
@@ -451,6 +477,7 @@ class Trainer:
             "generator": self.generator.get_state(),
             "search": None if self.search_result is None else self.search_result.summary(),
             "search_state": None if self.search_state is None else self.search_state.to_dict(),
+            "search_fraction": self.search_fraction,
             "history": [asdict(r) for r in self.history],
         }
 
@@ -502,6 +529,7 @@ class Trainer:
         self.generator.set_state(state["generator"])
         self.iteration = int(state["iteration"])
         self.seconds = float(state["seconds"])
+        self.search_fraction = float(state.get("search_fraction", self.config.search_fraction))
         if state.get("search") is not None:
             summary = state["search"]
             self.search_result = SearchResult(self.hard_sites.cpu().numpy(), self.hard_channels.cpu().numpy(),
