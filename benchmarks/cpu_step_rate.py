@@ -21,6 +21,9 @@ twice in fresh processes: as this CPU runs it (``--precision auto``), and emulat
 (``ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 --precision float32``), and prints
 iterations, search evaluations, precision and the machine facts of each, and the emulation's iterations against
 the reference (goal: within ~20 %, which makes the emulation a fair stand-in for an AVX2 machine of that class).
+A faster CPU misses that goal by running its AVX2 kernels faster: the script then prints the budget that gives the
+emulation the reference machine's steps (15 reference minutes = 15 / ratio minutes here), the budget to run
+``reproduce_nbp.py`` with under the emulation.
 
     python benchmarks/cpu_step_rate.py [--minutes 2] [--threads 2] [--reference DIR] [--out FILE]
 
@@ -91,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
         result["meets_goal"] = abs(ratio - 1.0) <= GOAL_FACTOR
         print(f"emulation / reference AVX2 machine ({reference} it): {ratio:.2f} "
               f"({'within' if result['meets_goal'] else 'NOT within'} {GOAL_FACTOR:.0%})")
+        # A faster CPU under the same caps still steps faster: the budget that gives it the reference machine's
+        # steps is what stands in for that machine's 15 minutes.
+        result["equivalent_minutes_for_15"] = round(15.0 / ratio, 2)
+        print(f"15 minutes of the reference AVX2 machine = {15.0 / ratio:.1f} minutes of this emulation")
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0
