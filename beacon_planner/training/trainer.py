@@ -55,9 +55,11 @@ ROBUST_ROWS = 0.25
 # into the weights instead grows with the temperature and kept all 160.
 GATED_OPTIONS = 8
 # With a wall-clock budget the search gives up budget to the final training where steps are slow, so that the
-# localizer gets about this many steps on the searched layout. Map 1, bfloat16 on a 2-core AMD EPYC (~95 steps/s):
-# the network reached the search's bayes score (0.0337 against 0.0330) after 26k steps there; from scratch, 4.4k
-# float32 steps on that layout gave 0.0368. Fast CPUs keep the configured split.
+# localizer gets about this many steps on the searched layout. Map 1 on a 2-core AMD EPYC: in bfloat16 (~95 steps/s,
+# the configured split stands) the network reached the search's bayes score (0.0337 against 0.0330) after 26k
+# steps; under the AVX2 emulation at the reference AVX2 machine's budget (6.9 minutes, seed 0) the configured split
+# left the network 3.5k steps and RMSE 0.0409 (worst-case 0.115) on a layout that scored 0.0365, this rule (search
+# 0.2) 6.8k steps and 0.0351 (0.090).
 HARD_PHASE_STEPS = 20_000
 MIN_SEARCH_SHARE = 0.5  # the search keeps at least this share of its configured budget fraction
 
