@@ -96,7 +96,7 @@ def run_method(method: str, plan, profile, map_ref: str, out_dir: Path, args, be
     from beacon_planner.joint import train_for_layout
 
     options = {"minutes": args.minutes, "profile": args.profile, "reg": args.reg, "device": args.device,
-               "search": args.search, "hard_fraction": args.hard_fraction}
+               "search": args.search, "hard_fraction": args.hard_fraction, "input_dropout": args.input_dropout}
     request = PlanRequest(plan, profile, map_ref, profile.name, out_dir, beacons=beacons, seed=args.seed,
                           options=options)
     start = time.monotonic()
@@ -166,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="joint: budget fraction of the Bayes-scored layout search (default: the planner's)")
     parser.add_argument("--hard-fraction", type=float, default=None,
                         help="joint: budget fraction at which the layout is frozen (default: the planner's)")
+    parser.add_argument("--input-dropout", type=float, default=None,
+                        help="share of training readings with entries absent (default: the planner's, 0.5, so that "
+                             "the net also localizes partial readings; 0: the paper's full readings only)")
     parser.add_argument("--tag", default="", help="results file benchmarks/results/reproduce_nbp[-TAG].json, so "
                                                   "runs in parallel (one core each) keep their own")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "nbp_bench")
