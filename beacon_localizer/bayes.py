@@ -75,7 +75,8 @@ class LikelihoodTables:
     log_term: torch.Tensor  # coefficient of log s (interference: a - 1; log_distance: unused zeros)
     constant: torch.Tensor  # terms free of s for an uncensored reading
     censored: torch.Tensor  # log-probability of a reading at the floor / clip value
-    stacked: torch.Tensor = dataclasses.field(init=False, repr=False, compare=False)  # (P, 4K): the four side by side
+    # (P, 4K): [linear | constant | censored | log_term], the fields are views of it
+    stacked: torch.Tensor = dataclasses.field(init=False, repr=False, compare=False)
 
     def with_columns(self, columns, other: "LikelihoodTables") -> "LikelihoodTables":
         """Return these tables with entries ``columns`` replaced by ``other``'s (P, len(columns))."""
@@ -92,11 +93,13 @@ class LikelihoodTables:
 
     def __post_init__(self):
         # The four tables live side by side in one (P, 4K) tensor (the fields are views into it), so that
-        # log_likelihood is one (B, 4K) x (4K, P) product and the tables are stored once.
-        stacked = torch.cat([self.linear, self.log_term, self.constant, self.censored], 1)
+        # log_likelihood is one product over a prefix of its columns and the tables are stored once. log_term comes
+        # last: a log_distance model (no log s term) reads only the first two or three blocks.
+        order = ("linear", "constant", "censored", "log_term")
+        stacked = torch.cat([getattr(self, name) for name in order], 1)
         k = self.linear.shape[1]
         object.__setattr__(self, "stacked", stacked)
-        for i, name in enumerate(("linear", "log_term", "constant", "censored")):
+        for i, name in enumerate(order):
             object.__setattr__(self, name, stacked[:, i * k:(i + 1) * k])
 
 
@@ -177,7 +180,7 @@ class MeasurementModel:
         Log p(rss_b | point p), (B, P), for rss (B, K) with presence ``mask`` (B, K) (None: all present).
 
         Uncensored entries contribute  linear * s + log_term * log s + constant  (+ the Gaussian's -s^2 / (2 sigma^2)),
-        censored ones the tabled log-probability, absent ones nothing: one (B, 4K) x (4K, P) product.
+        censored ones the tabled log-probability, absent ones nothing: one product with the stacked tables.
         """
         s = torch.as_tensor(rss, dtype=torch.float64, device=self.device)
         entries = tables.linear.shape[1]  # 0 for a layout with no beacon at all: every point equally likely
@@ -190,14 +193,17 @@ class MeasurementModel:
             s = torch.where(present, s, torch.zeros((), dtype=s.dtype, device=s.device))
             cens = cens & present
             keep = (present & ~cens).to(torch.float64)
-        # One (B, 4K) x (4K, P) product instead of four: the (B, P) result is written once (the cost at K << P).
+        # One product over the stacked tables instead of up to four: the (B, P) result is written once (the cost when
+        # K << P), and the censored block is read only when a reading is censored.
+        parts = [keep * s, keep]
+        if bool(cens.any()) or self.kind != "log_distance":
+            parts.append(cens.to(torch.float64))
+        if self.kind != "log_distance":
+            parts.append(keep * torch.log(s.clamp(min=1e-300)))
+        out = torch.cat(parts, 1) @ tables.stacked[:, :len(parts) * entries].T
         if self.kind == "log_distance":
-            features = torch.cat([keep * s, torch.zeros_like(s), keep, cens.to(torch.float64)], 1)
-            out = features @ tables.stacked.T
             out -= (0.5 / self.sigma ** 2) * (keep * s * s).sum(1, keepdim=True)
-            return out
-        features = torch.cat([keep * s, keep * torch.log(s.clamp(min=1e-300)), keep, cens.to(torch.float64)], 1)
-        return features @ tables.stacked.T
+        return out
 
 
 def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:
