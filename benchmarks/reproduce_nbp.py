@@ -91,14 +91,18 @@ def evaluate(out_dir: Path, plan, profile, locations: int, samples: int, seed: i
             **{f"fail_{k}": v for k, v in d["failure_rate"].items()}}
 
 
+def planner_options(args) -> dict:
+    """Return the planner flags of the run, as ``PlanRequest.options``."""
+    return {"minutes": args.minutes, "profile": args.profile, "reg": args.reg, "device": args.device,
+            "search": args.search, "hard_fraction": args.hard_fraction, "input_dropout": args.input_dropout}
+
+
 def run_method(method: str, plan, profile, map_ref: str, out_dir: Path, args, beacons: int | None = None) -> dict:
     from beacon_planner.base import PlanRequest, run_planner
     from beacon_planner.joint import train_for_layout
 
-    options = {"minutes": args.minutes, "profile": args.profile, "reg": args.reg, "device": args.device,
-               "search": args.search, "hard_fraction": args.hard_fraction, "input_dropout": args.input_dropout}
     request = PlanRequest(plan, profile, map_ref, profile.name, out_dir, beacons=beacons, seed=args.seed,
-                          options=options)
+                          options=planner_options(args))
     start = time.monotonic()
     result = run_planner(method, request)
     if method != "joint":
@@ -173,10 +177,17 @@ def main(argv: list[str] | None = None) -> int:
                                                   "runs in parallel (one core each) keep their own")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "nbp_bench")
     args = parser.parse_args(argv)
+    args.reg = REG_LINES.get(args.reg, args.reg)
+    from beacon_planner.joint import config_from_options
+    from beacon_sim.errors import ConfigError
+    try:  # every planner flag checked before minutes of training, not after
+        config_from_options(planner_options(args), args.seed)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if not MAPS.is_dir():
         print(f"reference maps not found in {MAPS}", file=sys.stderr)
         return 2
-    args.reg = REG_LINES.get(args.reg, args.reg)
     torch.set_num_threads(args.threads)
     from beacon_sim.floorplan import load_floorplan
     from beacon_sim.machine import describe_machine, machine_facts

@@ -96,3 +96,20 @@ def test_oversized_layouts_are_refused_before_parsing(tmp_path):
     path.write_text(text)
     with _pytest.raises(ConfigError, match="big.yaml"):
         load_layout(path)
+
+
+@pytest.mark.parametrize("flag, value, words", [
+    ("--input-dropout", "1.5", "must be in [0, 1], got 1.5"),
+    ("--search", "2", "must be in [0, 1], got 2"),
+    ("--reg", "fixed:x", "is not a number"),
+])
+def test_reproduce_nbp_checks_planner_flags_before_training(capsys, flag, value, words):
+    """The Table I benchmark refuses a bad planner flag at once (it used to fail after the first plan's start)."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "reproduce_nbp.py"
+    spec = importlib.util.spec_from_file_location("reproduce_nbp", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    code = module.main(["--minutes", "0.01", flag, value, "--out", "unused"])
+    assert_one_line_error(code, capsys.readouterr().err, flag, words)
