@@ -263,17 +263,14 @@ class LayoutScorer:
         """
         Return the layout's readings at this round's test points, from the round's draw.
 
-        ``alive`` (points, len(sites)) scales each beacon's signal per reading (0: dead; interference profiles): a
-        phasor is linear in its amplitude, so the draw's phasors are scaled.
+        ``alive`` (points, len(sites)) scales each beacon's amplitude per reading (0: dead; interference profiles, the
+        model's ``scale``).
         """
         index = torch.as_tensor(sites, device=self.device)
         assignment = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
-        draw = self._draw()
         if alive is None:
-            return self.model.readings_from_draw(draw, assignment, index)
-        re_part, im_part, noise = draw
-        return self.model.readings_from_draw((re_part[:, index] * alive, im_part[:, index] * alive, noise),
-                                             assignment)
+            return self.model.readings_from_draw(self._draw(), assignment, index)
+        return self.model.readings_from_draw(self._draw(), assignment, index, scale=alive)
 
     def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, measurement: MeasurementModel,
                         tables) -> float:

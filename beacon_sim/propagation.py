@@ -203,16 +203,21 @@ class InterferenceModel:
         return amp * torch.cos(phase), amp * torch.sin(phase), noise
 
     def readings_from_draw(self, draw: tuple[torch.Tensor, torch.Tensor, torch.Tensor], assignment: torch.Tensor,
-                           sites: torch.Tensor | None = None, *, clip: bool = True) -> torch.Tensor:
+                           sites: torch.Tensor | None = None, *, scale: torch.Tensor | None = None,
+                           clip: bool = True) -> torch.Tensor:
         """
         Return eq. 4's readings (P, C) from a draw of :meth:`draw_from_terms` and the assignment I.
 
         With ``sites`` (indices into the draw's L sites), ``assignment`` (len(sites), C) places beacons at those sites
-        only: the readings of a layout of a few of the sites, at the cost of its own beacons.
+        only: the readings of a layout of a few of the sites, at the cost of its own beacons. ``scale`` (P, beacons)
+        multiplies each beacon's amplitude per reading (0: a dead beacon); a phasor is linear in its amplitude, so
+        the draw's random numbers stay the same.
         """
         re_part, im_part, noise = draw
         if sites is not None:
             re_part, im_part = re_part[:, sites], im_part[:, sites]
+        if scale is not None:
+            re_part, im_part = re_part * scale, im_part * scale
         assign = assignment.to(re_part.dtype)
         re = noise[0] + re_part @ assign
         im = noise[1] + im_part @ assign
