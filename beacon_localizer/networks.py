@@ -29,6 +29,15 @@ A ``masked`` localizer takes partial readings: its input is (x_k m_k, m_k) per e
 zeroed where absent and the presence m_k in {0, 1}, so one network serves any subset of entries (trained with
 random presence masks: ``beacon_planner.training.random_presence``). The input statistics are then the mean and
 variance over present values only.
+
+A masked localizer with ``full_body`` holds a second body for complete readings: once it is forked
+(:meth:`Localizer.fork_full_body`, late in training, as a copy of the same function), rows with every entry present go
+through it and the others through the masked body. Training on partial readings costs a network accuracy on complete
+ones. Measured on Map 1, a fixed 22-beacon layout, 7 minutes of training from scratch, two seeds each, 2000 x 20
+test readings: RMSE 0.0334 / 0.0333 with half the training readings partial, 0.0313 / 0.0316 with none; with the
+complete-readings body forked at 0.85 of the budget 0.0327 / 0.0324, i.e. 40 % of the cost won back, while on
+readings with 30 % of their entries missing the masked body stays where it was (0.1241 / 0.1242 against 0.1237 /
+0.1238; bayes 0.1208).
 """
 from __future__ import annotations
 
@@ -58,6 +67,7 @@ class NetworkSpec:
     log_offset: float = 1e-5
     standardize_momentum: float = 0.01  # EMA rate of the input mean/variance while training
     masked: bool = False  # input (value, presence) per entry: partial readings
+    full_body: bool = False  # masked only: a second body for complete readings (see Localizer.fork_full_body)
 
     def __post_init__(self):
         if self.kind not in ("mlp", "paper"):
@@ -66,6 +76,8 @@ class NetworkSpec:
             raise ConfigError("network", "transform", f"must be one of {', '.join(TRANSFORMS)}, got {self.transform!r}")
         if self.inputs < 1 or self.width < 1 or self.depth < 1 or self.blocks < 1 or self.pool < 1:
             raise ConfigError("network", None, "inputs, width, depth, blocks and pool must be positive")
+        if self.full_body and not self.masked:
+            raise ConfigError("network", "full_body", "a complete-readings body needs a masked network")
         if self.kind == "paper" and self.width % self.pool:
             raise ConfigError("network", "width", f"{self.width} is not a multiple of the pool size {self.pool}")
 
@@ -144,6 +156,10 @@ def _mlp_body(spec: NetworkSpec) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _build_body(spec: NetworkSpec) -> nn.Sequential:
+    return _mlp_body(spec) if spec.kind == "mlp" else _paper_body(spec)
+
+
 def _paper_body(spec: NetworkSpec) -> nn.Sequential:
     # Batch-norm decay 0.99 and eps 1e-4 as in the authors' code (models/inf.py).
     layers: list[nn.Module] = []
@@ -173,7 +189,10 @@ class Localizer(nn.Module):
         super().__init__()
         self.spec = spec
         self.standardize = Standardize(spec.inputs, spec.standardize_momentum)
-        self.body = _mlp_body(spec) if spec.kind == "mlp" else _paper_body(spec)
+        self.body = _build_body(spec)
+        if spec.full_body:  # its input is the values alone: (B, K), not (B, 2K)
+            self.full_body = _build_body(replace(spec, masked=False, full_body=False))
+            self.register_buffer("full_body_ready", torch.zeros((), dtype=torch.bool))
         self.register_buffer("center", torch.as_tensor(center, dtype=torch.float32).reshape(2).clone())
         self.register_buffer("half_extent", torch.as_tensor(half_extent, dtype=torch.float32).reshape(2).clone())
 
@@ -193,16 +212,74 @@ class Localizer(nn.Module):
             m = torch.ones_like(rss) if mask is None else mask.to(device=rss.device, dtype=rss.dtype)
             values = torch.where(m > 0, rss, torch.zeros((), dtype=rss.dtype, device=rss.device))
             x = self.standardize(self.features(values), m) * m
+            if self.spec.full_body and bool(self.full_body_ready):
+                return self._routed(x, m)
             x = torch.cat([x, m], dim=1)
         else:
             if mask is not None and not bool(mask.all()):
                 raise ValueError("this network was trained on full readings only; it cannot take a partial one")
             x = self.standardize(self.features(rss))
-        hidden = self.body[:-1](x)
+        return self._through(self.body, x)
+
+    def _through(self, body: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+        hidden = body[:-1](x)
         # Under a bfloat16 autocast (training) the output layer still runs in float32: bf16 would round positions
         # to ~0.4 % of the floor's extent.
         with torch.autocast(device_type=hidden.device.type, enabled=False):
-            return self.center + self.half_extent * self.body[-1](hidden.float())
+            return self.center + self.half_extent * body[-1](hidden.float())
+
+    def _routed(self, x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """Rows with every entry present through the complete-readings body, the others through the masked one."""
+        complete = (m > 0).all(1)
+        if bool(complete.all()):
+            return self._through(self.full_body, x)
+        if not bool(complete.any()):
+            return self._through(self.body, torch.cat([x, m], dim=1))
+        out = torch.empty((len(x), 2), dtype=self.center.dtype, device=x.device)
+        out[complete] = self._through(self.full_body, x[complete])
+        partial = ~complete
+        out[partial] = self._through(self.body, torch.cat([x[partial], m[partial]], dim=1))
+        return out
+
+    @torch.no_grad()
+    def fork_full_body(self) -> list[tuple[nn.Parameter, nn.Parameter, int | None]]:
+        """
+        Make the complete-readings body a copy of the masked body's function on complete readings, and route to it.
+
+        With every presence m_k = 1 the first layer computes W_x x + W_m 1 + b, so the copy takes W_x as its weight and
+        b + W_m 1 as its bias; every other layer (and batch-norm statistics) is copied as it is. Returns, per
+        parameter, (masked body's, complete body's, columns): ``columns`` is K where the copy is the first K columns,
+        None where it is the whole tensor (so that an optimiser's state can follow, see ``fork_optimizer_state``).
+        """
+        if not self.spec.full_body:
+            raise ValueError("this network has no complete-readings body")
+        k = self.spec.inputs
+        state = {name: value.clone() for name, value in self.body.state_dict().items()}
+        state["0.bias"] = state["0.bias"] + state["0.weight"][:, k:].sum(1)
+        state["0.weight"] = state["0.weight"][:, :k]
+        self.full_body.load_state_dict(state)
+        self.full_body_ready.fill_(True)
+        mine = dict(self.full_body.named_parameters())
+        return [(param, mine[name], k if name == "0.weight" else None) for name, param in self.body.named_parameters()]
+
+
+def fork_optimizer_state(optimizer: torch.optim.Optimizer,
+                         pairs: list[tuple[nn.Parameter, nn.Parameter, int | None]]) -> None:
+    """
+    Give each forked parameter the optimiser state of its origin (Adam moments, SGD momentum, step counts).
+
+    ``pairs`` as :meth:`Localizer.fork_full_body` returns them; a state tensor shaped like the parameter is sliced as
+    the parameter was (its first ``columns`` columns), anything else (a step count) is copied. The first layer's bias
+    keeps its origin's state: its gradient on complete readings is the origin bias's.
+    """
+    for origin, forked, columns in pairs:
+        state = optimizer.state.get(origin)
+        if not state:
+            continue
+        optimizer.state[forked] = {
+            key: (value[:, :columns].clone() if columns is not None and torch.is_tensor(value)
+                  and value.shape == origin.shape else value.clone() if torch.is_tensor(value) else value)
+            for key, value in state.items()}
 
 
 def build_localizer(spec: NetworkSpec, width: float, height: float, *, seed: int = 0,
@@ -228,6 +305,8 @@ def restrict_inputs(network: Localizer, entries) -> Localizer:
     """
     if not network.spec.masked:
         raise ValueError("only a masked network can drop inputs")
+    if network.spec.full_body:  # its complete readings would be of the kept entries, which it never saw alone
+        raise ValueError("a network with a complete-readings body cannot drop inputs exactly")
     entries = torch.as_tensor(entries, dtype=torch.long).reshape(-1).cpu()
     n = network.spec.inputs
     spec = replace(network.spec, inputs=int(len(entries)))

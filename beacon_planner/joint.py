@@ -86,6 +86,10 @@ class JointOptions:
                                          "network localizes partial readings (missed scans, dead beacons) too "
                                          "(default 0.5; profile paper: 0, full readings only)", metavar="F",
                                          minimum=0.0, maximum=1.0)
+    full_body_from: float = option(0.85, "budget fraction from which the readings with every entry present train a "
+                                   "body of the network of their own (its copy at that point), the partial ones the "
+                                   "masked body (1: one body for every reading)", metavar="F", minimum=0.0,
+                                   maximum=1.0)
     robust: int = option(0, "place for beacons that die: the layout search scores the mean of the intact RMSE and "
                          "the RMSE with K beacons dead (every single one for K = 1), and the network trains with K "
                          "beacons dead in a quarter of its readings after the layout is frozen (0: intact only)",
@@ -138,6 +142,7 @@ def train_config(opts: JointOptions, seed: int = 0, *, max_beacons: int | None =
                        hard_fraction=hard, search_fraction=search, max_beacons=max_beacons, seed=int(seed),
                        device=opts.device, precision=opts.precision,
                        input_dropout=profile_default(opts.input_dropout, 0.5, 0.0), robust=opts.robust,
+                       full_body_from=opts.full_body_from,
                        search=replace(SearchConfig(), robust=opts.robust),
                        checkpoint_seconds=float(opts.checkpoint_seconds))
 

@@ -94,7 +94,8 @@ def evaluate(out_dir: Path, plan, profile, locations: int, samples: int, seed: i
 def planner_options(args) -> dict:
     """Return the planner flags of the run, as ``PlanRequest.options``."""
     return {"minutes": args.minutes, "profile": args.profile, "reg": args.reg, "device": args.device,
-            "search": args.search, "hard_fraction": args.hard_fraction, "input_dropout": args.input_dropout}
+            "search": args.search, "hard_fraction": args.hard_fraction, "input_dropout": args.input_dropout,
+            **({} if args.full_body_from is None else {"full_body_from": args.full_body_from})}
 
 
 def run_method(method: str, plan, profile, map_ref: str, out_dir: Path, args, beacons: int | None = None) -> dict:
@@ -173,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--input-dropout", type=float, default=None,
                         help="share of training readings with entries absent (default: the planner's, 0.5, so that "
                              "the net also localizes partial readings; 0: the paper's full readings only)")
+    parser.add_argument("--full-body-from", type=float, default=None,
+                        help="budget fraction from which complete readings train a body of the net of their own "
+                             "(default: the planner's, 0.85; 1: one body)")
     parser.add_argument("--tag", default="", help="results file benchmarks/results/reproduce_nbp[-TAG].json, so "
                                                   "runs in parallel (one core each) keep their own")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "nbp_bench")

@@ -231,26 +231,28 @@ def test_same_seed_same_layout_and_network(tmp_path, tiny_profile):
     assert not (np.array_equal(a.positions, c.positions) and np.array_equal(a.channel, c.channel))
 
 
-def test_resume_continues_to_the_same_result(tmp_path):
+@pytest.mark.parametrize("stop", [50, 110])  # before and after the complete-readings body forks (at 0.85 * 120)
+def test_resume_continues_to_the_same_result(tmp_path, stop):
     plan = tiny_plan()
     model = find_profile("nbp_paper").model
     config = tiny_config(120, checkpoint_seconds=1e9)
     straight = Trainer(plan, model, plan.candidates, 8, config)
     assert straight.run()
+    assert straight.network.spec.full_body and bool(straight.network.full_body_ready)
 
     class StopAt(NullProgress):
         def __init__(self, trainer):
             self.trainer = trainer
 
         def cancelled(self):
-            return self.trainer.iteration >= 50
+            return self.trainer.iteration >= stop
 
     first = Trainer(plan, model, plan.candidates, 8, config)
     assert not first.run(StopAt(first), tmp_path / "checkpoint.pt")
-    assert first.iteration == 50
+    assert first.iteration == stop and bool(first.network.full_body_ready) == (stop > 102)
     resumed = Trainer(plan, model, plan.candidates, 8, config)
     resumed.load_checkpoint(tmp_path / "checkpoint.pt")
-    assert resumed.iteration == 50 and resumed.run()
+    assert resumed.iteration == stop and resumed.run()
     assert torch.equal(resumed.hard_sites, straight.hard_sites)
     assert torch.equal(resumed.hard_channels, straight.hard_channels)
     for (k, v), (_, w) in zip(resumed.network.state_dict().items(), straight.network.state_dict().items()):

@@ -29,6 +29,7 @@ import torch
 from beacon_localizer.base import build_estimator
 from beacon_planner.base import run_planner
 from beacon_localizer.covariance_table import ellipse_coverage, fit_covariance_table
+from beacon_localizer.networks import NetworkSpec, build_localizer, fork_optimizer_state, restrict_inputs
 from beacon_planner.joint import train_for_layout, train_localizer
 from beacon_planner.training import PROFILES, heldout_set, rmse
 from beacon_sim.errors import ConfigError
@@ -232,3 +233,78 @@ def test_a_masked_net_localizes_partial_readings_with_honest_ellipses(tmp_path):
     old.estimate(rss)
     with pytest.raises(ValueError, match="full readings only"):
         old.estimate(rss_nan, mask)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "paper"])
+def test_the_complete_readings_body_forks_as_the_same_function_and_answers_only_complete_rows(kind):
+    """
+    Forking copies the masked body's function on complete readings exactly (first layer: W_x, b + W_m 1).
+
+    From then on rows with every entry present go through the copy and partial rows through the masked body; the
+    optimiser state follows the copied parameters.
+    """
+    spec = NetworkSpec(inputs=5, kind=kind, width=32, depth=2, blocks=2, pool=2, transform="identity", masked=True,
+                       full_body=True)
+    net = build_localizer(spec, 2.0, 1.0, seed=3)
+    optimizer = torch.optim.Adam(net.parameters(), 1e-2)
+    x = torch.randn(64, 5)
+    mask = torch.rand(64, 5) > 0.4
+    mask[:24] = True
+    complete = mask.all(1)
+    net.train()
+    for _ in range(3):
+        optimizer.zero_grad()
+        net(x, mask).pow(2).sum().backward()
+        optimizer.step()
+    assert all(p.grad is None for p in net.full_body.parameters())  # unused before the fork
+    net.eval()
+    before = net(x, mask)
+    pairs = net.fork_full_body()
+    fork_optimizer_state(optimizer, pairs)
+    assert bool(net.full_body_ready)
+    assert torch.allclose(net(x, mask), before, atol=1e-5)
+    first_weight = net.body[0].weight
+    state, forked = optimizer.state[first_weight], optimizer.state[net.full_body[0].weight]
+    assert torch.equal(forked["exp_avg"], state["exp_avg"][:, :5]) and torch.equal(forked["step"], state["step"])
+    with torch.no_grad():
+        net.full_body[-1].bias.add_(1.0)
+    after = net(x, mask)
+    assert torch.allclose(after[~complete], before[~complete], atol=1e-6)
+    assert torch.allclose(after[complete], before[complete] + net.half_extent, atol=1e-5)
+    assert torch.allclose(net(x[:4]), after[:4], atol=1e-6)  # no mask: complete readings
+    with pytest.raises(ValueError, match="complete-readings body"):
+        restrict_inputs(net, [0, 2])
+    with pytest.raises(ConfigError, match="full_body"):
+        NetworkSpec(inputs=5, full_body=True)
+
+
+def test_training_forks_the_complete_readings_body_and_model_pt_keeps_it(tmp_path):
+    """
+    A masked net forks its complete-readings body at ``full_body_from`` and model.pt reloads both bodies.
+
+    The estimator answers complete readings with the copy (it differs from the masked body after training on its own)
+    and partial ones with the masked body; ``full_body_from`` 1 trains one body only.
+    """
+    scene = five_beacon_scene(tmp_path)
+    train_localizer(scene, tiny_config(200, full_body_from=0.5), out_dir=tmp_path)
+    estimator = build_estimator("net", scene)
+    net = estimator.trained.network
+    assert net.spec.full_body and bool(net.full_body_ready)
+    points, rss = heldout_set(scene, 500, 4)
+    full = estimator.estimate(rss).position
+    net.eval()
+    with torch.no_grad():
+        x = net.standardize(torch.as_tensor(rss, dtype=torch.float32))
+        through_masked = net._through(net.body, torch.cat([x, torch.ones_like(x)], 1)).double().numpy()
+        through_copy = net._through(net.full_body, x).double().numpy()
+    np.testing.assert_allclose(full, through_copy, atol=1e-5)
+    assert np.abs(through_masked - through_copy).max() > 1e-3
+    mask = np.ones(rss.shape, bool)
+    mask[:, 0] = False
+    partial = estimator.estimate(np.where(mask, rss, np.nan), mask).position
+    assert rmse(points, partial) < 0.8 * centroid_rmse(points)
+
+    single = tmp_path / "single"
+    train_localizer(scene, tiny_config(50, full_body_from=1.0), out_dir=single)
+    one = build_estimator("net", scene, model_path=str(single / "model.pt")).trained.network
+    assert one.spec.masked and not one.spec.full_body and not hasattr(one, "full_body")

@@ -58,11 +58,12 @@ class TrainingProfile:
     lr_final: float = 1.0  # learning-rate multiplier reached at f = 1 (cosine from lr_decay_start); 1 = constant
     lr_decay_start: float = 0.9
 
-    def network_spec(self, inputs: int, transform: str | None = None, *, masked: bool = False) -> NetworkSpec:
+    def network_spec(self, inputs: int, transform: str | None = None, *, masked: bool = False,
+                     full_body: bool = False) -> NetworkSpec:
         net = dict(self.network)
         if transform is not None:
             net["transform"] = transform
-        return NetworkSpec(inputs=inputs, masked=masked, **net)
+        return NetworkSpec(inputs=inputs, masked=masked, full_body=full_body, **net)
 
     def lr_factor(self, f: float) -> float:
         if self.lr_final == 1.0 or f <= self.lr_decay_start:
@@ -98,6 +99,9 @@ class TrainConfig:
     device: str = "cpu"
     precision: str = "auto"  # training matmuls: "float32", "bfloat16" (autocast) or "auto" (bf16 where it is fast)
     input_dropout: float = 0.5  # share of training readings with entries absent (0: a full-readings-only network)
+    # Budget fraction from which a masked network's complete readings train a body of their own (its copy at that
+    # point; networks.Localizer.fork_full_body), once the layout is hard; 1: never (one body for every reading).
+    full_body_from: float = 0.85
     robust: int = 0  # K > 0: after hardening, a share ROBUST_ROWS of training readings have K beacons dead
     pool_size: int | None = None  # None: the profile's
     eval_points: int = 2000  # fixed held-out set logged during training

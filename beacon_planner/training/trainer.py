@@ -32,7 +32,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from beacon_localizer.networks import Localizer, build_localizer, restrict_inputs
+from beacon_localizer.networks import Localizer, build_localizer, fork_optimizer_state, restrict_inputs
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import atomic_write_bytes, plain_data
 from beacon_sim.floorplan import FloorPlan
@@ -121,8 +121,10 @@ class Trainer:
         self.pool = build_pool(plan, model, site_tensors, config.pool, config.seed, device=self.device,
                                report=lambda f: report(f, "computing wall crossings of the training locations"))
         # dBm readings are already logarithmic: only linear interference power gets the profile's transform.
+        masked = self.gated or (config.input_dropout > 0 and inputs > 1)
+        # A gated network's complete readings (every candidate site) never occur: no complete-readings body there.
         spec = prof.network_spec(inputs, transform or (None if model.kind == "interference" else "identity"),
-                                 masked=self.gated or (config.input_dropout > 0 and inputs > 1))
+                                 masked=masked, full_body=masked and not self.gated and config.full_body_from < 1.0)
         self.network: Localizer = build_localizer(spec, plan.width, plan.height, seed=config.seed, device=self.device)
         groups = [{"params": list(self.network.parameters()), "lr": prof.lr, "base_lr": prof.lr}]
         if self.joint:
@@ -335,6 +337,9 @@ class Trainer:
         f = self.fraction
         if self.joint and not self.hardened and f >= self.config.hard_fraction:
             self.harden()
+        if self.network.spec.full_body and f >= self.config.full_body_from and self.hardened and self.searched:
+            if not bool(self.network.full_body_ready):
+                fork_optimizer_state(self.optimizer, self.network.fork_full_body())
         loss, mse = self.batch_loss(f)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
