@@ -186,11 +186,12 @@ def test_a_slow_cpu_moves_search_budget_to_the_final_training(tmp_path):
 
     With a 15-minute budget (hard at 0.3, search 0.4), the final training should get HARD_PHASE_STEPS steps at the
     measured rate: 100 steps/s needs 0.22 of the budget (the configured 0.3 stands), 50 steps/s 0.44 (the search
-    shrinks to 0.256), 15 steps/s more than the search can give (it keeps half its share). The share is settled when
-    the layout is frozen, and a checkpoint keeps it.
+    shrinks to 0.256), 15 steps/s more than the search can give (it keeps half its share). The share is settled by
+    the rate of the first RATE_PROBE_STEPS steps on the frozen layout (not the slower joint phase's), and a
+    checkpoint keeps it, settled or not.
     """
     from beacon_planner.training import Budget
-    from beacon_planner.training.trainer import HARD_PHASE_STEPS, MIN_SEARCH_SHARE
+    from beacon_planner.training.trainer import HARD_PHASE_STEPS, MIN_SEARCH_SHARE, RATE_PROBE_STEPS
     plan = tiny_plan()
     model = find_profile("nbp_paper").model
     config = replace(tiny_config(300), budget=Budget(minutes=15.0), search=SMALL)
@@ -201,12 +202,26 @@ def test_a_slow_cpu_moves_search_budget_to_the_final_training(tmp_path):
         trainer.seconds, trainer.iteration = 270.0, int(270 * rate)
         assert trainer.adapted_search_fraction() == pytest.approx(expected), rate
     assert 0.2 < 1.0 - 0.3 - HARD_PHASE_STEPS / (50.0 * 900) < 0.4  # the middle case is neither bound
+    trainer.seconds, trainer.iteration = 270.0, int(270 * 15.0)  # a slow joint phase ...
     trainer.harden()
-    assert trainer.search_fraction == pytest.approx(0.2) and trainer.search_summary is None
+    assert not trainer.split_settled and trainer.search_fraction == 0.4 and trainer.search_summary is None
+    trainer.save_checkpoint(tmp_path / "probe.pt")
+    probing = Trainer(plan, model, plan.candidates, 8, config)
+    probing.load_checkpoint(tmp_path / "probe.pt")
+    assert not probing.split_settled and probing.hard_start == (int(270 * 15.0), 270.0)
+    trainer.seconds += RATE_PROBE_STEPS / 50.0  # ... then hard steps at 50 steps/s
+    trainer.iteration += RATE_PROBE_STEPS
+    trainer.settle_split()
+    middle = 1.0 - 0.3 - HARD_PHASE_STEPS / (50.0 * 900)
+    assert trainer.split_settled and trainer.search_fraction == pytest.approx(middle)
     trainer.save_checkpoint(tmp_path / "checkpoint.pt")
     resumed = Trainer(plan, model, plan.candidates, 8, config)
     resumed.load_checkpoint(tmp_path / "checkpoint.pt")
-    assert resumed.search_fraction == pytest.approx(0.2)
+    assert resumed.split_settled and resumed.search_fraction == pytest.approx(middle)
+
+    run = Trainer(plan, model, plan.candidates, 8, replace(config, budget=Budget(minutes=0.1)))
+    assert run.run() and run.split_settled and run.search_result is not None
+    assert run.search_summary["budget_fraction"] == pytest.approx(run.search_fraction)
     both = replace(config, budget=Budget(iterations=300, minutes=15.0))  # an iteration budget: the same everywhere
     counted = Trainer(plan, model, plan.candidates, 8, both)
     counted.seconds, counted.iteration = 270.0, 4050

@@ -62,6 +62,10 @@ GATED_OPTIONS = 8
 # 0.2) 6.8k steps and 0.0351 (0.090).
 HARD_PHASE_STEPS = 20_000
 MIN_SEARCH_SHARE = 0.5  # the search keeps at least this share of its configured budget fraction
+# Steps on the frozen layout timed before the split is settled: a step of the joint phase samples every candidate
+# site and runs ~1.5x slower than one on the hard layout, so the joint phase's rate would shrink the search for
+# nothing (Map 1, bfloat16, 2 threads: shares 0.30-0.35 where the hard-phase rate leaves 0.4). 200 steps take 2-8 s.
+RATE_PROBE_STEPS = 200
 
 
 @dataclass
@@ -143,6 +147,8 @@ class Trainer:
         self._recent: list[tuple[float, float]] = []
         self.search_result: SearchResult | None = None  # the finished search
         self.search_fraction = config.search_fraction  # the search's budget share, settled when hardening
+        self.split_settled = True  # False from hardening until RATE_PROBE_STEPS hard steps have set search_fraction
+        self.hard_start: tuple[int, float] | None = None  # (iteration, seconds) at hardening
         self.search_state: SearchState | None = None  # a search under way (checkpointed, resumed exactly)
         self._checkpoint_cost = 0.0  # seconds the last checkpoint took to write
 
@@ -200,22 +206,33 @@ class Trainer:
         self.hard_sites, self.hard_channels = self.site_weights.hard(self.config.max_beacons,
                                                                      self.config.temperature.at(self.fraction))
         self.site_weights.weight.requires_grad_(False)
-        self.search_fraction = self.adapted_search_fraction()
+        self.hard_start = (self.iteration, self.seconds)
+        cfg = self.config
+        # A wall-clock budget's split waits for the hard steps' rate (settle_split); an iteration budget's stands.
+        self.split_settled = cfg.search_fraction <= 0 or cfg.budget.minutes is None or cfg.budget.iterations is not None
 
-    def adapted_search_fraction(self) -> float:
+    def settle_split(self) -> None:
+        """Set the search's share from the rate of the hard steps since hardening (see RATE_PROBE_STEPS)."""
+        it0, s0 = self.hard_start
+        rate = (self.iteration - it0) / (self.seconds - s0) if self.seconds > s0 else None
+        self.search_fraction = self.adapted_search_fraction(rate)
+        self.split_settled = True
+
+    def adapted_search_fraction(self, rate: float | None = None) -> float:
         """
-        Return the search's budget share for the step rate measured so far.
+        Return the search's budget share for a step rate (steps per second; None: the mean rate so far).
 
-        With a wall-clock budget, the final training (after the search) should get ``HARD_PHASE_STEPS`` steps at the
-        rate of the steps so far; where the configured split gives it fewer (a CPU without fast bfloat16 runs ~3x
-        fewer), the search hands over budget, keeping at least ``MIN_SEARCH_SHARE`` of its share. An iteration
-        budget splits by iterations, the same on every CPU: there the configured split stands.
+        With a wall-clock budget, the final training (after the search) should get ``HARD_PHASE_STEPS`` steps at
+        that rate; where the configured split gives it fewer (a CPU without fast bfloat16 runs ~3x fewer), the search
+        hands over budget, keeping at least ``MIN_SEARCH_SHARE`` of its share. An iteration budget splits by
+        iterations, the same on every CPU: there the configured split stands.
         """
         cfg = self.config
         share = cfg.search_fraction
         if share <= 0 or cfg.budget.minutes is None or cfg.budget.iterations is not None or self.seconds <= 0:
             return share
-        rate = self.iteration / self.seconds
+        if rate is None:
+            rate = self.iteration / self.seconds
         wanted_final = HARD_PHASE_STEPS / (rate * 60.0 * cfg.budget.minutes)
         return float(min(share, max(MIN_SEARCH_SHARE * share, 1.0 - cfg.hard_fraction - wanted_final)))
 
@@ -426,7 +443,11 @@ class Trainer:
             self._report(progress, self.log_row())
         with _DeferredInterrupt() as interrupt:
             while self.fraction < 1.0 and not progress.cancelled() and not interrupt.requested:
-                if self.hardened and not self.searched:  # before a step, so a resumed search continues exactly
+                if (self.hardened and not self.split_settled
+                        and self.iteration - self.hard_start[0] >= RATE_PROBE_STEPS):
+                    self.settle_split()
+                # Before a step, so that a resumed search continues exactly.
+                if self.hardened and self.split_settled and not self.searched:
                     end = cfg.hard_fraction + self.search_fraction
 
                     def stop_search() -> bool:
@@ -485,6 +506,8 @@ class Trainer:
             "search": None if self.search_result is None else self.search_result.summary(),
             "search_state": None if self.search_state is None else self.search_state.to_dict(),
             "search_fraction": self.search_fraction,
+            "split_settled": self.split_settled,
+            "hard_start": None if self.hard_start is None else [int(self.hard_start[0]), float(self.hard_start[1])],
             "history": [asdict(r) for r in self.history],
         }
 
@@ -537,6 +560,9 @@ class Trainer:
         self.iteration = int(state["iteration"])
         self.seconds = float(state["seconds"])
         self.search_fraction = float(state.get("search_fraction", self.config.search_fraction))
+        self.split_settled = bool(state.get("split_settled", True))
+        if state.get("hard_start") is not None:
+            self.hard_start = (int(state["hard_start"][0]), float(state["hard_start"][1]))
         if state.get("search") is not None:
             summary = state["search"]
             self.search_result = SearchResult(self.hard_sites.cpu().numpy(), self.hard_channels.cpu().numpy(),
