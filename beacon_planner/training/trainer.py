@@ -62,9 +62,9 @@ GATED_OPTIONS = 8
 # 0.2) 6.8k steps and 0.0351 (0.090).
 HARD_PHASE_STEPS = 20_000
 MIN_SEARCH_SHARE = 0.5  # the search keeps at least this share of its configured budget fraction
-# Steps on the frozen layout timed before the split is settled: a step of the joint phase samples every candidate
-# site and runs ~1.5x slower than one on the hard layout, so the joint phase's rate would shrink the search for
-# nothing (Map 1, bfloat16, 2 threads: shares 0.30-0.35 where the hard-phase rate leaves 0.4). 200 steps take 2-8 s.
+# Steps on the frozen layout timed before the split is settled: the rule budgets steps of that phase, and a step of
+# the joint phase (which samples every candidate site) is not one. Map 1, bfloat16, 2 threads: shares 0.34-0.35 from
+# the probe, 0.30-0.35 from the joint phase's mean rate (the VM's speed drifts between such runs). 200 steps: 2-8 s.
 RATE_PROBE_STEPS = 200
 
 
