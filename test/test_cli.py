@@ -323,12 +323,14 @@ def test_progress_bar_renders_eta_and_fields():
 
 def test_first_ctrl_c_cancels_second_raises():
     bar = ProgressBar("job", stream=io.StringIO(), tty=False)
+    # What was there before comes back: Python's default handler, or SIG_IGN where pytest runs as a background job.
+    before = signal.getsignal(signal.SIGINT)
     with interrupts(bar):
         os.kill(os.getpid(), signal.SIGINT)
         assert bar.cancelled()
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
     assert "Ctrl-C again" in bar.stream.getvalue()
 
 
