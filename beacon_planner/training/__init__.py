@@ -49,9 +49,10 @@ time budget), so a short run follows the same course as a long one:
   and the final network's RMSE is 0.029-0.030, against 0.041-0.045 with the paper's recipe in the same time. The
   search is checkpointed like the training (:class:`~beacon_planner.layout_search.SearchState`): ``--resume``
   after Ctrl-C or a crash continues it where it stood (with an iteration budget: the same moves and scores as a run
-  that never stopped). With a wall-clock budget the share is settled when the layout freezes, from the step rate so
-  far: where steps are slow (a CPU without fast bfloat16), the search hands budget to the final training, down to
-  half its share, so that the network gets ~20k steps on the searched layout (``Trainer.adapted_search_fraction``).
+  that never stopped). With a wall-clock budget the share is settled after the layout freezes, from the rate of
+  its first 200 steps on the frozen layout: where steps are slow (a CPU without fast bfloat16), the search hands
+  budget to the final training, down to half its share, so that the network gets ~20k steps on the searched layout
+  (``Trainer.adapted_search_fraction``).
 * learning rate: constant, then (``fast`` profile) a cosine decay to 5 % over the hard phase.
 
 Training matmuls run under a bfloat16 autocast where the hardware makes that fast (``TrainConfig.precision``);

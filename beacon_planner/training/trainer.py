@@ -207,9 +207,14 @@ class Trainer:
                                                                      self.config.temperature.at(self.fraction))
         self.site_weights.weight.requires_grad_(False)
         self.hard_start = (self.iteration, self.seconds)
-        cfg = self.config
         # A wall-clock budget's split waits for the hard steps' rate (settle_split); an iteration budget's stands.
-        self.split_settled = cfg.search_fraction <= 0 or cfg.budget.minutes is None or cfg.budget.iterations is not None
+        self.split_settled = not self._split_adapts
+
+    @property
+    def _split_adapts(self) -> bool:
+        """Whether the search's share follows the step rate: a search, and a wall-clock budget only."""
+        budget = self.config.budget
+        return self.config.search_fraction > 0 and budget.minutes is not None and budget.iterations is None
 
     def settle_split(self) -> None:
         """Set the search's share from the rate of the hard steps since hardening (see RATE_PROBE_STEPS)."""
@@ -229,7 +234,7 @@ class Trainer:
         """
         cfg = self.config
         share = cfg.search_fraction
-        if share <= 0 or cfg.budget.minutes is None or cfg.budget.iterations is not None or self.seconds <= 0:
+        if not self._split_adapts or self.seconds <= 0:
             return share
         if rate is None:
             rate = self.iteration / self.seconds
@@ -354,9 +359,9 @@ class Trainer:
         f = self.fraction
         if self.joint and not self.hardened and f >= self.config.hard_fraction:
             self.harden()
-        if self.network.spec.full_body and f >= self.config.full_body_from and self.hardened and self.searched:
-            if not bool(self.network.full_body_ready):
-                fork_optimizer_state(self.optimizer, self.network.fork_full_body())
+        if (self.network.spec.full_body and f >= self.config.full_body_from and self.hardened and self.searched
+                and not bool(self.network.full_body_ready)):
+            fork_optimizer_state(self.optimizer, self.network.fork_full_body())
         loss, mse = self.batch_loss(f)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
