@@ -272,14 +272,17 @@ def fork_optimizer_state(optimizer: torch.optim.Optimizer,
     the parameter was (its first ``columns`` columns), anything else (a step count) is copied. The first layer's bias
     keeps its origin's state: its gradient on complete readings is the origin bias's.
     """
+    def follow(value, origin: nn.Parameter, columns: int | None):
+        if not torch.is_tensor(value):
+            return value
+        if columns is not None and value.shape == origin.shape:
+            return value[:, :columns].clone()
+        return value.clone()
+
     for origin, forked, columns in pairs:
         state = optimizer.state.get(origin)
-        if not state:
-            continue
-        optimizer.state[forked] = {
-            key: (value[:, :columns].clone() if columns is not None and torch.is_tensor(value)
-                  and value.shape == origin.shape else value.clone() if torch.is_tensor(value) else value)
-            for key, value in state.items()}
+        if state:
+            optimizer.state[forked] = {key: follow(value, origin, columns) for key, value in state.items()}
 
 
 def build_localizer(spec: NetworkSpec, width: float, height: float, *, seed: int = 0,
