@@ -95,7 +95,7 @@ def planner_options(args) -> dict:
     """Return the planner flags of the run, as ``PlanRequest.options``."""
     return {"minutes": args.minutes, "profile": args.profile, "reg": args.reg, "device": args.device,
             "search": args.search, "hard_fraction": args.hard_fraction, "input_dropout": args.input_dropout,
-            **({} if args.full_body_from is None else {"full_body_from": args.full_body_from})}
+            "full_body_from": args.full_body_from}  # None: the planner's default
 
 
 def run_method(method: str, plan, profile, map_ref: str, out_dir: Path, args, beacons: int | None = None) -> dict:

@@ -54,6 +54,8 @@ CASES = [
      ["--zones", "zones, more than"]),
     (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--zones", "-5", "--out", "OUT"],
      ["--zones", ">= 0"]),
+    (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--full-body-from", "1.5", "--out", "OUT"],
+     ["--full-body-from", "must be in [0, 1], got 1.5"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "bayes", "--locality", "sometimes"],
      ["--locality", "invalid choice"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "sbl", "--locality", "true"],
@@ -101,6 +103,7 @@ def test_oversized_layouts_are_refused_before_parsing(tmp_path):
 @pytest.mark.parametrize("flag, value, words", [
     ("--input-dropout", "1.5", "must be in [0, 1], got 1.5"),
     ("--search", "2", "must be in [0, 1], got 2"),
+    ("--full-body-from", "1.5", "must be in [0, 1], got 1.5"),
     ("--reg", "fixed:x", "is not a number"),
 ])
 def test_reproduce_nbp_checks_planner_flags_before_training(capsys, flag, value, words):
