@@ -17,19 +17,19 @@ Local search over a hard layout, scored by the grid-Bayes estimator (beyond the 
 
 The soft relaxation of the joint planner (Schaff et al.) settles the beacon count and a rough layout early; its
 argmax is then a good start, not a local optimum. This module improves it directly: a hard layout (sites of the
-candidate grid and 0-based channels) is scored by the RMSE of the ``bayes`` estimator's posterior mean over a fixed
-set of test readings,
+candidate grid and 0-based channels) is scored by the RMSE of the ``bayes`` estimator's posterior mean over a set of
+test readings,
 
     score(layout) = sqrt( mean_n || E[v | s_n; layout] - v_n ||^2 ),   s_n ~ model(v_n; layout)
 
 where the posterior lives on a grid of cells 1/50 of the floor's longer side (half the estimator's resolution: many
 readings on a coarse grid rank layouts better than few on a fine one, see SearchConfig) and uses the model's own
-measurement likelihood (:class:`beacon_localizer.bayes.MeasurementModel`); the readings come from one random draw
-per round of test readings over all candidate sites (the model's ``draw_from_terms``; common random numbers: every
-site keeps its phases and every channel its noise whatever the layout, so two layouts' scores differ by the layout,
-not by luck), of which a layout reads only its own sites' part. The network trained for a layout ends close to
-this estimator on it or below (Map 1 layouts, RMSE net / bayes: 0.0469 / 0.0470, 0.0462 / 0.0476, 0.0368 / 0.0428),
-so a better score is a better planner output.
+measurement likelihood (:class:`beacon_localizer.bayes.MeasurementModel`). Each round of the search has its own test
+points and one random draw of readings at them over all candidate sites (the model's ``draw_from_terms``; common
+random numbers: every site keeps its phases and every channel its noise whatever the layout, so two layouts' scores
+in a round differ by the layout, not by luck), of which a layout reads only its own sites' part. The network trained
+for a layout ends close to this estimator on it or below (Map 1 layouts, RMSE net / bayes: 0.0469 / 0.0470,
+0.0462 / 0.0476, 0.0368 / 0.0428), so a better score is a better planner output.
 
 With ``robust`` = K > 0 a layout must also survive beacon failures: the score is the mean of the intact RMSE and
 the RMSE with K beacons dead, the second over the sets of K (every single beacon for K = 1; one seeded set per
@@ -38,13 +38,16 @@ so the failure term costs about what the intact one does). A dead beacon's signa
 readings keep their common random numbers) and the posterior is that of the layout without it: the information
 the surviving beacons carry, which a localizer trained with beacon dropout approaches.
 
-Moves, each kept only when the score improves (greedy hill climbing): give one beacon another channel, move one
-beacon to a free candidate site within ``neighbour_radius`` candidate spacings, (while the layout has fewer than
-``max_beacons``) add a beacon at a free site, or (while it has more than ``min_beacons``) remove one: a beacon whose
-co-channel interference costs more than its signal gives is dropped, so the count can only fall where accuracy
-rises. Every ``refresh_every`` evaluations the test readings are redrawn
-(another slice of test points, another draw seed) and the current layout rescored, so the search does not fit one set
-of readings.
+Moves: give one beacon another channel, move one beacon to a free candidate site within ``neighbour_radius``
+candidate spacings, (while the layout has fewer than ``max_beacons``) add a beacon at a free site, or (while it has
+more than ``min_beacons``) remove one: a beacon whose co-channel interference costs more than its signal gives is
+dropped, so the count can only fall where accuracy rises. A move is kept when it lowers the score by more than
+``accept_z`` standard errors of the paired difference on the round's readings (:meth:`LayoutScore.beats`). RMSE is
+ruled by a few gross errors (on a Map 1 layout the worst 1 % of readings carry 39 % of the squared error, and the
+RMSE of 6000 readings varies by 4.7 % between sets), so keeping every move that merely scores lower fills the layout
+with moves that were lucky on one set of readings: from one Map 1 start, 1500 more such moves took a layout from
+0.0354 to 0.0416 on 60,000 independent readings. Every ``refresh_every`` evaluations a new round starts (new test
+points, a new draw seed) and the current layout is rescored, so the search cannot fit one set of points or readings.
 """
 from __future__ import annotations
 
@@ -69,8 +72,7 @@ class SearchConfig:
     # Many readings on a coarse posterior grid rank layouts better than few on a fine one: from one Map 1 layout, 3
     # minutes of search ended at a fresh bayes RMSE of 0.0363 (6000 readings, 1/50 grid) vs 0.0404 (1500, 1/100).
     test_points: int = 6000  # readings per evaluation
-    rounds_of_points: int = 2  # the test points are drawn once for this many refreshes
-    refresh_every: int = 300  # evaluations between fresh test readings
+    refresh_every: int = 300  # evaluations between fresh test points and readings
     channel_move: float = 0.4  # probability that a move changes a channel (else: relocate, or add when allowed)
     add_move: float = 0.2  # probability of an add move while below max_beacons
     remove_move: float = 0.05  # probability of a remove move while above min_beacons
@@ -79,6 +81,7 @@ class SearchConfig:
     grid_step: float | None = None  # the scoring posterior's grid (default: 1/50 of the floor's longer side)
     batch: int = 500  # readings per likelihood block
     robust: int = 0  # K: score the mean of the intact RMSE and the RMSE with K beacons dead (0: intact only)
+    accept_z: float = 1.0  # a move is kept when it lowers the score by this many standard errors (0: at all)
 
 
 @dataclass
@@ -93,6 +96,40 @@ class SearchResult:
     def summary(self) -> dict:
         return {"evaluations": self.evaluations, "accepted": self.accepted, "beacons": int(len(self.sites)),
                 "initial_score": round(self.initial_score, 6), "score": round(self.score, 6)}
+
+
+@dataclass(frozen=True)
+class LayoutScore:
+    """
+    A layout's score on one round of test readings, with the per-reading squared errors e_tn behind it.
+
+    ``errors`` (T, n): one row per RMSE term (T = 1 intact; T = 2 with ``robust``: intact, beacons dead); the
+    score is  S = (1/T) sum_t sqrt(mean_n e_tn).
+    """
+
+    errors: np.ndarray
+
+    @property
+    def value(self) -> float:
+        """Return S."""
+        return float(np.sqrt(self.errors.mean(1)).mean()) if self.errors.size else 0.0
+
+    def beats(self, other: "LayoutScore", z: float) -> bool:
+        """
+        Tell whether this score is lower than ``other``'s (the same readings) by more than ``z`` standard errors.
+
+        The paired difference of the two layouts on the same readings, to first order in e_tn:
+        d_n = sum_t (e_tn - e'_tn) / (2 T sqrt(mean_n e'_tn)), with ' the other layout; its standard error is
+        std(d) / sqrt(n). ``z`` = 0 is plain "lower". RMSE is ruled by a few gross errors, so a move that only
+        seems better on one set of readings is more often luck than gain: z > 0 keeps those out.
+        """
+        delta = self.value - other.value
+        if z <= 0 or delta >= 0:
+            return delta < 0
+        t, n = self.errors.shape
+        scale = 2.0 * t * np.sqrt(np.maximum(other.errors.mean(1, keepdims=True), 1e-300))
+        d = ((self.errors - other.errors) / scale).sum(0)
+        return delta < -z * float(d.std()) / math.sqrt(n)
 
 
 @dataclass
@@ -156,33 +193,47 @@ class LayoutScorer:
         self.grid_points = torch.as_tensor(grid.points, dtype=torch.float64, device=self.device)
         self.grid_features = path_features(plan, grid.points, self.candidates, dtype=torch.float64,
                                            device=self.device)
-        points = plan.sample_free(config.test_points * config.rounds_of_points, np.random.default_rng([seed, 31]))
-        self.all_points = torch.as_tensor(points, dtype=torch.float64, device=self.device)
         if model.kind == "log_distance" and config.robust:
             raise ConfigError("--robust", None, "the layout search scores dead beacons on interference profiles "
                                                 "only; use --search 0 with --robust on a log_distance profile")
         self._power = default_tx_power_db(model)
-        everywhere = BeaconTensors(torch.as_tensor(self.candidates, dtype=torch.float64, device=self.device),
-                                   torch.zeros((len(self.candidates), channels), dtype=torch.float64,
-                                               device=self.device),
-                                   torch.full((len(self.candidates),), self._power, dtype=torch.float64,
-                                              device=self.device))
-        self.all_terms = model.path_terms(path_features(plan, points, self.candidates, dtype=torch.float64,
-                                                        device=self.device), everywhere)
+        self._everywhere = BeaconTensors(
+            torch.as_tensor(self.candidates, dtype=torch.float64, device=self.device),
+            torch.zeros((len(self.candidates), channels), dtype=torch.float64, device=self.device),
+            torch.full((len(self.candidates),), self._power, dtype=torch.float64, device=self.device))
         self.seed = seed
         self.round = 0
+        self._round_points: tuple[int, torch.Tensor, torch.Tensor] | None = None  # (round, points, path terms)
         self._round_draw: tuple[int, tuple[torch.Tensor, ...]] | None = None  # (round, draw) of _draw
 
     def next_round(self) -> None:
-        """Switch to the next slice of test points and draw seed."""
+        """Switch to the next round: fresh test points and a fresh draw seed."""
         self.round += 1
 
-    def _test_slice(self) -> slice:
-        n = self.config.test_points
-        start = (self.round % self.config.rounds_of_points) * n
-        return slice(start, start + n)
+    def _round_set(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """
+        Return this round's test points (n, 2) and their path terms to every candidate site.
 
-    @torch.no_grad()
+        Each round draws its own points (seeded by the round: a resumed search sees the same ones), so a long search
+        cannot fit its layout to one set of hard points.
+        """
+        if self._round_points is None or self._round_points[0] != self.round:
+            points = self.plan.sample_free(self.config.test_points, np.random.default_rng([self.seed, 31, self.round]))
+            terms = self.model.path_terms(path_features(self.plan, points, self.candidates, dtype=torch.float64,
+                                                        device=self.device), self._everywhere)
+            self._round_points = (self.round, torch.as_tensor(points, dtype=torch.float64, device=self.device), terms)
+        return self._round_points[1], self._round_points[2]
+
+    @property
+    def points(self) -> torch.Tensor:
+        """Return this round's test points, (test_points, 2)."""
+        return self._round_set()[0]
+
+    @property
+    def terms(self):
+        """Return this round's path terms from every candidate site to its test points (``path_terms``)."""
+        return self._round_set()[1]
+
     def score(self, sites: np.ndarray, channels: np.ndarray) -> float:
         """
         Return the posterior-mean RMSE of the layout on this round's test readings.
@@ -190,15 +241,19 @@ class LayoutScorer:
         ``sites`` are candidate indices, ``channels`` 0-based. With ``robust`` K, the score is the mean of that RMSE
         and the RMSE with K beacons dead.
         """
+        return self.evaluate(sites, channels).value
+
+    @torch.no_grad()
+    def evaluate(self, sites: np.ndarray, channels: np.ndarray) -> "LayoutScore":
+        """Return the layout's :class:`LayoutScore` on this round's test readings (``score`` is its value)."""
         sites = np.asarray(sites, dtype=np.int64)
         channels = np.asarray(channels, dtype=np.int64)
-        part = self._test_slice()
-        truth = self.all_points[part]
+        truth = self.points
         measurement, tables = self._tables(sites, channels)
         intact = self._squared_errors(self._readings(sites, channels), truth, measurement, tables)
         k = self.config.robust
         if not k or len(sites) <= k:
-            return math.sqrt(intact / len(truth))
+            return LayoutScore(intact[None])
         # One failure set per group of test readings: every single beacon for K = 1, seeded sets otherwise. The
         # dead beacons' amplitudes are zeroed row by row, so one draw with the intact draw's random numbers gives
         # every group its readings; a dead beacon changes only its channel's column of the likelihood tables.
@@ -212,7 +267,7 @@ class LayoutScorer:
         for g, dead in enumerate(sets):
             alive[g::n, torch.as_tensor(dead, device=self.device)] = 0.0
         rss = self._readings(sites, channels, alive)
-        failed = 0.0
+        failed = np.empty(len(truth))
         for g, dead in enumerate(sets):
             keep = np.ones(n, dtype=bool)
             keep[dead] = False
@@ -225,8 +280,8 @@ class LayoutScorer:
                 empty = np.zeros(0, dtype=np.int64)
                 sub, sub_tables = self._tables(empty, empty, columns=hit)
                 failed_tables = tables.with_columns(torch.as_tensor(hit, device=self.device), sub_tables)
-            failed += self._squared_errors(rss[g::n], truth[g::n], measurement, failed_tables)
-        return 0.5 * (math.sqrt(intact / len(truth)) + math.sqrt(failed / len(truth)))
+            failed[g::n] = self._squared_errors(rss[g::n], truth[g::n], measurement, failed_tables)
+        return LayoutScore(np.stack([intact, failed]))
 
     def _tables(self, sites: np.ndarray, channels: np.ndarray, columns: np.ndarray | None = None):
         """
@@ -255,8 +310,7 @@ class LayoutScorer:
         if self._round_draw is None or self._round_draw[0] != self.round:
             generator = torch.Generator(device=self.device)
             generator.manual_seed(self.seed * 1_000_003 + self.round)
-            self._round_draw = (self.round, self.model.draw_from_terms(self.all_terms[self._test_slice()],
-                                                                       self.channels, generator))
+            self._round_draw = (self.round, self.model.draw_from_terms(self.terms, self.channels, generator))
         return self._round_draw[1]
 
     def _readings(self, sites: np.ndarray, channels: np.ndarray, alive: torch.Tensor | None = None) -> torch.Tensor:
@@ -273,13 +327,13 @@ class LayoutScorer:
         return self.model.readings_from_draw(self._draw(), assignment, index, scale=alive)
 
     def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, measurement: MeasurementModel,
-                        tables) -> float:
-        """Sum squared error of the posterior mean over ``rss`` under ``measurement``'s likelihood ``tables``."""
-        total = 0.0
+                        tables) -> np.ndarray:
+        """Per-reading squared error of the posterior mean over ``rss`` under ``measurement``'s ``tables``, (n,)."""
+        out = []
         for start in range(0, len(rss), self.config.batch):
             w = torch.softmax(measurement.log_likelihood(rss[start:start + self.config.batch], tables), dim=1)
-            total += float(((w @ self.grid_points - truth[start:start + self.config.batch]) ** 2).sum())
-        return total
+            out.append(((w @ self.grid_points - truth[start:start + self.config.batch]) ** 2).sum(1))
+        return torch.cat(out).cpu().numpy() if out else np.zeros(0)
 
 
 def neighbour_table(candidates: np.ndarray, radius: float) -> list[np.ndarray]:
@@ -300,7 +354,7 @@ def search_layout(scorer: LayoutScorer, sites: np.ndarray, channels: np.ndarray,
                   report: Callable[[SearchState], None] | None = None,
                   resume: SearchState | None = None) -> SearchState:
     """
-    Run a greedy local search from (``sites``, ``channels``).
+    Run a local search from (``sites``, ``channels``), keeping the moves that pass :meth:`LayoutScore.beats`.
 
     The search runs until ``evaluations`` scores in all (None: no limit) or ``should_stop()`` (a deadline, a cancel
     flag). ``report`` sees the state after every evaluation (the caller checkpoints it); ``resume`` continues from
@@ -312,17 +366,19 @@ def search_layout(scorer: LayoutScorer, sites: np.ndarray, channels: np.ndarray,
     neighbours = neighbour_table(scorer.candidates, cfg.neighbour_radius)
     if resume is None:
         sites, channels = np.asarray(sites, dtype=np.int64).copy(), np.asarray(channels, dtype=np.int64).copy()
-        first = scorer.score(sites, channels)
-        state = SearchState(sites, channels, first, first, round=scorer.round)
+        current = scorer.evaluate(sites, channels)
+        state = SearchState(sites, channels, current.value, current.value, round=scorer.round)
     else:
         state = SearchState(**{**resume.__dict__, "sites": resume.sites.copy(), "channels": resume.channels.copy()})
         scorer.round = state.round
         rng.bit_generator.state = state.rng
+        current = scorer.evaluate(state.sites, state.channels)  # the readings of its round again: the same errors
     while (evaluations is None or state.evaluations < evaluations) and not should_stop() and len(state.sites):
         sites, channels = state.sites, state.channels
         if state.evaluations % cfg.refresh_every == 0 and state.refreshed_at != state.evaluations:
             scorer.next_round()
-            state.round, state.score = scorer.round, scorer.score(sites, channels)
+            current = scorer.evaluate(sites, channels)
+            state.round, state.score = scorer.round, current.value
             state.refreshed_at = state.evaluations
         trial_sites, trial_channels = sites.copy(), channels.copy()
         occupied = set(sites.tolist())
@@ -343,10 +399,10 @@ def search_layout(scorer: LayoutScorer, sites: np.ndarray, channels: np.ndarray,
             if not options:
                 continue
             trial_sites[i] = rng.choice(options)
-        value = scorer.score(trial_sites, trial_channels)
+        trial = scorer.evaluate(trial_sites, trial_channels)
         state.evaluations += 1
-        if value < state.score:
-            state.score, state.sites, state.channels = value, trial_sites, trial_channels
+        if trial.beats(current, cfg.accept_z):
+            current, state.score, state.sites, state.channels = trial, trial.value, trial_sites, trial_channels
             state.accepted += 1
         state.rng = rng.bit_generator.state
         if report is not None:

@@ -50,7 +50,7 @@ TINY = TrainingProfile(name="tiny", network={"kind": "mlp", "width": 64, "depth"
                        optimizer="adam", lr=5e-3, site_lr=2e-2, batch_size=256, pool_size=4000)
 
 
-TINY_SEARCH = SearchConfig(test_points=500, rounds_of_points=2, refresh_every=40, grid_step=0.02)
+TINY_SEARCH = SearchConfig(test_points=500, refresh_every=40, grid_step=0.02)
 
 
 def tiny_plan() -> FloorPlan:

@@ -24,7 +24,8 @@ import torch
 from beacon_localizer.bayes import GridBayesEstimator
 from beacon_planner import joint
 from beacon_planner.base import NullProgress
-from beacon_planner.layout_search import LayoutScorer, SearchConfig, SearchState, neighbour_table, search_layout
+from beacon_planner.layout_search import (LayoutScore, LayoutScorer, SearchConfig, SearchState, neighbour_table,
+                                          search_layout)
 from beacon_planner.training import Trainer
 from beacon_sim.errors import ConfigError
 from beacon_sim.layout import Layout
@@ -33,7 +34,7 @@ from beacon_sim.scene import Scene, find_profile
 from test_joint import single_torch_thread, tiny_config, tiny_plan  # noqa: F401 (autouse fixture)
 
 pytestmark = pytest.mark.timeout(120)
-SMALL = SearchConfig(test_points=300, rounds_of_points=2, refresh_every=40, grid_step=0.02)
+SMALL = SearchConfig(test_points=300, refresh_every=40, grid_step=0.02)
 
 
 @pytest.fixture(scope="module")
@@ -51,15 +52,44 @@ def test_score_is_the_bayes_estimators_rmse_on_the_same_readings(scorer):
     assignment[torch.as_tensor(sites), torch.as_tensor(channels)] = 1.0
     gen = torch.Generator()
     gen.manual_seed(scorer.seed * 1_000_003 + scorer.round)
-    part = slice(0, SMALL.test_points)
-    rss = profile.model.sample_from_terms(scorer.all_terms[part], assignment, gen)
-    truth = scorer.all_points[part].numpy()
+    rss = profile.model.sample_from_terms(scorer.terms, assignment, gen)
+    truth = scorer.points.numpy()
     est = estimator.estimate(rss.numpy()).position
     expected = float(np.sqrt(np.mean(np.sum((est - truth) ** 2, axis=1))))
     assert scorer.score(sites, channels) == pytest.approx(expected, rel=1e-9)
     assert scorer.score(sites, channels) == scorer.score(sites, channels)  # common random numbers
     order = np.array([3, 0, 4, 1, 2])
     assert scorer.score(sites[order], channels[order]) == pytest.approx(expected, rel=1e-12)  # order plays no part
+
+
+def test_each_round_has_its_own_test_points_and_a_round_comes_back_the_same(scorer):
+    scorer.round = 0
+    first, terms = scorer.points.clone(), scorer.terms
+    sites, channels = np.array([0, 7, 14, 22, 29]), np.array([0, 1, 2, 1, 3])
+    score = scorer.score(sites, channels)
+    scorer.next_round()
+    assert scorer.points.shape == first.shape and not torch.equal(scorer.points, first)
+    assert scorer.score(sites, channels) != score
+    scorer.round = 0  # a resumed search's round: the same points, terms and readings again
+    assert torch.equal(scorer.points, first) and torch.equal(scorer.terms, terms)
+    assert scorer.score(sites, channels) == score
+
+
+def test_a_move_is_kept_only_when_it_gains_more_than_z_paired_standard_errors():
+    current = LayoutScore(np.array([[1.0, 1.0, 1.0, 1.0]]))
+    even = LayoutScore(np.array([[0.9, 0.9, 0.9, 0.9]]))  # every reading gains: no spread, any z passes
+    assert even.beats(current, 0.0) and even.beats(current, 5.0)
+    assert not current.beats(even, 0.0) and not current.beats(current, 0.0)
+    # The same mean, from one reading alone. Score sqrt(0.9) - 1 = -0.05132; paired d_n = (e' - e) / (2 sqrt(1)) =
+    # (-0.5, 0.1, 0.1, 0.1): std 0.25981, standard error 0.12990, so the move passes for z < 0.3951.
+    lucky = LayoutScore(np.array([[0.0, 1.2, 1.2, 1.2]]))
+    assert lucky.value == pytest.approx(np.sqrt(0.9))
+    assert lucky.beats(current, 0.0) and lucky.beats(current, 0.39) and not lucky.beats(current, 0.40)
+    # Two terms (robust): S = (sqrt(mean a) + sqrt(mean b)) / 2, each term's differences scaled by its own RMSE.
+    both = LayoutScore(np.array([[1.0, 1.0], [4.0, 4.0]]))
+    assert both.value == pytest.approx(1.5)
+    assert LayoutScore(np.array([[1.0, 1.0], [3.0, 3.0]])).beats(both, 3.0)
+    assert not LayoutScore(np.array([[1.0, 1.0], [0.0, 8.0]])).beats(both, 0.0)  # equal mean b: no gain
 
 
 def test_neighbours_are_the_sites_within_the_radius():

@@ -71,8 +71,7 @@ def test_the_failure_term_is_the_mean_over_single_failures(scorer):
     its one beacon dead: rebuilt here from the same pieces for a five-beacon layout.
     """
     sites, channels = np.array([0, 7, 22, 29, 14]), np.array([0, 1, 2, 3, 1])  # b1, b4 share a channel
-    part = scorer._test_slice()
-    terms, truth = scorer.all_terms[part], scorer.all_points[part]
+    terms, truth = scorer.terms, scorer.points
     full = torch.zeros((terms.shape[1], scorer.channels), dtype=torch.float64)  # beacons at `sites`, zero elsewhere
     full[torch.as_tensor(sites), torch.as_tensor(channels)] = 1.0
 
@@ -80,7 +79,7 @@ def test_the_failure_term_is_the_mean_over_single_failures(scorer):
         generator = torch.Generator().manual_seed(scorer.seed * 1_000_003 + scorer.round)
         return scorer.model.sample_from_terms(amplitudes, full, generator)
 
-    intact = scorer._squared_errors(readings(terms), truth, *scorer._tables(sites, channels))
+    intact = scorer._squared_errors(readings(terms), truth, *scorer._tables(sites, channels)).sum()
     failed = 0.0
     n = len(sites)
     for j in range(n):
@@ -89,7 +88,8 @@ def test_the_failure_term_is_the_mean_over_single_failures(scorer):
         rss = readings(terms * alive)  # the same random numbers, beacon j silent
         keep = np.arange(n) != j
         # the reduced layout's own tables, in full: the scorer recomputes only the dead beacon's channel
-        failed += scorer._squared_errors(rss[j::n], truth[j::n], *scorer._tables(sites[keep], channels[keep]))
+        failed += scorer._squared_errors(rss[j::n], truth[j::n],
+                                         *scorer._tables(sites[keep], channels[keep])).sum()
     count = len(truth)
     scorer.config = replace(scorer.config, robust=1)
     try:
