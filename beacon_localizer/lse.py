@@ -66,7 +66,10 @@ from .grids import check_positive, physical_step, position_grid
 _CHUNK = 1 << 22  # (batch x grid x beacons) entries materialised at once
 DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` keeps dense tables
 LOCAL_CAP = 4.0  # apparent distances capped at this many floor distances (see the module docstring)
-STRIPE_CELLS = 2048  # grid cells whose path features are held at once while building the block tables
+# Grid cells whose path features are held at once while building the block tables. The sweep costs about
+# beacons x walls per tile whatever its size, so smaller tiles build slower: on 240 x 120 m (288 beacons, 1291 walls)
+# 1024 cells peak at 0.49 GB and build in 31 s, 2048 at 0.54 GB in 19 s.
+STRIPE_CELLS = 1024
 BATCH_ROWS = 256  # readings fitted at once: the fit's (rows x starts x beacons) arrays stay ~25 MB on 288 beacons
 
 
