@@ -117,6 +117,22 @@ def test_search_improves_a_bad_layout_and_keeps_the_count(scorer):
     assert np.array_equal(again.sites, result.sites) and np.array_equal(again.channels, result.channels)
 
 
+def test_the_search_keeps_only_the_moves_its_acceptance_test_passes(scorer):
+    plan = tiny_plan()
+    corner = np.argsort(np.hypot(*plan.candidates.T))[:4]  # crowded in one corner: real gains are easy
+    channels = np.zeros(4, dtype=np.int64)
+
+    def search(z):
+        one = LayoutScorer(plan, scorer.model, plan.candidates, 8, replace(SMALL, accept_z=z), seed=3)
+        return search_layout(one, corner, channels, seed=0, evaluations=35)
+
+    strict = search(1.0)  # the default: real gains pass it
+    assert strict.accepted >= 3 and strict.score < 0.8 * strict.initial_score
+    frozen = search(1e6)  # no real move gains a million standard errors: the layout stays as it was
+    assert frozen.accepted == 0 and frozen.score == frozen.initial_score
+    assert np.array_equal(frozen.sites, np.sort(corner))
+
+
 def test_add_moves_fill_up_to_max_beacons_and_no_further(scorer):
     scorer.round = 0
     result = search_layout(scorer, np.array([3, 26]), np.array([0, 1]), seed=1, max_beacons=4, evaluations=60)
