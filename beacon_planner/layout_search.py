@@ -203,36 +203,41 @@ class LayoutScorer:
             torch.full((len(self.candidates),), self._power, dtype=torch.float64, device=self.device))
         self.seed = seed
         self.round = 0
-        self._round_points: tuple[int, torch.Tensor, torch.Tensor] | None = None  # (round, points, path terms)
-        self._round_draw: tuple[int, tuple[torch.Tensor, ...]] | None = None  # (round, draw) of _draw
+        self._round_set: tuple | None = None  # (round, points, path terms, draw): this round's, see _current
 
     def next_round(self) -> None:
         """Switch to the next round: fresh test points and a fresh draw seed."""
         self.round += 1
 
-    def _round_set(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def _current(self) -> tuple:
         """
-        Return this round's test points (n, 2) and their path terms to every candidate site.
+        Return this round's test points (n, 2), their path terms to every candidate site and the round's draw.
 
         Each round draws its own points (seeded by the round: a resumed search sees the same ones), so a long search
-        cannot fit its layout to one set of hard points.
+        cannot fit its layout to one set of hard points. The draw's generator is re-seeded per round too: each site
+        keeps its random phase whatever the layout (common random numbers), so layouts differ by placement, not luck;
+        and a layout's readings cost only its own beacons.
         """
-        if self._round_points is None or self._round_points[0] != self.round:
+        if self._round_set is None or self._round_set[0] != self.round:
             points = self.plan.sample_free(self.config.test_points, np.random.default_rng([self.seed, 31, self.round]))
             terms = self.model.path_terms(path_features(self.plan, points, self.candidates, dtype=torch.float64,
                                                         device=self.device), self._everywhere)
-            self._round_points = (self.round, torch.as_tensor(points, dtype=torch.float64, device=self.device), terms)
-        return self._round_points[1], self._round_points[2]
+            generator = torch.Generator(device=self.device)
+            generator.manual_seed(self.seed * 1_000_003 + self.round)
+            draw = self.model.draw_from_terms(terms, self.channels, generator)
+            self._round_set = (self.round, torch.as_tensor(points, dtype=torch.float64, device=self.device), terms,
+                               draw)
+        return self._round_set[1:]
 
     @property
     def points(self) -> torch.Tensor:
         """Return this round's test points, (test_points, 2)."""
-        return self._round_set()[0]
+        return self._current()[0]
 
     @property
     def terms(self):
         """Return this round's path terms from every candidate site to its test points (``path_terms``)."""
-        return self._round_set()[1]
+        return self._current()[1]
 
     def score(self, sites: np.ndarray, channels: np.ndarray) -> float:
         """
@@ -300,19 +305,6 @@ class LayoutScorer:
         measurement = MeasurementModel(self.model, beacons, device=self.device)
         return measurement, measurement.tables(self.grid_features.columns(index))
 
-    def _draw(self) -> tuple[torch.Tensor, ...]:
-        """
-        Return this round's random draw at the test points over every candidate site (drawn once per round).
-
-        The generator is re-seeded per round: each site keeps its random phase whatever the layout (common random
-        numbers), so layouts differ by placement, not luck; and a layout's readings cost only its own beacons.
-        """
-        if self._round_draw is None or self._round_draw[0] != self.round:
-            generator = torch.Generator(device=self.device)
-            generator.manual_seed(self.seed * 1_000_003 + self.round)
-            self._round_draw = (self.round, self.model.draw_from_terms(self.terms, self.channels, generator))
-        return self._round_draw[1]
-
     def _readings(self, sites: np.ndarray, channels: np.ndarray, alive: torch.Tensor | None = None) -> torch.Tensor:
         """
         Return the layout's readings at this round's test points, from the round's draw.
@@ -322,9 +314,10 @@ class LayoutScorer:
         """
         index = torch.as_tensor(sites, device=self.device)
         assignment = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
+        draw = self._current()[2]
         if alive is None:
-            return self.model.readings_from_draw(self._draw(), assignment, index)
-        return self.model.readings_from_draw(self._draw(), assignment, index, scale=alive)
+            return self.model.readings_from_draw(draw, assignment, index)
+        return self.model.readings_from_draw(draw, assignment, index, scale=alive)
 
     def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, measurement: MeasurementModel,
                         tables) -> np.ndarray:
