@@ -166,6 +166,35 @@ def test_schedules_follow_the_paper_forms():
     assert Budget(minutes=1.0).fraction(10 ** 9, 30.0) == 0.5
 
 
+def test_site_learning_rate_scales_up_to_a_short_soft_phase():
+    """The site rate is multiplied by SITE_SOFT_STEPS / (soft-phase steps), within [1, SITE_LR_MAX_FACTOR]."""
+    from beacon_planner.training import trainer as training
+
+    plan = tiny_plan()
+    model = find_profile("nbp_paper").model
+
+    def factor(config):
+        return Trainer(plan, model, plan.candidates, 8, config).site_lr_factor()
+
+    assert training.SITE_SOFT_STEPS == 400 and training.SITE_LR_MAX_FACTOR == 10.0
+    assert factor(tiny_config(300, hard_fraction=0.3)) == pytest.approx(400 / 90)  # 90 soft steps
+    assert factor(tiny_config(1000, hard_fraction=0.5)) == 1.0  # 500 soft steps: never below 1
+    assert factor(tiny_config(1000, hard_fraction=0.2)) == pytest.approx(400 / 200)
+    assert factor(tiny_config(5000)) == 1.0  # 1500 soft steps: the profile's own rate
+    assert factor(tiny_config(20)) == 10.0  # 6 soft steps: capped
+    # A wall-clock budget: 1 until SITE_RATE_PROBE_STEPS steps are timed, then from the rate so far.
+    timed = Trainer(plan, model, plan.candidates, 8, replace(tiny_config(), budget=Budget(minutes=1.0)))
+    assert timed.site_lr_factor() == 1.0
+    timed.iteration, timed.seconds = 40, 6.0  # 40 steps in 6 s of 60: 400 steps in all, 120 of them soft
+    assert timed.site_lr_factor() == pytest.approx(400 / 120)
+    # The step applies it to the site weights only, and hardening ends it.
+    trainer = Trainer(plan, model, plan.candidates, 8, tiny_config(300))
+    trainer.step()
+    net_group, site_group = trainer.optimizer.param_groups
+    assert net_group["lr"] == pytest.approx(TINY.lr)
+    assert site_group["lr"] == pytest.approx(TINY.site_lr * 400 / 90)
+
+
 def test_regularizer_lowers_the_expected_beacon_count():
     plan = tiny_plan()
     model = find_profile("nbp_paper").model

@@ -112,3 +112,20 @@ def test_same_seed_same_log_distance_plan(tmp_path):
         run_planner("joint", request(tmp_path / run, seed=seed, iterations=120, search=0))
         layouts.append(load_layout(tmp_path / run / "layout.yaml"))
     assert np.array_equal(layouts[0].positions, layouts[1].positions)
+
+
+def test_a_short_budget_still_lets_the_count_penalty_close_gates(tmp_path, monkeypatch):
+    """
+    A short budget still lets the count penalty close gates.
+
+    150 steps leave 45 soft-phase steps: at the profile's own site rate most of the 36 sites stay open (17 and 20
+    kept, seeds 0 and 1, when measured); the rate scaled to SITE_SOFT_STEPS' movement (8.9x) kept 11 and 9.
+    """
+    from beacon_planner.training import trainer as training
+
+    counts = {}
+    for name, steps in (("unscaled", 0), ("scaled", training.SITE_SOFT_STEPS)):
+        monkeypatch.setattr(training, "SITE_SOFT_STEPS", steps)
+        run_planner("joint", request(tmp_path / name, iterations=150, search=0))
+        counts[name] = load_layout(tmp_path / name / "layout.yaml").count
+    assert 0 < counts["scaled"] <= counts["unscaled"] - 3

@@ -66,6 +66,16 @@ MIN_SEARCH_SHARE = 0.5  # the search keeps at least this share of its configured
 # the joint phase (which samples every candidate site) is not one. Map 1, bfloat16, 2 threads: shares 0.34-0.35 from
 # the probe, 0.30-0.35 from the joint phase's mean rate (the VM's speed drifts between such runs). 200 steps: 2-8 s.
 RATE_PROBE_STEPS = 200
+# The profile's site learning rate moves a gate by about site_lr per step, and the gates of a plan must move about
+# site_lr x SITE_SOFT_STEPS before hardening for the count penalty to close the ones that do not pay. A plan with
+# fewer soft-phase steps (a short budget, a zone of a large floor on a slow CPU) scales its site learning rate up to
+# make that movement, by at most SITE_LR_MAX_FACTOR. Measured on a 37.5 m zone of the synthetic offices in 28 s (its
+# share of 15 minutes on 240 x 120 m), seeds 0 / 1, 324 sites: with fast bfloat16 (~270 soft steps) the profile's
+# rate kept 86 / 48; in float32 under the AVX2 emulation (~120 soft steps) it kept 323 / 320, with 200 here 198 /
+# 198, with 400 95 / 94 (and 64 / 36 with bfloat16). Map 1 in 15 minutes has thousands of soft steps: factor 1.
+SITE_SOFT_STEPS = 400
+SITE_LR_MAX_FACTOR = 10.0
+SITE_RATE_PROBE_STEPS = 20  # steps timed before a wall-clock budget's step count is estimated
 
 
 @dataclass
@@ -371,9 +381,30 @@ class Trainer:
         factor = prof.lr_factor(f)
         for group in self.optimizer.param_groups:
             group["lr"] = group["base_lr"] * factor
+        if self.joint and not self.hardened:
+            self.optimizer.param_groups[-1]["lr"] *= self.site_lr_factor()
         self.optimizer.step()
         self.iteration += 1
         return float(loss.detach()), float(mse.detach())
+
+    def site_lr_factor(self) -> float:
+        """
+        Return the site learning rate's multiplier: max(1, SITE_SOFT_STEPS / expected soft-phase steps), capped.
+
+        The soft phase is the budget's first ``hard_fraction``; its steps are exact with an iteration budget and
+        estimated from the rate so far (n / f after n steps at fraction f) with a wall-clock one, once
+        SITE_RATE_PROBE_STEPS steps are timed (1 before).
+        """
+        f = self.fraction
+        budget = self.config.budget
+        if budget.minutes is None:
+            total = float(budget.iterations)
+        elif self.iteration >= SITE_RATE_PROBE_STEPS and f > 0:
+            total = self.iteration / f
+        else:
+            return 1.0
+        soft = max(1.0, self.config.hard_fraction * total)
+        return float(min(SITE_LR_MAX_FACTOR, max(1.0, SITE_SOFT_STEPS / soft)))
 
     # ---- evaluation -------------------------------------------------------------------------------------------------
     @torch.no_grad()
