@@ -52,7 +52,8 @@ sys.path.insert(0, str(ROOT))
 
 SIZES = ((30, 15), (60, 30), (120, 60), (240, 120))
 ESTIMATORS = ("bayes", "bayes-dense", "lse", "tracking", "joint")
-GOALS = {"bayes_ms": 2.0, "bayes_peak_gb": 1.0, "lse_peak_gb": 0.5, "tracking_ms": 5.0}
+GOALS = {"bayes_ms": 2.0, "bayes_peak_gb": 1.0, "lse_peak_gb": 0.5, "tracking_ms": 5.0, "joint_it_per_s": 10.0,
+         "joint_build_s": 60.0}
 TRACK_STEPS = 60
 
 
@@ -136,10 +137,12 @@ def _measure_joint(job: dict, scene, pts, base: float) -> dict:
     from beacon_planner.base import PlanRequest, run_planner
     from beacon_sim.scene import Scene
 
+    area = scene.plan.width * scene.plan.height
+    cap = math.ceil(job["density"] * area / 100.0) if job["density"] > 0 else None
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         result = run_planner("joint", PlanRequest(scene.plan, scene.profile, scene.plan.name, "log_distance",
-                                                  Path(tmp), seed=job["seed"],
+                                                  Path(tmp), seed=job["seed"], beacons=cap,
                                                   options={"minutes": job["minutes"], "zones": job["zones"]}))
     wall = time.perf_counter() - start
     summary = result.summary
@@ -149,7 +152,8 @@ def _measure_joint(job: dict, scene, pts, base: float) -> dict:
     return {"build_s": wall - summary["training_seconds"], "ms": 1e3 * summary["training_seconds"] /
             max(1, summary["iterations"]), "iterations": summary["iterations"],
             "it_per_s": summary["iterations"] / max(summary["training_seconds"], 1e-9),
-            "beacons": result.layout.count, "sites": int(len(scene.plan.candidates)),
+            "beacons": result.layout.count, "sites": int(len(scene.plan.candidates)), "beacon_cap": cap,
+            "beacons_per_100m2": 100.0 * result.layout.count / area,
             "zones": len(summary.get("zones", [])) or 1,
             "rmse_m": float(np.sqrt(((est.position - pts) ** 2).sum(1).mean())), "cells": int(len(pts)),
             "peak_mb": _peak_mb(), "above_baseline_mb": _peak_mb() - base, "tiled": False}
@@ -190,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--joint-minutes", type=float, default=1.0, help="the joint planner's training budget")
     ap.add_argument("--joint-zones", type=float, default=30.0,
                     help="the joint planner's --zones: floors larger than this are planned in zones (0: whole)")
+    ap.add_argument("--joint-density", type=float, default=0.0,
+                    help="the joint plan's most beacons per 100 m^2 (0: the planner's own count): compare floors at "
+                         "equal density")
     ap.add_argument("--joint-max-area", type=float, default=30000.0,
                     help="largest floor (m^2) the joint planner runs on (without zones, 240 x 120 m has 7200 sites "
                          "and a 3.5 GB pool)")
@@ -221,12 +228,13 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             job = dict(width=width, height=height, estimator=name, step=args.step, readings=args.readings,
                        seed=args.seed, threads=args.threads, minutes=args.joint_minutes,
-                       zones=args.joint_zones)
+                       zones=args.joint_zones, density=args.joint_density)
             with ctx.Pool(1) as pool:
                 row[name] = pool.apply(measure, (job,))
             r = row[name]
             extra = (f"  ({r['iterations']} iterations, {r['it_per_s']:.1f} it/s, {r['beacons']} beacons of "
-                     f"{r['sites']} sites, {r['zones']} zone(s))" if name == "joint" else "")
+                     f"{r['sites']} sites, {r['beacons_per_100m2']:.2f} per 100 m^2, {r['zones']} zone(s))"
+                     if name == "joint" else "")
             print(f"  {row['size']:>12} {name:<12} build {r['build_s']:6.1f} s  {r['ms']:7.3f} ms  RMSE "
                   f"{r['rmse_m']:5.2f} m  peak {r['peak_mb']:6.0f} MB (+{r['above_baseline_mb']:.0f}){extra}",
                   flush=True)
@@ -266,8 +274,13 @@ def main(argv: list[str] | None = None) -> int:
     if "tracking" in biggest:
         t = biggest["tracking"]["ms"]
         goals["tracking_ms"] = [t, GOALS["tracking_ms"], t <= GOALS["tracking_ms"]]
+    if "joint" in biggest:
+        j = biggest["joint"]
+        goals["joint_it_per_s"] = [j["it_per_s"], GOALS["joint_it_per_s"], j["it_per_s"] >= GOALS["joint_it_per_s"]]
+        goals["joint_build_s"] = [j["build_s"], GOALS["joint_build_s"], j["build_s"] <= GOALS["joint_build_s"]]
     for key, (got, goal, ok) in goals.items():
-        print(f"goal on {biggest['size']}: {key} {got:.3g} (goal <= {goal:g}): {'met' if ok else 'MISSED'}")
+        sense = ">=" if key == "joint_it_per_s" else "<="
+        print(f"goal on {biggest['size']}: {key} {got:.3g} (goal {sense} {goal:g}): {'met' if ok else 'MISSED'}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.json.with_suffix(".json.tmp")
     tmp.write_text(json.dumps({"settings": {"sizes": [list(s) for s in sizes], "step": args.step,
