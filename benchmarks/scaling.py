@@ -210,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--estimators: choose from {', '.join(ESTIMATORS)}")
     if not (0 < args.step <= 5 and 1 <= args.readings <= 100_000):
         ap.error("--step must be in (0, 5] m and --readings in [1, 100000]")
+    if not (0 <= args.joint_density <= 100):
+        ap.error("--joint-density must be in [0, 100] beacons per 100 m^2")
 
     from beacon_sim.machine import describe_machine, machine_facts
 
