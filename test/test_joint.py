@@ -195,6 +195,19 @@ def test_site_learning_rate_scales_up_to_a_short_soft_phase():
     assert site_group["lr"] == pytest.approx(TINY.site_lr * 400 / 90)
 
 
+def test_pool_is_the_same_whatever_its_chunk_size():
+    from beacon_planner.training.pool import build_pool
+
+    plan = tiny_plan()
+    model = find_profile("nbp_paper").model
+    sites = BeaconTensors(torch.as_tensor(plan.candidates, dtype=torch.float32), torch.zeros((30, 8)),
+                          torch.zeros(30))
+    whole = build_pool(plan, model, sites, 3000, 5)
+    pieces = build_pool(plan, model, sites, 3000, 5, chunk=700)  # 5 calls, the last one short
+    assert torch.equal(whole.points, pieces.points)
+    assert torch.equal(whole.batch(torch.arange(3000))[1], pieces.batch(torch.arange(3000))[1])
+
+
 def test_regularizer_lowers_the_expected_beacon_count():
     plan = tiny_plan()
     model = find_profile("nbp_paper").model

@@ -56,8 +56,13 @@ class SamplePool:
         return self.points[index], terms.to(dtype=torch.float32)
 
 
+# Locations per path-geometry call: fewer, larger sweeps. 120,000 locations to a 37.5 m zone's 324 sites: 1.7 s at
+# 16,384 against 2.1-2.7 s at 4,096; Map 1's 100,000 to 625 sites: 3.7-4.0 s against 4.5-5.0 s, the same peak memory.
+POOL_CHUNK = 16_384
+
+
 def build_pool(plan: FloorPlan, model: PropagationModel, sites: BeaconTensors, count: int, seed: int, *,
-               device="cpu", chunk: int = 4096, report: Callable[[float], None] | None = None) -> SamplePool:
+               device="cpu", chunk: int = POOL_CHUNK, report: Callable[[float], None] | None = None) -> SamplePool:
     """
     Build a pool of ``count`` locations uniform over the free space with their path terms to ``sites``.
 
