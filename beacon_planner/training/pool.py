@@ -72,17 +72,17 @@ def build_pool(plan: FloorPlan, model: PropagationModel, sites: BeaconTensors, c
     points = plan.sample_free(count, np.random.default_rng(seed))
     positions = sites.positions.detach().cpu().numpy()
     storage = torch.float16 if model.kind == "interference" else torch.float32
-    parts: list[torch.Tensor] = []
+    # Written in place, chunk by chunk: a torch.cat of the chunks (a fresh 230 MB for a zone) cost ~0.4 s a zone.
+    terms = torch.empty((count, len(positions)), dtype=storage, device=device)
     for start in range(0, count, chunk):
         feats = path_features(plan, points[start:start + chunk], positions, dtype=torch.float32, device=device)
-        terms = model.path_terms(feats, sites)
-        if storage == torch.float16 and float(terms.abs().max()) > 6e4:  # out of float16's range: keep float32
-            storage = torch.float32
-            parts = [p.float() for p in parts]
-        parts.append(terms.to(storage))
+        part = model.path_terms(feats, sites)
+        if terms.dtype == torch.float16 and float(part.abs().max()) > 6e4:  # out of float16's range: keep float32
+            terms = terms.float()
+        terms[start:start + len(part)] = part
         if report is not None:
             report(min(1.0, (start + chunk) / count))
-    return SamplePool(torch.as_tensor(points, dtype=torch.float32, device=device), torch.cat(parts))
+    return SamplePool(torch.as_tensor(points, dtype=torch.float32, device=device), terms)
 
 
 class SiteWeights(torch.nn.Module):
