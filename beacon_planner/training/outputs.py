@@ -136,6 +136,7 @@ def plot_training(path: Path, history: list[TrainingRow], plan: FloorPlan, layou
     """Loss and held-out RMSE, beacon counts, and the final layout on the floor plan (matplotlib Agg)."""
     import matplotlib
     matplotlib.use("Agg")
+    from matplotlib.collections import LineCollection
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(15, 4.5))
@@ -149,8 +150,9 @@ def plot_training(path: Path, history: list[TrainingRow], plan: FloorPlan, layou
     ax_count.plot(it, [r.hard_beacons for r in history], label="argmax beacons")
     ax_count.set_xlabel("iteration")
     ax_count.legend()
-    for x1, y1, x2, y2 in plan.segments:
-        ax_map.plot([x1, x2], [y1, y2], color="black", linewidth=0.8)
+    # One collection, not an artist per wall: a 45 m zone's 99 walls took 0.2-0.7 s to lay out and draw one by one.
+    ax_map.add_collection(LineCollection(np.asarray(plan.segments, float).reshape(-1, 2, 2), colors="black",
+                                         linewidths=0.8))
     if layout is not None and layout.count:
         sc = ax_map.scatter(layout.positions[:, 0], layout.positions[:, 1], c=layout.channel, cmap="tab10",
                             vmin=0, vmax=max(9, layout.channels - 1), s=30, zorder=3)
@@ -160,7 +162,8 @@ def plot_training(path: Path, history: list[TrainingRow], plan: FloorPlan, layou
     ax_map.set_aspect("equal")
     ax_map.set_xlim(0, plan.width)
     ax_map.set_ylim(0, plan.height)
-    fig.tight_layout()
+    # Fixed margins: tight_layout draws the figure once more only to measure it (half of a plot's 0.5 s).
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.12, top=0.93, wspace=0.22)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=90)
     atomic_write_bytes(path, buffer.getvalue())
