@@ -246,15 +246,18 @@ def plan_joint(request: PlanRequest, progress: Progress) -> PlanResult:
 
 
 def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, channels: int, *,
-                with_model: bool = True) -> PlanResult:
+                with_model: bool = True, max_pool: int | None = None) -> PlanResult:
     """
     Plan the whole floor of ``request`` at once.
 
     ``with_model=False`` (a zone) skips what only the net needs: its held-out figures, sensor model and model.pt
-    (22 of a zone's 45 s measured on a 37 m zone); the held-out RMSE is then the trainer's last one.
+    (22 of a zone's 45 s measured on a 37 m zone); the held-out RMSE is then the trainer's last one. ``max_pool``
+    caps the profile's training pool (a zone's: :data:`ZONE_POOL_PER_SITE`).
     """
     plan, profile = request.plan, request.profile
     config = train_config(opts, request.seed, max_beacons=request.beacons)
+    if max_pool is not None and config.pool > max_pool:
+        config = replace(config, pool_size=max_pool)
     out = Path(request.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(plan, profile.model, plan.candidates, channels, config, report=_progress_reporter(progress))
@@ -277,7 +280,7 @@ def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, ch
     else:
         heldout = float(trainer.history[-1].heldout_rmse) if trainer.history else float("nan")
     summary = {"beacons": layout.count, "heldout_rmse": heldout, "iterations": trainer.iteration,
-               "training_seconds": round(trainer.seconds, 1), "complete": complete,
+               "training_seconds": round(trainer.seconds, 1), "complete": complete, "pool": config.pool,
                "search": trainer.search_summary, "precision": precision_name(trainer.autocast),
                "machine": describe_machine(machine_facts(config.device))}
     layout = layout.with_metadata(heldout_rmse=round(heldout, 6), iterations=trainer.iteration,
@@ -292,6 +295,15 @@ def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, ch
 # zone's budget. Measured on 37.5 m crops of the synthetic offices (1 minute, 2-core CPU): anneal:0.2 kept 319 of 324
 # sites, anneal:0.66 (= 0.2 * 324 / 100) 93, anneal:0.8 76; the 30 x 15 m floor (98 sites) keeps 32 at 0.2.
 ZONE_REFERENCE_SITES = 100
+
+# A zone's training pool: this many locations per candidate site (at least ZONE_MIN_POOL, at most the profile's).
+# The wall crossings of the pool to the sites were three quarters of the 240 x 120 m precompute (32 zones of ~480
+# sites x 120,000 locations, ~2.3 s a zone); a zone trains ~1,000 steps of 1,024 readings (fresh noise each time), so
+# a location is drawn ~20 times from 48,000. One 45 m zone (484 sites, 32 s, 23 beacons, seeds 0 / 1): core bayes
+# RMSE 1.88 / 1.81 m from 120,000 locations, 1.84 / 1.81 m from 72,000, 1.95 / 1.73 m from 48,000. (Map 1's paper
+# pool is 160 locations a site.)
+ZONE_POOL_PER_SITE = 100
+ZONE_MIN_POOL = 20_000
 
 
 def zone_reg(reg: str, sites: int) -> str:
@@ -368,7 +380,8 @@ def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, ch
                                    floorplan_ref="floorplan.yaml",
                                    propagation_ref=_ref_for(request.propagation_ref, out, folder), options=options)
             result = _plan_whole(zone_request, _ZoneProgress(progress, done, share, label),
-                                 options_from(JointOptions, options), channels, with_model=False)
+                                 options_from(JointOptions, options), channels, with_model=False,
+                                 max_pool=max(ZONE_MIN_POOL, ZONE_POOL_PER_SITE * len(sub.candidates)))
             layout = result.layout
             complete = bool(result.summary["complete"])
             if complete:
@@ -377,7 +390,7 @@ def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, ch
                          "beacons": layout.count,
                          "kept": int(zone.holds(layout.in_plan_frame(plan).positions, plan).sum()),
                          "heldout_rmse": result.summary["heldout_rmse"], "iterations": result.summary["iterations"],
-                         "training_seconds": result.summary["training_seconds"]})
+                         "training_seconds": result.summary["training_seconds"], "pool": result.summary["pool"]})
         layouts.append(layout)
         done += share
     if not layouts:

@@ -134,6 +134,18 @@ def test_a_zones_penalty_is_lambda_per_hundred_candidate_sites():
     assert zone_reg("none", 500) == "none"
 
 
+def test_a_zones_training_pool_is_capped_per_candidate_site(tmp_path, monkeypatch):
+    import beacon_planner.joint as joint
+    monkeypatch.setattr(joint, "ZONE_MIN_POOL", 100)
+    monkeypatch.setattr(joint, "ZONE_POOL_PER_SITE", 20)
+    capped = run_planner("joint", _request(tmp_path / "a", iterations=5)).summary["zones"]
+    assert [z["pool"] for z in capped] == [20 * z["sites"] for z in capped]  # 20 x ~35 sites, under TINY's 1500
+    assert all(z["pool"] < TINY.pool_size for z in capped)
+    monkeypatch.setattr(joint, "ZONE_POOL_PER_SITE", 1000)
+    assert [z["pool"] for z in run_planner("joint", _request(tmp_path / "b", iterations=5)).summary["zones"]] == [
+        TINY.pool_size] * 2  # never more than the profile's own
+
+
 def test_a_zone_with_no_free_space_is_skipped_not_sampled_forever(tmp_path):
     """A zone all inside an obstacle (a Nav2 map's unknown space) has sites but nowhere to draw readings."""
     request = _request(tmp_path / "a")
