@@ -176,6 +176,8 @@ class ApecProblem:
     pair_other: np.ndarray = field(init=False)  # (P,) l
     pair_weight: np.ndarray = field(init=False)  # (P,) pi_m c_l
     pair_site_dist2: np.ndarray = field(init=False)  # (P, M) (mu_m - mu_l)^2 / sigma^2 per site
+    region_pair_start: np.ndarray = field(init=False)  # (N + 1,) region i's pairs: region_pairs[start[i]:start[i+1]]
+    region_pairs: np.ndarray = field(init=False)  # (2P,) the pairs with region i as m or as l, by region
 
     def __post_init__(self):
         pairs = [(m, n) for m, near in enumerate(self.neighbors) for n in near]
@@ -183,6 +185,11 @@ class ApecProblem:
         other = np.array([p[1] for p in pairs], dtype=int)
         object.__setattr__(self, "pair_true", true)
         object.__setattr__(self, "pair_other", other)
+        ends = np.concatenate([true, other])
+        order = np.argsort(ends, kind="stable")
+        object.__setattr__(self, "region_pairs", np.tile(np.arange(len(true)), 2)[order])
+        object.__setattr__(self, "region_pair_start",
+                           np.searchsorted(ends[order], np.arange(len(self.region_names) + 1)))
         object.__setattr__(self, "pair_weight", self.frequency[true] * self.priority[other])
         diff = (self.region_mean_db[true] - self.region_mean_db[other]) / self.sigma_db
         object.__setattr__(self, "pair_site_dist2", diff * diff)
@@ -443,14 +450,21 @@ def greedy_allocation(problem: ApecProblem, routers, total: int, *, batch: int =
     From one fingerprint per region, repeatedly add ``batch`` of them, keeping the best of ``candidates`` random
     placements (multisets of regions drawn with replacement), or of all placements when there are no more than
     ``candidates`` of them.
+
+    A placement changes only the pairs (m, l) with m or l among its regions, so each candidate's loss is the current
+    loss plus the change of those pairs' terms: a step costs ``candidates`` x (pairs of ``batch`` regions), not
+    ``candidates`` x all pairs (648 regions of a 240 x 120 m office: about 2,600 pairs, 10 a region).
     """
     start = time.perf_counter()
     rng = rng if rng is not None else np.random.default_rng(0)
     sets = np.asarray(routers, dtype=int)[None]
-    dist2 = router_dist2(problem, sets)
+    dim = sets.shape[1]
+    dist2 = router_dist2(problem, sets)[0]
     n = problem.num_regions
     counts = np.ones(n, dtype=int)
-    loss = float(loss_from_dist2(problem, dist2, counts[None], sets.shape[1])[0, 0])
+    weight, true, other = problem.pair_weight, problem.pair_true, problem.pair_other
+    current = pair_error_probability(dist2, *predictive_variances(counts[true], counts[other], problem.rho), dim)
+    loss = float(current @ weight)
     evaluations = 1
     remaining = total - n
     all_steps: dict[int, np.ndarray] = {}
@@ -464,12 +478,27 @@ def greedy_allocation(problem: ApecProblem, routers, total: int, *, batch: int =
             picks = rng.integers(0, n, size=(candidates, step))
             increments = (picks[:, :, None] == np.arange(n)).sum(1)
         trial = counts + increments
-        losses = loss_from_dist2(problem, dist2, trial, sets.shape[1])[0]
+        rows, pairs = _touched_pairs(problem, increments)
+        new = pair_error_probability(dist2[pairs], *predictive_variances(trial[rows, true[pairs]],
+                                                                         trial[rows, other[pairs]], problem.rho), dim)
+        losses = loss + np.bincount(rows, weights=weight[pairs] * (new - current[pairs]), minlength=len(trial))
         best = int(np.argmin(losses))
-        counts, loss = trial[best], float(losses[best])
+        mine = rows == best
+        current[pairs[mine]] = new[mine]
+        counts, loss = trial[best], float(current @ weight)
         evaluations += len(trial)
         remaining -= step
     return Allocation(counts, loss, evaluations, time.perf_counter() - start)
+
+
+def _touched_pairs(problem: ApecProblem, increments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, pair) for every pair whose m or l an increment (A, N) changes, each once per row, sorted by row."""
+    rows, regions = np.nonzero(increments)
+    lo, hi = problem.region_pair_start[regions], problem.region_pair_start[regions + 1]
+    length = hi - lo
+    flat = np.repeat(lo - (np.cumsum(length) - length), length) + np.arange(int(length.sum()))
+    key = np.unique(np.repeat(rows, length) * len(problem.pair_true) + problem.region_pairs[flat])
+    return key // len(problem.pair_true), key % len(problem.pair_true)
 
 
 # ---- router sets ---------------------------------------------------------------------------------------------------

@@ -208,6 +208,39 @@ def test_greedy_never_beats_exhaustive_per_router_set(problem):
     assert np.mean(gaps) < 0.05
 
 
+def _greedy_by_full_loss(problem, routers, total, batch, candidates, rng):
+    """APEC Greedy with every candidate's eq. 11 computed over all pairs: the reference of the incremental one."""
+    from beacon_planner.apec_model import loss_from_dist2, router_dist2
+    dist2 = router_dist2(problem, np.asarray(routers)[None])
+    n = problem.num_regions
+    counts, remaining = np.ones(n, dtype=int), total - n
+    while remaining > 0:
+        step = min(batch, remaining)
+        if math.comb(n + step - 1, step) <= candidates:
+            increments = compositions(step, n, minimum=0)
+        else:
+            increments = (rng.integers(0, n, size=(candidates, step))[:, :, None] == np.arange(n)).sum(1)
+        trial = counts + increments
+        counts = trial[int(np.argmin(loss_from_dist2(problem, dist2, trial, len(routers))[0]))]
+        remaining -= step
+    return counts
+
+
+@pytest.mark.parametrize("batch, candidates", [(1, 10), (3, 6), (2, 200)])
+def test_greedy_picks_what_the_full_loss_picks_on_a_building(log_distance, batch, candidates):
+    """The greedy step updates only the pairs a placement touches; its choices match the full recomputation."""
+    from beacon_sim.buildings import office_building
+    problem = build_problem(office_building(36.0, 30.0, regions=True, candidate_spacing=4.0), log_distance)
+    assert problem.num_regions == 26 and len(problem.pair_true) > 60
+    for seed, routers in enumerate(([0, 7, 20], [3, 11, 30, 33])):
+        total = 3 * problem.num_regions
+        got = greedy_allocation(problem, routers, total, batch=batch, candidates=candidates,
+                                rng=np.random.default_rng(seed))
+        want = _greedy_by_full_loss(problem, routers, total, batch, candidates, np.random.default_rng(seed))
+        assert got.counts.tolist() == want.tolist() and got.counts.sum() == total
+        assert got.loss == pytest.approx(expected_loss(problem, routers, got.counts), rel=1e-12)
+
+
 def test_search_is_seeded(problem):
     config = ApecConfig(routers=3, fingerprints=15, batch=2, candidates=3, seed=11)
     a, b = solve(problem, config), solve(problem, config)
