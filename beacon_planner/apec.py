@@ -84,6 +84,7 @@ def render_survey_png(plan: FloorPlan, routers: np.ndarray, counts: np.ndarray, 
                       title: str = "") -> bytes:
     """Render the survey plan as a PNG: walls, regions (shaded by priority), routers, survey spots, count circles."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.collections import LineCollection, PolyCollection
     from matplotlib.figure import Figure
 
     aspect = plan.height / plan.width
@@ -91,18 +92,20 @@ def render_survey_png(plan: FloorPlan, routers: np.ndarray, counts: np.ndarray, 
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     shade = {"HIGH": "#f4b6b6", "MED": "#f7e3a1", "LOW": "#cfe6c8"}
-    for region in plan.regions:
-        ax.fill(*region.polygon.T, color=shade[region.priority], alpha=0.6, lw=0)
-    for o in plan.obstacles:
-        ax.fill(*o.polygon.T, color="0.6")
-    for x1, y1, x2, y2 in plan.walls:
-        ax.plot([x1, x2], [y1, y2], color="k", lw=1.5)
+    # Collections, not an artist per region and wall: 648 regions of a 240 x 120 m office took 13 s one by one.
+    fills = [shade[r.priority] for r in plan.regions]
+    ax.add_collection(PolyCollection([r.polygon for r in plan.regions], facecolors=fills, alpha=0.6, lw=0))
+    if plan.obstacles:
+        ax.add_collection(PolyCollection([o.polygon for o in plan.obstacles], facecolors="0.6", lw=0))
+    ax.add_collection(LineCollection(np.asarray(plan.walls, float).reshape(-1, 2, 2), colors="k", lw=1.5))
     scale = 600.0 / max(int(counts.max()), 1)
-    for region, count, pts in zip(plan.regions, counts, points):
-        centre = region.shape.representative_point()
-        ax.scatter([centre.x], [centre.y], s=scale * count, facecolors="none", edgecolors="tab:blue", lw=1.5)
-        ax.annotate(f"{region.name}\n{int(count)}", (centre.x, centre.y), ha="center", va="center", fontsize=8)
-        ax.scatter(pts[:, 0], pts[:, 1], s=8, color="tab:blue")
+    centres = np.array([[c.x, c.y] for c in (r.shape.representative_point() for r in plan.regions)]).reshape(-1, 2)
+    ax.scatter(centres[:, 0], centres[:, 1], s=scale * np.asarray(counts), facecolors="none", edgecolors="tab:blue",
+               lw=1.5)
+    for region, count, (x, y) in zip(plan.regions, counts, centres):
+        ax.annotate(f"{region.name}\n{int(count)}", (x, y), ha="center", va="center", fontsize=8)
+    spots = np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in points]) if points else np.zeros((0, 2))
+    ax.scatter(spots[:, 0], spots[:, 1], s=8, color="tab:blue")
     ax.scatter(plan.candidates[:, 0], plan.candidates[:, 1], s=6, color="0.7", marker=".")
     ax.scatter(routers[:, 0], routers[:, 1], s=90, color="tab:red", marker="^", zorder=5, label="router")
     for k, (x, y) in enumerate(routers):

@@ -175,7 +175,8 @@ class ApecProblem:
     pair_true: np.ndarray = field(init=False)  # (P,) m of each ordered neighbour pair (m, l)
     pair_other: np.ndarray = field(init=False)  # (P,) l
     pair_weight: np.ndarray = field(init=False)  # (P,) pi_m c_l
-    pair_site_dist2: np.ndarray = field(init=False)  # (P, M) (mu_m - mu_l)^2 / sigma^2 per site
+    site_pair_dist2: np.ndarray = field(init=False)  # (M, P) (mu_m - mu_l)^2 / sigma^2 per site (site-major: a router
+    # set's rows are contiguous; a (P, M) table gathered by columns took 7 s for 20,000 sets of 12 on 2,600 pairs)
     region_pair_start: np.ndarray = field(init=False)  # (N + 1,) region i's pairs: region_pairs[start[i]:start[i+1]]
     region_pairs: np.ndarray = field(init=False)  # (2P,) the pairs with region i as m or as l, by region
 
@@ -192,7 +193,7 @@ class ApecProblem:
                            np.searchsorted(ends[order], np.arange(len(self.region_names) + 1)))
         object.__setattr__(self, "pair_weight", self.frequency[true] * self.priority[other])
         diff = (self.region_mean_db[true] - self.region_mean_db[other]) / self.sigma_db
-        object.__setattr__(self, "pair_site_dist2", diff * diff)
+        object.__setattr__(self, "site_pair_dist2", np.ascontiguousarray((diff * diff).T))
 
     @property
     def num_regions(self) -> int:
@@ -349,7 +350,7 @@ def pair_error_probability(dist2, var_true, var_other, dim: int) -> np.ndarray:
 def router_dist2(problem: ApecProblem, routers) -> np.ndarray:
     """|mu_m - mu_l|^2 / sigma^2 summed over the routers of each set: routers (S, K) -> (S, P)."""
     sets = np.atleast_2d(np.asarray(routers, dtype=int))
-    return problem.pair_site_dist2[:, sets].sum(-1).T
+    return problem.site_pair_dist2[sets].sum(1)
 
 
 def loss_from_dist2(problem: ApecProblem, dist2: np.ndarray, counts: np.ndarray, dim: int) -> np.ndarray:
@@ -519,7 +520,7 @@ def forward_router_set(problem: ApecProblem, routers: int, counts: np.ndarray) -
     dist2 = np.zeros((1, len(problem.pair_true)))
     for k in range(routers):
         rest = np.array([s for s in range(problem.num_sites) if s not in chosen])
-        trial = dist2 + problem.pair_site_dist2[:, rest].T
+        trial = dist2 + problem.site_pair_dist2[rest]
         losses = loss_from_dist2(problem, trial, counts[None], k + 1)[:, 0]
         best = int(np.argmin(losses))
         chosen.append(int(rest[best]))
