@@ -61,6 +61,11 @@ from .floorplan import FloorPlan
 _BIN_MARGIN = 1e-6  # in angular-bin units (bins are >= 6e-3 rad wide; atan2 and binning round at ~1e-13 bins)
 _RADIAL_MARGIN = 1e-9  # relative (distances round at ~1e-16)
 _CHUNK_PAIRS = 1 << 17  # centre x other pairs per chunk: keeps the per-chunk arrays in L2 cache
+# Sides on demand (see _Sweep) for at most this many centres, or fewer than one per LAZY_SIDES_PER_WALL walls. Measured
+# (2-core CPU, 20k others): 1 centre 2x faster on 85 walls, 10x on 1291; even at 8-16 centres on ~90 walls, and at 32
+# on 1291; the table wins beyond.
+LAZY_SIDES_CENTRES = 4
+LAZY_SIDES_PER_WALL = 40
 
 
 @dataclass(frozen=True)
@@ -147,6 +152,11 @@ def _path_tables(points, sites, segments, weights, dtype: torch.dtype, *, chunk_
     return dist, count, loss
 
 
+def _extent(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of the points (N, 2), column by column: numpy's ``min(0)`` on two columns took 11 ms for 320k points."""
+    return (np.array([xy[:, 0].min(), xy[:, 1].min()]), np.array([xy[:, 0].max(), xy[:, 1].max()]))
+
+
 def grid_shape(others: int) -> tuple[int, int]:
     """Polar grid (bands, angular bins) for ``others`` points around each centre: about one point per cell."""
     bands = int(min(32, max(4, round(math.sqrt(others / 32)))))
@@ -173,20 +183,36 @@ class _Sweep:
         self.a, self.b = segments[:, :2], segments[:, 2:]
         self.d = self.b - self.a
         self.len2 = (self.d * self.d).sum(1)
-        side = np.empty((n_w, n_o), np.int8)  # (W, O), in slices of walls: float64 (W, O) temporaries were ~4x its size
-        step = max(1, _CHUNK_PAIRS // max(n_o, 1))
-        for w0 in range(0, n_w, step):
-            d, a = self.d[w0:w0 + step], self.a[w0:w0 + step]
-            side[w0:w0 + step] = np.sign(d[:, 0, None] * (others[None, :, 1] - a[:, 1, None])
-                                         - d[:, 1, None] * (others[None, :, 0] - a[:, 0, None]))
-        self.has_pos, self.has_neg = (side > 0).any(1), (side < 0).any(1)
-        # far_side[(centre side < 0) * W*O + w*O + o]: is `o` on the other side of wall w than the centre
-        self.far_side = np.stack([side < 0, side > 0]).reshape(-1)
+        # The side of every other point of every wall's line, (W, O), pays off when many centres share it. For a few
+        # centres (a planner moving one beacon: 1 centre, 20k-320k points) it cost up to 10x the sweep itself: then
+        # only the pairs the sweep tests exactly get their side (the same arithmetic, so the same result).
+        self.lazy_sides = n_c * LAZY_SIDES_PER_WALL < n_w or n_c <= LAZY_SIDES_CENTRES
+        if self.lazy_sides:
+            lo, hi = _extent(others)
+            corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
+            # The side is affine in the point, so its extremes over the box of the others are at the box's corners
+            # (a margin far above rounding keeps a point that rounds to the far side).
+            d, a = np.repeat(self.d, 4, axis=0), np.repeat(self.a, 4, axis=0)
+            p = np.tile(corners, (n_w, 1))
+            value = (d[:, 0] * (p[:, 1] - a[:, 1]) - d[:, 1] * (p[:, 0] - a[:, 0])).reshape(n_w, 4)
+            tol = 1e-9 * np.sqrt(self.len2) * (np.abs(corners).max() + np.abs(self.a).max(1) + 1.0)
+            self.has_pos, self.has_neg = value.max(1) > -tol, value.min(1) < tol
+            self.far_side = None
+        else:
+            side = np.empty((n_w, n_o), np.int8)  # (W, O), in slices of walls: float64 temporaries were ~4x its size
+            step = max(1, _CHUNK_PAIRS // max(n_o, 1))
+            for w0 in range(0, n_w, step):
+                d, a = self.d[w0:w0 + step], self.a[w0:w0 + step]
+                side[w0:w0 + step] = np.sign(d[:, 0, None] * (others[None, :, 1] - a[:, 1, None])
+                                             - d[:, 1, None] * (others[None, :, 0] - a[:, 0, None]))
+            self.has_pos, self.has_neg = (side > 0).any(1), (side < 0).any(1)
+            # far_side[(centre side < 0) * W*O + w*O + o]: is `o` on the other side of wall w than the centre
+            self.far_side = np.stack([side < 0, side > 0]).reshape(-1)
         self.nb, self.na = grid if grid is not None else grid_shape(n_o)
         if self.nb * self.na > 65536 or self.nb < 1 or self.na < 1:
             raise ValueError(f"polar grid {self.nb} x {self.na} must have 1..65536 cells")
-        lo = np.minimum(others.min(0), centres.min(0))
-        hi = np.maximum(others.max(0), centres.max(0))
+        (lo_o, hi_o), (lo_c, hi_c) = _extent(others), _extent(centres)
+        lo, hi = np.minimum(lo_o, lo_c), np.maximum(hi_o, hi_c)
         reach = float(np.hypot(*(hi - lo)))
         self.inv_band = self.nb / reach if reach > 0 else 1.0
         self.bin_scale = self.na / (2 * math.pi)
@@ -194,6 +220,11 @@ class _Sweep:
         self.dist = np.empty((n_c, n_o), dist_dtype)
         self.count = np.empty((n_c, n_o), np.int16 if n_w < 2 ** 15 else np.int32)
         self.loss = None if self.uniform else np.empty((n_c, n_o))
+
+    def sides(self, walls: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """sign(d_w x (p - a_w)) for each (wall, point) given as two aligned arrays: the point's side of the line."""
+        d, a = self.d[walls], self.a[walls]
+        return np.sign(d[:, 0] * (points[:, 1] - a[:, 1]) - d[:, 1] * (points[:, 0] - a[:, 0]))
 
     def run(self, chunk_pairs: int, workers: int | None) -> None:
         n_c, n_o, n_w = len(self.centres), len(self.others), len(self.a)
@@ -336,7 +367,10 @@ class _Sweep:
             gsw = g_sw[ge]
             ok = (th >= lo[gsw]) ^ (th >= hi[gsw]) ^ wrap[gsw]  # lo <= th < hi, or th outside [hi, lo) if wrapped
             if not behind_for_sure:
-                ok &= self.far_side[q + far_off[ge]]
+                if self.far_side is None:
+                    ok &= self.sides(gw[ge], o[q - gr[ge] * n_o]) * side_c.reshape(-1)[gsw] < 0
+                else:
+                    ok &= self.far_side[q + far_off[ge]]
             hit_q.append(q)
             hit_ok.append(ok)
             if not self.uniform:

@@ -161,6 +161,26 @@ def test_full_matrix_matches_brute_force_for_any_grid_resolution(nbp_maps):
     np.testing.assert_array_equal(count.numpy(), expected)
 
 
+@pytest.mark.parametrize("centres", [1, 3, 40])
+def test_sides_on_demand_and_the_side_table_give_the_same_crossings(nbp_maps, monkeypatch, centres):
+    """Few centres test only the pairs they must (sides on demand); many share a (walls, others) side table."""
+    import beacon_sim.geometry as geometry
+    plan = load_floorplan(nbp_maps / "map3.txt")
+    rng = np.random.default_rng(5)
+    pts = np.concatenate([rng.uniform((0, 0), (plan.width, plan.height), (3000, 2)),
+                          plan.segments[:50, :2] + 1e-9, plan.segments[:50, 2:] - 1e-9,  # a hair from walls' ends
+                          0.5 * (plan.segments[:50, :2] + plan.segments[:50, 2:])])  # on walls: never crossing them
+    sites = plan.candidates[rng.choice(len(plan.candidates), centres, replace=False)]
+    expected = brute_force(pts, sites, plan.segments)
+    got = {}
+    for mode, (few, per_wall) in {"on demand": (10 ** 9, 0), "table": (-1, 10 ** 9)}.items():
+        monkeypatch.setattr(geometry, "LAZY_SIDES_CENTRES", few)
+        monkeypatch.setattr(geometry, "LAZY_SIDES_PER_WALL", per_wall)
+        got[mode] = crossing_matrix(pts, sites, plan.segments, plan.segment_attenuation)
+        np.testing.assert_array_equal(got[mode][0].numpy(), expected, err_msg=mode)
+    assert torch.equal(got["on demand"][1], got["table"][1])
+
+
 def test_paths_ending_near_walls_and_on_wall_lines(room):
     """Points a hair from a wall on either side, and sites exactly on a wall's line (which never see that wall)."""
     eps = 1e-9
