@@ -312,7 +312,7 @@ class FaceMapBuilder:
         self.grid = position_grid(plan, check_positive("resolution", resolution), check_box(plan, box))
         pairs = self.grid.neighbour_pairs(diagonal=True)
         pts = self.grid.points
-        blocked = segments_cross_walls(pts[pairs[:, 0]], pts[pairs[:, 1]], plan.segments)
+        blocked = segments_cross_walls(pts[pairs[:, 0]], pts[pairs[:, 1]], plan.segments, plan.segment_grid)
         self._pairs = pairs[~blocked]
         self._columns: OrderedDict[tuple[float, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._max_columns = max(8, int(cache_mb * 2 ** 20 / (24 * self.grid.count)))
