@@ -103,9 +103,14 @@ def measure(job: dict) -> dict:
         walk_rss = scene.sample_rss(walk, torch.Generator().manual_seed(job["seed"] + 1))
         pf = ParticleFilter(est, seed=job["seed"])
         pf.step(walk_rss[0], 0.0)  # the start draws from one posterior; steps after it are what a track costs
+        # The first moving step also builds bayes's particle-lookup table once (scipy.ndimage's import alone is
+        # ~0.3 s): reported on its own, not spread over the steps.
         start = time.perf_counter()
-        track = np.concatenate([pf.step(r, 0.5).position for r in walk_rss[1:]])
-        out["ms"] = 1e3 * (time.perf_counter() - start) / (TRACK_STEPS - 1)
+        first = pf.step(walk_rss[1], 0.5).position
+        out["first_step_ms"] = 1e3 * (time.perf_counter() - start)
+        start = time.perf_counter()
+        track = np.concatenate([first] + [pf.step(r, 0.5).position for r in walk_rss[2:]])
+        out["ms"] = 1e3 * (time.perf_counter() - start) / (TRACK_STEPS - 2)
         out["rmse_m"] = float(np.sqrt(((track - walk[1:]) ** 2).sum(1).mean()))
     else:
         est.estimate(rss[:8])  # warm-up
@@ -237,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
             extra = (f"  ({r['iterations']} iterations, {r['it_per_s']:.1f} it/s, {r['beacons']} beacons of "
                      f"{r['sites']} sites, {r['beacons_per_100m2']:.2f} per 100 m^2, {r['zones']} zone(s))"
                      if name == "joint" else "")
+            if name == "tracking":
+                extra = f"  (first moving step {r['first_step_ms']:.0f} ms: the particle-lookup table, once)"
             print(f"  {row['size']:>12} {name:<12} build {r['build_s']:6.1f} s  {r['ms']:7.3f} ms  RMSE "
                   f"{r['rmse_m']:5.2f} m  peak {r['peak_mb']:6.0f} MB (+{r['above_baseline_mb']:.0f}){extra}",
                   flush=True)
