@@ -99,7 +99,7 @@ from scipy.special import chndtr, ndtr
 
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import FloorPlan
-from beacon_sim.geometry import path_features
+from beacon_sim.geometry import expand_ranges, path_features
 from beacon_sim.propagation import BeaconTensors, LogDistanceModel, Profile
 
 LDA_TOLERANCE = 1e-4  # |r - 1| below which the pair is treated as equal-variance (see module docstring)
@@ -495,9 +495,9 @@ def greedy_allocation(problem: ApecProblem, routers, total: int, *, batch: int =
 def _touched_pairs(problem: ApecProblem, increments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(row, pair) for every pair whose m or l an increment (A, N) changes, each once per row, sorted by row."""
     rows, regions = np.nonzero(increments)
-    lo, hi = problem.region_pair_start[regions], problem.region_pair_start[regions + 1]
-    length = hi - lo
-    flat = np.repeat(lo - (np.cumsum(length) - length), length) + np.arange(int(length.sum()))
+    lo = problem.region_pair_start[regions]
+    length = problem.region_pair_start[regions + 1] - lo  # > 0: build_problem refuses a region without neighbours
+    flat = expand_ranges(lo, length)
     key = np.unique(np.repeat(rows, length) * len(problem.pair_true) + problem.region_pairs[flat])
     return key // len(problem.pair_true), key % len(problem.pair_true)
 

@@ -164,7 +164,16 @@ def grid_shape(others: int) -> tuple[int, int]:
     return bands, bins
 
 
-def _expand(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+def _line_side(d: np.ndarray, a: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """
+    Return d x (p - a) (broadcast over leading axes): > 0 left of the line through ``a`` along ``d``, < 0 right.
+
+    One expression for the side table and the sides on demand, so both round alike.
+    """
+    return d[..., 0] * (p[..., 1] - a[..., 1]) - d[..., 1] * (p[..., 0] - a[..., 0])
+
+
+def expand_ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """Concatenation of ``range(start, start + length)`` for every range (all lengths > 0)."""
     step = np.ones(int(lengths.sum()), np.int64)
     first = np.cumsum(lengths) - lengths
@@ -186,15 +195,12 @@ class _Sweep:
         # The side of every other point of every wall's line, (W, O), pays off when many centres share it. For a few
         # centres (a planner moving one beacon: 1 centre, 20k-320k points) it cost up to 10x the sweep itself: then
         # only the pairs the sweep tests exactly get their side (the same arithmetic, so the same result).
-        self.lazy_sides = n_c * LAZY_SIDES_PER_WALL < n_w or n_c <= LAZY_SIDES_CENTRES
-        if self.lazy_sides:
+        if n_c * LAZY_SIDES_PER_WALL < n_w or n_c <= LAZY_SIDES_CENTRES:
             lo, hi = _extent(others)
             corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
             # The side is affine in the point, so its extremes over the box of the others are at the box's corners
             # (a margin far above rounding keeps a point that rounds to the far side).
-            d, a = np.repeat(self.d, 4, axis=0), np.repeat(self.a, 4, axis=0)
-            p = np.tile(corners, (n_w, 1))
-            value = (d[:, 0] * (p[:, 1] - a[:, 1]) - d[:, 1] * (p[:, 0] - a[:, 0])).reshape(n_w, 4)
+            value = _line_side(self.d[:, None], self.a[:, None], corners[None])  # (W, 4)
             tol = 1e-9 * np.sqrt(self.len2) * (np.abs(corners).max() + np.abs(self.a).max(1) + 1.0)
             self.has_pos, self.has_neg = value.max(1) > -tol, value.min(1) < tol
             self.far_side = None
@@ -202,9 +208,8 @@ class _Sweep:
             side = np.empty((n_w, n_o), np.int8)  # (W, O), in slices of walls: float64 temporaries were ~4x its size
             step = max(1, _CHUNK_PAIRS // max(n_o, 1))
             for w0 in range(0, n_w, step):
-                d, a = self.d[w0:w0 + step], self.a[w0:w0 + step]
-                side[w0:w0 + step] = np.sign(d[:, 0, None] * (others[None, :, 1] - a[:, 1, None])
-                                             - d[:, 1, None] * (others[None, :, 0] - a[:, 0, None]))
+                side[w0:w0 + step] = np.sign(_line_side(self.d[w0:w0 + step, None], self.a[w0:w0 + step, None],
+                                                        others[None]))
             self.has_pos, self.has_neg = (side > 0).any(1), (side < 0).any(1)
             # far_side[(centre side < 0) * W*O + w*O + o]: is `o` on the other side of wall w than the centre
             self.far_side = np.stack([side < 0, side > 0]).reshape(-1)
@@ -220,11 +225,6 @@ class _Sweep:
         self.dist = np.empty((n_c, n_o), dist_dtype)
         self.count = np.empty((n_c, n_o), np.int16 if n_w < 2 ** 15 else np.int32)
         self.loss = None if self.uniform else np.empty((n_c, n_o))
-
-    def sides(self, walls: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """sign(d_w x (p - a_w)) for each (wall, point) given as two aligned arrays: the point's side of the line."""
-        d, a = self.d[walls], self.a[walls]
-        return np.sign(d[:, 0] * (points[:, 1] - a[:, 1]) - d[:, 1] * (points[:, 0] - a[:, 0]))
 
     def run(self, chunk_pairs: int, workers: int | None) -> None:
         n_c, n_o, n_w = len(self.centres), len(self.others), len(self.a)
@@ -361,14 +361,15 @@ class _Sweep:
             if not keep.any():
                 return
             starts, length, group = starts[keep], length[keep], group[keep]
-            q = order[_expand(starts, length)]  # row * O + other
+            q = order[expand_ranges(starts, length)]  # row * O + other
             ge = np.repeat(group, length)
             th = theta.reshape(-1)[q]
             gsw = g_sw[ge]
             ok = (th >= lo[gsw]) ^ (th >= hi[gsw]) ^ wrap[gsw]  # lo <= th < hi, or th outside [hi, lo) if wrapped
             if not behind_for_sure:
                 if self.far_side is None:
-                    ok &= self.sides(gw[ge], o[q - gr[ge] * n_o]) * side_c.reshape(-1)[gsw] < 0
+                    w, other = gw[ge], o[q - gr[ge] * n_o]
+                    ok &= np.sign(_line_side(self.d[w], self.a[w], other)) * side_c.reshape(-1)[gsw] < 0
                 else:
                     ok &= self.far_side[q + far_off[ge]]
             hit_q.append(q)
@@ -442,7 +443,7 @@ class SegmentGrid:
         span = last - first + 1
         counts = span[:, 0] * span[:, 1]
         wall = np.repeat(np.arange(len(seg)), counts)
-        k = _expand(np.zeros(len(seg), np.int64), counts) if len(seg) else np.zeros(0, np.int64)
+        k = expand_ranges(np.zeros(len(seg), np.int64), counts) if len(seg) else np.zeros(0, np.int64)
         ix = first[wall, 0] + k // span[wall, 1]
         iy = first[wall, 1] + k % span[wall, 1]
         key = ix * self.shape[1] + iy
@@ -464,7 +465,7 @@ class SegmentGrid:
         begin, counts = self.starts[key], self.starts[key + 1] - self.starts[key]
         listed = counts > 0
         begin, counts, paths = begin[listed], counts[listed], paths[listed]
-        wall = self.walls[_expand(begin, counts)] if len(paths) else np.zeros(0, np.int64)
+        wall = self.walls[expand_ranges(begin, counts)] if len(paths) else np.zeros(0, np.int64)
         return np.repeat(paths, counts), wall, np.flatnonzero(~short)
 
     @cached_property
