@@ -239,10 +239,11 @@ def main(argv: list[str] | None = None) -> int:
             with ctx.Pool(1) as pool:
                 row[name] = pool.apply(measure, (job,))
             r = row[name]
-            extra = (f"  ({r['iterations']} iterations, {r['it_per_s']:.1f} it/s, {r['beacons']} beacons of "
-                     f"{r['sites']} sites, {r['beacons_per_100m2']:.2f} per 100 m^2, {r['zones']} zone(s))"
-                     if name == "joint" else "")
-            if name == "tracking":
+            extra = ""
+            if name == "joint":
+                extra = (f"  ({r['iterations']} iterations, {r['it_per_s']:.1f} it/s, {r['beacons']} beacons of "
+                         f"{r['sites']} sites, {r['beacons_per_100m2']:.2f} per 100 m^2, {r['zones']} zone(s))")
+            elif name == "tracking":
                 extra = f"  (first moving step {r['first_step_ms']:.0f} ms: the particle-lookup table, once)"
             print(f"  {row['size']:>12} {name:<12} build {r['build_s']:6.1f} s  {r['ms']:7.3f} ms  RMSE "
                   f"{r['rmse_m']:5.2f} m  peak {r['peak_mb']:6.0f} MB (+{r['above_baseline_mb']:.0f}){extra}",

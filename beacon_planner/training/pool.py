@@ -72,7 +72,7 @@ def build_pool(plan: FloorPlan, model: PropagationModel, sites: BeaconTensors, c
     points = plan.sample_free(count, np.random.default_rng(seed))
     positions = sites.positions.detach().cpu().numpy()
     storage = torch.float16 if model.kind == "interference" else torch.float32
-    # Written in place, chunk by chunk: a torch.cat of the chunks (a fresh 230 MB for a zone) cost ~0.4 s a zone.
+    # Written in place, chunk by chunk: a torch.cat of the chunks (a fresh 230 MB for a zone) cost ~0.3 s a zone.
     terms = torch.empty((count, len(positions)), dtype=storage, device=device)
     for start in range(0, count, chunk):
         feats = path_features(plan, points[start:start + chunk], positions, dtype=torch.float32, device=device)
