@@ -52,8 +52,9 @@ from beacon_sim.propagation import BeaconTensors, PropagationModel
 
 from .grids import Box, PositionGrid, check_box, check_positive, position_grid
 
-_CHUNK_BITS = 1 << 24  # booleans materialised at once while encoding
-_CHUNK_WORDS = 1 << 22  # uint64 words materialised at once while matching
+_CHUNK_BITS = 1 << 20  # booleans materialised at once while encoding (1 << 24 was 8x slower: 128 MB gathers)
+_CHUNK_WORDS = 1 << 18  # uint64 words materialised at once while matching (2x faster than 1 << 22: cache)
+_SMALL_WORDS = 1 << 16  # (B x W x F) up to which all words are compared at once (per-call overhead dominates)
 
 
 def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +73,8 @@ def _pack(bits: np.ndarray, words: int) -> np.ndarray:
     pad = words * 64 - bits.shape[1]
     if pad:
         bits = np.concatenate([bits, np.zeros((len(bits), pad), dtype=bool)], 1)
-    return np.packbits(bits, axis=1, bitorder="little").view("<u8").reshape(len(bits), words)
+    packed = np.ascontiguousarray(np.packbits(bits, axis=1, bitorder="little"))  # fancy-indexed bits may be F-order
+    return packed.view("<u8").reshape(len(bits), words)
 
 
 def encode_ranking(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,9 +111,17 @@ def kendall_distance(face_codes: np.ndarray, order: np.ndarray, known: np.ndarra
     return _kendall_words_first(words_first, order, known)
 
 
-def _kendall_words_first(codes_t: np.ndarray, order: np.ndarray, known: np.ndarray) -> np.ndarray:
+def _kendall_words_first(codes_t: np.ndarray, order: np.ndarray, known: np.ndarray,
+                         face_known_t: np.ndarray | None = None) -> np.ndarray:
+    """(B, F) discordant pairs of codes (W, F) against observations (B, W), over pairs known to both sides."""
     n_w, n_f = codes_t.shape
     n_b = len(order)
+    if n_b * n_w * n_f <= _SMALL_WORDS:
+        diff = codes_t[None] ^ order[:, :, None]
+        diff &= known[:, :, None]
+        if face_known_t is not None:
+            diff &= face_known_t[None]
+        return np.bitwise_count(diff).sum(1, dtype=np.int32)
     out = np.zeros((n_b, n_f), dtype=np.int32)
     step = max(1, _CHUNK_WORDS // max(1, n_f))
     for s in range(0, n_b, step):
@@ -119,6 +129,8 @@ def _kendall_words_first(codes_t: np.ndarray, order: np.ndarray, known: np.ndarr
         for w in range(n_w):
             diff = codes_t[w][None, :] ^ order[s:s + step, w, None]
             diff &= known[s:s + step, w, None]
+            if face_known_t is not None:
+                diff &= face_known_t[w][None, :]
             acc += np.bitwise_count(diff)
     return out
 
@@ -135,8 +147,42 @@ def ranking_values(model: PropagationModel, features: PathFeatures, beacons: Bea
     return model.mean(features, beacons).numpy()
 
 
+class FaceViews:
+    """What every face map shows of itself, from its ``grid``, ``cell_face`` (G,), ``counts`` and ``areas`` (F,)."""
+
+    grid: PositionGrid
+    cell_face: np.ndarray
+    counts: np.ndarray
+    areas: np.ndarray
+
+    @property
+    def labels(self) -> np.ndarray:
+        """(nx, ny) face id per grid cell, -1 where the cell is not mapped (not free, or outside the box)."""
+        return self.grid.dense(self.cell_face, fill=-1)
+
+    @property
+    def box(self) -> Box:
+        return self.grid.box
+
+    @property
+    def resolution(self) -> tuple[float, float]:
+        return self.grid.cell
+
+    @property
+    def face_count(self) -> int:
+        return int(len(self.counts))
+
+    @property
+    def max_area(self) -> float:
+        return float(self.areas.max())
+
+    @property
+    def mean_area(self) -> float:
+        return float(self.areas.mean())
+
+
 @dataclass(frozen=True, eq=False)
-class FaceMap:
+class FaceMap(FaceViews):
     """
     Faces of one layout on one grid.
 
@@ -154,31 +200,6 @@ class FaceMap:
     items: int  # ranked entries: beacons (log_distance) or channels (interference)
     pairs: np.ndarray | None = None  # (E, 2) the wall-free neighbour pairs that joined cells into faces
     pair_mask: np.ndarray | None = None  # (W,) uint64: the item pairs these faces rank (None: all of them)
-
-    @property
-    def labels(self) -> np.ndarray:
-        """(nx, ny) face id per grid cell, -1 where the cell is not mapped (not free, or outside the box)."""
-        return self.grid.dense(self.cell_face, fill=-1)
-
-    @property
-    def box(self) -> Box:
-        return self.grid.box
-
-    @property
-    def resolution(self) -> tuple[float, float]:
-        return self.grid.cell
-
-    @property
-    def face_count(self) -> int:
-        return int(len(self.codes))
-
-    @property
-    def max_area(self) -> float:
-        return float(self.areas.max())
-
-    @property
-    def mean_area(self) -> float:
-        return float(self.areas.mean())
 
     @cached_property
     def _codes_t(self) -> np.ndarray:
@@ -201,10 +222,7 @@ class FaceMap:
     @cached_property
     def face_pairs(self) -> np.ndarray:
         """(E', 2) pairs of adjacent faces (a < b): faces with cells joined by a neighbour pair."""
-        a, b = self.cell_face[self.pairs[:, 0]], self.cell_face[self.pairs[:, 1]]
-        cut = a != b
-        both = np.stack([np.minimum(a[cut], b[cut]), np.maximum(a[cut], b[cut])], 1)
-        return np.unique(both, axis=0) if len(both) else np.zeros((0, 2), dtype=np.int64)
+        return adjacent_faces(self.cell_face, self.pairs)
 
     def match_partial(self, values: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -238,21 +256,12 @@ class FaceMap:
             local[cand] = np.arange(len(cand))
             a_, b_ = local[edges[:, 0]], local[edges[:, 1]]
             same = (codes[a_] == codes[b_]).all(1)
-            comp = _components(len(cand), a_[same], b_[same])  # labelled by their smallest member
+            comp = tie_components(len(cand), a_[same], b_[same])  # labelled by their smallest member
             sizes = np.bincount(comp, weights=self.counts[cand], minlength=len(cand))
             best = int(np.flatnonzero(sizes == sizes.max())[0])  # candidates ascend: ties go to the first face
             members = cand[comp == best]
-            centroids[b], covariances[b] = self._union(members)
+            centroids[b], covariances[b] = union_moments(self.counts, self.centroids, self.covariances, members)
         return centroids, covariances
-
-    def _union(self, members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Centroid and covariance of a uniform position over the union of faces ``members``."""
-        w = self.counts[members] / self.counts[members].sum()
-        centroids = self.centroids[members]
-        c = w @ centroids
-        d = centroids - c
-        # sum_f w_f (Sigma_f - cell + d_f d_f^T) + cell = sum_f w_f Sigma_f + sum_f w_f d_f d_f^T  (sum w_f = 1)
-        return c, np.tensordot(w, self.covariances[members], 1) + (d * w[:, None]).T @ d
 
     def subset(self, present: np.ndarray) -> "FaceMap":
         """
@@ -350,7 +359,25 @@ class FaceMapBuilder:
         return faces_from_values(self.grid, self._pairs, values)
 
 
-def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def adjacent_faces(cell_face: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """(E', 2) pairs of adjacent faces (a < b): faces with cells joined by a neighbour pair of ``pairs``."""
+    a, b = cell_face[pairs[:, 0]], cell_face[pairs[:, 1]]
+    cut = a != b
+    both = np.stack([np.minimum(a[cut], b[cut]), np.maximum(a[cut], b[cut])], 1)
+    return np.unique(both, axis=0) if len(both) else np.zeros((0, 2), dtype=np.int64)
+
+
+def union_moments(counts: np.ndarray, centroids: np.ndarray, covariances: np.ndarray,
+                  members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid and covariance of a uniform position over the union of faces ``members``."""
+    w = counts[members] / counts[members].sum()
+    c = w @ centroids[members]
+    d = centroids[members] - c
+    # sum_f w_f (Sigma_f - cell + d_f d_f^T) + cell = sum_f w_f Sigma_f + sum_f w_f d_f d_f^T  (sum w_f = 1)
+    return c, np.tensordot(w, covariances[members], 1) + (d * w[:, None]).T @ d
+
+
+def tie_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     Label the connected components of n nodes joined by edges (a, b).
 
@@ -381,7 +408,34 @@ def faces_from_values(grid: PositionGrid, pairs: np.ndarray, values: np.ndarray)
     ranking = np.argsort(-values, axis=1, kind="stable").astype(np.int16 if n_items < 2 ** 15 else np.int32)
     rows = np.ascontiguousarray(ranking).view(np.dtype((np.void, ranking.itemsize * n_items))).ravel()
     _, rank_id = np.unique(rows, return_inverse=True)
-    rank_id = rank_id.ravel()
+    faces = label_faces(grid, pairs, rank_id.ravel())
+    first = ranking[faces.first]
+    position = np.empty_like(first)  # place of each item in each face's ranking
+    np.put_along_axis(position, first, np.arange(n_items, dtype=position.dtype)[None], axis=1)
+    i, j, words = _pairs(n_items)
+    codes = _pack(position[:, i] < position[:, j], words)
+    return FaceMap(grid=grid, cell_face=faces.cell_face, codes=codes, counts=faces.counts,
+                   areas=faces.counts * grid.cell_area, centroids=faces.centroids, covariances=faces.covariances,
+                   items=n_items, pairs=pairs)
+
+
+@dataclass(frozen=True)
+class Faces:
+    """Connected faces of a grid labelling, numbered by decreasing size (ties: first cell in grid order)."""
+
+    cell_face: np.ndarray  # (G,) face of each grid point
+    first: np.ndarray  # (F,) first grid point of each face
+    counts: np.ndarray  # (F,) cells per face
+    centroids: np.ndarray  # (F, 2)
+    covariances: np.ndarray  # (F, 2, 2) of a uniform position over the face's cells (within-cell term included)
+
+
+def label_faces(grid: PositionGrid, pairs: np.ndarray, rank_id: np.ndarray) -> Faces:
+    """
+    Join grid points into faces: points linked by a (wall-free) neighbour pair with the same ``rank_id`` (G,).
+
+    Each face gets the centroid and covariance of a uniform position over its cells.
+    """
     same = pairs[rank_id[pairs[:, 0]] == rank_id[pairs[:, 1]]]
     n = grid.count
     graph = coo_matrix((np.ones(len(same), dtype=np.int8), (same[:, 0], same[:, 1])), shape=(n, n))
@@ -403,12 +457,7 @@ def faces_from_values(grid: PositionGrid, pairs: np.ndarray, values: np.ndarray)
     cov = np.empty((n_faces, 2, 2))
     cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1] = second[:, 0], second[:, 1], second[:, 1], second[:, 2]
     cov += grid.cell_covariance
-    position = np.empty_like(ranking[first[rank]])  # place of each item in each face's ranking
-    np.put_along_axis(position, ranking[first[rank]], np.arange(n_items, dtype=position.dtype)[None], axis=1)
-    i, j, words = _pairs(n_items)
-    codes = _pack(position[:, i] < position[:, j], words)
-    return FaceMap(grid=grid, cell_face=cell_face, codes=codes, counts=counts,
-                   areas=counts * grid.cell_area, centroids=centroids, covariances=cov, items=n_items, pairs=pairs)
+    return Faces(cell_face, first[rank], counts, centroids, cov)
 
 
 def build_face_map(plan: FloorPlan, model: PropagationModel, beacons: BeaconTensors, resolution: float,
