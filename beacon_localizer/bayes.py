@@ -61,7 +61,8 @@ from beacon_sim.scene import Scene
 
 from .base import Estimate, Estimator, presence_mask, register
 from .bayes_tiles import TiledLikelihood
-from .grids import PositionGrid, box_from_map, check_device, check_positive, physical_step, position_grid
+from .grids import (PositionGrid, box_from_map, check_device, check_positive, locality_option, physical_step,
+                    position_grid)
 
 _LOG_TINY = -700.0  # log of a probability that underflowed (keeps every cell finite)
 _MAX_SHAPE = 1e8  # gamma shape cap: beyond it the gamma is a Gaussian to double precision anyway
@@ -221,7 +222,6 @@ def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:
 
 
 LOOKUP_MAX_CELL = 0.5  # metres: grids this fine give particles their cell's likelihood (see the module docstring)
-DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` keeps the dense tables
 
 
 @register("bayes")
@@ -273,17 +273,11 @@ class GridBayesEstimator(Estimator):
                 None if mask is None else torch.as_tensor(mask, device=self.device))
 
     def _locality(self, value) -> bool:
-        if value not in ("auto", True, False, "true", "false"):
-            raise ConfigError("option", "locality", f"expected auto, true or false, got {value!r}")
-        usable = self.measurement.kind == "log_distance" and self.measurement.threshold is not None
-        if value in (True, "true"):
-            if not usable:
-                raise ConfigError("option", "locality", "needs a log_distance profile with a sensitivity_db floor "
-                                                        "(the far-pair closed form is the 'not heard' reading)")
-            return True
-        if value == "auto":
-            return usable and self.grid.count * self.measurement.entries > DENSE_PAIRS
-        return False
+        return locality_option(value, usable=self.measurement.kind == "log_distance"
+                               and self.measurement.threshold is not None,
+                               pairs=self.grid.count * self.measurement.entries,
+                               needs="a log_distance profile with a sensitivity_db floor (the far-pair closed form "
+                                     "is the 'not heard' reading)")
 
     @property
     def points(self) -> np.ndarray:

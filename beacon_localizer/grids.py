@@ -54,6 +54,26 @@ def physical_step(plan: FloorPlan) -> float:
     return min(step, MAX_METRIC_CELL) if plan.units == "m" else step
 
 
+DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` keeps an estimator's dense tables
+
+
+def locality_option(value, *, usable: bool, pairs: int, needs: str, dense_limit: int | None = None) -> bool:
+    """
+    Resolve an estimator's ``locality`` option: ``auto``, ``true`` or ``false``.
+
+    ``auto`` takes the local tables where they are ``usable`` and the dense ones would pass ``dense_limit`` (default
+    ``DENSE_PAIRS``) entries, ``pairs`` of them; ``true`` where they are not usable is a ConfigError that says what
+    they ``need``.
+    """
+    if value not in ("auto", True, False, "true", "false"):
+        raise ConfigError("option", "locality", f"expected auto, true or false, got {value!r}")
+    if value in (True, "true"):
+        if not usable:
+            raise ConfigError("option", "locality", f"needs {needs}")
+        return True
+    return usable and value == "auto" and pairs > (DENSE_PAIRS if dense_limit is None else dense_limit)
+
+
 def check_positive(name: str, value, *, integer: bool = False, allow_zero: bool = False):
     """Check an estimator option that must be a positive (or non-negative) finite number; ConfigError otherwise."""
     ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)

@@ -61,10 +61,9 @@ from beacon_sim.propagation import slant_distance, vertical_offsets
 from beacon_sim.scene import Scene
 
 from .base import Estimate, Estimator, filled, presence_mask, register
-from .grids import check_positive, physical_step, position_grid
+from .grids import check_positive, locality_option, physical_step, position_grid
 
 _CHUNK = 1 << 22  # (batch x grid x beacons) entries materialised at once
-DENSE_PAIRS = 1 << 22  # (cell, beacon) pairs up to which ``locality: auto`` keeps dense tables
 LOCAL_CAP = 4.0  # apparent distances capped at this many floor distances (see the module docstring)
 # Grid cells whose path features are held at once while building the block tables. The sweep costs about
 # beacons x walls per tile whatever its size, so smaller tiles build slower: on 240 x 120 m (288 beacons, 1291 walls)
@@ -119,15 +118,9 @@ class LeastSquaresEstimator(Estimator):
         self._blocks = _Blocks.of_cells(grid, block, self._range_lo, self._range_hi)
 
     def _locality(self, value, pairs: int) -> bool:
-        if value not in ("auto", True, False, "true", "false"):
-            raise ConfigError("option", "locality", f"expected auto, true or false, got {value!r}")
-        usable = self.scene.model.sensitivity_db is not None
-        if value in (True, "true"):
-            if not usable:
-                raise ConfigError("option", "locality", "needs a profile with a sensitivity_db floor (the cap is a "
-                                                        "multiple of the floor distance)")
-            return True
-        return usable and value == "auto" and pairs > DENSE_PAIRS
+        return locality_option(value, usable=self.scene.model.sensitivity_db is not None, pairs=pairs,
+                               needs="a profile with a sensitivity_db floor (the cap is a multiple of the floor "
+                                     "distance)")
 
     def _factors(self, features) -> tuple[np.ndarray, np.ndarray]:
         """

@@ -30,8 +30,8 @@ import numpy as np
 import pytest
 import torch
 
-from beacon_localizer.bayes import DENSE_PAIRS, GridBayesEstimator
-from beacon_localizer.grids import physical_step
+from beacon_localizer.bayes import GridBayesEstimator
+from beacon_localizer.grids import DENSE_PAIRS, physical_step
 from beacon_localizer.lse import LeastSquaresEstimator
 from beacon_sim.buildings import density_grid_target, office_building
 from beacon_sim.errors import ConfigError
