@@ -60,7 +60,7 @@ CHUNK_ESTIMATES = 2000  # readings per estimate() call: big enough to amortise, 
 
 # Shared option name -> constructor argument, per method (an option a method lacks does not apply to it).
 METHOD_OPTIONS: dict[str, dict[str, str]] = {
-    "sbl": {"grid_step": "resolution", "seed": "seed"},
+    "sbl": {"grid_step": "resolution", "seed": "seed", "locality": "locality"},
     "lse": {"grid_step": "grid_step", "locality": "locality"},
     "knn": {"k": "k", "grid_step": "survey_step", "seed": "seed"},
     "bayes": {"grid_step": "grid_step", "device": "device", "locality": "locality"},

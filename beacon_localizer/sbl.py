@@ -19,6 +19,10 @@ The observed RSS vector is reduced to its ranking; the estimate is the centroid 
 nearest in Kendall-tau distance (discordant pairs; among equally near faces the largest wins). See
 :mod:`beacon_localizer.facemap` for the face map, what is ranked for each propagation model, and the matcher.
 
+On large floors (``locality``) a cell ranks only the beacons that can be heard there, and the faces are stored and
+searched by tile (:mod:`beacon_localizer.facemap_tiles`): on 240 x 120 m with 288 beacons an estimate compares
+with a few tiles' faces instead of 100k faces of 41k pairs each.
+
 A partial reading ranks its present entries only: it is matched against the faces of those entries alone
 (:meth:`FaceMap.subset`, unions of full faces; a subset that comes again and again gets its own map, kept, while a
 new one is matched directly on the full map with the same answer, :meth:`FaceMap.match_partial`).
@@ -41,8 +45,14 @@ from beacon_sim.scene import Scene
 
 from .base import Estimate, Estimator, group_rows, presence_mask, register
 from .facemap import FaceMap, FaceMapBuilder
-from .grids import PresenceCalibration, box_from_map, check_positive, default_step
+from .facemap_tiles import FAR_SIGMAS, TiledFaceMap, build_tiled_face_map
+from .grids import (MAX_METRIC_CELL, PresenceCalibration, box_from_map, check_positive, default_step,
+                    locality_option)
 
+# Cells x beacon pairs up to which ``locality: auto`` keeps the dense face map. Measured (2-core EPYC, 0.5 m):
+# 60 x 30 m, 18 beacons (1.1M): dense 0.03 ms an estimate, local 0.3; 120 x 60 m, 72 beacons (74M): dense 1.0 ms,
+# local 0.55 (heard-only readings: 1.5 against 1.0 ms, RMSE 7.1 against 5.2 m).
+DENSE_RANK_PAIRS = 1 << 24
 SUBSET_CACHE = 128  # face maps of entry subsets kept
 SUBSET_REPEATS = 16  # a subset gets its own face map once it has come this often (a build costs ~10 matches)
 SUBSET_ROWS = 16  # ... or this many readings at once
@@ -53,17 +63,33 @@ class SequenceEstimator(Estimator):
     """
     Sequence-based localization estimator (``sbl``; see the module docstring).
 
-    Options: ``resolution`` (face-map cell size, floor units; default 1/200 of the longer side), ``box``
-    ([xmin, ymin, xmax, ymax] in the map frame: ZOOM, map and estimates restricted to it), ``calibration_samples``
-    (0 = none), ``seed``.
+    Options: ``resolution`` (face-map cell size, floor units; default 1/200 of the longer side, at most 0.5 m on
+    metre plans), ``box`` ([xmin, ymin, xmax, ymax] in the map frame: ZOOM, map and estimates restricted to it),
+    ``calibration_samples`` (0 = none), ``seed``, ``locality`` (``auto``, ``true``, ``false``: faces of the beacons
+    that can be heard, stored by tile, :mod:`beacon_localizer.facemap_tiles`; ``auto`` takes them for a
+    log_distance profile with a sensitivity floor once the dense codes, cells x beacon pairs, would pass
+    ``DENSE_RANK_PAIRS``),
+    ``far_sigmas`` (local faces rank the beacons whose mean comes within this many sigma of the floor).
     """
 
     def __init__(self, scene: Scene, *, resolution: float | None = None, box=None, calibration_samples: int = 500,
-                 seed: int = 0):
+                 seed: int = 0, locality="auto", far_sigmas: float = FAR_SIGMAS):
         super().__init__(scene)
-        resolution = default_step(scene.plan) / 2 if resolution is None else resolution
+        if resolution is None:
+            resolution = default_step(scene.plan) / 2
+            resolution = min(resolution, MAX_METRIC_CELL) if scene.plan.units == "m" else resolution
         self.builder = FaceMapBuilder(scene.plan, scene.model, resolution, box_from_map(scene.plan, box))
-        self.face_map: FaceMap = self.builder.build(scene.beacons)
+        model = scene.model
+        usable = model.kind == "log_distance" and getattr(model, "sensitivity_db", None) is not None
+        self.tiled: TiledFaceMap | None = None
+        k = scene.rss_length
+        if locality_option(locality, usable=usable, pairs=self.builder.grid.count * k * (k - 1) // 2,
+                           dense_limit=DENSE_RANK_PAIRS,
+                           needs="a log_distance profile with a sensitivity_db floor (what is heard is local)"):
+            self.tiled = build_tiled_face_map(scene.plan, model, scene.beacons, self.builder.grid,
+                                              self.builder.neighbour_pairs,
+                                              far_sigmas=check_positive("far_sigmas", far_sigmas))
+        self.face_map: FaceMap | TiledFaceMap = self.tiled or self.builder.build(scene.beacons)
         self._subsets: OrderedDict[bytes, FaceMap] = OrderedDict()
         self._seen: dict[bytes, int] = {}  # how often each subset came
         samples = check_positive("calibration_samples", calibration_samples, integer=True, allow_zero=True)
@@ -90,6 +116,8 @@ class SequenceEstimator(Estimator):
         """Return the matched faces' centroids and spreads, without the calibrated term."""
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
+        if self.tiled is not None:  # presence-aware by itself: an absent beacon's pairs are unknown
+            return Estimate(*self.tiled.estimate(rss, mask))
         if mask is None:
             face, _ = self.face_map.match(rss)
             return Estimate(self.face_map.centroids[face].copy(), self.face_map.covariances[face].copy())

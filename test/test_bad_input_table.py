@@ -58,8 +58,10 @@ CASES = [
      ["--full-body-from", "must be in [0, 1], got 1.5"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "bayes", "--locality", "sometimes"],
      ["--locality", "invalid choice"]),
+    (None, None, ["evaluate", "--layout", "office_demo", "--method", "knn", "--locality", "true"],
+     ["--locality", "bayes, lse, sbl"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "sbl", "--locality", "true"],
-     ["--locality", "bayes, lse"]),
+     ["locality", "log_distance"]),  # office_demo is an interference layout
     (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--propagation", "log_distance",
                   "--channels", "4", "--iterations", "10", "--out", "OUT"], ["--channels", "one entry per beacon"]),
 ]

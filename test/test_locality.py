@@ -16,7 +16,8 @@
 Tests of the estimators on large floors.
 
 Estimators on large floors: ``bayes``'s tiled tables and branch and bound over tiles give the dense posterior,
-``lse``'s capped block tables give the dense least-squares fit.
+``lse``'s capped block tables give the dense least-squares fit, ``sbl``'s tiled faces of the beacons that can be heard
+give the dense face map where every beacon is near and keep its accuracy where many are not.
 
 On synthetic office buildings (:mod:`beacon_sim.buildings`) with walls lossy enough that many (cell, beacon) pairs
 are far below the receiver floor, so the far-pair closed forms and the pruning are all exercised, the local
@@ -31,8 +32,10 @@ import pytest
 import torch
 
 from beacon_localizer.bayes import GridBayesEstimator
+from beacon_localizer.facemap_tiles import count_greater
 from beacon_localizer.grids import DENSE_PAIRS, physical_step
 from beacon_localizer.lse import LeastSquaresEstimator
+from beacon_localizer.sbl import SequenceEstimator
 from beacon_sim.buildings import density_grid_target, office_building
 from beacon_sim.errors import ConfigError
 from beacon_sim.scene import Scene, default_layout, find_profile
@@ -204,14 +207,156 @@ def test_lse_locality_options():
         LeastSquaresEstimator(Scene(small.plan, no_floor, small.layout), locality=True)
 
 
-def test_locality_is_an_option_of_bayes_and_lse_only():
+def test_locality_is_an_option_of_bayes_lse_and_sbl_only():
     from beacon_localizer.evaluation import estimator_options
     from beacon_localizer.pipeline import EstimatorConfig
     assert estimator_options("bayes", locality="true") == {"locality": "true"}
     assert estimator_options("lse", locality="false") == {"locality": "false"}
-    with pytest.raises(ConfigError, match="--locality.*bayes, lse"):
-        estimator_options("sbl", strict=True, locality="true")
+    assert estimator_options("sbl", locality="true") == {"locality": "true"}
+    with pytest.raises(ConfigError, match="--locality.*bayes, lse, sbl"):
+        estimator_options("knn", strict=True, locality="true")
     assert EstimatorConfig(method="bayes", locality="true").options()["locality"] == "true"
     scene = building_scene(30.0, 15.0)
     assert GridBayesEstimator(scene, locality="true").tiled is not None  # as the node and the CLI pass it
     assert not LeastSquaresEstimator(scene, locality="false").local
+
+
+# ---- sbl: faces of the beacons that can be heard, by tile ----------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def sbl_pair():
+    scene = building_scene(60.0, 30.0)  # 20 dB walls: about half of the 18 beacons are far in a tile
+    dense = SequenceEstimator(scene, locality=False, calibration_samples=0)
+    tiled = SequenceEstimator(scene, locality=True, calibration_samples=0)
+    return scene, dense, tiled
+
+
+def reading_kinds(scene: Scene, n: int, seed: int):
+    """Positions and three kinds of readings: full vectors, a random half of the entries, the heard entries only."""
+    pts, rss = readings(scene, n, seed)
+    half = np.random.default_rng(seed).random(rss.shape) < 0.5
+    heard = rss > scene.model.sensitivity_db
+    return pts, [(rss, None), (np.where(half, rss, np.nan), half), (np.where(heard, rss, np.nan), heard)]
+
+
+def pairwise_distance(near_ranking: np.ndarray, values: np.ndarray, present: np.ndarray, floor: float) -> int:
+    """Doubled distance of one reading to a face whose near beacons rank ``near_ranking``, pair by pair."""
+    place = {int(b): r for r, b in enumerate(near_ranking)}
+    total = 0
+    for i in range(len(values)):
+        for j in range(i + 1, len(values)):
+            if not (present[i] and present[j]):
+                continue
+            if i not in place and j not in place:  # both far: 1/2 where one of them is heard
+                total += int(values[i] > floor or values[j] > floor)
+                continue
+            if values[i] == values[j]:
+                continue
+            i_first = values[i] > values[j]
+            if i in place and j in place:
+                total += 2 * ((place[i] < place[j]) != i_first)
+            else:  # the near one is ranked above the far one
+                total += 2 * (i_first != (i in place))
+    return total
+
+
+def test_count_greater_by_hand():
+    got = count_greater(np.array([[3.0, 1.0, 3.0, -np.inf, 2.0]]))
+    assert got.tolist() == [[0, 3, 0, 4, 2]]
+
+
+def test_tiled_face_distances_follow_the_pairwise_definition(sbl_pair):
+    scene, _, tiled = sbl_pair
+    t = tiled.tiled
+    assert np.mean([len(tile.items) for tile in t.tiles]) < 0.7 * scene.rss_length  # far beacons are left out
+    _, kinds = reading_kinds(scene, 3, 5)
+    checked = 0
+    for values, mask in kinds:
+        filled, present, heard = t._prepare(values, mask)
+        greater = count_greater(filled)
+        for k in (0, t.tile_count // 3, t.tile_count - 1):
+            d = t.distances(k, filled, present, heard, greater)
+            for f_local, face in enumerate(t.tiles[k].faces[:25]):
+                ranking = t._seq_items[t._seq_start[face]:t._seq_start[face + 1]]
+                for row in range(len(values)):
+                    assert d[row, f_local] == pairwise_distance(ranking, filled[row], present[row], t.floor)
+                    checked += 1
+    assert checked > 300
+
+
+def test_tiled_bounds_hold_and_the_search_is_exhaustive(sbl_pair):
+    scene, _, tiled = sbl_pair
+    t = tiled.tiled
+    _, kinds = reading_kinds(scene, 40, 6)
+    pruned = []
+    for values, mask in kinds:
+        filled, present, heard = t._prepare(values, mask)
+        greater = count_greater(filled)
+        least = np.stack([t.distances(k, filled, present, heard, greater).min(1) for k in range(t.tile_count)], 1)
+        quick = t.quick_bounds(present, heard)
+        bounds = t.bounds(filled, present, heard)
+        assert (quick <= least).all() and (bounds <= least).all() and (bounds >= quick).all()
+        face, dist = t.match(values, mask)
+        all_face, all_dist = t.match(values, mask, exhaustive=True)
+        assert np.array_equal(face, all_face) and np.array_equal(dist, all_dist)
+        assert np.array_equal(dist, least.min(1))
+        pruned.append((bounds > dist[:, None]).mean())
+    assert min(pruned) > 0.5  # most tiles never get their faces compared
+
+
+def test_tiled_faces_are_the_dense_faces_where_every_beacon_is_near():
+    scene = building_scene(30.0, 15.0, wall_loss_db=5.0)
+    dense = SequenceEstimator(scene, locality=False, calibration_samples=0)
+    tiled = SequenceEstimator(scene, locality=True, calibration_samples=0)
+    assert all(len(tile.items) == scene.rss_length for tile in tiled.tiled.tiles)
+    assert np.array_equal(dense.face_map.cell_face, tiled.face_map.cell_face)
+    _, kinds = reading_kinds(scene, 200, 7)
+    for values, mask in kinds:  # partial readings: the union of the nearest faces, as the dense map's subsets
+        a, b = tiled.estimate(values, mask), dense.estimate(values, mask)
+        np.testing.assert_allclose(a.position, b.position, atol=1e-9)
+        np.testing.assert_allclose(a.covariance, b.covariance, atol=1e-9)
+
+
+def test_tiled_sbl_keeps_the_dense_accuracy_on_a_lossy_floor(sbl_pair):
+    scene, dense, tiled = sbl_pair
+    pts, kinds = reading_kinds(scene, 400, 3)
+
+    def rmse(est, values, mask):
+        return float(np.sqrt(((est.estimate(values, mask).position - pts) ** 2).sum(1).mean()))
+
+    (full, _), (half, half_mask), (heard, heard_mask) = kinds
+    # Sub-floor orders carry a little on 20 dB walls (3 sigma = 18 dB, less than one wall): full vectors within 20 %.
+    assert rmse(tiled, full, None) <= 1.2 * rmse(dense, full, None)
+    assert rmse(tiled, half, half_mask) <= 1.1 * rmse(dense, half, half_mask)
+    assert rmse(tiled, heard, heard_mask) <= 1.05 * rmse(dense, heard, heard_mask)  # what a scanner reports
+    wider = SequenceEstimator(scene, locality=True, calibration_samples=0, far_sigmas=6.0)
+    assert rmse(wider, full, None) <= 1.02 * rmse(dense, full, None)  # ranking one wall further: the dense figure
+
+
+def test_sbl_locality_options(monkeypatch):
+    small = building_scene(30.0, 15.0)
+    assert SequenceEstimator(small, calibration_samples=0).tiled is None  # small floors keep the dense map
+    monkeypatch.setattr("beacon_localizer.sbl.DENSE_RANK_PAIRS", 1000)
+    est = SequenceEstimator(small, calibration_samples=50)
+    assert est.tiled is not None and est.face_map is est.tiled
+    pts, rss = readings(small, 20, 2)
+    out = est.estimate(rss)
+    assert out.position.shape == (20, 2) and (np.linalg.eigvalsh(out.covariance) > 0).all()
+    with pytest.raises(ConfigError, match="locality"):
+        SequenceEstimator(small, locality="maybe")
+    with pytest.raises(ConfigError, match="far_sigmas"):
+        SequenceEstimator(small, locality=True, far_sigmas=0)
+    from localizer_toys import interference_scene
+    with pytest.raises(ConfigError, match="locality.*log_distance"):
+        SequenceEstimator(interference_scene(), locality=True)
+    assert SequenceEstimator(interference_scene(), calibration_samples=0).tiled is None
+    no_floor = dataclasses.replace(small.profile, model=dataclasses.replace(small.model, sensitivity_db=None))
+    with pytest.raises(ConfigError, match="locality.*sensitivity_db"):
+        SequenceEstimator(Scene(small.plan, no_floor, small.layout), locality=True)
+
+
+def test_sbl_default_cell_is_physical():
+    big = building_scene(120.0, 60.0, wall_loss_db=5.0)
+    est = SequenceEstimator(big, calibration_samples=0)
+    assert est.builder.grid.cell == pytest.approx((0.5, 0.5))  # not 0.6
+    assert est.tiled is not None  # 28,800 cells x 2,556 beacon pairs: past DENSE_RANK_PAIRS
