@@ -23,10 +23,12 @@ geometry of every grid cell to every beacon, then the tables), the time per esti
 noisy readings at uniform free positions (batched), the RMSE, and the peak resident memory above the process's
 baseline after the scene and the readings. Estimators at ``--step`` (0.5 m): ``bayes`` (its default locality: the
 tiled branch and bound past 4M pairs), ``bayes-dense`` (``locality: false``, up to ``--dense-max-area``), ``lse``,
-and ``tracking`` (a particle filter of 2000 particles around bayes, fed one reading every 0.5 s along a walk down
-the first corridor: ms per step), and ``joint`` (the joint planner for ``--joint-minutes`` on floors up to
-``--joint-max-area``, in zones of ``--joint-zones`` on larger floors: "build" is its precompute, "ms" a training
-iteration, it/s the iterations per second of training within a zone, RMSE the bayes RMSE of its layout).
+``sbl`` (its default locality: faces of the beacons heard, by tile, past 4M pairs), ``sbl-dense`` (``locality:
+false``, up to ``--sbl-dense-max-area``), and ``tracking`` (a particle filter of 2000 particles around bayes, fed one
+reading every 0.5 s along a walk down the first corridor: ms per step), and ``joint`` (the joint planner for
+``--joint-minutes`` on floors up to ``--joint-max-area``, in zones of ``--joint-zones`` on larger floors: "build" is
+its precompute, "ms" a training iteration, it/s the iterations per second of training within a zone, RMSE the bayes
+RMSE of its layout).
 Then the log-log slope of each cost against floor area.
 
 Goals (240 x 120 m, 288 beacons, 0.5 m): bayes <= 2 ms an estimate batched and <= 1 GB peak, RMSE no worse than the
@@ -45,13 +47,15 @@ import multiprocessing
 import resource
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 SIZES = ((30, 15), (60, 30), (120, 60), (240, 120))
-ESTIMATORS = ("bayes", "bayes-dense", "lse", "tracking", "joint")
+ESTIMATORS = ("bayes", "bayes-dense", "lse", "sbl", "sbl-dense", "tracking", "joint")
 GOALS = {"bayes_ms": 2.0, "bayes_peak_gb": 1.0, "lse_peak_gb": 0.5, "tracking_ms": 5.0, "joint_it_per_s": 10.0,
          "joint_build_s": 60.0}
 TRACK_STEPS = 60
@@ -90,11 +94,15 @@ def measure(job: dict) -> dict:
     if name == "lse":
         from beacon_localizer.lse import LeastSquaresEstimator
         est = LeastSquaresEstimator(scene, grid_step=step)
+    elif name in ("sbl", "sbl-dense"):
+        from beacon_localizer.sbl import SequenceEstimator
+        est = SequenceEstimator(scene, resolution=step, locality=False if name == "sbl-dense" else "auto")
     else:
         from beacon_localizer.bayes import GridBayesEstimator
         est = GridBayesEstimator(scene, grid_step=step, locality=False if name == "bayes-dense" else "auto")
     build = time.perf_counter() - start
-    out = {"build_s": build, "cells": int(est.grid.count)}
+    grid = est.builder.grid if name.startswith("sbl") else est.grid
+    out = {"build_s": build, "cells": int(grid.count)}
     if name == "tracking":
         from beacon_localizer.tracking import ParticleFilter
         y = 6.0 * plan.height / (15.0 * max(1, round(plan.height / 15.0))) + 0.75  # inside the first corridor
@@ -118,7 +126,9 @@ def measure(job: dict) -> dict:
         result = est.estimate(rss)
         out["ms"] = 1e3 * (time.perf_counter() - start) / len(rss)
         out["rmse_m"] = float(np.sqrt(((result.position - pts) ** 2).sum(1).mean()))
-        if getattr(est, "tiled", None) is not None:
+        if name.startswith("sbl"):
+            out["faces"] = est.face_map.face_count
+        elif getattr(est, "tiled", None) is not None:
             out["tiled_pairs_share"] = est.tiled.stored_pairs / (est.grid.count * scene.rss_length)
     out["peak_mb"] = _peak_mb()
     out["above_baseline_mb"] = out["peak_mb"] - base
@@ -196,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--readings", type=int, default=1024)
     ap.add_argument("--dense-max-area", type=float, default=30000.0,
                     help="largest floor (m^2) bayes-dense runs on (240 x 120 m needs ~4 GB)")
+    ap.add_argument("--sbl-dense-max-area", type=float, default=8000.0,
+                    help="largest floor (m^2) sbl-dense runs on (every cell ranks every beacon: 240 x 120 m at 0.5 m "
+                         "would hold ~100k faces of 41k pairs each)")
     ap.add_argument("--joint-minutes", type=float, default=1.0, help="the joint planner's training budget")
     ap.add_argument("--joint-zones", type=float, default=30.0,
                     help="the joint planner's --zones: floors larger than this are planned in zones (0: whole)")
@@ -231,18 +244,28 @@ def main(argv: list[str] | None = None) -> int:
         for name in names:
             if name == "bayes-dense" and width * height > args.dense_max_area:
                 continue
+            if name == "sbl-dense" and width * height > args.sbl_dense_max_area:
+                continue
             if name == "joint" and width * height > args.joint_max_area:
                 continue
             job = dict(width=width, height=height, estimator=name, step=args.step, readings=args.readings,
                        seed=args.seed, threads=args.threads, minutes=args.joint_minutes,
                        zones=args.joint_zones, density=args.joint_density)
-            with ctx.Pool(1) as pool:
-                row[name] = pool.apply(measure, (job,))
+            # A worker the OOM killer takes breaks the executor (a Pool would wait for it forever).
+            with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+                try:
+                    row[name] = pool.submit(measure, job).result()
+                except BrokenProcessPool:
+                    print(f"  {row['size']:>12} {name:<12} its process died (out of memory?): left out", flush=True)
+                    row.setdefault("died", []).append(name)
+                    continue
             r = row[name]
             extra = ""
             if name == "joint":
                 extra = (f"  ({r['iterations']} iterations, {r['it_per_s']:.1f} it/s, {r['beacons']} beacons of "
                          f"{r['sites']} sites, {r['beacons_per_100m2']:.2f} per 100 m^2, {r['zones']} zone(s))")
+            elif name.startswith("sbl"):
+                extra = f"  ({r['faces']} faces)"
             elif name == "tracking":
                 extra = f"  (first moving step {r['first_step_ms']:.0f} ms: the particle-lookup table, once)"
             print(f"  {row['size']:>12} {name:<12} build {r['build_s']:6.1f} s  {r['ms']:7.3f} ms  RMSE "
