@@ -27,8 +27,7 @@ from pathlib import Path
 
 from beacon_localizer.base import build_estimator, estimator_names
 from beacon_localizer.evaluation import estimator_options, evaluate
-from beacon_localizer.facemap import build_face_map
-from beacon_localizer.grids import default_step
+from beacon_localizer.sbl import SequenceEstimator
 from beacon_localizer import plots
 from beacon_sim.errors import ConfigError
 from beacon_sim.fileio import read_yaml
@@ -64,7 +63,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="X", help="seed of locations and noise (default 0)")
     p.add_argument("--faces", action="store_true", help="add the SBL face map")
     p.add_argument("--resolution", type=positive_float, default=None, metavar="R",
-                   help="face-map cell size (default 1/200 of the longer side)")
+                   help="face-map cell size (default sbl's: 1/200 of the longer side, at most 0.5 m on metre plans)")
     p.add_argument("--out", default=None, metavar="PNG", help="output picture (default: FILE's name + .png here)")
     p.add_argument("--dpi", type=positive_int, default=plots.DEFAULT_DPI, help="pixels per inch (default %(default)s)")
     p.add_argument("--size", type=positive_float, nargs=2, default=list(plots.PANEL_SIZE), metavar=("W", "H"),
@@ -120,8 +119,9 @@ def handle(args: argparse.Namespace) -> int:
             ax.set_title(f"{args.method}: RMSE {result.rmse:.3g} {plan.units} "
                          f"({len(result.locations)} locations x {result.samples})")
         elif panel == "faces":
-            resolution = args.resolution or default_step(plan) / 2
-            face_map = build_face_map(plan, scene.model, scene.beacons, resolution)
+            # sbl's own map: its default cell, and on a large floor the faces of the beacons that can be heard
+            face_map = SequenceEstimator(scene, resolution=args.resolution, calibration_samples=0,
+                                         locality=args.locality or "auto").face_map
             plots.draw_face_map(ax, face_map, seed=args.seed)
             ax.set_title(f"{face_map.face_count} faces, mean area {face_map.mean_area:.3g} {plan.units}^2")
         plots.draw_floorplan(ax, plan)
