@@ -46,6 +46,7 @@ import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.geometry import PathFeatures, path_features, segments_cross_walls
 from beacon_sim.propagation import BeaconTensors, PropagationModel
@@ -54,6 +55,7 @@ from .grids import Box, PositionGrid, check_box, check_positive, position_grid
 
 _CHUNK_BITS = 1 << 20  # booleans materialised at once while encoding (1 << 24 was 8x slower: 128 MB gathers)
 _CHUNK_WORDS = 1 << 18  # uint64 words materialised at once while matching (2x faster than 1 << 22: cache)
+MAX_CODE_BYTES = 2 << 30  # a dense face map's codes, faces x beacon pairs bits (240 m x 120 m at 0.5 m: 0.6 GiB)
 _SMALL_WORDS = 1 << 16  # (B x W x F) up to which all words are compared at once (per-call overhead dominates)
 
 
@@ -409,11 +411,20 @@ def faces_from_values(grid: PositionGrid, pairs: np.ndarray, values: np.ndarray)
     rows = np.ascontiguousarray(ranking).view(np.dtype((np.void, ranking.itemsize * n_items))).ravel()
     _, rank_id = np.unique(rows, return_inverse=True)
     faces = label_faces(grid, pairs, rank_id.ravel())
+    i, j, words = _pairs(n_items)
+    n_faces = len(faces.first)
+    if n_faces * words * 8 > MAX_CODE_BYTES:
+        raise ConfigError("option", "locality", f"a dense face map of {n_faces:,} faces x {len(i):,} beacon pairs "
+                                                f"needs {n_faces * words * 8 / 2 ** 30:.1f} GiB of codes, over the "
+                                                f"budget of {MAX_CODE_BYTES / 2 ** 30:g} GiB (locality auto or true "
+                                                "ranks only the beacons that can be heard; or a coarser grid_step)")
     first = ranking[faces.first]
     position = np.empty_like(first)  # place of each item in each face's ranking
     np.put_along_axis(position, first, np.arange(n_items, dtype=position.dtype)[None], axis=1)
-    i, j, words = _pairs(n_items)
-    codes = _pack(position[:, i] < position[:, j], words)
+    codes = np.empty((n_faces, words), dtype=np.uint64)
+    step = max(1, _CHUNK_BITS // max(1, len(i)))  # the (faces, pairs) booleans a chunk at a time
+    for s in range(0, n_faces, step):
+        codes[s:s + step] = _pack(position[s:s + step, i] < position[s:s + step, j], words)
     return FaceMap(grid=grid, cell_face=faces.cell_face, codes=codes, counts=faces.counts,
                    areas=faces.counts * grid.cell_area, centroids=faces.centroids, covariances=faces.covariances,
                    items=n_items, pairs=pairs)

@@ -182,11 +182,17 @@ class PositionGrid:
         return np.concatenate(pairs, 0)
 
 
+MAX_GRID_CELLS = 25_000_000  # cells a position grid may have (500 m x 500 m at 0.1 m); its index arrays alone: 400 MB
+
+
 def position_grid(plan: FloorPlan, step: float, box: Box | None = None) -> PositionGrid:
     """Cells of size close to ``step`` over ``box`` (default: the whole floor), keeping the free-space centres."""
     x0, y0, x1, y1 = box if box is not None else (0.0, 0.0, plan.width, plan.height)
     nx = max(1, int(round((x1 - x0) / step)))
     ny = max(1, int(round((y1 - y0) / step)))
+    if nx * ny > MAX_GRID_CELLS:
+        raise ConfigError("option", "grid_step", f"{step:g} makes a {nx:,} x {ny:,} grid, over the budget of "
+                                                 f"{MAX_GRID_CELLS:,} cells (a coarser step)")
     dx, dy = (x1 - x0) / nx, (y1 - y0) / ny
     ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     idx = np.stack([ix.ravel(), iy.ravel()], 1)

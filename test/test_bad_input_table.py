@@ -60,6 +60,8 @@ CASES = [
      ["--locality", "invalid choice"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "knn", "--locality", "true"],
      ["--locality", "bayes, lse, sbl"]),
+    (None, None, ["evaluate", "--layout", "office_demo", "--method", "sbl", "--grid-step", "0.0005"],
+     ["grid_step", "budget"]),  # 60,000 x 40,000 cells: 18 GB of index arrays before the check
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "sbl", "--locality", "true"],
      ["locality", "log_distance"]),  # office_demo is an interference layout
     (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--propagation", "log_distance",

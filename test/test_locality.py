@@ -360,3 +360,25 @@ def test_sbl_default_cell_is_physical():
     est = SequenceEstimator(big, calibration_samples=0)
     assert est.builder.grid.cell == pytest.approx((0.5, 0.5))  # not 0.6
     assert est.tiled is not None  # 28,800 cells x 2,556 beacon pairs: past DENSE_RANK_PAIRS
+
+
+def test_a_dense_face_map_is_coded_in_chunks_within_a_budget(monkeypatch):
+    """The (faces, beacon pairs) booleans once came at once: 24 GB on 240 x 120 m at 0.5 m (the OOM killer took it)."""
+    import beacon_localizer.facemap as facemap
+    scene = building_scene(60.0, 30.0)
+    whole = SequenceEstimator(scene, locality=False, calibration_samples=0).face_map
+    monkeypatch.setattr(facemap, "_CHUNK_BITS", 1000)  # about 6 faces a chunk
+    chunked = SequenceEstimator(scene, locality=False, calibration_samples=0).face_map
+    assert whole.face_count > 1000 and np.array_equal(whole.codes, chunked.codes)
+    monkeypatch.setattr(facemap, "MAX_CODE_BYTES", 1000)
+    with pytest.raises(ConfigError, match="dense face map of .* faces.*locality auto"):
+        SequenceEstimator(scene, locality=False, calibration_samples=0)
+
+
+def test_a_grid_past_the_cell_budget_is_refused_before_it_is_allocated():
+    from beacon_localizer.grids import MAX_GRID_CELLS, position_grid
+    plan = office_building(240.0, 120.0)
+    step = 0.0005  # 480,000 x 240,000 cells: the index arrays alone would be ~1.8 TB
+    assert (240 / step) * (120 / step) > MAX_GRID_CELLS
+    with pytest.raises(ConfigError, match="grid_step.*budget"):
+        position_grid(plan, step)
