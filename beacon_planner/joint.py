@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import os
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -52,7 +53,7 @@ from .base import NullProgress, PlanRequest, PlanResult, Progress, register
 from .layout_search import SearchConfig
 from .nbp_text import floorplan_hash
 from .options import option, options_from
-from .zones import merge_zone_layouts, zone_grid
+from .zones import merge_zone_layouts, run_in_processes, zone_grid
 from .training import (CHECKPOINT_SECONDS, PROFILES, Budget, RegSchedule, TrainConfig, Trainer, TrainingRow,
                        finish_model, plot_training, precision_name, training_record, write_history_csv)
 
@@ -101,6 +102,8 @@ class JointOptions:
                           "floor at once", metavar="Z", minimum=0.0)
     zone_overlap: float | None = option(None, "how far each zone sees beyond its own tile, floor units (default: a "
                                         "quarter of --zones)", metavar="D", minimum=0.0)
+    zone_jobs: int = option(1, "zones planned at once, each in its own process with its share of the cores and of "
+                            "the wall-clock budget (1: one after another)", metavar="J", minimum=1, maximum=64)
     checkpoint_seconds: float = option(CHECKPOINT_SECONDS, "write OUT/checkpoint.pt every S seconds of training and "
                                        "search, from the start: what a kill can lose", metavar="S", minimum=0.1,
                                        maximum=86400.0)
@@ -334,13 +337,84 @@ def _ref_for(ref: str, out: Path, folder: Path) -> str:
     return os.path.relpath(out / ref, folder)
 
 
+@dataclass(frozen=True)
+class _ZoneJob:
+    """One zone's whole joint plan: what a process needs to run it (picklable)."""
+
+    index: int
+    request: PlanRequest
+    options: dict
+    channels: int
+    max_pool: int
+
+
+def _run_zone(job: _ZoneJob, progress: Progress) -> tuple[Layout, dict, bool]:
+    """Plan one zone: (its layout, its summary, whether its budget ran out rather than a cancel)."""
+    result = _plan_whole(job.request, progress, options_from(JointOptions, job.options), job.channels,
+                         with_model=False, max_pool=job.max_pool)
+    return result.layout, result.summary, bool(result.summary["complete"])
+
+
+def _register_profiles(profiles: dict) -> None:
+    """In a zone's process: the training profiles the parent had (tests register their own at run time)."""
+    PROFILES.update(profiles)
+
+
+def _zone_job(request: PlanRequest, opts: JointOptions, zone, sub, folder: Path, out: Path, channels: int,
+              minutes: float | None) -> _ZoneJob:
+    """Write a zone's floor plan into its folder and return its plan's request and options (``minutes``: its budget)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    write_floorplan(sub, folder / "floorplan.yaml", header=f"zone {zone.index} of {request.plan.name}: outer box "
+                                                           f"{zone.outer} of the plan frame")
+    options = {**request.options, "zones": 0.0, "zone_overlap": None, "zone_jobs": 1,
+               "reg": zone_reg(opts.reg, len(sub.candidates)),
+               "resume": bool(opts.resume and (folder / "checkpoint.pt").is_file())}
+    if minutes:
+        options["minutes"] = minutes
+    plan = request.plan
+    core_share = (zone.core[2] - zone.core[0]) * (zone.core[3] - zone.core[1]) / (plan.width * plan.height)
+    beacons = None if request.beacons is None else max(1, math.ceil(request.beacons * core_share))
+    zone_request = replace(request, plan=sub, out_dir=folder, beacons=beacons, seed=request.seed + zone.index,
+                           floorplan_ref="floorplan.yaml",
+                           propagation_ref=_ref_for(request.propagation_ref, out, folder), options=options)
+    return _ZoneJob(zone.index, zone_request, options, channels,
+                    max(ZONE_MIN_POOL, ZONE_POOL_PER_SITE * len(sub.candidates)))
+
+
+def _zone_results(jobs: list[_ZoneJob], at_once: int, progress: Progress, shares: list[float], labels: list[str],
+                  start: float):
+    """
+    Yield (job number, _run_zone's result) for the zones planned: one after another, or ``at_once`` at a time.
+
+    ``start`` is the share of the run already done (zones resumed or skipped).
+    """
+    if at_once == 1:
+        done = start
+        for k, job in enumerate(jobs):
+            if progress.cancelled():
+                return
+            result = _run_zone(job, _ZoneProgress(progress, done, shares[k], labels[k]))
+            yield k, result
+            if not result[2]:  # cancelled inside: the zones after it wait for --resume
+                return
+            done += shares[k]
+        return
+    try:
+        yield from run_in_processes(_run_zone, jobs, workers=at_once, progress=progress, shares=shares,
+                                    labels=labels, start=start, setup=(_register_profiles, dict(PROFILES)))
+    except BrokenProcessPool:
+        raise ConfigError("--zone-jobs", None, "a zone's process died (out of memory? fewer --zone-jobs); --resume "
+                                               "keeps the zones done") from None
+
+
 def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, channels: int) -> PlanResult:
     """
     Plan the floor zone by zone (:mod:`beacon_planner.zones`) and merge the zones' layouts.
 
     Each zone is a whole joint plan of the cropped floor, with the budget shared by outer area (``--iterations``:
     that many per zone), ``--beacons`` by core area, seed + zone index. ``--resume`` keeps every zone that has its
-    ``zone_layout.yaml`` and continues the first one that does not from its checkpoint.
+    ``zone_layout.yaml`` and continues the others from their checkpoints. ``--zone-jobs J`` plans J zones at once,
+    each in its own process with its share of the cores and J times its share of the wall-clock budget.
     """
     plan = request.plan
     overlap = opts.zone_overlap if opts.zone_overlap is not None else opts.zones / 4.0
@@ -348,63 +422,54 @@ def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, ch
     total = sum(z.outer_area for z in zones)
     out = Path(request.out_dir)
     minutes = opts.minutes or (None if opts.iterations else DEFAULT_MINUTES)
-    layouts: list[Layout | None] = []
-    rows, done, complete = [], 0.0, True
+    layouts: list[Layout | None] = [None] * len(zones)
+    rows: dict[int, dict] = {}
+    todo = []
     for zone in zones:
-        share = zone.outer_area / total
         folder = out / "zones" / f"zone{zone.index:03d}"
-        saved = folder / "zone_layout.yaml"
-        label = f"zone {zone.index + 1}/{len(zones)}"
         sub = plan.crop(zone.outer)
-        if opts.resume and saved.is_file():
-            layout = load_layout(saved)
-            rows.append({"zone": zone.index, "beacons": layout.count, "resumed": True})
-        elif progress.cancelled() or not complete:
-            complete = False
-            break
+        if opts.resume and (folder / "zone_layout.yaml").is_file():
+            layouts[zone.index] = load_layout(folder / "zone_layout.yaml")
+            rows[zone.index] = {"zone": zone.index, "beacons": layouts[zone.index].count, "resumed": True}
         elif len(sub.candidates) == 0 or sub.free_area <= 0.0:  # nothing to place, or nowhere to train
-            layout = None
-            rows.append({"zone": zone.index, "beacons": 0, "sites": int(len(sub.candidates)), "skipped": True})
+            rows[zone.index] = {"zone": zone.index, "beacons": 0, "sites": int(len(sub.candidates)), "skipped": True}
         else:
-            folder.mkdir(parents=True, exist_ok=True)
-            write_floorplan(sub, folder / "floorplan.yaml", header=f"zone {zone.index} of {plan.name}: outer box "
-                                                                   f"{zone.outer} of the plan frame")
-            options = {**request.options, "zones": 0.0, "zone_overlap": None,
-                       "reg": zone_reg(opts.reg, len(sub.candidates)),
-                       "resume": bool(opts.resume and (folder / "checkpoint.pt").is_file())}
-            if minutes:
-                options["minutes"] = minutes * share
-            core_share = (zone.core[2] - zone.core[0]) * (zone.core[3] - zone.core[1]) / (plan.width * plan.height)
-            beacons = None if request.beacons is None else max(1, math.ceil(request.beacons * core_share))
-            zone_request = replace(request, plan=sub, out_dir=folder, beacons=beacons, seed=request.seed + zone.index,
-                                   floorplan_ref="floorplan.yaml",
-                                   propagation_ref=_ref_for(request.propagation_ref, out, folder), options=options)
-            result = _plan_whole(zone_request, _ZoneProgress(progress, done, share, label),
-                                 options_from(JointOptions, options), channels, with_model=False,
-                                 max_pool=max(ZONE_MIN_POOL, ZONE_POOL_PER_SITE * len(sub.candidates)))
-            layout = result.layout
-            complete = bool(result.summary["complete"])
-            if complete:
-                layout.validate(sub, request.profile).save(saved)
-            rows.append({"zone": zone.index, "sites": int(len(sub.candidates)), "reg": options["reg"],
-                         "beacons": layout.count,
-                         "kept": int(zone.holds(layout.in_plan_frame(plan).positions, plan).sum()),
-                         "heldout_rmse": result.summary["heldout_rmse"], "iterations": result.summary["iterations"],
-                         "training_seconds": result.summary["training_seconds"], "pool": result.summary["pool"]})
-        layouts.append(layout)
-        done += share
-    if not layouts:
+            todo.append((zone, sub, folder))
+    at_once = max(1, min(opts.zone_jobs, len(todo)))
+    # J zones at once: each may take J times its share of the wall clock.
+    jobs = [_zone_job(request, opts, zone, sub, folder, out, channels,
+                      minutes * zone.outer_area / total * at_once if minutes else None) for zone, sub, folder in todo]
+    shares = [zones[job.index].outer_area / total for job in jobs]
+    labels = [f"zone {job.index + 1}/{len(zones)}" for job in jobs]
+    start = 1.0 - sum(shares)  # the zones resumed or skipped
+    complete = True
+    for k, (layout, summary, finished) in _zone_results(jobs, at_once, progress, shares, labels, start):
+        job = jobs[k]
+        zone, sub = zones[job.index], job.request.plan
+        complete &= finished
+        if finished:
+            layout.validate(sub, request.profile).save(job.request.out_dir / "zone_layout.yaml")
+        layouts[job.index] = layout
+        rows[job.index] = {"zone": zone.index, "sites": int(len(sub.candidates)), "reg": job.options["reg"],
+                           "beacons": layout.count,
+                           "kept": int(zone.holds(layout.in_plan_frame(plan).positions, plan).sum()),
+                           "heldout_rmse": summary["heldout_rmse"], "iterations": summary["iterations"],
+                           "training_seconds": summary["training_seconds"], "pool": summary["pool"]}
+    complete &= len(rows) == len(zones)
+    rows = [rows[i] for i in sorted(rows)]
+    planned = sum(layout is not None for layout in layouts)
+    if not planned:
         raise ConfigError("--zones", None, "stopped before the first zone was planned: no layout to write "
                                            "(--resume continues)")
-    merged = merge_zone_layouts(plan, zones[:len(layouts)], layouts, channels)
+    merged = merge_zone_layouts(plan, zones, layouts, channels)
     merged = replace(merged, floorplan=request.floorplan_ref, propagation=request.propagation_ref,
                      floorplan_hash=floorplan_hash(plan))
     merged = merged.with_metadata(zones=len(zones), zone_size=opts.zones, zone_overlap=overlap,
-                                  zones_planned=len(layouts), complete=complete, reg=opts.reg)
+                                  zones_planned=planned, complete=complete, reg=opts.reg)
     summary = {"beacons": merged.count, "iterations": sum(r.get("iterations", 0) for r in rows),
                "training_seconds": round(sum(r.get("training_seconds", 0.0) for r in rows), 1), "zones": rows,
                "complete": complete,
                "machine": describe_machine(machine_facts(opts.device))}
-    progress(1.0, f"{merged.count} beacons from {len(layouts)} of {len(zones)} zones"
+    progress(1.0, f"{merged.count} beacons from {planned} of {len(zones)} zones"
                   + ("" if complete else " (interrupted: --resume continues)"), beacons=merged.count)
     return PlanResult(merged, {"zones": out / "zones"}, summary)

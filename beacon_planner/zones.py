@@ -25,17 +25,28 @@ zone, the beacons inside its core (the cores tile the floor, so every position b
 Within a zone nothing changes: the same method, options, penalty and seed (offset by the zone index), the budget
 shared by outer area. Every zone's own plan is kept under ``OUT/zones/zoneNNN/`` (``zone_layout.yaml``, and what the
 method writes there), so an interrupted run resumes at the first zone without a layout.
+
+Zones are independent, so :func:`run_in_processes` can plan several at once, each in its own process with its share
+of the cores: their progress comes back over a queue, and a cancel (Ctrl-C reaches the parent, which the workers
+ignore) asks every running zone to stop at its next check, writing its checkpoint as a sequential run would.
 """
 from __future__ import annotations
 
 import math
+import multiprocessing
+import queue
+import signal
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
+from typing import Callable, Iterator
 
 import numpy as np
 
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.layout import Layout
+from beacon_sim.progress import Progress
 
 Box = tuple[float, float, float, float]  # x0, y0, x1, y1 in the plan frame
 MAX_ZONES = 10_000  # zones a tiling may have: each is a whole plan
@@ -110,3 +121,90 @@ def merge_zone_layouts(plan: FloorPlan, zones: list[Zone], layouts: list[Layout 
     return Layout(positions=np.concatenate(positions), channel=np.concatenate(channel).astype(int),
                   tx_power_db=np.concatenate(power), channels=channels,
                   heights=z if np.isfinite(z).any() else None, origin=plan.origin)
+
+
+PROGRESS_SECONDS = 0.5  # a worker reports its progress at most this often
+
+
+class _QueueProgress:
+    """A worker's progress: (job, fraction, message) onto the parent's queue; cancelled once the parent says so."""
+
+    def __init__(self, job: int):
+        self.job, self._last = job, 0.0
+
+    def __call__(self, fraction: float, message: str = "", **values) -> None:
+        now = time.monotonic()
+        if now - self._last >= PROGRESS_SECONDS or fraction >= 1.0:
+            self._last = now
+            try:
+                _WORKER["queue"].put_nowait((self.job, float(fraction), message))
+            except queue.Full:  # progress is advisory: never block the work on it
+                pass
+
+    def cancelled(self) -> bool:
+        return _WORKER["cancel"].is_set()
+
+
+_WORKER: dict = {}  # the worker process's queue and cancel event (set by _init_worker)
+
+
+def _init_worker(threads: int, messages, cancel, setup) -> None:
+    import torch
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it sets ``cancel``
+    torch.set_num_threads(threads)
+    _WORKER.update(queue=messages, cancel=cancel)
+    if setup is not None:
+        setup[0](*setup[1:])
+
+
+def _run_job(fn, job: int, arg):
+    return fn(arg, _QueueProgress(job))
+
+
+def run_in_processes(fn: Callable, args: list, *, workers: int, progress: Progress, shares: list[float],
+                     labels: list[str], start: float = 0.0, setup: tuple | None = None
+                     ) -> Iterator[tuple[int, object]]:
+    """
+    Run ``fn(args[i], progress)`` for every i in ``workers`` spawned processes; yield (i, result) as each ends.
+
+    ``fn`` and ``setup`` (a tuple: a function and its arguments, run first in every worker, e.g. to register what
+    the parent registered at run time) must be importable module-level functions, ``args`` picklable. The cores are
+    shared: each worker gets ``torch.get_num_threads() // workers`` threads (at least one). ``progress`` sees the
+    whole run: ``start`` (work done before) plus each job's share times its own fraction, with the latest job's
+    message (``labels[i]``: ...). When ``progress.cancelled()``, jobs not started are dropped and running ones asked
+    to stop.
+    """
+    import torch
+
+    ctx = multiprocessing.get_context("spawn")
+    messages, cancel = ctx.Queue(maxsize=1000), ctx.Event()
+    threads = max(1, torch.get_num_threads() // workers)
+    fractions = [0.0] * len(args)
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(threads, messages, cancel, setup)) as pool:
+        pending = {pool.submit(_run_job, fn, i, a): i for i, a in enumerate(args)}
+        while pending:
+            finished, _ = wait(pending, timeout=PROGRESS_SECONDS, return_when=FIRST_COMPLETED)
+            latest = None
+            while True:
+                try:
+                    job, fraction, message = messages.get_nowait()
+                except queue.Empty:
+                    break
+                fractions[job], latest = max(fractions[job], fraction), (job, message)
+            if latest is not None:
+                done = start + sum(share * f for share, f in zip(shares, fractions))
+                progress(min(done, 1.0), f"{labels[latest[0]]}: {latest[1]}")
+            if progress.cancelled() and not cancel.is_set():
+                cancel.set()
+                for future in pending:
+                    future.cancel()
+            for future in finished:
+                job = pending.pop(future)
+                if future.cancelled():
+                    continue
+                fractions[job] = 1.0
+                yield job, future.result()
+            for future in [f for f in pending if f.cancelled()]:
+                pending.pop(future)

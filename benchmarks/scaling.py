@@ -158,13 +158,18 @@ def _measure_joint(job: dict, scene, pts, base: float) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         result = run_planner("joint", PlanRequest(scene.plan, scene.profile, scene.plan.name, "log_distance",
                                                   Path(tmp), seed=job["seed"], beacons=cap,
-                                                  options={"minutes": job["minutes"], "zones": job["zones"]}))
+                                                  options={"minutes": job["minutes"], "zones": job["zones"],
+                                                           "zone_jobs": job["zone_jobs"]}))
     wall = time.perf_counter() - start
     summary = result.summary
+    # Zones in parallel train at once: the wall clock spent training is the budget, not the zones' sum.
+    training_wall = summary["training_seconds"] if job["zone_jobs"] == 1 else 60.0 * job["minutes"]
     planned = Scene(scene.plan, scene.profile, result.layout)
     rss = planned.sample_rss(pts, torch.Generator().manual_seed(job["seed"]))
     est = GridBayesEstimator(planned, grid_step=job["step"]).estimate(rss)
-    return {"build_s": wall - summary["training_seconds"], "ms": 1e3 * summary["training_seconds"] /
+    return {"build_s": wall - training_wall, "wall_s": wall, "zone_jobs": job["zone_jobs"],
+            "it_per_wall_s": summary["iterations"] / max(training_wall, 1e-9),
+            "ms": 1e3 * summary["training_seconds"] /
             max(1, summary["iterations"]), "iterations": summary["iterations"],
             "it_per_s": summary["iterations"] / max(summary["training_seconds"], 1e-9),
             "beacons": result.layout.count, "sites": int(len(scene.plan.candidates)), "beacon_cap": cap,
@@ -212,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--joint-minutes", type=float, default=1.0, help="the joint planner's training budget")
     ap.add_argument("--joint-zones", type=float, default=30.0,
                     help="the joint planner's --zones: floors larger than this are planned in zones (0: whole)")
+    ap.add_argument("--joint-zone-jobs", type=int, default=1,
+                    help="the joint planner's --zone-jobs: zones planned at once, each in its own process")
     ap.add_argument("--joint-density", type=float, default=0.0,
                     help="the joint plan's most beacons per 100 m^2 (0: the planner's own count): compare floors at "
                          "equal density")
@@ -228,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--estimators: choose from {', '.join(ESTIMATORS)}")
     if not (0 < args.step <= 5 and 1 <= args.readings <= 100_000):
         ap.error("--step must be in (0, 5] m and --readings in [1, 100000]")
+    if not (1 <= args.joint_zone_jobs <= 64):
+        ap.error("--joint-zone-jobs must be in [1, 64]")
     if not (0 <= args.joint_density <= 100):
         ap.error("--joint-density must be in [0, 100] beacons per 100 m^2")
 
@@ -250,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             job = dict(width=width, height=height, estimator=name, step=args.step, readings=args.readings,
                        seed=args.seed, threads=args.threads, minutes=args.joint_minutes,
-                       zones=args.joint_zones, density=args.joint_density)
+                       zones=args.joint_zones, density=args.joint_density, zone_jobs=args.joint_zone_jobs)
             # A worker the OOM killer takes breaks the executor (a Pool would wait for it forever).
             with ProcessPoolExecutor(1, mp_context=ctx) as pool:
                 try:
@@ -262,7 +271,8 @@ def main(argv: list[str] | None = None) -> int:
             r = row[name]
             extra = ""
             if name == "joint":
-                extra = (f"  ({r['iterations']} iterations, {r['it_per_s']:.1f} it/s, {r['beacons']} beacons of "
+                extra = (f"  ({r['iterations']} iterations, {r['it_per_s']:.1f} it/s in a zone, "
+                         f"{r['it_per_wall_s']:.1f} per wall-clock s, {r['beacons']} beacons of "
                          f"{r['sites']} sites, {r['beacons_per_100m2']:.2f} per 100 m^2, {r['zones']} zone(s))")
             elif name.startswith("sbl"):
                 extra = f"  ({r['faces']} faces)"

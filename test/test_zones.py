@@ -155,3 +155,40 @@ def test_a_zone_with_no_free_space_is_skipped_not_sampled_forever(tmp_path):
     left, right = result.summary["zones"]
     assert right["skipped"] and right["sites"] > 0 and left["beacons"] > 0
     assert (result.layout.positions[:, 0] < 18.0).all()
+
+
+class _CancelAfter:
+    """Progress that asks to stop once it has heard ``calls`` reports (as Ctrl-C in the CLI does)."""
+
+    def __init__(self, calls: int):
+        self.calls, self.messages = calls, []
+
+    def __call__(self, fraction, message="", **values):
+        self.messages.append((fraction, message))
+
+    def cancelled(self) -> bool:
+        return len(self.messages) >= self.calls
+
+
+def test_zones_in_parallel_processes_give_the_sequential_layout_and_resume(tmp_path):
+    sequential = run_planner("joint", _request(tmp_path / "a"))
+    parallel = run_planner("joint", _request(tmp_path / "b", zone_jobs=2))
+    # The worker processes did not inherit tiny_zones by import: the parent handed it over.
+    assert [z["iterations"] for z in parallel.summary["zones"]] == [40, 40]
+    np.testing.assert_array_equal(parallel.layout.positions, sequential.layout.positions)
+    assert load_layout(tmp_path / "b" / "layout.yaml").metadata["zones_planned"] == 2
+    (tmp_path / "b" / "zones" / "zone000" / "zone_layout.yaml").unlink()  # the first zone lost: not a prefix left
+    resumed = run_planner("joint", _request(tmp_path / "b", zone_jobs=2, resume=True))
+    assert [z.get("resumed", False) for z in resumed.summary["zones"]] == [False, True]
+    np.testing.assert_array_equal(resumed.layout.positions, sequential.layout.positions)
+
+
+def test_a_cancel_stops_the_running_zone_processes_and_keeps_their_checkpoints(tmp_path):
+    progress = _CancelAfter(1)
+    result = run_planner("joint", _request(tmp_path / "a", iterations=100_000, zone_jobs=2), progress)
+    assert not result.summary["complete"]
+    assert all(z["iterations"] < 100_000 for z in result.summary["zones"])
+    for k in (0, 1):  # each stopped zone wrote what --resume continues from, and no finished zone_layout.yaml
+        folder = tmp_path / "a" / "zones" / f"zone{k:03d}"
+        assert (folder / "checkpoint.pt").is_file() and not (folder / "zone_layout.yaml").exists()
+    assert any(message.startswith("zone ") for _, message in progress.messages)
