@@ -150,12 +150,20 @@ def ranking_values(model: PropagationModel, features: PathFeatures, beacons: Bea
 
 
 class FaceViews:
-    """What every face map shows of itself, from its ``grid``, ``cell_face`` (G,), ``counts`` and ``areas`` (F,)."""
+    """
+    What every face map shows of itself, and its faces' unions.
+
+    From its ``grid``, ``cell_face`` (G,), ``counts`` and ``areas`` (F,), ``centroids`` / ``covariances`` and the
+    wall-free neighbour ``pairs`` that joined cells into faces.
+    """
 
     grid: PositionGrid
     cell_face: np.ndarray
     counts: np.ndarray
     areas: np.ndarray
+    centroids: np.ndarray
+    covariances: np.ndarray
+    pairs: np.ndarray | None
 
     @property
     def labels(self) -> np.ndarray:
@@ -181,6 +189,32 @@ class FaceViews:
     @property
     def mean_area(self) -> float:
         return float(self.areas.mean())
+
+    @cached_property
+    def adjacency(self) -> tuple[np.ndarray, np.ndarray]:
+        """Face adjacency as CSR, both directions: (start (F+1,), neighbours), from the wall-free ``pairs``."""
+        fp = adjacent_faces(self.cell_face, self.pairs)
+        both = np.concatenate([fp, fp[:, ::-1]])
+        both = both[np.lexsort((both[:, 1], both[:, 0]))]
+        return np.searchsorted(both[:, 0], np.arange(self.face_count + 1)), both[:, 1]
+
+    def tie_union(self, cand: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Moments of the largest connected union of faces ``cand`` (ascending) whose ``keys`` (one row each) agree.
+
+        The faces of a partial reading's present items alone are such unions of its nearest full faces (keys: their
+        rankings of the present items); ties between unions go to the one holding the lowest face.
+        """
+        start, nbr = self.adjacency
+        degree = start[cand + 1] - start[cand]
+        src = np.repeat(np.arange(len(cand)), degree)
+        dst = nbr[np.repeat(start[cand] - np.cumsum(degree) + degree, degree) + np.arange(degree.sum())]
+        slot = np.minimum(np.searchsorted(cand, dst), len(cand) - 1)
+        joined = (cand[slot] == dst) & (keys[src] == keys[slot]).all(1)
+        comp = tie_components(len(cand), src[joined], slot[joined])  # labelled by their smallest member
+        sizes = np.bincount(comp, weights=self.counts[cand], minlength=len(cand))
+        members = cand[comp == int(np.flatnonzero(sizes == sizes.max())[0])]
+        return union_moments(self.counts, self.centroids, self.covariances, members)
 
 
 @dataclass(frozen=True, eq=False)
@@ -242,27 +276,13 @@ class FaceMap(FaceViews):
         i, j, words = _pairs(self.items)
         pair_masks = _pack(present[:, i] & present[:, j], words)
         dist = _kendall_words_first(self._codes_t, order, known & pair_masks)
-        fp = self.face_pairs
-        inside = np.zeros(self.face_count, dtype=bool)
-        local = np.zeros(self.face_count, dtype=np.int64)
         centroids, covariances = np.empty((len(dist), 2)), np.empty((len(dist), 2, 2))
         for b in range(len(dist)):
             cand = np.flatnonzero(dist[b] == dist[b].min())
             if len(cand) == 1:
                 centroids[b], covariances[b] = self.centroids[cand[0]], self.covariances[cand[0]]
-                continue
-            inside[cand] = True
-            edges = fp[inside[fp[:, 0]] & inside[fp[:, 1]]]
-            inside[cand] = False
-            codes = self.codes[cand] & pair_masks[b][None]
-            local[cand] = np.arange(len(cand))
-            a_, b_ = local[edges[:, 0]], local[edges[:, 1]]
-            same = (codes[a_] == codes[b_]).all(1)
-            comp = tie_components(len(cand), a_[same], b_[same])  # labelled by their smallest member
-            sizes = np.bincount(comp, weights=self.counts[cand], minlength=len(cand))
-            best = int(np.flatnonzero(sizes == sizes.max())[0])  # candidates ascend: ties go to the first face
-            members = cand[comp == best]
-            centroids[b], covariances[b] = union_moments(self.counts, self.centroids, self.covariances, members)
+            else:
+                centroids[b], covariances[b] = self.tie_union(cand, self.codes[cand] & pair_masks[b][None])
         return centroids, covariances
 
     def subset(self, present: np.ndarray) -> "FaceMap":
@@ -376,7 +396,7 @@ def union_moments(counts: np.ndarray, centroids: np.ndarray, covariances: np.nda
     c = w @ centroids[members]
     d = centroids[members] - c
     # sum_f w_f (Sigma_f - cell + d_f d_f^T) + cell = sum_f w_f Sigma_f + sum_f w_f d_f d_f^T  (sum w_f = 1)
-    return c, np.tensordot(w, covariances[members], 1) + (d * w[:, None]).T @ d
+    return c, (w[:, None, None] * covariances[members]).sum(0) + (d * w[:, None]).T @ d
 
 
 def tie_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -53,7 +53,6 @@ of its nearest faces that rank its present beacons alike.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
 import torch
@@ -62,8 +61,7 @@ from beacon_sim.floorplan import FloorPlan
 from beacon_sim.geometry import path_features
 from beacon_sim.propagation import BeaconTensors, PropagationModel
 
-from .facemap import (FaceViews, _kendall_words_first, _pack, _pairs, adjacent_faces, encode_ranking, label_faces,
-                      ranking_values, tie_components, union_moments)
+from .facemap import FaceViews, _kendall_words_first, _pack, _pairs, encode_ranking, label_faces, ranking_values
 from .grids import PositionGrid
 
 FAR_SIGMAS = 3.0  # a far beacon is heard with probability below Phi(-3) = 0.13 %
@@ -398,47 +396,23 @@ class TiledFaceMap(FaceViews):
                 visit(t, rows)
         return best, best_face, tied
 
-    @cached_property
-    def _adjacency(self) -> tuple[np.ndarray, np.ndarray]:
-        """Face adjacency as CSR (start (F+1,), neighbours), both directions."""
-        fp = adjacent_faces(self.cell_face, self.pairs)
-        both = np.concatenate([fp, fp[:, ::-1]])
-        both = both[np.lexsort((both[:, 1], both[:, 0]))]
-        start = np.searchsorted(both[:, 0], np.arange(self.face_count + 1))
-        return start, both[:, 1]
-
-    def _restricted(self, face: int, present: np.ndarray) -> bytes:
-        """Return the face's ranking of the present beacons (its near ones, strongest first) as a key."""
-        seq = self._seq_items[self._seq_start[face]:self._seq_start[face + 1]]
-        return seq[present[seq]].tobytes()
-
-    def _tie_union(self, cand: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """
-        Moments of the largest connected union of tied faces ``cand`` (ascending) that rank the present beacons alike.
-
-        That is the face of the present beacons alone that the nearest full faces make up, as in
-        :meth:`FaceMap.match_partial`; ties between unions go to the one with the lowest face.
-        """
-        start, nbr = self._adjacency
-        counts = start[cand + 1] - start[cand]
-        src = np.repeat(np.arange(len(cand)), counts)
-        dst = nbr[np.concatenate([np.arange(start[c], start[c + 1]) for c in cand])] if counts.sum() else src
-        slot = np.searchsorted(cand, dst)
-        inside = (slot < len(cand)) & (cand[np.minimum(slot, len(cand) - 1)] == dst)
-        a_, b_ = src[inside], slot[inside]
-        keys = [self._restricted(int(f), present) for f in cand]
-        same = np.array([keys[i] == keys[j] for i, j in zip(a_.tolist(), b_.tolist())], dtype=bool)
-        comp = tie_components(len(cand), a_[same] if len(same) else a_, b_[same] if len(same) else b_)
-        sizes = np.bincount(comp, weights=self.counts[cand], minlength=len(cand))
-        members = cand[comp == int(np.flatnonzero(sizes == sizes.max())[0])]
-        return union_moments(self.counts, self.centroids, self.covariances, members)
+    def _restricted(self, cand: np.ndarray, present: np.ndarray) -> np.ndarray:
+        """Keys of faces ``cand``: each one's ranking of the present beacons (its near ones, strongest first)."""
+        rows = []
+        for face in cand.tolist():
+            seq = self._seq_items[self._seq_start[face]:self._seq_start[face + 1]]
+            rows.append(seq[present[seq]])
+        keys = np.full((len(rows), max(len(r) for r in rows) + 1), -1, dtype=np.int32)  # -1 pads, never an item
+        for k, row in enumerate(rows):
+            keys[k, :len(row)] = row
+        return keys
 
     def estimate(self, values: np.ndarray, present: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """
         (centroid (B, 2), covariance (B, 2, 2)) of each observation's face.
 
         Full readings take the nearest face; a partial reading the face of its present beacons alone: the largest
-        connected union of the nearest faces that rank its present beacons alike (:meth:`_tie_union`).
+        connected union of the nearest faces that rank its present beacons alike (:meth:`tie_union`).
         """
         filled, present, heard = self._prepare(values, present)
         if present.all():
@@ -449,7 +423,7 @@ class TiledFaceMap(FaceViews):
         for b, found in enumerate(tied):
             cand = np.unique(np.concatenate(found))
             if len(cand) > 1:
-                centroids[b], covariances[b] = self._tie_union(cand, present[b])
+                centroids[b], covariances[b] = self.tie_union(cand, self._restricted(cand, present[b]))
         return centroids, covariances
 
 
