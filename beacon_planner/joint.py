@@ -342,15 +342,14 @@ class _ZoneJob:
     """One zone's whole joint plan: what a process needs to run it (picklable)."""
 
     index: int
-    request: PlanRequest
-    options: dict
+    request: PlanRequest  # its options are the zone's
     channels: int
     max_pool: int
 
 
 def _run_zone(job: _ZoneJob, progress: Progress) -> tuple[Layout, dict, bool]:
     """Plan one zone: (its layout, its summary, whether its budget ran out rather than a cancel)."""
-    result = _plan_whole(job.request, progress, options_from(JointOptions, job.options), job.channels,
+    result = _plan_whole(job.request, progress, options_from(JointOptions, job.request.options), job.channels,
                          with_model=False, max_pool=job.max_pool)
     return result.layout, result.summary, bool(result.summary["complete"])
 
@@ -377,7 +376,7 @@ def _zone_job(request: PlanRequest, opts: JointOptions, zone, sub, folder: Path,
     zone_request = replace(request, plan=sub, out_dir=folder, beacons=beacons, seed=request.seed + zone.index,
                            floorplan_ref="floorplan.yaml",
                            propagation_ref=_ref_for(request.propagation_ref, out, folder), options=options)
-    return _ZoneJob(zone.index, zone_request, options, channels,
+    return _ZoneJob(zone.index, zone_request, channels,
                     max(ZONE_MIN_POOL, ZONE_POOL_PER_SITE * len(sub.candidates)))
 
 
@@ -450,7 +449,7 @@ def _plan_zones(request: PlanRequest, progress: Progress, opts: JointOptions, ch
         if finished:
             layout.validate(sub, request.profile).save(job.request.out_dir / "zone_layout.yaml")
         layouts[job.index] = layout
-        rows[job.index] = {"zone": zone.index, "sites": int(len(sub.candidates)), "reg": job.options["reg"],
+        rows[job.index] = {"zone": zone.index, "sites": int(len(sub.candidates)), "reg": job.request.options["reg"],
                            "beacons": layout.count,
                            "kept": int(zone.holds(layout.in_plan_frame(plan).positions, plan).sum()),
                            "heldout_rmse": summary["heldout_rmse"], "iterations": summary["iterations"],
