@@ -332,7 +332,13 @@ def test_the_participant_is_discovered_during_the_node_imports_and_then_handed_o
         received = ros_graph.collect(String, "chatter", 10)
         assert ros_graph.wait_for_messages(received, 3)
         proc.send_signal(signal.SIGINT)
-        out = proc.communicate(timeout=30)[0]
+        try:
+            out = proc.communicate(timeout=30)[0]
+        except subprocess.TimeoutExpired:  # seen once in CI under load: say where it hangs (run_entry_point's dump)
+            proc.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
+            proc.kill()
+            pytest.fail("no exit 30 s after SIGINT; its threads:\n" + proc.communicate(timeout=10)[0][-6000:])
     finally:
         if proc.poll() is None:
             proc.kill()
