@@ -52,7 +52,7 @@ from beacon_sim.fileio import atomic_write_bytes
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.layout import Layout
 
-from .facemap import FaceMap
+from .facemap import FaceViews
 from .metrics import chi2_2_ppf, pair_by_stamp
 
 DEFAULT_DPI = 100
@@ -267,7 +267,7 @@ def heatmap_figure(plan: FloorPlan, locations: np.ndarray, values: np.ndarray, l
 
 
 # ---- face map --------------------------------------------------------------------------------------------------------
-def draw_face_map(ax: Axes, face_map: FaceMap, *, seed: int = 0, alpha: float = 0.85):
+def draw_face_map(ax: Axes, face_map: FaceViews, *, seed: int = 0, alpha: float = 0.85):
     """Faces as an image over the map's box, each face one random colour; returns the AxesImage."""
     labels = face_map.labels.T  # (ny, nx), row = y
     rgba = face_colors(face_map.face_count, seed)[np.maximum(labels, 0)]
@@ -276,7 +276,7 @@ def draw_face_map(ax: Axes, face_map: FaceMap, *, seed: int = 0, alpha: float = 
     return ax.imshow(rgba, origin="lower", extent=(x0, x1, y0, y1), interpolation="nearest", zorder=1)
 
 
-def face_map_figure(plan: FloorPlan, face_map: FaceMap, layout: Layout | None = None, *, title: str | None = None,
+def face_map_figure(plan: FloorPlan, face_map: FaceViews, layout: Layout | None = None, *, title: str | None = None,
                     seed: int = 0, size: tuple[float, float] = PANEL_SIZE, dpi: int = DEFAULT_DPI) -> Figure:
     fig, (ax,) = new_figure(size=size, dpi=dpi)
     draw_face_map(ax, face_map, seed=seed)

@@ -355,6 +355,16 @@ def test_sbl_locality_options(monkeypatch):
         SequenceEstimator(Scene(small.plan, no_floor, small.layout), locality=True)
 
 
+def test_a_tiled_face_map_draws_like_a_dense_one(sbl_pair, tmp_path):
+    from beacon_localizer import plots
+    scene, dense, tiled = sbl_pair
+    fig = plots.face_map_figure(scene.plan, tiled.face_map, scene.layout)
+    fig.savefig(tmp_path / "faces.png")
+    assert (tmp_path / "faces.png").stat().st_size > 10_000
+    assert tiled.face_map.labels.shape == dense.face_map.labels.shape
+    assert tiled.face_map.labels.max() == tiled.face_map.face_count - 1
+
+
 def test_sbl_default_cell_is_physical():
     big = building_scene(120.0, 60.0, wall_loss_db=5.0)
     est = SequenceEstimator(big, calibration_samples=0)
