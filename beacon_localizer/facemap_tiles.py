@@ -17,7 +17,7 @@ Locality for ``sbl`` face maps on large floors: faces of the beacons that can be
 
 The dense face map (:mod:`beacon_localizer.facemap`) ranks every beacon everywhere: on a 240 m x 120 m floor with
 288 beacons every cell ranks 288 values, most of them far below the receiver floor, so nearly every cell is its own
-face, a code holds 41,328 pairs, and an estimate compares with every face (21.6 ms and 4.6 GB at 1.2 m cells).
+face, a code holds 41,328 pairs, and an estimate compares with every face (21.6-25.5 ms and 4.6 GB at 1.2 m cells).
 The order of two beacons that nobody can hear there says nothing. Here a cell ranks only its *near* beacons, those
 whose mean reaches mu_far = f - m sigma (f the sensitivity floor, m = ``far_sigmas``; a far beacon is heard with
 probability below Phi(-m)), and every far beacon is tied below every near one: the ranking is a top-k list.
