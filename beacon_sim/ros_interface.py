@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import array
 import colorsys
+import faulthandler
 import math
+import os
 import signal
 import sys
 import threading
@@ -381,6 +383,16 @@ STOP_CALLBACK_S = 0.5  # how long a callback in progress may finish after a stop
 # After on_stop, before the node goes: the middleware may still be sending its last messages (a publish returns
 # before the datagram left; destroying the writer at once lost the last message in about 1 stop in 5).
 STOP_LINGER_S = 0.2
+# Node destruction and the context's shutdown (the middleware's teardown) may take this long; past it the process
+# leaves without them, after printing every thread's stack (a fresh-clone CI once saw a node not exit in 30 s).
+STOP_TEARDOWN_S = 2.0
+
+
+def _abandon_teardown(program: str, status: int) -> None:
+    print(f"{program}: the middleware's teardown did not finish in {STOP_TEARDOWN_S:g} s: leaving without it; "
+          "its threads:", file=sys.stderr, flush=True)
+    faulthandler.dump_traceback(all_threads=True)
+    os._exit(status)  # not exit_process: a stuck thread may hold a logging lock
 
 
 def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, program: str = "node") -> int:
@@ -398,7 +410,8 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
     ``STOP_LINGER_S`` to send them (waiting for acknowledgements would take the writer's heartbeat period, 3 s
     measured), and only then is the node destroyed
     and the context shut down. A second signal during that cleanup is ignored; a signal while the node is still
-    being built abandons the build.
+    being built abandons the build. A teardown that hangs (the middleware's) ends the process after
+    ``STOP_TEARDOWN_S``, with the stop's status.
     """
     ensure_ros_environment()
     try:
@@ -416,6 +429,7 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
     previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}
     node = executor = None
     failure: list[BaseException] = []
+    status = 0
 
     def spin() -> None:
         try:
@@ -449,15 +463,24 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
             time.sleep(STOP_LINGER_S)
     except ConfigError as exc:
         print(f"{program}: {exc}", file=sys.stderr)
-        return 2
+        status = 2
     except KeyboardInterrupt:
         pass
+    except BaseException:
+        status = 1
+        raise
     finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=0.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        watchdog = threading.Timer(STOP_TEARDOWN_S, _abandon_teardown, (program, status))
+        watchdog.daemon = True
+        watchdog.start()
+        try:
+            if executor is not None:
+                executor.shutdown(timeout_sec=0.0)
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
+        finally:
+            watchdog.cancel()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return 0
+    return status

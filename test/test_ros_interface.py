@@ -284,6 +284,51 @@ def test_on_stop_publishes_a_last_message_that_arrives(tmp_path, ros_graph):
     assert ticks >= 3 and [m.data for m in received[-2:-1]] == [f"tick {ticks}"]  # the last tick, then the bye
 
 
+_HANGING_TEARDOWN_NODE = '''
+import time
+from beacon_sim.ros_env import exit_process
+from beacon_sim.ros_interface import run_node
+from rclpy.node import Node
+
+class Hanging(Node):
+    """Stands in for a middleware whose teardown never returns."""
+    def __init__(self):
+        super().__init__("hanging")
+        self.timer = self.create_timer(0.05, self.first_tick)
+
+    def first_tick(self):  # spinning: a stop now is a stop, not an abandoned build
+        self.timer.cancel()
+        print("up", flush=True)
+
+    def destroy_node(self):
+        print("tearing down", flush=True)
+        time.sleep(60.0)
+
+exit_process(run_node(Hanging, program="hanging"))
+'''
+
+
+@pytest.mark.ros
+def test_a_teardown_that_hangs_ends_the_process_with_the_threads_printed(tmp_path, ros_domain):
+    from beacon_sim.ros_interface import STOP_TEARDOWN_S
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", _HANGING_TEARDOWN_NODE], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env)
+    try:
+        assert proc.stdout.readline().strip() == "up"
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        out = proc.communicate(timeout=30)[0]
+        took = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "tearing down" in out, out
+    assert "teardown did not finish" in out and "in destroy_node" in out, out  # the stuck thread's stack
+    assert STOP_TEARDOWN_S <= took < STOP_TEARDOWN_S + 3.0, took
+
+
 # A node module whose import takes seconds (torch's 1.7 s on this project's CPU), run as the console scripts run theirs.
 _SLOW_IMPORT_NODE = '''
 import sys, time
