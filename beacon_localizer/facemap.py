@@ -48,7 +48,7 @@ from scipy.sparse.csgraph import connected_components
 
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import FloorPlan
-from beacon_sim.geometry import PathFeatures, path_features, segments_cross_walls
+from beacon_sim.geometry import PathFeatures, expand_ranges, path_features, segments_cross_walls
 from beacon_sim.propagation import BeaconTensors, PropagationModel
 
 from .grids import Box, PositionGrid, check_box, check_positive, position_grid
@@ -191,9 +191,14 @@ class FaceViews:
         return float(self.areas.mean())
 
     @cached_property
+    def face_pairs(self) -> np.ndarray:
+        """(E', 2) pairs of adjacent faces (a < b): faces with cells joined by a neighbour pair."""
+        return adjacent_faces(self.cell_face, self.pairs)
+
+    @cached_property
     def adjacency(self) -> tuple[np.ndarray, np.ndarray]:
-        """Face adjacency as CSR, both directions: (start (F+1,), neighbours), from the wall-free ``pairs``."""
-        fp = adjacent_faces(self.cell_face, self.pairs)
+        """Face adjacency as CSR, both directions: (start (F+1,), neighbours), from :attr:`face_pairs`."""
+        fp = self.face_pairs
         both = np.concatenate([fp, fp[:, ::-1]])
         both = both[np.lexsort((both[:, 1], both[:, 0]))]
         return np.searchsorted(both[:, 0], np.arange(self.face_count + 1)), both[:, 1]
@@ -208,7 +213,8 @@ class FaceViews:
         start, nbr = self.adjacency
         degree = start[cand + 1] - start[cand]
         src = np.repeat(np.arange(len(cand)), degree)
-        dst = nbr[np.repeat(start[cand] - np.cumsum(degree) + degree, degree) + np.arange(degree.sum())]
+        linked = degree > 0  # expand_ranges takes non-empty ranges
+        dst = nbr[expand_ranges(start[cand][linked], degree[linked])] if linked.any() else src
         slot = np.minimum(np.searchsorted(cand, dst), len(cand) - 1)
         joined = (cand[slot] == dst) & (keys[src] == keys[slot]).all(1)
         comp = tie_components(len(cand), src[joined], slot[joined])  # labelled by their smallest member
@@ -254,11 +260,6 @@ class FaceMap(FaceViews):
         dist = _kendall_words_first(self._codes_t, order, known)
         face = np.argmin(dist, axis=1)
         return face, dist[np.arange(len(face)), face]
-
-    @cached_property
-    def face_pairs(self) -> np.ndarray:
-        """(E', 2) pairs of adjacent faces (a < b): faces with cells joined by a neighbour pair."""
-        return adjacent_faces(self.cell_face, self.pairs)
 
     def match_partial(self, values: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
