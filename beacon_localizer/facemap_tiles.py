@@ -78,7 +78,6 @@ class _FaceTile:
     order_t: np.ndarray  # (W_t, F_t) uint64: bit (a, b) = item a ranked above item b
     known_t: np.ndarray  # (W_t, F_t) uint64: bit (a, b) = at least one of a, b near
     near: np.ndarray  # (F_t, U_t) float32: 1 where the item is near in the face
-    sure: np.ndarray  # (U_t,) float32: 1 where the item is near in every face
 
 
 def count_greater(values: np.ndarray) -> np.ndarray:
@@ -103,19 +102,6 @@ def _lex_argmin(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """Per row, the column of least ``first``, ties broken by least ``second`` (then the lowest column)."""
     low = first == first.min(1, keepdims=True)
     return np.argmin(np.where(low, second, np.inf), axis=1)
-
-
-@dataclass(frozen=True)
-class _Code:
-    """Readings in one tile's terms: codes over its pairs and what the closed forms need, one row per reading."""
-
-    order: np.ndarray  # (B, W_t) uint64
-    known: np.ndarray  # (B, W_t) uint64
-    cross: np.ndarray  # (B, U_t) float32: per listed item, present beacons outside the list reading above it
-    heard: np.ndarray  # (B, U_t) float32
-    unheard: np.ndarray  # (B, U_t) float32: present at the floor
-    n_heard: np.ndarray  # (B,) heard beacons in all
-    n_unheard: np.ndarray  # (B,) present beacons at the floor in all
 
 
 class TiledFaceMap(FaceViews):
@@ -160,7 +146,7 @@ class TiledFaceMap(FaceViews):
             self._items[k, :u] = tile_.items
             self._local[k, tile_.items] = np.arange(u)
             self._outside[k, tile_.items] = 0
-            self._sure[k, tile_.items] = tile_.sure
+            self._sure[k, tile_.items] = tile_.near.all(0)
             self._above[k, :u, :u] = above
         self._sure_bool = self._sure.astype(bool)
 
@@ -216,8 +202,7 @@ class TiledFaceMap(FaceViews):
         above[a[agree][first], b[agree][first]] = True
         above[b[agree][~first], a[agree][~first]] = True
         return _FaceTile(members, items, np.ascontiguousarray(_pack(order, words).T),
-                         np.ascontiguousarray(_pack(known, words).T), near.astype(np.float32),
-                         near.all(0).astype(np.float32)), above
+                         np.ascontiguousarray(_pack(known, words).T), near.astype(np.float32)), above
 
     @property
     def tile_count(self) -> int:
@@ -239,33 +224,19 @@ class TiledFaceMap(FaceViews):
         heard = present & (filled > self.floor)
         return filled, present, heard
 
-    def _encode(self, t: int, filled: np.ndarray, present: np.ndarray, heard: np.ndarray,
-                greater: np.ndarray) -> _Code:
-        """Put readings in tile ``t``'s terms (inputs from :meth:`_prepare`; ``greater`` = count_greater(filled))."""
-        tile = self.tiles[t]
-        vals, pres = filled[:, tile.items], present[:, tile.items]
-        a, b, words = _pairs(len(tile.items))
-        order, known = encode_ranking(np.where(pres, vals, 0.0))
-        if not pres.all():
-            known &= _pack(pres[:, a] & pres[:, b], words)
-        # Listed item i against a beacon j outside the list: discordant when o_j > o_i (both present).
-        cross = ((greater[:, tile.items] - count_greater(vals)) * pres).astype(np.float32)
-        heard_l = heard[:, tile.items]
-        return _Code(order, known, cross, heard_l.astype(np.float32), (pres & ~heard_l).astype(np.float32),
-                     heard.sum(1), (present & ~heard).sum(1))
-
-    def pair_bounds(self, values: np.ndarray, present: np.ndarray, heard: np.ndarray,
-                    tiles: np.ndarray) -> np.ndarray:
+    def pair_terms(self, values: np.ndarray, present: np.ndarray, heard: np.ndarray,
+                   tiles: np.ndarray) -> np.ndarray:
         """
-        (len(tiles),) doubled lower bounds of one reading's face distances in ``tiles``.
+        (len(tiles),) what one reading's pairs add to its quick bounds (:meth:`quick_bounds`) in ``tiles``, doubled.
 
         A pair (a, b) with o_a > o_b costs 1 where all faces of a tile rank it the other way: both listed and
         agreed, or b near in every face and a far in all; and 1/2 where both are far in all (with a heard, as
-        o_a > o_b). Terms with an unlisted beacon are the quick bound's (:meth:`quick_bounds`), the rest come from
-        the pairs of heard beacons and, for heard against unheard, one product with the agreement matrices.
+        o_a > o_b). The quick bound holds the terms of a heard beacon far in all faces against an unheard one; these
+        are the rest: the pairs of heard beacons and, for heard against unheard, one product with the agreement
+        matrices.
         """
         tiles = np.asarray(tiles)
-        out = self.quick_bounds(present[None], heard[None], tiles)[0]
+        out = np.zeros(len(tiles), dtype=np.int64)
         h = np.flatnonzero(heard)
         ia, ib = np.nonzero(values[h][:, None] > values[h][None, :])  # heard pairs, a above b
         pa, pb = h[ia], h[ib]
@@ -286,37 +257,46 @@ class TiledFaceMap(FaceViews):
             out += 2 * np.rint(np.einsum("cb,cba,ca->c", u, self._above[tiles], a, optimize=True)).astype(np.int64)
         return out
 
-    def _face_distances(self, t: int, code: _Code) -> np.ndarray:
-        """(B, F_t) doubled distances to tile ``t``'s faces."""
-        tile = self.tiles[t]
-        inside = _kendall_words_first(tile.order_t, code.order, code.known, tile.known_t).astype(np.int64)
-        inside += np.rint(code.cross @ tile.near.T).astype(np.int64)
-        h_far = code.n_heard[:, None] - np.rint(code.heard @ tile.near.T).astype(np.int64)
-        u_far = code.n_unheard[:, None] - np.rint(code.unheard @ tile.near.T).astype(np.int64)
-        return 2 * inside + _far_pairs(h_far, u_far)
-
     def distances(self, t: int, filled: np.ndarray, present: np.ndarray, heard: np.ndarray,
                   greater: np.ndarray) -> np.ndarray:
-        """(B, F_t) doubled distances of readings to tile ``t``'s faces (inputs from :meth:`_prepare`)."""
-        return self._face_distances(t, self._encode(t, filled, present, heard, greater))
+        """
+        (B, F_t) doubled distances of readings to tile ``t``'s faces.
+
+        Inputs from :meth:`_prepare`, and ``greater`` = count_greater(filled).
+        """
+        tile = self.tiles[t]
+        vals, pres = filled[:, tile.items], present[:, tile.items]
+        a, b, words = _pairs(len(tile.items))
+        order, known = encode_ranking(np.where(pres, vals, 0.0))
+        if not pres.all():
+            known &= _pack(pres[:, a] & pres[:, b], words)
+        inside = _kendall_words_first(tile.order_t, order, known, tile.known_t).astype(np.int64)
+        # Listed item i against a beacon j outside the list: discordant when o_j > o_i (both present).
+        cross = ((greater[:, tile.items] - count_greater(vals)) * pres).astype(np.float32)
+        inside += np.rint(cross @ tile.near.T).astype(np.int64)
+        heard_l = heard[:, tile.items]
+        h_far = heard.sum(1)[:, None] - np.rint(heard_l.astype(np.float32) @ tile.near.T).astype(np.int64)
+        u_far = (present & ~heard).sum(1)[:, None] - np.rint((pres & ~heard_l).astype(np.float32)
+                                                             @ tile.near.T).astype(np.int64)
+        return 2 * inside + _far_pairs(h_far, u_far)
 
     def bounds(self, filled: np.ndarray, present: np.ndarray, heard: np.ndarray) -> np.ndarray:
-        """(B, T) doubled lower bounds of every tile's face distances (:meth:`pair_bounds`)."""
+        """(B, T) doubled lower bounds of every tile's face distances: the quick bounds plus the pair terms."""
         every = np.arange(self.tile_count)
-        return np.stack([self.pair_bounds(filled[r], present[r], heard[r], every) for r in range(len(filled))])
+        return self.quick_bounds(present, heard) + np.stack(
+            [self.pair_terms(filled[r], present[r], heard[r], every) for r in range(len(filled))])
 
-    def quick_bounds(self, present: np.ndarray, heard: np.ndarray, tiles: np.ndarray | None = None) -> np.ndarray:
+    def quick_bounds(self, present: np.ndarray, heard: np.ndarray) -> np.ndarray:
         """
-        (B, T) doubled lower bounds from beacon counts alone (three small products, no pair codes), of ``tiles``.
+        (B, T) doubled lower bounds from beacon counts alone (three small products, no pair codes).
 
         A heard beacon far in every face of a tile is discordant with each beacon near in every face that reads at
         the floor, and a pair of beacons far in every face with one of them heard costs 1/2.
         """
-        outside, sure = (self._outside, self._sure) if tiles is None else (self._outside[tiles], self._sure[tiles])
-        h_out = np.rint(heard.astype(np.float32) @ outside.T).astype(np.int64)
+        h_out = np.rint(heard.astype(np.float32) @ self._outside.T).astype(np.int64)
         unheard = (present & ~heard).astype(np.float32)
-        u_out = np.rint(unheard @ outside.T).astype(np.int64)
-        unheard_sure = np.rint(unheard @ sure.T).astype(np.int64)
+        u_out = np.rint(unheard @ self._outside.T).astype(np.int64)
+        unheard_sure = np.rint(unheard @ self._sure.T).astype(np.int64)
         return 2 * h_out * unheard_sure + _far_pairs(h_out, u_out)
 
     def match(self, values: np.ndarray, present: np.ndarray | None = None, *,
@@ -335,7 +315,7 @@ class TiledFaceMap(FaceViews):
         Branch and bound over tiles: (best doubled distance (B,), its lowest face (B,), tied faces or None).
 
         Each row first takes its tile of least quick bound (the one where most of its heard beacons are sure to be
-        near: its likely tile); where the quick bound then leaves a tile in the running, the pair bound is taken,
+        near: its likely tile); where the quick bound then leaves a tile in the running, the pair terms are added,
         and tiles are searched in order of bound while it can still hold the answer. With ``ties`` every face at
         the best distance is collected (a list of arrays per row), so every tile whose bound reaches the best is
         searched. ``exhaustive`` compares every face.
@@ -378,10 +358,10 @@ class TiledFaceMap(FaceViews):
         every = np.arange(n_b)
         bounds = np.full((n_b, n_t), big, dtype=np.int64)
         live = worth(quick, every[:, None], np.arange(n_t)[None])
-        for r in range(n_b):  # the pair bound where the quick one leaves a tile in the running
+        for r in range(n_b):  # the pair terms where the quick bound leaves a tile in the running
             tiles = np.flatnonzero(live[r])
             if len(tiles):
-                bounds[r, tiles] = self.pair_bounds(filled[r], present[r], heard[r], tiles)
+                bounds[r, tiles] = quick[r, tiles] + self.pair_terms(filled[r], present[r], heard[r], tiles)
         if n_b == 1:  # one reading (a node's): tiles by bound, up to the first that cannot hold the answer
             for t in np.argsort(bounds[0], kind="stable").tolist():
                 if bounds[0, t] > best[0] or bounds[0, t] == big:
