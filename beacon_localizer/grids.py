@@ -43,14 +43,14 @@ def default_step(plan: FloorPlan) -> float:
 MAX_METRIC_CELL = 0.5  # metres: the coarsest default cell of a metre plan (a 240 m floor at 1/100 had 2.4 m cells)
 
 
-def physical_step(plan: FloorPlan) -> float:
+def physical_step(plan: FloorPlan, per_side: float = 100.0) -> float:
     """
     Return the default cell of grids that scale with locality.
 
-    That is :func:`default_step`, at most ``MAX_METRIC_CELL`` on a metre plan (so accuracy does not fall apart with
-    the building's size).
+    That is 1/``per_side`` of the longer side (:func:`default_step` at 100), at most ``MAX_METRIC_CELL`` on a metre
+    plan (so accuracy does not fall apart with the building's size).
     """
-    step = default_step(plan)
+    step = max(plan.width, plan.height) / per_side
     return min(step, MAX_METRIC_CELL) if plan.units == "m" else step
 
 

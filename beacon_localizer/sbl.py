@@ -46,8 +46,7 @@ from beacon_sim.scene import Scene
 from .base import Estimate, Estimator, group_rows, presence_mask, register
 from .facemap import FaceMap, FaceMapBuilder
 from .facemap_tiles import FAR_SIGMAS, TiledFaceMap, build_tiled_face_map
-from .grids import (MAX_METRIC_CELL, PresenceCalibration, box_from_map, check_positive, default_step,
-                    locality_option)
+from .grids import PresenceCalibration, box_from_map, check_positive, locality_option, physical_step
 
 # Cells x beacon pairs up to which ``locality: auto`` keeps the dense face map. Measured (2-core EPYC, 0.5 m):
 # 60 x 30 m, 18 beacons (1.1M): dense 0.03 ms an estimate, local 0.3; 120 x 60 m, 72 beacons (74M): dense 1.0 ms,
@@ -76,8 +75,7 @@ class SequenceEstimator(Estimator):
                  seed: int = 0, locality="auto", far_sigmas: float = FAR_SIGMAS):
         super().__init__(scene)
         if resolution is None:
-            resolution = default_step(scene.plan) / 2
-            resolution = min(resolution, MAX_METRIC_CELL) if scene.plan.units == "m" else resolution
+            resolution = physical_step(scene.plan, per_side=200)
         self.builder = FaceMapBuilder(scene.plan, scene.model, resolution, box_from_map(scene.plan, box))
         model = scene.model
         usable = model.kind == "log_distance" and getattr(model, "sensitivity_db", None) is not None
