@@ -54,6 +54,8 @@ CASES = [
      ["--zones", "zones, more than"]),
     (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--zones", "-5", "--out", "OUT"],
      ["--zones", ">= 0"]),
+    (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--zones", "15", "--zone-jobs", "0",
+                  "--out", "OUT"], ["--zone-jobs", "must be in [1, 64], got 0"]),
     (None, None, ["plan", "--method", "joint", "--floorplan", "office", "--full-body-from", "1.5", "--out", "OUT"],
      ["--full-body-from", "must be in [0, 1], got 1.5"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "bayes", "--locality", "sometimes"],
