@@ -284,7 +284,7 @@ def add_localizer_options(parser: argparse.ArgumentParser, *, model_path: bool =
         group.add_argument("--model-path", default=None, metavar="PT", help="net: model.pt (default: the layout's)")
     group.add_argument("--device", default=None, metavar="D", help="bayes, net: torch device (default cpu)")
     group.add_argument("--locality", default=None, choices=["auto", "true", "false"],
-                       help="bayes, lse, sbl: local tables on large floors (default auto: past 4M cell x beacon "
+                       help="bayes, lse, sbl, knn: local tables on large floors (default auto: past 4M cell x beacon "
                             "pairs)")
 
 

@@ -62,7 +62,7 @@ CHUNK_ESTIMATES = 2000  # readings per estimate() call: big enough to amortise, 
 METHOD_OPTIONS: dict[str, dict[str, str]] = {
     "sbl": {"grid_step": "resolution", "seed": "seed", "locality": "locality"},
     "lse": {"grid_step": "grid_step", "locality": "locality"},
-    "knn": {"k": "k", "grid_step": "survey_step", "seed": "seed"},
+    "knn": {"k": "k", "grid_step": "survey_step", "seed": "seed", "locality": "locality"},
     "bayes": {"grid_step": "grid_step", "device": "device", "locality": "locality"},
     "net": {"model_path": "model_path", "device": "device"},
 }

@@ -29,6 +29,9 @@ d = sqrt(sum_{k present} (x_k - f_k)^2 / n), by brute force over the database in
 costs about what a full reading does), and in a tree over the present dimensions for a subset that keeps coming;
 the calibrated term is the one fitted on readings with n entries (:class:`PresenceCalibration`).
 
+Large floors (``locality``): where most fingerprint entries read one "not heard" value, the database is stored by tile
+and searched by an exact branch and bound (:mod:`~beacon_localizer.knn_tiles`), full and partial readings alike.
+
 Survey files:
 
 * ``format: beacon_localization/survey`` (YAML): ``points: [[x, y], ...]`` and, optionally, ``rss: [[...], ...]``
@@ -58,7 +61,8 @@ from beacon_sim.scene import Scene
 from beacon_sim.validate import Fields, number_array
 
 from .base import Estimate, Estimator, group_rows, presence_mask, register
-from .grids import PresenceCalibration, check_positive, default_step, position_grid
+from .grids import PresenceCalibration, check_positive, locality_option, physical_step, position_grid
+from .knn_tiles import TiledFingerprints
 from .survey_plan import survey_plan_from_dict
 
 _CHUNK = 1 << 22  # (readings x fingerprints) distances materialised at once
@@ -261,42 +265,59 @@ class FingerprintEstimator(Estimator):
     Fingerprint k-nearest-neighbours over a survey database (method ``knn``).
 
     Options: ``k`` (neighbours), ``survey`` (file; default: a model-generated grid), ``survey_step`` (grid
-    spacing, default 1/100 of the longer side), ``samples_per_point`` (0 = the mean reading, else that many seeded
-    noisy readings per point, also for survey files without readings), ``weighted`` (inverse-distance weights),
-    ``calibration_samples`` (noisy model readings fitting the calibrated covariance term, 0 = none), ``seed``.
+    spacing, default 1/100 of the longer side, at most 0.5 m on metre plans), ``samples_per_point`` (0 = the mean
+    reading, else that many seeded noisy readings per point, also for survey files without readings), ``weighted``
+    (inverse-distance weights), ``calibration_samples`` (noisy model readings fitting the calibrated covariance term,
+    0 = none), ``locality`` (auto: fingerprints by tile with an exact branch and bound,
+    :mod:`~beacon_localizer.knn_tiles`, past ``DENSE_PAIRS`` fingerprint x beacon values where most of them read
+    "not heard"), ``seed``.
     """
 
     def __init__(self, scene: Scene, *, k: int = 4, survey: str | Path | Survey | None = None,
                  survey_step: float | None = None, samples_per_point: int = 0, weighted: bool = False,
-                 calibration_samples: int = 500, seed: int = 0):
+                 calibration_samples: int = 500, locality: str | bool = "auto", seed: int = 0):
         super().__init__(scene)
         self.k = check_positive("k", k, integer=True)
         samples = check_positive("samples_per_point", samples_per_point, integer=True, allow_zero=True)
         self.weighted = bool(weighted)
         if survey is None:
-            step = check_positive("survey_step", survey_step or default_step(scene.plan))
+            step = check_positive("survey_step", survey_step or physical_step(scene.plan))
             grid = position_grid(scene.plan, step)
             db = Survey(grid.points, source="model grid")
             self.cell_covariance = grid.cell_covariance
+            spacing = float(np.mean(grid.cell))
         else:
             # A survey file is in the map frame; a Survey object is already in the plan frame.
             db = survey if isinstance(survey, Survey) else load_survey(survey).in_plan_frame(scene.plan)
             if scene.profile.kind == "log_distance":
                 db = db.in_layout_order(scene.layout.beacon_ids)
-            self.cell_covariance = _spacing_covariance(db.points)
-        if db.rss is None:
-            db = self._generate(db, samples, int(seed))
-        elif db.rss.shape[1] != self.input_length:
+            spacing = survey_spacing(db.points)
+            self.cell_covariance = np.eye(2) * spacing * spacing / 12.0
+        if db.rss is not None and db.rss.shape[1] != self.input_length:
             raise ConfigError(db.source, "rss", f"fingerprints have {db.rss.shape[1]} entries, the layout needs "
                                                 f"{self.input_length}")
-        self.survey = db
-        self._features = fingerprint_features(scene, db.rss)
-        self.tree = cKDTree(self._features)
-        self._squares = self._features ** 2
-        self._trees: OrderedDict[bytes, cKDTree] = OrderedDict()
-        self._seen: dict[bytes, int] = {}
+        if db.rss is None and samples:
+            db = self._repeated(db, samples)
         if self.k > len(db.points):
             raise ConfigError("option", "k", f"k = {self.k} exceeds the {len(db.points)} fingerprints")
+        features = None if db.rss is None else fingerprint_features(scene, db.rss)
+        floor = self._not_heard(features)
+        self.tiled = None
+        if locality_option(locality, usable=floor is not None, pairs=len(db.points) * self.input_length,
+                           needs="fingerprints that mostly read one 'not heard' value (a log_distance profile with "
+                                 "a sensitivity floor, or such a survey)"):
+            self.tiled = TiledFingerprints(db.points, self._features_of(db, features, samples, int(seed)), floor,
+                                           self.input_length, spacing)
+        else:
+            if features is None:
+                db = Survey(db.points, self._generate(db.points, samples, int(seed)), db.labels, db.source)
+                features = fingerprint_features(scene, db.rss)
+            self._features = features
+            self.tree = cKDTree(features)
+            self._squares = features ** 2
+            self._trees: OrderedDict[bytes, cKDTree] = OrderedDict()
+            self._seen: dict[bytes, int] = {}
+        self.survey = db  # fingerprints generated by tile are not kept whole: ``rss`` stays None there
         samples = check_positive("calibration_samples", calibration_samples, integer=True, allow_zero=True)
         self.calibrations = PresenceCalibration(self._estimate, scene, samples, int(seed) + 1)
 
@@ -305,13 +326,43 @@ class FingerprintEstimator(Estimator):
         """Return the calibrated term of full readings."""
         return self.calibrations.full
 
-    def _generate(self, db: Survey, samples: int, seed: int) -> Survey:
-        if samples == 0:
-            return Survey(db.points, self.scene.mean_rss(db.points), db.labels, db.source)
-        points = np.repeat(db.points, samples, axis=0)
-        rss = self.scene.sample_rss(points, torch.Generator().manual_seed(seed))
+    @staticmethod
+    def _repeated(db: Survey, samples: int) -> Survey:
+        """The survey's points, each ``samples`` times (one noisy fingerprint each, generated later)."""
         labels = tuple(np.repeat(np.array(db.labels, dtype=object), samples)) if db.labels is not None else None
-        return Survey(points, rss, labels, db.source)
+        return Survey(np.repeat(db.points, samples, axis=0), None, labels, db.source)
+
+    def _generate(self, points: np.ndarray, samples: int, seed: int) -> np.ndarray:
+        """Model fingerprints at ``points``: the mean reading, or one seeded noisy reading each (``samples`` > 0)."""
+        if samples == 0:
+            return self.scene.mean_rss(points)
+        return self.scene.sample_rss(points, torch.Generator().manual_seed(seed))
+
+    def _not_heard(self, features: np.ndarray | None) -> float | None:
+        """
+        Return the feature value f0 of a beacon not heard, where most fingerprint entries take it; else None.
+
+        Model fingerprints: the log_distance sensitivity floor (means and draws are clamped to it). A survey's: its
+        smallest value, if at least half of its entries read it.
+        """
+        if features is None:
+            model = self.scene.model
+            floor = getattr(model, "sensitivity_db", None) if model.kind == "log_distance" else None
+            return None if floor is None else float(floor)
+        low = float(features.min())
+        return low if (features == low).mean() >= 0.5 else None
+
+    def _features_of(self, db: Survey, features: np.ndarray | None, samples: int, seed: int):
+        """The features of fingerprints by index, for the tiled database (model ones generated as they are asked)."""
+        if features is not None:
+            return lambda idx: features[idx]
+        generator = torch.Generator().manual_seed(seed)  # one seeded stream over the tiles, in the tiles' order
+
+        def generate(idx: np.ndarray) -> np.ndarray:
+            points = db.points[idx]
+            rss = self.scene.mean_rss(points) if samples == 0 else self.scene.sample_rss(points, generator)
+            return fingerprint_features(self.scene, rss)
+        return generate
 
     def neighbours(self, rss: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -321,6 +372,11 @@ class FingerprintEstimator(Estimator):
         """
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
+        if self.tiled is not None:
+            m = np.ones(rss.shape) if mask is None else mask.astype(np.float64)
+            y = np.where(m > 0, fingerprint_features(self.scene, np.where(m > 0, rss, 0.0)) - self.tiled.floor, 0.0)
+            d2, idx = self.tiled.nearest(y, m, self.k)
+            return np.sqrt(d2 / np.maximum(m.sum(1, keepdims=True), 1.0)), idx
         if mask is None:
             dist, idx = self.tree.query(fingerprint_features(self.scene, rss), k=self.k)
             return dist.reshape(len(idx), -1) / np.sqrt(self.input_length), idx.reshape(len(idx), -1)
@@ -368,7 +424,8 @@ class FingerprintEstimator(Estimator):
             part = np.take_along_axis(d2, near, 1)
             order = np.argsort(part, axis=1, kind="stable")
             idx[s:s + step] = np.take_along_axis(near, order, 1)
-            dist[s:s + step] = np.sqrt(np.maximum(np.take_along_axis(part, order, 1), 0.0) / ms.sum(1)[:, None])
+            count = np.maximum(ms.sum(1)[:, None], 1.0)  # a reading with nothing present: distances 0, not NaN
+            dist[s:s + step] = np.sqrt(np.maximum(np.take_along_axis(part, order, 1), 0.0) / count)
         return dist, idx
 
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
@@ -392,11 +449,10 @@ class FingerprintEstimator(Estimator):
         return Estimate(mean, cov)
 
 
-def _spacing_covariance(points: np.ndarray) -> np.ndarray:
-    """Uniform-cell term for a survey of scattered points: spacing s = median nearest-neighbour distance, s^2/12."""
+def survey_spacing(points: np.ndarray) -> float:
+    """Spacing of a survey of scattered points: the median nearest-neighbour distance (0 for a single point)."""
     unique = np.unique(np.asarray(points, float), axis=0)
     if len(unique) < 2:
-        return np.zeros((2, 2))
+        return 0.0
     dist, _ = cKDTree(unique).query(unique, k=2)
-    s = float(np.median(dist[:, 1]))
-    return np.eye(2) * s * s / 12.0
+    return float(np.median(dist[:, 1]))

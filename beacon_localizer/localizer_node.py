@@ -108,9 +108,9 @@ PARAMS = (
                                    "update with tracking)", minimum=0.0, maximum=10000.0),
     ParamSpec("k", 4, "knn: neighbours", minimum=1, maximum=10000),
     ParamSpec("grid_step", 0.0, "sbl face-map cell, lse/bayes grid, knn survey spacing, floor units (0: the "
-                                "method's default, 1/100 of the longer side, sbl 1/200; lse, bayes and sbl at most "
-                                "0.5 m on metre plans)", minimum=0.0),
-    ParamSpec("locality", "auto", "bayes, lse, sbl: tables of the pairs that matter, for large floors (auto: past "
+                                "method's default, 1/100 of the longer side, sbl 1/200; at most 0.5 m on metre "
+                                "plans)", minimum=0.0),
+    ParamSpec("locality", "auto", "bayes, lse, sbl, knn: tables of the pairs that matter, for large floors (auto: past "
                                   "4M cell x beacon pairs)", choices=LOCALITY),
     ParamSpec("particles", 2000, "tracking: particle count", minimum=10, maximum=1_000_000),
     ParamSpec("max_speed", 0.0, "tracking without odometry: the largest robot speed, floor units per second (0: "

@@ -36,7 +36,7 @@ METHODS = ("net", "sbl", "lse", "knn", "bayes")
 ESTIMATOR_FIELDS = ("method", "tracking", "tracker", "k", "grid_step", "particles", "max_speed", "model_path", "device",
                     "seed", "locality")
 TRACKERS = ("particles", "grid")  # tracking: the particle filter (follows odometry) or the grid HMM (exact, no heading)
-LOCALITY = ("auto", "true", "false")  # bayes, lse: local tables on large floors (see their docstrings)
+LOCALITY = ("auto", "true", "false")  # bayes, lse, sbl, knn: local tables on large floors (see their docstrings)
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,9 @@ noisy readings at uniform free positions (batched), the RMSE, and the peak resid
 baseline after the scene and the readings. Estimators at ``--step`` (0.5 m): ``bayes`` (its default locality: the
 tiled branch and bound past 4M pairs), ``bayes-dense`` (``locality: false``, up to ``--dense-max-area``), ``lse``,
 ``sbl`` (its default locality: faces of the beacons heard, by tile, past 4M pairs), ``sbl-dense`` (``locality:
-false``, up to ``--sbl-dense-max-area``), and ``tracking`` (a particle filter of 2000 particles around bayes, fed one
+false``, up to ``--sbl-dense-max-area``), ``knn`` (its model survey at ``--step``: fingerprints by tile past 4M
+values; also timed on heard-only readings, what a scanner reports), ``knn-dense`` (``locality: false``, a kd-tree, up
+to ``--dense-max-area``), and ``tracking`` (a particle filter of 2000 particles around bayes, fed one
 reading every 0.5 s along a walk down the first corridor: ms per step), and ``joint`` (the joint planner for
 ``--joint-minutes`` on floors up to ``--joint-max-area``, in zones of ``--joint-zones`` on larger floors: "build" is
 its precompute, "ms" a training iteration, it/s the iterations per second of training within a zone, RMSE the bayes
@@ -55,7 +57,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 SIZES = ((30, 15), (60, 30), (120, 60), (240, 120))
-ESTIMATORS = ("bayes", "bayes-dense", "lse", "sbl", "sbl-dense", "tracking", "joint")
+ESTIMATORS = ("bayes", "bayes-dense", "lse", "sbl", "sbl-dense", "knn", "knn-dense", "tracking", "joint")
 GOALS = {"bayes_ms": 2.0, "bayes_peak_gb": 1.0, "lse_peak_gb": 0.5, "tracking_ms": 5.0, "joint_it_per_s": 10.0,
          "joint_build_s": 60.0}
 TRACK_STEPS = 60
@@ -97,12 +99,15 @@ def measure(job: dict) -> dict:
     elif name in ("sbl", "sbl-dense"):
         from beacon_localizer.sbl import SequenceEstimator
         est = SequenceEstimator(scene, resolution=step, locality=False if name == "sbl-dense" else "auto")
+    elif name in ("knn", "knn-dense"):
+        from beacon_localizer.knn import FingerprintEstimator
+        est = FingerprintEstimator(scene, survey_step=step, locality=False if name == "knn-dense" else "auto")
     else:
         from beacon_localizer.bayes import GridBayesEstimator
         est = GridBayesEstimator(scene, grid_step=step, locality=False if name == "bayes-dense" else "auto")
     build = time.perf_counter() - start
-    grid = est.builder.grid if name.startswith("sbl") else est.grid
-    out = {"build_s": build, "cells": int(grid.count)}
+    grid = est.builder.grid if name.startswith("sbl") else None if name.startswith("knn") else est.grid
+    out = {"build_s": build, "cells": int(len(est.survey.points) if grid is None else grid.count)}
     if name == "tracking":
         from beacon_localizer.tracking import ParticleFilter
         y = 6.0 * plan.height / (15.0 * max(1, round(plan.height / 15.0))) + 0.75  # inside the first corridor
@@ -128,6 +133,14 @@ def measure(job: dict) -> dict:
         out["rmse_m"] = float(np.sqrt(((result.position - pts) ** 2).sum(1).mean()))
         if name.startswith("sbl"):
             out["faces"] = est.face_map.face_count
+        if name.startswith("knn"):  # what a scanner reports: the beacons it heard
+            heard = rss > scene.model.sensitivity_db
+            # Warm-up: the calibrated covariance of each count of entries is fitted once, when it first comes.
+            est.estimate(np.where(heard, rss, np.nan), heard)
+            start = time.perf_counter()
+            result = est.estimate(np.where(heard, rss, np.nan), heard)
+            out["heard_ms"] = 1e3 * (time.perf_counter() - start) / len(rss)
+            out["heard_rmse_m"] = float(np.sqrt(((result.position - pts) ** 2).sum(1).mean()))
         elif getattr(est, "tiled", None) is not None:
             out["tiled_pairs_share"] = est.tiled.stored_pairs / (est.grid.count * scene.rss_length)
     out["peak_mb"] = _peak_mb()
@@ -251,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         row = {"size": f"{width:g} x {height:g} m", "area_m2": width * height, "walls": int(len(scene.plan.walls)),
                "beacons": scene.rss_length}
         for name in names:
-            if name == "bayes-dense" and width * height > args.dense_max_area:
+            if name in ("bayes-dense", "knn-dense") and width * height > args.dense_max_area:
                 continue
             if name == "sbl-dense" and width * height > args.sbl_dense_max_area:
                 continue
@@ -276,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
                          f"{r['sites']} sites, {r['beacons_per_100m2']:.2f} per 100 m^2, {r['zones']} zone(s))")
             elif name.startswith("sbl"):
                 extra = f"  ({r['faces']} faces)"
+            elif name.startswith("knn"):
+                extra = f"  (heard-only readings {r['heard_ms']:.3f} ms, RMSE {r['heard_rmse_m']:.2f} m)"
             elif name == "tracking":
                 extra = f"  (first moving step {r['first_step_ms']:.0f} ms: the particle-lookup table, once)"
             print(f"  {row['size']:>12} {name:<12} build {r['build_s']:6.1f} s  {r['ms']:7.3f} ms  RMSE "

@@ -60,8 +60,10 @@ CASES = [
      ["--full-body-from", "must be in [0, 1], got 1.5"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "bayes", "--locality", "sometimes"],
      ["--locality", "invalid choice"]),
+    (None, None, ["evaluate", "--layout", "office_demo", "--method", "net", "--locality", "true"],
+     ["--locality", "bayes, knn, lse, sbl"]),
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "knn", "--locality", "true"],
-     ["--locality", "bayes, lse, sbl"]),
+     ["locality", "not heard"]),  # interference fingerprints have no floor value to leave out
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "sbl", "--grid-step", "0.0005"],
      ["grid_step", "budget"]),  # 60,000 x 40,000 cells: 18 GB of index arrays before the check
     (None, None, ["evaluate", "--layout", "office_demo", "--method", "sbl", "--locality", "true"],

@@ -34,11 +34,12 @@ import torch
 from beacon_localizer.bayes import GridBayesEstimator
 from beacon_localizer.facemap_tiles import count_greater
 from beacon_localizer.grids import DENSE_PAIRS, physical_step
+from beacon_localizer.knn import FingerprintEstimator, Survey, fingerprint_features
 from beacon_localizer.lse import LeastSquaresEstimator
 from beacon_localizer.sbl import SequenceEstimator
 from beacon_sim.buildings import density_grid_target, office_building
 from beacon_sim.errors import ConfigError
-from beacon_sim.scene import Scene, default_layout, find_profile
+from beacon_sim.scene import Scene, default_layout, find_profile, load_scene
 
 from localizer_toys import single_torch_thread  # noqa: F401 (autouse fixture)
 
@@ -207,14 +208,15 @@ def test_lse_locality_options():
         LeastSquaresEstimator(Scene(small.plan, no_floor, small.layout), locality=True)
 
 
-def test_locality_is_an_option_of_bayes_lse_and_sbl_only():
+def test_locality_is_an_option_of_every_grid_method():
     from beacon_localizer.evaluation import estimator_options
     from beacon_localizer.pipeline import EstimatorConfig
     assert estimator_options("bayes", locality="true") == {"locality": "true"}
     assert estimator_options("lse", locality="false") == {"locality": "false"}
     assert estimator_options("sbl", locality="true") == {"locality": "true"}
-    with pytest.raises(ConfigError, match="--locality.*bayes, lse, sbl"):
-        estimator_options("knn", strict=True, locality="true")
+    assert estimator_options("knn", locality="auto") == {"locality": "auto"}
+    with pytest.raises(ConfigError, match="--locality.*bayes, knn, lse, sbl"):
+        estimator_options("net", strict=True, locality="true")
     assert EstimatorConfig(method="bayes", locality="true").options()["locality"] == "true"
     scene = building_scene(30.0, 15.0)
     assert GridBayesEstimator(scene, locality="true").tiled is not None  # as the node and the CLI pass it
@@ -392,3 +394,87 @@ def test_a_grid_past_the_cell_budget_is_refused_before_it_is_allocated():
     assert (240 / step) * (120 / step) > MAX_GRID_CELLS
     with pytest.raises(ConfigError, match="grid_step.*budget"):
         position_grid(plan, step)
+
+
+# ---- knn: fingerprints by tile -------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def knn_pair():
+    scene = building_scene(60.0, 30.0)  # 20 dB walls: most fingerprints hear a few of the 18 beacons
+    dense = FingerprintEstimator(scene, survey_step=0.5, locality=False, calibration_samples=0)
+    tiled = FingerprintEstimator(scene, survey_step=0.5, locality=True, calibration_samples=0)
+    return scene, dense, tiled
+
+
+def test_tiled_fingerprints_keep_few_pairs_and_prune_most_tiles(knn_pair):
+    scene, dense, tiled = knn_pair
+    db = tiled.tiled
+    assert db.stored_pairs < 0.6 * len(dense.survey.points) * scene.rss_length
+    _, rss = readings(scene, 64, 5)
+    y = fingerprint_features(scene, rss) - db.floor
+    bound = db.lower_bounds(y, np.ones_like(y))
+    d2, _ = db.nearest(y, np.ones_like(y), 4)
+    assert (bound <= d2[:, -1:]).mean() < 0.5  # most tiles are never opened
+
+
+def test_tiled_bounds_hold_for_every_fingerprint(knn_pair):
+    scene, dense, tiled = knn_pair
+    db = tiled.tiled
+    for rss, mask in reading_kinds(scene, 32, 6)[1]:
+        mask = np.ones(rss.shape, dtype=bool) if mask is None else mask
+        m = mask.astype(float)
+        y = np.where(mask, fingerprint_features(scene, np.where(mask, rss, 0.0)) - db.floor, 0.0)
+        exact = ((np.where(mask, fingerprint_features(scene, np.where(mask, rss, 0.0)), 0.0)[:, None, :]
+                  - dense._features[None]) ** 2 * m[:, None, :]).sum(2)  # (B, N), pair by pair
+        bound = db.lower_bounds(y, m)
+        for t, tile in enumerate(db.tiles):
+            assert (bound[:, t] <= exact[:, tile.members].min(1) + 1e-6).all()
+
+
+def test_tiled_knn_finds_the_exhaustive_neighbours(knn_pair):
+    scene, dense, tiled = knn_pair
+    for rss, mask in reading_kinds(scene, 200, 7)[1]:
+        d_dense, i_dense = dense.neighbours(rss, mask)
+        d_tiled, i_tiled = tiled.neighbours(rss, mask)
+        np.testing.assert_allclose(d_tiled, d_dense, rtol=1e-9, atol=1e-6)  # d^2 = Y + terms: cancellation
+        # Where the k-th and the next fingerprint tie (a heard-only reading that equally misses many), either may be
+        # chosen; elsewhere the neighbours, and so the estimates, are the same.
+        m = np.ones(rss.shape) if mask is None else mask.astype(float)
+        x = np.where(m > 0, fingerprint_features(scene, np.where(m > 0, rss, 0.0)), 0.0)
+        exact = np.sort(((x[:, None, :] - dense._features[None]) ** 2 * m[:, None, :]).sum(2), 1)
+        untied = exact[:, 3] < exact[:, 4] - 1e-6
+        assert untied.mean() > 0.5
+        assert (np.sort(i_tiled, 1) == np.sort(i_dense, 1))[untied].all()
+        np.testing.assert_allclose(tiled.estimate(rss, mask).position[untied],
+                                   dense.estimate(rss, mask).position[untied], atol=1e-9)
+
+
+def test_tiled_knn_on_a_measured_survey_and_on_noisy_fingerprints(knn_pair, tmp_path):
+    scene, dense, _ = knn_pair
+    pts = dense.survey.points[::7]
+    floor = scene.model.sensitivity_db
+    survey = Survey(pts, np.where(dense.survey.rss[::7] > floor, dense.survey.rss[::7], -110.0))  # "not heard"
+    a = FingerprintEstimator(scene, survey=survey, locality=False, calibration_samples=0)
+    b = FingerprintEstimator(scene, survey=survey, locality=True, calibration_samples=0)
+    assert b.tiled.floor == -110.0
+    rss = readings(scene, 100, 8)[1]
+    np.testing.assert_allclose(b.neighbours(rss)[0], a.neighbours(rss)[0], rtol=1e-9, atol=1e-9)
+    noisy = [FingerprintEstimator(scene, survey_step=1.0, samples_per_point=2, locality=True, calibration_samples=0,
+                                  seed=s) for s in (3, 3, 4)]
+    assert len(noisy[0].survey.points) == 2 * len(FingerprintEstimator(scene, survey_step=1.0, locality=False,
+                                                                       calibration_samples=0).survey.points)
+    same, other = (n.estimate(rss).position for n in noisy[1:])
+    np.testing.assert_array_equal(noisy[0].estimate(rss).position, same)  # seeded
+    assert not np.array_equal(same, other)
+
+
+def test_knn_locality_options():
+    small = building_scene(30.0, 15.0)
+    assert FingerprintEstimator(small, calibration_samples=0).tiled is None  # 1,800 x 3: dense
+    with pytest.raises(ConfigError, match="locality.*not heard"):
+        FingerprintEstimator(load_scene(layout="office_demo"), locality=True, calibration_samples=0)
+    dense_survey = Survey(np.array([[1.0, 1.0], [5.0, 2.0], [9.0, 3.0]]), np.array([[-60.0, -70, -80]] * 3) +
+                          np.arange(3)[:, None])  # every entry heard: no value to leave out
+    with pytest.raises(ConfigError, match="locality"):
+        FingerprintEstimator(small, survey=dense_survey, k=1, locality=True, calibration_samples=0)
+    assert physical_step(small.plan) == pytest.approx(0.3)  # knn's default survey spacing: 1/100 of 30 m
