@@ -57,6 +57,7 @@ _CHUNK_BITS = 1 << 20  # booleans materialised at once while encoding (1 << 24 w
 _CHUNK_WORDS = 1 << 18  # uint64 words materialised at once while matching (2x faster than 1 << 22: cache)
 MAX_CODE_BYTES = 2 << 30  # a dense face map's codes, faces x beacon pairs bits (240 m x 120 m at 0.5 m: 0.6 GiB)
 _SMALL_WORDS = 1 << 16  # (B x W x F) up to which all words are compared at once (per-call overhead dominates)
+SMALL_TIES = 48  # tied faces up to which a partial match unites them in plain Python (numpy calls cost more)
 
 
 def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -210,17 +211,85 @@ class FaceViews:
         The faces of a partial reading's present items alone are such unions of its nearest full faces (keys: their
         rankings of the present items); ties between unions go to the one holding the lowest face.
         """
+        if len(cand) <= SMALL_TIES:
+            members = cand[self._largest_small_union(cand, keys)]
+        else:
+            start, nbr = self.adjacency
+            degree = start[cand + 1] - start[cand]
+            src = np.repeat(np.arange(len(cand)), degree)
+            linked = degree > 0  # expand_ranges takes non-empty ranges
+            dst = nbr[expand_ranges(start[cand][linked], degree[linked])] if linked.any() else src
+            slot = np.minimum(np.searchsorted(cand, dst), len(cand) - 1)
+            joined = (cand[slot] == dst) & (keys[src] == keys[slot]).all(1)
+            comp = tie_components(len(cand), src[joined], slot[joined])  # labelled by their smallest member
+            sizes = np.bincount(comp, weights=self.counts[cand], minlength=len(cand))
+            members = cand[comp == int(np.flatnonzero(sizes == sizes.max())[0])]
+        return self.union_moments(members)
+
+    @cached_property
+    def _moment_sums(self) -> np.ndarray:
+        """(F, 6) per face: n, n x, n y, n xx, n xy, n yy of a uniform position over it, about the box's centre."""
+        x0, y0, x1, y1 = self.grid.box
+        c = self.centroids - np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)])
+        second = self.covariances + c[:, :, None] * c[:, None, :]
+        n = self.counts.astype(np.float64)
+        return np.column_stack([n, n[:, None] * c, n * second[:, 0, 0], n * second[:, 0, 1], n * second[:, 1, 1]])
+
+    def union_moments(self, members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Centroid and covariance of a uniform position over the union of faces ``members``.
+
+        Sums of the faces' moments: c = sum n_f c_f / N and Sigma = sum n_f (Sigma_f + c_f c_f^T) / N - c c^T
+        (about the box's centre, so that the difference keeps its digits on large floors).
+        """
+        n, sx, sy, sxx, sxy, syy = self._moment_sums[members].sum(0).tolist()
+        cx, cy = sx / n, sy / n
+        x0, y0, x1, y1 = self.grid.box
+        cov = np.array([[sxx / n - cx * cx, sxy / n - cx * cy], [sxy / n - cx * cy, syy / n - cy * cy]])
+        return np.array([cx + 0.5 * (x0 + x1), cy + 0.5 * (y0 + y1)]), cov
+
+    def _largest_small_union(self, cand: np.ndarray, keys: np.ndarray) -> list[int]:
+        """
+        Slots in ``cand`` of :meth:`tie_union`'s union, by a union-find in plain Python.
+
+        A partial reading ties a handful of faces (median 9 on square40), where the vectorised path's dozen numpy
+        calls cost several times the match itself.
+        """
         start, nbr = self.adjacency
-        degree = start[cand + 1] - start[cand]
-        src = np.repeat(np.arange(len(cand)), degree)
-        linked = degree > 0  # expand_ranges takes non-empty ranges
-        dst = nbr[expand_ranges(start[cand][linked], degree[linked])] if linked.any() else src
-        slot = np.minimum(np.searchsorted(cand, dst), len(cand) - 1)
-        joined = (cand[slot] == dst) & (keys[src] == keys[slot]).all(1)
-        comp = tie_components(len(cand), src[joined], slot[joined])  # labelled by their smallest member
-        sizes = np.bincount(comp, weights=self.counts[cand], minlength=len(cand))
-        members = cand[comp == int(np.flatnonzero(sizes == sizes.max())[0])]
-        return union_moments(self.counts, self.centroids, self.covariances, members)
+        raw, width = np.ascontiguousarray(keys).tobytes(), keys.shape[1] * keys.itemsize
+        groups: dict[bytes, list[int]] = {}  # only faces that rank the present items alike can unite
+        for i in range(len(cand)):
+            groups.setdefault(raw[i * width:(i + 1) * width], []).append(i)
+        counts = self.counts[cand].tolist()
+        best, best_slots = -1, []
+        for slots in groups.values():  # slots ascending: each component is found from its smallest slot
+            if len(slots) == 1:
+                components = [slots]
+            else:
+                faces = cand[slots]
+                member = dict(zip(faces.tolist(), slots))
+                links = {i: [member[g] for g in nbr[lo:hi].tolist() if g in member]
+                         for i, lo, hi in zip(slots, start[faces].tolist(), start[faces + 1].tolist())}
+                components, seen = [], set()
+                for i in slots:
+                    if i in seen:
+                        continue
+                    seen.add(i)
+                    stack, component = [i], []
+                    while stack:
+                        j = stack.pop()
+                        component.append(j)
+                        for n in links[j]:
+                            if n not in seen:
+                                seen.add(n)
+                                stack.append(n)
+                    components.append(component)
+            for component in components:
+                size = sum(counts[i] for i in component)
+                # Ties: the union holding the lowest face (the smallest slot, cand being ascending).
+                if size > best or (size == best and min(component) < best_slots[0]):
+                    best, best_slots = size, sorted(component)
+        return best_slots
 
 
 @dataclass(frozen=True, eq=False)
@@ -388,16 +457,6 @@ def adjacent_faces(cell_face: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     cut = a != b
     both = np.stack([np.minimum(a[cut], b[cut]), np.maximum(a[cut], b[cut])], 1)
     return np.unique(both, axis=0) if len(both) else np.zeros((0, 2), dtype=np.int64)
-
-
-def union_moments(counts: np.ndarray, centroids: np.ndarray, covariances: np.ndarray,
-                  members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Centroid and covariance of a uniform position over the union of faces ``members``."""
-    w = counts[members] / counts[members].sum()
-    c = w @ centroids[members]
-    d = centroids[members] - c
-    # sum_f w_f (Sigma_f - cell + d_f d_f^T) + cell = sum_f w_f Sigma_f + sum_f w_f d_f d_f^T  (sum w_f = 1)
-    return c, (w[:, None, None] * covariances[members]).sum(0) + (d * w[:, None]).T @ d
 
 
 def tie_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:

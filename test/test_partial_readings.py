@@ -261,12 +261,14 @@ def test_calibration_with_present_entries_draws_that_many():
     assert seen[1] is None
 
 
-def test_matching_a_new_subset_on_the_full_map_equals_its_own_map():
+@pytest.mark.parametrize("small_ties", [48, 0])  # ties united in plain Python, or all by the vectorised path
+def test_matching_a_new_subset_on_the_full_map_equals_its_own_map(monkeypatch, small_ties):
     """
     A subset seen once is matched on the full map directly (no map built for it).
 
     The answer is the one its own subset map gives, for every pattern.
     """
+    monkeypatch.setattr("beacon_localizer.facemap.SMALL_TIES", small_ties)
     scene = log_distance_scene(3.0)
     sbl = build_estimator("sbl", scene, resolution=0.1, calibration_samples=0)
     points = scene.plan.sample_free(300, np.random.default_rng(8))
