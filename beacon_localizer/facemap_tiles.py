@@ -414,7 +414,8 @@ def build_tiled_face_map(plan: FloorPlan, model: PropagationModel, beacons: Beac
     positions = beacons.positions.numpy()
 
     def values_of(points: np.ndarray) -> np.ndarray:
-        return ranking_values(model, path_features(plan, points, positions, dtype=torch.float64), beacons)
+        return ranking_values(model, path_features(plan, points, positions, dtype=torch.float64, cache=True),
+                              beacons)
 
     return TiledFaceMap(grid, pairs, values_of, beacons.positions.shape[0], model.sensitivity_db, model.sigma_db,
                         far_sigmas=far_sigmas, tile=tile)

@@ -48,6 +48,7 @@ Shapely (GEOS) remains the reference the tests check this kernel against.
 from __future__ import annotations
 
 import math
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
@@ -56,6 +57,7 @@ import numpy as np
 import shapely
 import torch
 
+from . import path_cache
 from .floorplan import FloorPlan
 
 _BIN_MARGIN = 1e-6  # in angular-bin units (bins are >= 6e-3 rad wide; atan2 and binning round at ~1e-13 bins)
@@ -92,9 +94,14 @@ class PathFeatures:
 
 
 def path_features(plan: FloorPlan, points, sites, *, dtype: torch.dtype = torch.float32,
-                  device: torch.device | str | None = None) -> PathFeatures:
-    """Distances, wall counts and summed wall attenuation from every point (P, 2) to every site (L, 2)."""
-    dist, count, loss = _path_tables(points, sites, plan.segments, plan.segment_attenuation, dtype)
+                  device: torch.device | str | None = None, cache: bool = False) -> PathFeatures:
+    """
+    Distances, wall counts and summed wall attenuation from every point (P, 2) to every site (L, 2).
+
+    With ``cache``, a sweep of the same points, sites and walls is read from the on-disk cache
+    (:mod:`beacon_sim.path_cache`) if an earlier one was kept: for tables that every start of a node rebuilds.
+    """
+    dist, count, loss = _path_tables(points, sites, plan.segments, plan.segment_attenuation, dtype, cache=cache)
     return PathFeatures(dist, count, loss, torch.from_numpy(_as_xy(points, 2)).to(dtype)).to(device=device)
 
 
@@ -120,9 +127,9 @@ def _as_xy(values, cols: int) -> np.ndarray:
 
 
 def _path_tables(points, sites, segments, weights, dtype: torch.dtype, *, chunk_pairs: int = _CHUNK_PAIRS,
-                 grid: tuple[int, int] | None = None, workers: int | None = None
+                 grid: tuple[int, int] | None = None, workers: int | None = None, cache: bool = False
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(distance, crossing count, summed weight), each (P, L) ``dtype``, from one sweep."""
+    """(distance, crossing count, summed weight), each (P, L) ``dtype``, from one sweep (or the cache's copy)."""
     pts, st, seg = _as_xy(points, 2), _as_xy(sites, 2), _as_xy(segments, 4)
     wts = np.ones(len(seg)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(len(seg))
     proper = (seg[:, :2] != seg[:, 2:]).any(1)  # a zero-length segment (repeated polygon vertex) crosses nothing
@@ -134,9 +141,20 @@ def _path_tables(points, sites, segments, weights, dtype: torch.dtype, *, chunk_
         return torch.from_numpy(dist).to(dtype), zeros, zeros.clone()
     transposed = n_s <= n_p  # centres = the smaller set
     centres, others = (st, pts) if transposed else (pts, st)
-    sweep = _Sweep(centres, others, seg, wts, grid=grid,
-                   dist_dtype=np.float32 if dtype == torch.float32 else np.float64)
-    sweep.run(chunk_pairs, workers)
+    dist_dtype = np.float32 if dtype == torch.float32 else np.float64
+    key = (path_cache.key_of(pts, st, seg, wts, tag=np.dtype(dist_dtype).str)
+           if cache and n_w * n_p * n_s >= path_cache.MIN_WORK else None)
+    tables = None if key is None else path_cache.load(key)
+    if tables is not None and "count" in tables and tables["count"].shape == (len(centres), len(others)):
+        tables["dist"] = _distance_table(centres, others, dist_dtype)
+    else:
+        start = time.perf_counter()
+        sweep = _Sweep(centres, others, seg, wts, grid=grid, dist_dtype=dist_dtype)
+        sweep.run(chunk_pairs, workers)
+        tables = {"count": sweep.count} if sweep.loss is None else {"count": sweep.count, "loss": sweep.loss}
+        if key is not None and time.perf_counter() - start >= path_cache.MIN_SECONDS:
+            path_cache.store(key, tables)  # crossings only: distances cost a fraction of a sweep
+        tables["dist"] = sweep.dist
 
     def table(buf: np.ndarray) -> torch.Tensor:
         src = torch.from_numpy(buf)
@@ -144,12 +162,38 @@ def _path_tables(points, sites, segments, weights, dtype: torch.dtype, *, chunk_
             return src.to(dtype)
         return torch.empty((n_p, n_s), dtype=dtype).copy_(src.T)
 
-    dist, count = table(sweep.dist), table(sweep.count)
-    if sweep.loss is None:  # all weights equal
+    dist, count = table(tables["dist"]), table(tables["count"])
+    if "loss" not in tables:  # all weights equal
         loss = count.clone() if wts[0] == 1 else count * float(wts[0])
     else:
-        loss = table(sweep.loss)
+        loss = table(tables["loss"])
     return dist, count, loss
+
+
+def _distance_into(dx: np.ndarray, dy: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """
+    Write sqrt(dx^2 + dy^2) into ``out`` (float64) and return the dy^2 scratch.
+
+    The one formula of sweeps and cache reads alike, so that a distance read back from the cache is the sweep's to
+    the bit.
+    """
+    np.multiply(dx, dx, out=out)
+    tmp = dy * dy
+    out += tmp
+    np.sqrt(out, out=out)
+    return tmp
+
+
+def _distance_table(centres: np.ndarray, others: np.ndarray, dtype) -> np.ndarray:
+    """(C, O) distances of a sweep's centres to its others, as the sweep computes them (the cache keeps none)."""
+    out = np.empty((len(centres), len(others)), dtype)
+    step = max(1, _CHUNK_PAIRS // max(1, len(others)))
+    for c0 in range(0, len(centres), step):
+        s = centres[c0:c0 + step]
+        r = np.empty((len(s), len(others)))
+        _distance_into(others[None, :, 0] - s[:, None, 0], others[None, :, 1] - s[:, None, 1], r)
+        out[c0:c0 + step] = r
+    return out
 
 
 def _extent(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -249,10 +293,7 @@ class _Sweep:
         theta = np.arctan2(dy, dx)
         in_place = self.dist.dtype == np.float64
         r = self.dist[c0:c1] if in_place else np.empty((n, n_o))
-        np.multiply(dx, dx, out=r)
-        tmp = dy * dy
-        r += tmp
-        np.sqrt(r, out=r)
+        tmp = _distance_into(dx, dy, r)
         if not in_place:
             self.dist[c0:c1] = r
         np.multiply(r, self.inv_band, out=tmp)

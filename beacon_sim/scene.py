@@ -73,7 +73,8 @@ class Scene:
         return self.model.num_channels(self.beacons)
 
     def features(self, points: np.ndarray) -> PathFeatures:
-        return path_features(self.plan, points, self.layout.positions, dtype=torch.float64)
+        """Path features of ``points`` to the layout's beacons (large sweeps kept in the on-disk cache)."""
+        return path_features(self.plan, points, self.layout.positions, dtype=torch.float64, cache=True)
 
     def mean_rss(self, points: np.ndarray) -> np.ndarray:
         return self.model.mean(self.features(points), self.beacons).numpy()

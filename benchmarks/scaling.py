@@ -133,7 +133,7 @@ def measure(job: dict) -> dict:
         out["rmse_m"] = float(np.sqrt(((result.position - pts) ** 2).sum(1).mean()))
         if name.startswith("sbl"):
             out["faces"] = est.face_map.face_count
-        if name.startswith("knn"):  # what a scanner reports: the beacons it heard
+        elif name.startswith("knn"):  # what a scanner reports: the beacons it heard
             heard = rss > scene.model.sensitivity_db
             # Warm-up: the calibrated covariance of each count of entries is fitted once, when it first comes.
             est.estimate(np.where(heard, rss, np.nan), heard)
@@ -141,8 +141,8 @@ def measure(job: dict) -> dict:
             result = est.estimate(np.where(heard, rss, np.nan), heard)
             out["heard_ms"] = 1e3 * (time.perf_counter() - start) / len(rss)
             out["heard_rmse_m"] = float(np.sqrt(((result.position - pts) ** 2).sum(1).mean()))
-        elif getattr(est, "tiled", None) is not None:
-            out["tiled_pairs_share"] = est.tiled.stored_pairs / (est.grid.count * scene.rss_length)
+        if not name.startswith("sbl") and getattr(est, "tiled", None) is not None:
+            out["tiled_pairs_share"] = est.tiled.stored_pairs / (out["cells"] * scene.rss_length)
     out["peak_mb"] = _peak_mb()
     out["above_baseline_mb"] = out["peak_mb"] - base
     out["tiled"] = getattr(est, "tiled", None) is not None

@@ -15,9 +15,12 @@
 """Shared fixtures. ROS tests run on a DDS domain of their own (per pytest process and test) over loopback."""
 from __future__ import annotations
 
+import atexit
 import itertools
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -30,6 +33,10 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join(
     p for p in [sys.prefix, os.environ.get("AMENT_PREFIX_PATH", "")] if p)
 os.environ.setdefault("ROS_LOG_DIR", str(ROOT / "build" / "ros_log"))
+# Every test session sweeps its own path geometry: a cache of its own, not the user's, removed at exit.
+_CACHE = tempfile.mkdtemp(prefix="beacon-test-paths-")
+os.environ["BEACON_CACHE_DIR"] = _CACHE
+atexit.register(shutil.rmtree, _CACHE, True)
 
 _domains = itertools.count(1 + (os.getpid() * 7) % 90)
 

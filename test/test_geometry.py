@@ -241,3 +241,76 @@ def test_segment_grid_finds_every_crossing_of_short_and_long_moves():
         assert np.array_equal(segments_cross_walls(p, q, plan.segments, grid), want)
         assert np.array_equal(segments_cross_walls(p, q, plan.segments, segment_box_tree(plan.segments)), want)
         assert np.array_equal(segments_cross_walls(p, q, plan.segments), want)
+
+
+# ---- the on-disk cache of sweeps -----------------------------------------------------------------------------------
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """An empty cache folder that keeps every sweep, however small."""
+    from beacon_sim import path_cache
+    monkeypatch.setenv("BEACON_CACHE_DIR", str(tmp_path / "paths"))
+    monkeypatch.delenv("BEACON_PATH_CACHE", raising=False)
+    monkeypatch.setattr(path_cache, "MIN_WORK", 0)
+    monkeypatch.setattr(path_cache, "MIN_SECONDS", 0.0)
+    return tmp_path / "paths"
+
+
+def no_sweep(monkeypatch):
+    import beacon_sim.geometry as geometry
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("swept although the cache holds the tables")
+    monkeypatch.setattr(geometry, "_Sweep", refuse)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("points", [40, 2])  # more points than sites, and fewer (the sweep's centres swap)
+def test_a_cached_sweep_is_read_back_exactly(room, cache, monkeypatch, dtype, points):
+    pts = room.sample_free(points, np.random.default_rng(points))
+    fresh = path_features(room, pts, room.candidates, dtype=dtype, cache=True)
+    assert len(list(cache.glob("*.npz"))) == 1
+    with monkeypatch.context() as m:
+        no_sweep(m)
+        again = path_features(room, pts, room.candidates, dtype=dtype, cache=True)
+    for name in ("distance", "walls", "wall_loss"):
+        assert getattr(again, name).dtype == dtype
+        torch.testing.assert_close(getattr(again, name), getattr(fresh, name), rtol=0, atol=0)
+    assert (fresh.wall_loss != fresh.walls).any()  # the room's weighted walls: the loss table round-trips too
+    # Other points, or the default (no cache): swept again.
+    path_features(room, pts[::-1].copy(), room.candidates, dtype=dtype, cache=True)
+    path_features(room, pts + 0.01, room.candidates, dtype=dtype)
+    assert len(list(cache.glob("*.npz"))) == 2
+
+
+def test_a_broken_entry_is_recomputed_and_the_cache_can_be_off_or_bounded(room, cache, monkeypatch):
+    rng = np.random.default_rng(0)
+    pts = room.sample_free(30, rng)
+    fresh = path_features(room, pts, room.candidates, cache=True)
+    (entry,) = cache.glob("*.npz")
+    entry.write_bytes(b"not an npz")
+    again = path_features(room, pts, room.candidates, cache=True)
+    torch.testing.assert_close(again.walls, fresh.walls)
+    assert entry.stat().st_size > 100  # rewritten
+    monkeypatch.setenv("BEACON_PATH_CACHE", "0")
+    path_features(room, room.sample_free(30, rng), room.candidates, cache=True)
+    assert len(list(cache.glob("*.npz"))) == 1
+    monkeypatch.setenv("BEACON_PATH_CACHE", "1")
+    monkeypatch.setenv("BEACON_CACHE_MAX_MB", str(1.5 * entry.stat().st_size / 2 ** 20))
+    path_features(room, room.sample_free(30, rng), room.candidates, cache=True)
+    assert len(list(cache.glob("*.npz"))) == 1  # the least recently used entry made room
+
+
+def test_a_scene_keeps_its_large_sweeps(cache, monkeypatch):
+    from beacon_sim import path_cache
+    from beacon_sim.scene import load_scene
+    monkeypatch.setattr(path_cache, "MIN_WORK", 10 ** 12)  # nothing this size is looked up
+    scene = load_scene(layout="office_demo")
+    scene.features(scene.plan.sample_free(50, np.random.default_rng(1)))
+    assert not cache.exists()
+    monkeypatch.setattr(path_cache, "MIN_WORK", 0)
+    points = scene.plan.sample_free(50, np.random.default_rng(1))
+    first = scene.mean_rss(points)
+    with monkeypatch.context() as m:
+        no_sweep(m)
+        np.testing.assert_array_equal(scene.mean_rss(points), first)
