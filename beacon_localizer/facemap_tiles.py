@@ -149,6 +149,7 @@ class TiledFaceMap(FaceViews):
             self._sure[k, tile_.items] = tile_.near.all(0)
             self._above[k, :u, :u] = above
         self._sure_bool = self._sure.astype(bool)
+        self._column_sums = self._above.sum(1)  # (T, U) [t, j]: listed items that all faces rank above j
 
     # ---- building ------------------------------------------------------------------------------------------------
     def _rank_cells(self, values_of) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -236,26 +237,37 @@ class TiledFaceMap(FaceViews):
         matrices.
         """
         tiles = np.asarray(tiles)
-        out = np.zeros(len(tiles), dtype=np.int64)
         h = np.flatnonzero(heard)
-        ia, ib = np.nonzero(values[h][:, None] > values[h][None, :])  # heard pairs, a above b
-        pa, pb = h[ia], h[ib]
+        if not len(h):
+            return np.zeros(len(tiles), dtype=np.int64)
         t = tiles[:, None]
-        la, lb = self._local[t, pa[None]], self._local[t, pb[None]]
-        a_in, b_in = la >= 0, lb >= 0
-        both = a_in & b_in
-        ranked_below = self._above[t, np.where(both, lb, 0), np.where(both, la, 0)] > 0  # all faces: b above a
-        against = (both & ranked_below) | (~a_in & self._sure_bool[t, pb[None]])
-        out += 2 * against.sum(1)
+        local = self._local[t, h[None]]  # (C, H) each heard beacon's place in a tile's list, -1: not listed
+        listed = local >= 0
+        slot = np.maximum(local, 0)
+        # agree[c, i, j] = 1: every face of tile c ranks heard beacon i above heard beacon j (both listed). One gather
+        # serves the heard pairs and, for a full reading, the heard-against-unheard sums below.
+        both = listed[:, :, None] & listed[:, None, :]
+        agree = self._above[t[:, :, None], slot[:, :, None], slot[:, None, :]] * both
+        above = (values[h][:, None] > values[h][None, :]).astype(np.float32)  # [a, b]: o_a > o_b
+        # Heard pairs against the reading: ranked b above a by every face, or a far in all faces and b sure near.
+        terms = (agree * above.T[None]).sum((1, 2)) + (((~listed).astype(np.float32) @ above)
+                                                       * self._sure[t, h[None]]).sum(1)
         unheard = present & ~heard
-        if unheard.any() and len(h):
-            items = self._items[tiles]  # (C, U) padded with -1
-            valid = items >= 0
-            u = (unheard[items] & valid).astype(np.float32)
-            a = (heard[items] & valid).astype(np.float32)
-            # sum over unheard b and heard a of [every face ranks b above a]
-            out += 2 * np.rint(np.einsum("cb,cba,ca->c", u, self._above[tiles], a, optimize=True)).astype(np.int64)
-        return out
+        if unheard.any():
+            # Heard a against unheard b: sum of [every face ranks b above a], over the unheard b directly or (a full
+            # reading: most of a list unheard) as the column sums less the heard and absent b, the fewer.
+            u_idx, absent = np.flatnonzero(unheard), np.flatnonzero(~present)
+            direct = len(u_idx) <= len(h) + len(absent)
+            others = u_idx if direct else absent
+            cross = np.zeros(len(tiles), dtype=np.float32)
+            if len(others):
+                lb = self._local[t, others[None]]  # (C, B)
+                picked = self._above[t[:, :, None], np.maximum(lb, 0)[:, :, None], slot[:, None, :]]
+                cross = (picked * ((lb >= 0)[:, :, None] & listed[:, None, :])).sum((1, 2))
+            if not direct:
+                cross = (self._column_sums[t, slot] * listed).sum(1) - agree.sum((1, 2)) - cross
+            terms = terms + cross
+        return 2 * np.rint(terms).astype(np.int64)
 
     def distances(self, t: int, filled: np.ndarray, present: np.ndarray, heard: np.ndarray,
                   greater: np.ndarray) -> np.ndarray:
