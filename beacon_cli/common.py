@@ -284,8 +284,8 @@ def add_localizer_options(parser: argparse.ArgumentParser, *, model_path: bool =
         group.add_argument("--model-path", default=None, metavar="PT", help="net: model.pt (default: the layout's)")
     group.add_argument("--device", default=None, metavar="D", help="bayes, net: torch device (default cpu)")
     group.add_argument("--locality", default=None, choices=["auto", "true", "false"],
-                       help="bayes, lse, sbl, knn: local tables on large floors (default auto: past 4M cell x beacon "
-                            "pairs)")
+                       help="bayes, lse, sbl, knn: local tables on large floors (default auto: past 1M cell x beacon "
+                            "pairs for bayes, 4M for lse and knn, 16.7M pairs of ranks for sbl)")
 
 
 def localizer_options(args: argparse.Namespace) -> dict:

@@ -64,6 +64,11 @@ from .bayes_tiles import TiledLikelihood
 from .grids import (PositionGrid, box_from_map, check_device, check_positive, locality_option, physical_step,
                     position_grid)
 
+# Cells x beacons up to which ``locality: auto`` keeps the dense tables (lse and knn switch at grids.DENSE_PAIRS, 4M).
+# Measured (2-core EPYC, 0.5 m, 1024 readings): 120 x 60 m, 72 beacons (2.1M): dense 0.31 ms batched, 4.8 ms a single
+# reading, 7.5 ms a particle-filter step; local 0.12, 2.2 and 3.8 ms. 60 x 30 m, 18 beacons (0.13M): dense 0.05 / 0.22
+# / 2.3 ms, local 0.05 / 1.1 / 2.1 ms.
+DENSE_BAYES_PAIRS = 1 << 20
 _LOG_TINY = -700.0  # log of a probability that underflowed (keeps every cell finite)
 _MAX_SHAPE = 1e8  # gamma shape cap: beyond it the gamma is a Gaussian to double precision anyway
 
@@ -275,7 +280,7 @@ class GridBayesEstimator(Estimator):
     def _locality(self, value) -> bool:
         return locality_option(value, usable=self.measurement.kind == "log_distance"
                                and self.measurement.threshold is not None,
-                               pairs=self.grid.count * self.measurement.entries,
+                               pairs=self.grid.count * self.measurement.entries, dense_limit=DENSE_BAYES_PAIRS,
                                needs="a log_distance profile with a sensitivity_db floor (the far-pair closed form "
                                      "is the 'not heard' reading)")
 

@@ -111,7 +111,8 @@ PARAMS = (
                                 "method's default, 1/100 of the longer side, sbl 1/200; at most 0.5 m on metre "
                                 "plans)", minimum=0.0),
     ParamSpec("locality", "auto", "bayes, lse, sbl, knn: tables of the pairs that matter, for large floors (auto: past "
-                                  "4M cell x beacon pairs)", choices=LOCALITY),
+                                  "1M cell x beacon pairs for bayes, 4M for lse and knn, 16.7M pairs of ranks for sbl)",
+              choices=LOCALITY),
     ParamSpec("particles", 2000, "tracking: particle count", minimum=10, maximum=1_000_000),
     ParamSpec("max_speed", 0.0, "tracking without odometry: the largest robot speed, floor units per second (0: "
                                 "2 m/s on metre plans, 1/15 of the larger extent per second otherwise)", minimum=0.0),

@@ -134,6 +134,7 @@ def test_auto_locality_and_its_errors():
     big = building_scene(120.0, 60.0)
     step = physical_step(big.plan)
     assert step == 0.5 and (120 / step) * (60 / step) * big.rss_length > DENSE_PAIRS * 0.45
+    assert GridBayesEstimator(big).tiled is not None  # 2.1M pairs: past bayes's own switch (1M), local is faster
     with pytest.raises(ConfigError, match="locality"):
         GridBayesEstimator(small, locality="sometimes")
     from localizer_toys import interference_scene
