@@ -58,6 +58,7 @@ _CHUNK_WORDS = 1 << 18  # uint64 words materialised at once while matching (2x f
 MAX_CODE_BYTES = 2 << 30  # a dense face map's codes, faces x beacon pairs bits (240 m x 120 m at 0.5 m: 0.6 GiB)
 _SMALL_WORDS = 1 << 16  # (B x W x F) up to which all words are compared at once (per-call overhead dominates)
 SMALL_TIES = 48  # tied faces up to which a partial match unites them in plain Python (numpy calls cost more)
+DENSE_ADJACENCY_FACES = 4096  # faces up to which a map keeps a dense (F, F) adjacency for its ties (16 MB)
 
 
 def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -204,6 +205,16 @@ class FaceViews:
         both = both[np.lexsort((both[:, 1], both[:, 0]))]
         return np.searchsorted(both[:, 0], np.arange(self.face_count + 1)), both[:, 1]
 
+    @cached_property
+    def _dense_adjacency(self) -> np.ndarray | None:
+        """(F, F) bool face adjacency where the map is small enough (``DENSE_ADJACENCY_FACES``), else None."""
+        if self.face_count > DENSE_ADJACENCY_FACES:
+            return None
+        out = np.zeros((self.face_count, self.face_count), dtype=bool)
+        fp = self.face_pairs
+        out[fp[:, 0], fp[:, 1]] = out[fp[:, 1], fp[:, 0]] = True
+        return out
+
     def tie_union(self, cand: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
         Moments of the largest connected union of faces ``cand`` (ascending) whose ``keys`` (one row each) agree.
@@ -211,17 +222,11 @@ class FaceViews:
         The faces of a partial reading's present items alone are such unions of its nearest full faces (keys: their
         rankings of the present items); ties between unions go to the one holding the lowest face.
         """
-        if len(cand) <= SMALL_TIES:
-            members = cand[self._largest_small_union(cand, keys)]
+        a, b = self._tied_links(cand, keys)
+        if len(cand) <= SMALL_TIES:  # a handful (median 9 on square40): plain Python beats a dozen numpy calls
+            members = cand[_largest_component(len(cand), a.tolist(), b.tolist(), self.counts[cand].tolist())]
         else:
-            start, nbr = self.adjacency
-            degree = start[cand + 1] - start[cand]
-            src = np.repeat(np.arange(len(cand)), degree)
-            linked = degree > 0  # expand_ranges takes non-empty ranges
-            dst = nbr[expand_ranges(start[cand][linked], degree[linked])] if linked.any() else src
-            slot = np.minimum(np.searchsorted(cand, dst), len(cand) - 1)
-            joined = (cand[slot] == dst) & (keys[src] == keys[slot]).all(1)
-            comp = tie_components(len(cand), src[joined], slot[joined])  # labelled by their smallest member
+            comp = tie_components(len(cand), a, b)  # labelled by their smallest member
             sizes = np.bincount(comp, weights=self.counts[cand], minlength=len(cand))
             members = cand[comp == int(np.flatnonzero(sizes == sizes.max())[0])]
         return self.union_moments(members)
@@ -248,48 +253,22 @@ class FaceViews:
         cov = np.array([[sxx / n - cx * cx, sxy / n - cx * cy], [sxy / n - cx * cy, syy / n - cy * cy]])
         return np.array([cx + 0.5 * (x0 + x1), cy + 0.5 * (y0 + y1)]), cov
 
-    def _largest_small_union(self, cand: np.ndarray, keys: np.ndarray) -> list[int]:
-        """
-        Slots in ``cand`` of :meth:`tie_union`'s union, by a union-find in plain Python.
-
-        A partial reading ties a handful of faces (median 9 on square40), where the vectorised path's dozen numpy
-        calls cost several times the match itself.
-        """
+    def _tied_links(self, cand: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Slot pairs (a, b) of faces of ``cand`` that are adjacent and whose keys agree (either order, or both)."""
+        dense = self._dense_adjacency
+        if dense is not None:
+            link = dense[cand[:, None], cand[None, :]]
+            for word in keys.T:  # a few words: cheaper than an (n, n, W) comparison and its reduction
+                link &= word[:, None] == word[None, :]
+            return np.nonzero(link)
         start, nbr = self.adjacency
-        raw, width = np.ascontiguousarray(keys).tobytes(), keys.shape[1] * keys.itemsize
-        groups: dict[bytes, list[int]] = {}  # only faces that rank the present items alike can unite
-        for i in range(len(cand)):
-            groups.setdefault(raw[i * width:(i + 1) * width], []).append(i)
-        counts = self.counts[cand].tolist()
-        best, best_slots = -1, []
-        for slots in groups.values():  # slots ascending: each component is found from its smallest slot
-            if len(slots) == 1:
-                components = [slots]
-            else:
-                faces = cand[slots]
-                member = dict(zip(faces.tolist(), slots))
-                links = {i: [member[g] for g in nbr[lo:hi].tolist() if g in member]
-                         for i, lo, hi in zip(slots, start[faces].tolist(), start[faces + 1].tolist())}
-                components, seen = [], set()
-                for i in slots:
-                    if i in seen:
-                        continue
-                    seen.add(i)
-                    stack, component = [i], []
-                    while stack:
-                        j = stack.pop()
-                        component.append(j)
-                        for n in links[j]:
-                            if n not in seen:
-                                seen.add(n)
-                                stack.append(n)
-                    components.append(component)
-            for component in components:
-                size = sum(counts[i] for i in component)
-                # Ties: the union holding the lowest face (the smallest slot, cand being ascending).
-                if size > best or (size == best and min(component) < best_slots[0]):
-                    best, best_slots = size, sorted(component)
-        return best_slots
+        degree = start[cand + 1] - start[cand]
+        src = np.repeat(np.arange(len(cand)), degree)
+        linked = degree > 0  # expand_ranges takes non-empty ranges
+        dst = nbr[expand_ranges(start[cand][linked], degree[linked])] if linked.any() else src
+        slot = np.minimum(np.searchsorted(cand, dst), len(cand) - 1)
+        joined = (cand[slot] == dst) & (keys[src] == keys[slot]).all(1)
+        return src[joined], slot[joined]
 
 
 @dataclass(frozen=True, eq=False)
@@ -457,6 +436,33 @@ def adjacent_faces(cell_face: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     cut = a != b
     both = np.stack([np.minimum(a[cut], b[cut]), np.maximum(a[cut], b[cut])], 1)
     return np.unique(both, axis=0) if len(both) else np.zeros((0, 2), dtype=np.int64)
+
+
+def _largest_component(n: int, a: list[int], b: list[int], counts: list[int]) -> list[int]:
+    """
+    Members (ascending) of the component of largest total ``counts`` among n nodes joined by edges (a, b).
+
+    Ties go to the component holding the smallest node. A union-find in plain Python, for a handful of nodes.
+    """
+    parent = list(range(n))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in zip(a, b):
+        ri, rj = root(i), root(j)
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)  # a component's root is its smallest node
+    roots = [root(i) for i in range(n)]
+    sizes: dict[int, int] = {}
+    for r, c in zip(roots, counts):
+        sizes[r] = sizes.get(r, 0) + c
+    best = max(sizes.values())
+    chosen = min(r for r, size in sizes.items() if size == best)
+    return [i for i, r in enumerate(roots) if r == chosen]
 
 
 def tie_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -261,14 +261,16 @@ def test_calibration_with_present_entries_draws_that_many():
     assert seen[1] is None
 
 
-@pytest.mark.parametrize("small_ties", [48, 0])  # ties united in plain Python, or all by the vectorised path
-def test_matching_a_new_subset_on_the_full_map_equals_its_own_map(monkeypatch, small_ties):
+# Ties united in plain Python or by the vectorised path; adjacent ties found on a dense adjacency or the CSR one.
+@pytest.mark.parametrize("small_ties, dense_faces", [(48, 4096), (0, 4096), (48, 0), (0, 0)])
+def test_matching_a_new_subset_on_the_full_map_equals_its_own_map(monkeypatch, small_ties, dense_faces):
     """
     A subset seen once is matched on the full map directly (no map built for it).
 
     The answer is the one its own subset map gives, for every pattern.
     """
     monkeypatch.setattr("beacon_localizer.facemap.SMALL_TIES", small_ties)
+    monkeypatch.setattr("beacon_localizer.facemap.DENSE_ADJACENCY_FACES", dense_faces)
     scene = log_distance_scene(3.0)
     sbl = build_estimator("sbl", scene, resolution=0.1, calibration_samples=0)
     points = scene.plan.sample_free(300, np.random.default_rng(8))
