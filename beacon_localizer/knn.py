@@ -329,7 +329,7 @@ class FingerprintEstimator(Estimator):
 
     @staticmethod
     def _repeated(db: Survey, samples: int) -> Survey:
-        """The survey's points, each ``samples`` times (one noisy fingerprint each, generated later)."""
+        """Repeat the survey's points ``samples`` times each (one noisy fingerprint each, generated later)."""
         labels = tuple(np.repeat(np.array(db.labels, dtype=object), samples)) if db.labels is not None else None
         return Survey(np.repeat(db.points, samples, axis=0), None, labels, db.source)
 
@@ -354,7 +354,7 @@ class FingerprintEstimator(Estimator):
         return low if (features == low).mean() >= 0.5 else None
 
     def _features_of(self, db: Survey, features: np.ndarray | None, samples: int, seed: int):
-        """The features of fingerprints by index, for the tiled database (model ones generated as they are asked)."""
+        """Return the features of fingerprints by index, for the tiled database (model ones generated when asked)."""
         if features is not None:
             return lambda idx: features[idx]
         generator = torch.Generator().manual_seed(seed)  # one seeded stream over the tiles, in the tiles' order

@@ -247,7 +247,7 @@ def test_segment_grid_finds_every_crossing_of_short_and_long_moves():
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
-    """An empty cache folder that keeps every sweep, however small."""
+    """Return an empty cache folder that keeps every sweep, however small."""
     from beacon_sim import path_cache
     monkeypatch.setenv("BEACON_CACHE_DIR", str(tmp_path / "paths"))
     monkeypatch.delenv("BEACON_PATH_CACHE", raising=False)
