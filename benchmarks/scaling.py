@@ -26,11 +26,12 @@ tiled branch and bound past 4M pairs), ``bayes-dense`` (``locality: false``, up 
 ``sbl`` (its default locality: faces of the beacons heard, by tile, past 4M pairs), ``sbl-dense`` (``locality:
 false``, up to ``--sbl-dense-max-area``), ``knn`` (its model survey at ``--step``: fingerprints by tile past 4M
 values; also timed on heard-only readings, what a scanner reports), ``knn-dense`` (``locality: false``, a kd-tree, up
-to ``--dense-max-area``), and ``tracking`` (a particle filter of 2000 particles around bayes, fed one
-reading every 0.5 s along a walk down the first corridor: ms per step), and ``joint`` (the joint planner for
-``--joint-minutes`` on floors up to ``--joint-max-area``, in zones of ``--joint-zones`` on larger floors: "build" is
-its precompute, "ms" a training iteration, it/s the iterations per second of training within a zone, RMSE the bayes
-RMSE of its layout).
+to ``--dense-max-area``), ``bayes-local``, ``sbl-local`` and ``knn-local`` (``locality: true`` at every size:
+the local method's own growth; not run by default), ``tracking`` (a particle filter of 2000 particles around
+bayes, fed one reading every 0.5 s along a walk down the first corridor: ms per step), and ``joint`` (the joint
+planner for ``--joint-minutes`` on floors up to ``--joint-max-area``, in zones of ``--joint-zones`` on larger floors:
+"build" is its precompute, "ms" a training iteration, it/s the iterations per second of training within a zone, RMSE
+the bayes RMSE of its layout).
 Then the log-log slope of each cost against floor area.
 
 Goals (240 x 120 m, 288 beacons, 0.5 m): bayes <= 2 ms an estimate batched and <= 1 GB peak, RMSE no worse than the
@@ -57,7 +58,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 SIZES = ((30, 15), (60, 30), (120, 60), (240, 120))
-ESTIMATORS = ("bayes", "bayes-dense", "lse", "sbl", "sbl-dense", "knn", "knn-dense", "tracking", "joint")
+DEFAULT_ESTIMATORS = ("bayes", "bayes-dense", "lse", "sbl", "sbl-dense", "knn", "knn-dense", "tracking", "joint")
+ESTIMATORS = DEFAULT_ESTIMATORS + ("bayes-local", "sbl-local", "knn-local")  # -local: ``locality: true`` at any size
 GOALS = {"bayes_ms": 2.0, "bayes_peak_gb": 1.0, "lse_peak_gb": 0.5, "tracking_ms": 5.0, "joint_it_per_s": 10.0,
          "joint_build_s": 60.0}
 TRACK_STEPS = 60
@@ -96,15 +98,16 @@ def measure(job: dict) -> dict:
     if name == "lse":
         from beacon_localizer.lse import LeastSquaresEstimator
         est = LeastSquaresEstimator(scene, grid_step=step)
-    elif name in ("sbl", "sbl-dense"):
+    locality = {"dense": False, "local": True}.get(name.rsplit("-", 1)[-1], "auto")
+    if name.startswith("sbl"):
         from beacon_localizer.sbl import SequenceEstimator
-        est = SequenceEstimator(scene, resolution=step, locality=False if name == "sbl-dense" else "auto")
-    elif name in ("knn", "knn-dense"):
+        est = SequenceEstimator(scene, resolution=step, locality=locality)
+    elif name.startswith("knn"):
         from beacon_localizer.knn import FingerprintEstimator
-        est = FingerprintEstimator(scene, survey_step=step, locality=False if name == "knn-dense" else "auto")
+        est = FingerprintEstimator(scene, survey_step=step, locality=locality)
     else:
         from beacon_localizer.bayes import GridBayesEstimator
-        est = GridBayesEstimator(scene, grid_step=step, locality=False if name == "bayes-dense" else "auto")
+        est = GridBayesEstimator(scene, grid_step=step, locality=locality)
     build = time.perf_counter() - start
     grid = est.builder.grid if name.startswith("sbl") else None if name.startswith("knn") else est.grid
     out = {"build_s": build, "cells": int(len(est.survey.points) if grid is None else grid.count)}
@@ -219,7 +222,8 @@ def parse_sizes(text: str) -> list[tuple[float, float]]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES))
-    ap.add_argument("--estimators", default=",".join(ESTIMATORS))
+    ap.add_argument("--estimators", default=",".join(DEFAULT_ESTIMATORS),
+                    help=f"comma-separated, of {', '.join(ESTIMATORS)}")
     ap.add_argument("--step", type=float, default=0.5, help="grid cell (m)")
     ap.add_argument("--readings", type=int, default=1024)
     ap.add_argument("--dense-max-area", type=float, default=30000.0,
