@@ -50,7 +50,12 @@ def cache_dir() -> Path | None:
     explicit = os.environ.get("BEACON_CACHE_DIR")
     if explicit:
         return Path(explicit)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    base = os.environ.get("XDG_CACHE_HOME")
+    if not base:
+        try:
+            base = str(Path.home() / ".cache")
+        except (RuntimeError, KeyError):  # no home directory to find (a service account): no cache
+            return None
     return Path(base) / "beacon_localization" / "paths"
 
 

@@ -314,3 +314,23 @@ def test_a_scene_keeps_its_large_sweeps(cache, monkeypatch):
     with monkeypatch.context() as m:
         no_sweep(m)
         np.testing.assert_array_equal(scene.mean_rss(points), first)
+
+
+def test_the_cache_folder_follows_the_environment(monkeypatch, tmp_path):
+    from beacon_sim import path_cache
+    monkeypatch.delenv("BEACON_CACHE_DIR", raising=False)
+    monkeypatch.delenv("BEACON_PATH_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert path_cache.cache_dir() == tmp_path / "beacon_localization" / "paths"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+
+    def no_home():
+        raise RuntimeError("Could not determine home directory.")
+    monkeypatch.setattr(path_cache.Path, "home", staticmethod(no_home))
+    assert path_cache.cache_dir() is None  # no home: no cache, and no error
+    assert path_cache.load("0" * 40) is None
+    path_cache.store("0" * 40, {"count": np.zeros(3)})
+    monkeypatch.setenv("BEACON_CACHE_DIR", str(tmp_path / "here"))
+    assert path_cache.cache_dir() == tmp_path / "here"
+    monkeypatch.setenv("BEACON_PATH_CACHE", "off")
+    assert path_cache.cache_dir() is None
