@@ -136,19 +136,16 @@ class TiledFaceMap(FaceViews):
         self.tiles = [tile_ for tile_, _ in coded]
         self._min_face = np.array([tile_.faces[0] for tile_ in self.tiles])
         width = max(len(tile_.items) for tile_ in self.tiles)
-        self._items = np.full((len(tiles), width), -1, dtype=np.int64)  # (T, U) each tile's list, padded
         self._local = np.full((len(tiles), n), -1, dtype=np.int64)  # (T, K) each beacon's place in that list
         self._outside = np.ones((len(tiles), n), dtype=np.float32)  # (T, K) 1: beacon far in every face of the tile
         self._sure = np.zeros((len(tiles), n), dtype=np.float32)  # (T, K) 1: beacon near in every face of the tile
         self._above = np.zeros((len(tiles), width, width), dtype=np.float32)  # [t, i, j]: all faces rank i above j
         for k, (tile_, above) in enumerate(coded):
             u = len(tile_.items)
-            self._items[k, :u] = tile_.items
             self._local[k, tile_.items] = np.arange(u)
             self._outside[k, tile_.items] = 0
             self._sure[k, tile_.items] = tile_.near.all(0)
             self._above[k, :u, :u] = above
-        self._sure_bool = self._sure.astype(bool)
         self._column_sums = self._above.sum(1)  # (T, U) [t, j]: listed items that all faces rank above j
 
     # ---- building ------------------------------------------------------------------------------------------------
@@ -214,7 +211,7 @@ class TiledFaceMap(FaceViews):
         per_tile = sum(t.order_t.nbytes + t.known_t.nbytes + t.near.nbytes + 8 * (len(t.faces) + len(t.items))
                        for t in self.tiles)
         return int(per_tile + self.cell_face.nbytes + 2 * self._outside.nbytes + self._local.nbytes
-                   + self._items.nbytes + self._above.nbytes)
+                   + self._above.nbytes + self._column_sums.nbytes)
 
     # ---- matching ------------------------------------------------------------------------------------------------
     def _prepare(self, values: np.ndarray, present: np.ndarray | None):
@@ -233,8 +230,7 @@ class TiledFaceMap(FaceViews):
         A pair (a, b) with o_a > o_b costs 1 where all faces of a tile rank it the other way: both listed and
         agreed, or b near in every face and a far in all; and 1/2 where both are far in all (with a heard, as
         o_a > o_b). The quick bound holds the terms of a heard beacon far in all faces against an unheard one; these
-        are the rest: the pairs of heard beacons and, for heard against unheard, one product with the agreement
-        matrices.
+        are the rest: the pairs of heard beacons and, for heard against unheard, sums over the agreement matrices.
         """
         tiles = np.asarray(tiles)
         h = np.flatnonzero(heard)
