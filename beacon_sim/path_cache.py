@@ -30,7 +30,9 @@ Where: ``BEACON_CACHE_DIR``, else ``$XDG_CACHE_HOME/beacon_localization/paths``,
 from __future__ import annotations
 
 import hashlib
+import math
 import os
+import sys
 import tempfile
 import zipfile
 from pathlib import Path
@@ -107,12 +109,25 @@ def store(key: str, arrays: dict[str, np.ndarray]) -> None:
         pass  # a full or read-only disk costs the next run a recomputation, nothing else
 
 
+def _budget_mb() -> float:
+    """``BEACON_CACHE_MAX_MB``, or the default with a one-line warning on stderr when it is not a number >= 0."""
+    raw = os.environ.get("BEACON_CACHE_MAX_MB")
+    if raw is None:
+        return float(DEFAULT_MAX_MB)
+    try:
+        value = float(raw)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value >= 0):
+        print(f"BEACON_CACHE_MAX_MB: expected megabytes (a number >= 0), got {raw!r}: using {DEFAULT_MAX_MB}",
+              file=sys.stderr)
+        return float(DEFAULT_MAX_MB)
+    return value
+
+
 def _trim(folder: Path) -> None:
     """Remove the least recently used entries while the folder holds more than its budget."""
-    try:
-        budget = float(os.environ.get("BEACON_CACHE_MAX_MB", DEFAULT_MAX_MB)) * 2 ** 20
-    except ValueError:
-        budget = DEFAULT_MAX_MB * 2 ** 20
+    budget = _budget_mb() * 2 ** 20
     entries = []
     for path in folder.glob("*.npz"):
         try:

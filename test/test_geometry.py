@@ -316,7 +316,7 @@ def test_a_scene_keeps_its_large_sweeps(cache, monkeypatch):
         np.testing.assert_array_equal(scene.mean_rss(points), first)
 
 
-def test_the_cache_folder_follows_the_environment(monkeypatch, tmp_path):
+def test_the_cache_folder_follows_the_environment(monkeypatch, tmp_path, capsys):
     from beacon_sim import path_cache
     monkeypatch.delenv("BEACON_CACHE_DIR", raising=False)
     monkeypatch.delenv("BEACON_PATH_CACHE", raising=False)
@@ -332,5 +332,11 @@ def test_the_cache_folder_follows_the_environment(monkeypatch, tmp_path):
     path_cache.store("0" * 40, {"count": np.zeros(3)})
     monkeypatch.setenv("BEACON_CACHE_DIR", str(tmp_path / "here"))
     assert path_cache.cache_dir() == tmp_path / "here"
+    for bad in ("lots", "-5", "nan"):
+        monkeypatch.setenv("BEACON_CACHE_MAX_MB", bad)
+        path_cache.store("1" * 40, {"count": np.zeros(3)})  # kept: the default budget, and a one-line warning
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "BEACON_CACHE_MAX_MB" in err and repr(bad) in err, err
+    assert (tmp_path / "here" / f"{'1' * 40}.npz").is_file()
     monkeypatch.setenv("BEACON_PATH_CACHE", "off")
     assert path_cache.cache_dir() is None
