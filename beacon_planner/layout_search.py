@@ -48,6 +48,15 @@ RMSE of 6000 readings varies by 4.7 % between sets), so keeping every move that 
 with moves that were lucky on one set of readings: from one Map 1 start, 1500 more such moves took a layout from
 0.0354 to 0.0416 on 60,000 independent readings. Every ``refresh_every`` evaluations a new round starts (new test
 points, a new draw seed) and the current layout is rescored, so the search cannot fit one set of points or readings.
+
+Most moves lose (late in a Map 1 search about 98 % of them), and a loser shows it early: a trial is scored in stages
+over growing prefixes of the round's readings (``futility``), and dropped at the first stage where it is worse than the
+current layout by more than that stage's z paired standard errors, as a group-sequential test stops for futility. Only
+survivors are scored on every reading and judged by the acceptance test above. Measured on Map 1 (a 25-beacon search
+from a random layout, 900 moves scored in full, replayed): the stages (1/4, z 1) and (1/2, z 0) would have dropped 53 %
+and 30 % of the moves, and 2 of the 31 accepted ones, both early in the search (none of 7 in its second half). Run for
+50 s on this project's 2-core CPU: 46.6 evaluations a second instead of 22.6 (robust 1: 15.5 instead of 9.0), and a
+layout of fresh-reading RMSE 0.036 instead of 0.041 (robust 1: 0.047 instead of 0.055).
 """
 from __future__ import annotations
 
@@ -82,6 +91,9 @@ class SearchConfig:
     batch: int = 500  # readings per likelihood block
     robust: int = 0  # K: score the mean of the intact RMSE and the RMSE with K beacons dead (0: intact only)
     accept_z: float = 1.0  # a move is kept when it lowers the score by this many standard errors (0: at all)
+    # (fraction of the round's readings, z): a trial worse than the current layout by more than z paired standard
+    # errors on that first fraction of the readings is dropped there (a futility stop); () scores every trial in full
+    futility: tuple[tuple[float, float], ...] = ((0.25, 1.0), (0.5, 0.0))
 
 
 @dataclass
@@ -126,10 +138,23 @@ class LayoutScore:
         delta = self.value - other.value
         if z <= 0 or delta >= 0:
             return delta < 0
+        return delta < -z * self._paired_error(other)
+
+    def worse_than(self, other: "LayoutScore", z: float) -> bool:
+        """Tell whether this score is higher than ``other``'s (the same readings) by more than ``z`` standard errors."""
+        delta = self.value - other.value
+        return delta > 0 and (z <= 0 or delta > z * self._paired_error(other))
+
+    def prefix(self, n: int) -> "LayoutScore":
+        """Return the score on the first ``n`` readings."""
+        return LayoutScore(self.errors[:, :n])
+
+    def _paired_error(self, other: "LayoutScore") -> float:
+        """Return the standard error of the paired difference d_n (see :meth:`beats`)."""
         t, n = self.errors.shape
         scale = 2.0 * t * np.sqrt(np.maximum(other.errors.mean(1, keepdims=True), 1e-300))
         d = ((self.errors - other.errors) / scale).sum(0)
-        return delta < -z * float(d.std()) / math.sqrt(n)
+        return float(d.std()) / math.sqrt(n)
 
 
 @dataclass
@@ -248,45 +273,31 @@ class LayoutScorer:
         """
         return self.evaluate(sites, channels).value
 
-    @torch.no_grad()
     def evaluate(self, sites: np.ndarray, channels: np.ndarray) -> "LayoutScore":
         """Return the layout's :class:`LayoutScore` on this round's test readings (``score`` is its value)."""
-        sites = np.asarray(sites, dtype=np.int64)
-        channels = np.asarray(channels, dtype=np.int64)
-        truth = self.points
-        measurement, tables = self._tables(sites, channels)
-        intact = self._squared_errors(self._readings(sites, channels), truth, measurement, tables)
-        k = self.config.robust
-        if not k or len(sites) <= k:
-            return LayoutScore(intact[None])
-        # One failure set per group of test readings: every single beacon for K = 1, seeded sets otherwise. The
-        # dead beacons' amplitudes are zeroed row by row, so one draw with the intact draw's random numbers gives
-        # every group its readings; a dead beacon changes only its channel's column of the likelihood tables.
-        n = len(sites)
-        if k == 1:
-            sets = [np.array([j]) for j in range(n)]
-        else:
-            rng = np.random.default_rng([self.seed, 53, self.round])
-            sets = [rng.choice(n, size=k, replace=False) for _ in range(n)]
-        alive = torch.ones((len(truth), n), dtype=torch.float64, device=self.device)
-        for g, dead in enumerate(sets):
-            alive[g::n, torch.as_tensor(dead, device=self.device)] = 0.0
-        rss = self._readings(sites, channels, alive)
-        failed = np.empty(len(truth))
-        for g, dead in enumerate(sets):
-            keep = np.ones(n, dtype=bool)
-            keep[dead] = False
-            hit = np.unique(channels[dead])
-            survivors = keep & np.isin(channels, hit)
-            if survivors.any():
-                sub, sub_tables = self._tables(sites[survivors], channels[survivors], columns=hit)
-                failed_tables = tables.with_columns(torch.as_tensor(hit, device=self.device), sub_tables)
-            else:  # the channel lost its every beacon: it measures noise alone
-                empty = np.zeros(0, dtype=np.int64)
-                sub, sub_tables = self._tables(empty, empty, columns=hit)
-                failed_tables = tables.with_columns(torch.as_tensor(hit, device=self.device), sub_tables)
-            failed[g::n] = self._squared_errors(rss[g::n], truth[g::n], measurement, failed_tables)
-        return LayoutScore(np.stack([intact, failed]))
+        trial = _Trial(self, sites, channels)
+        return LayoutScore(trial.errors(0, len(self.points)))
+
+    def challenge(self, current: LayoutScore, sites: np.ndarray, channels: np.ndarray) -> LayoutScore | None:
+        """
+        Score a trial layout against ``current`` (this round's score of the layout it would replace) in stages.
+
+        Returns None where a stage of ``futility`` finds it worse by more than that stage's z; else its full
+        :class:`LayoutScore`, the same as :meth:`evaluate`'s.
+        """
+        trial = _Trial(self, sites, channels)
+        n = len(self.points)
+        done, parts = 0, []
+        for fraction, z in self.config.futility:
+            upto = min(n, max(done, int(round(fraction * n))))
+            if upto <= done or upto >= n:
+                continue
+            parts.append(trial.errors(done, upto))
+            done = upto
+            if LayoutScore(np.concatenate(parts, 1)).worse_than(current.prefix(done), z):
+                return None
+        parts.append(trial.errors(done, n))
+        return LayoutScore(np.concatenate(parts, 1))
 
     def _tables(self, sites: np.ndarray, channels: np.ndarray, columns: np.ndarray | None = None):
         """
@@ -305,16 +316,17 @@ class LayoutScorer:
         measurement = MeasurementModel(self.model, beacons, device=self.device)
         return measurement, measurement.tables(self.grid_features.columns(index))
 
-    def _readings(self, sites: np.ndarray, channels: np.ndarray, alive: torch.Tensor | None = None) -> torch.Tensor:
+    def _readings(self, sites: np.ndarray, channels: np.ndarray, rows: slice = slice(None),
+                  alive: torch.Tensor | None = None) -> torch.Tensor:
         """
-        Return the layout's readings at this round's test points, from the round's draw.
+        Return the layout's readings at this round's test points ``rows``, from the round's draw.
 
-        ``alive`` (points, len(sites)) scales each beacon's amplitude per reading (0: dead; interference profiles, the
+        ``alive`` (rows, len(sites)) scales each beacon's amplitude per reading (0: dead; interference profiles, the
         model's ``scale``).
         """
         index = torch.as_tensor(sites, device=self.device)
         assignment = one_hot(torch.as_tensor(channels, device=self.device), self.channels, torch.float64)
-        draw = self._current()[2]
+        draw = tuple(t[..., rows, :] for t in self._current()[2])  # every part of a draw is (..., points, columns)
         if alive is None:
             return self.model.readings_from_draw(draw, assignment, index)
         return self.model.readings_from_draw(draw, assignment, index, scale=alive)
@@ -327,6 +339,69 @@ class LayoutScorer:
             w = torch.softmax(measurement.log_likelihood(rss[start:start + self.config.batch], tables), dim=1)
             out.append(((w @ self.grid_points - truth[start:start + self.config.batch]) ** 2).sum(1))
         return torch.cat(out).cpu().numpy() if out else np.zeros(0)
+
+
+class _Trial:
+    """
+    One layout on a scorer's round: its likelihood tables, built once, and its squared errors on any range of readings.
+
+    With ``robust`` K, reading n of the round is scored intact and with the beacons of failure set n mod G dead (G
+    sets: every single beacon for K = 1, seeded sets otherwise). The dead beacons' amplitudes are zeroed row by row,
+    so one draw with the intact draw's random numbers gives every set its readings; a dead beacon changes only its
+    channel's column of the likelihood tables.
+    """
+
+    @torch.no_grad()
+    def __init__(self, scorer: LayoutScorer, sites: np.ndarray, channels: np.ndarray):
+        self.scorer = scorer
+        self.sites = np.asarray(sites, dtype=np.int64)
+        self.channels = np.asarray(channels, dtype=np.int64)
+        self.measurement, self.tables = scorer._tables(self.sites, self.channels)
+        k, n = scorer.config.robust, len(self.sites)
+        self.sets: list[np.ndarray] = []
+        if k and n > k:
+            if k == 1:
+                self.sets = [np.array([j]) for j in range(n)]
+            else:
+                rng = np.random.default_rng([scorer.seed, 53, scorer.round])
+                self.sets = [rng.choice(n, size=k, replace=False) for _ in range(n)]
+        self._failed_tables: dict[int, object] = {}
+
+    @torch.no_grad()
+    def errors(self, start: int, stop: int) -> np.ndarray:
+        """Return the squared errors of readings ``start:stop``, (T, stop - start): intact (and, robust, failed)."""
+        sc, rows = self.scorer, slice(start, stop)
+        truth = sc.points[rows]
+        intact = sc._squared_errors(sc._readings(self.sites, self.channels, rows), truth, self.measurement,
+                                    self.tables)
+        if not self.sets:
+            return intact[None]
+        groups = len(self.sets)
+        group = np.arange(start, stop) % groups
+        alive = torch.ones((stop - start, len(self.sites)), dtype=torch.float64, device=sc.device)
+        for g, dead in enumerate(self.sets):
+            alive[torch.as_tensor(np.flatnonzero(group == g), device=sc.device)[:, None],
+                  torch.as_tensor(dead, device=sc.device)[None, :]] = 0.0
+        rss = sc._readings(self.sites, self.channels, rows, alive)
+        failed = np.empty(stop - start)
+        for g in np.unique(group):
+            local = np.flatnonzero(group == g)
+            index = torch.as_tensor(local, device=sc.device)
+            failed[local] = sc._squared_errors(rss[index], truth[index], self.measurement, self._failed(int(g)))
+        return np.stack([intact, failed])
+
+    def _failed(self, g: int):
+        """Return the likelihood tables of the layout with failure set ``g`` dead (built once per trial)."""
+        if g not in self._failed_tables:
+            sc, dead = self.scorer, self.sets[g]
+            keep = np.ones(len(self.sites), dtype=bool)
+            keep[dead] = False
+            hit = np.unique(self.channels[dead])
+            # The surviving beacons of the channels hit (none: the channel measures noise alone).
+            survivors = keep & np.isin(self.channels, hit)
+            _, sub_tables = sc._tables(self.sites[survivors], self.channels[survivors], columns=hit)
+            self._failed_tables[g] = self.tables.with_columns(torch.as_tensor(hit, device=sc.device), sub_tables)
+        return self._failed_tables[g]
 
 
 def neighbour_table(candidates: np.ndarray, radius: float) -> list[np.ndarray]:
@@ -392,9 +467,9 @@ def search_layout(scorer: LayoutScorer, sites: np.ndarray, channels: np.ndarray,
             if not options:
                 continue
             trial_sites[i] = rng.choice(options)
-        trial = scorer.evaluate(trial_sites, trial_channels)
+        trial = scorer.challenge(current, trial_sites, trial_channels)  # None: dropped at a futility stage
         state.evaluations += 1
-        if trial.beats(current, cfg.accept_z):
+        if trial is not None and trial.beats(current, cfg.accept_z):
             current, state.score, state.sites, state.channels = trial, trial.value, trial_sites, trial_channels
             state.accepted += 1
         state.rng = rng.bit_generator.state

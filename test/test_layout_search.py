@@ -92,6 +92,39 @@ def test_a_move_is_kept_only_when_it_gains_more_than_z_paired_standard_errors():
     assert not LayoutScore(np.array([[1.0, 1.0], [0.0, 8.0]])).beats(both, 0.0)  # equal mean b: no gain
 
 
+@pytest.mark.parametrize("robust", [0, 1])
+def test_a_staged_trial_gets_the_full_score_or_is_dropped_where_a_stage_finds_it_worse(scorer, robust):
+    plan = tiny_plan()
+    scorer.round = 0
+    staged = LayoutScorer(plan, scorer.model, plan.candidates, 8, replace(SMALL, robust=robust), seed=3)
+    spread, spread_channels = np.array([0, 7, 14, 22, 29]), np.array([0, 1, 2, 1, 3])
+    corner = np.argsort(np.hypot(*plan.candidates.T))[:5]  # crowded in one corner, one channel: clearly worse
+    crowded = np.zeros(5, dtype=np.int64)
+    good, bad = staged.evaluate(spread, spread_channels), staged.evaluate(corner, crowded)
+    n = good.errors.shape[1]
+    assert good.errors.shape == (1 + robust, n) == bad.errors.shape
+    # A survivor's score is evaluate's, reading by reading: the stages' ranges of readings make up the whole round.
+    survivor = staged.challenge(bad, spread, spread_channels)
+    assert survivor is not None and np.allclose(survivor.errors, good.errors, rtol=1e-12, atol=0.0)
+    # The first stage (a quarter of the readings, z 1) sees the crowded layout lose and drops it there.
+    quarter = round(SMALL.futility[0][0] * n)
+    assert bad.prefix(quarter).worse_than(good.prefix(quarter), SMALL.futility[0][1])
+    assert staged.challenge(good, corner, crowded) is None
+    # Without stages every trial is scored in full.
+    full = LayoutScorer(plan, scorer.model, plan.candidates, 8, replace(SMALL, robust=robust, futility=()), seed=3)
+    assert np.array_equal(full.challenge(good, corner, crowded).errors, bad.errors)
+
+
+def test_worse_than_mirrors_beats():
+    current = LayoutScore(np.array([[1.0, 1.0, 1.0, 1.0]]))
+    unlucky = LayoutScore(np.array([[2.0, 0.8, 0.8, 0.8]]))  # the same spread as `lucky` above, the other way
+    # Score sqrt(1.1) - 1 = 0.04881; d_n = (0.5, -0.1, -0.1, -0.1): standard error 0.12990, so worse for z < 0.3757.
+    assert unlucky.worse_than(current, 0.0) and unlucky.worse_than(current, 0.37)
+    assert not unlucky.worse_than(current, 0.38) and not current.worse_than(unlucky, 0.0)
+    assert not current.worse_than(current, 0.0)
+    assert unlucky.prefix(1).errors.tolist() == [[2.0]]
+
+
 def test_neighbours_are_the_sites_within_the_radius():
     grid = np.array([[x, y] for x in range(3) for y in range(3)], float)
     table = neighbour_table(grid, 1.5)
