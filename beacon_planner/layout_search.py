@@ -289,8 +289,8 @@ class LayoutScorer:
         n = len(self.points)
         done, parts = 0, []
         for fraction, z in self.config.futility:
-            upto = min(n, max(done, int(round(fraction * n))))
-            if upto <= done or upto >= n:
+            upto = int(round(fraction * n))
+            if not done < upto < n:  # stages must grow and stop short of the whole round
                 continue
             parts.append(trial.errors(done, upto))
             done = upto
