@@ -38,10 +38,13 @@ import numpy as np
 import torch
 from scipy import stats
 
-from beacon_planner.apec_model import (all_router_sets, build_problem, exhaustive_allocation, expected_loss,
-                                       greedy_allocation, random_allocation, simulate_actual_loss, uniform_allocation)
-from beacon_sim.fileio import atomic_write_text
-from beacon_sim.scene import find_floorplan, find_profile
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # this checkout's packages, not an installed copy
+
+from beacon_planner.apec_model import (  # noqa: E402
+    all_router_sets, build_problem, exhaustive_allocation, expected_loss, greedy_allocation, random_allocation,
+    simulate_actual_loss, uniform_allocation)
+from beacon_sim.fileio import atomic_write_text  # noqa: E402
+from beacon_sim.scene import find_floorplan, find_profile  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent
 K, N_TOT, RHO = 3, 15, 0.5

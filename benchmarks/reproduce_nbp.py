@@ -47,6 +47,7 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # this checkout's packages, not an installed copy
 MAPS = ROOT.parent / "shared" / "reference" / "nbp_maps"
 FAILURE_THRESHOLDS = (0.1, 0.2, 0.5)  # the paper's error thresholds, in map units
 

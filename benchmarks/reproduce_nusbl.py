@@ -55,13 +55,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from beacon_localizer.base import build_estimator
-from beacon_planner.handcrafted import regular_grid
-from beacon_planner.nusbl import BeaconState, FaceAreaObjective, NusblConfig, optimise
-from beacon_sim.fileio import atomic_write_text
-from beacon_sim.layout import Layout
-from beacon_sim.propagation import Profile
-from beacon_sim.scene import Scene, find_floorplan, find_profile
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # this checkout's packages, not an installed copy
+
+from beacon_localizer.base import build_estimator  # noqa: E402
+from beacon_planner.handcrafted import regular_grid  # noqa: E402
+from beacon_planner.nusbl import BeaconState, FaceAreaObjective, NusblConfig, optimise  # noqa: E402
+from beacon_sim.fileio import atomic_write_text  # noqa: E402
+from beacon_sim.layout import Layout  # noqa: E402
+from beacon_sim.propagation import Profile  # noqa: E402
+from beacon_sim.scene import Scene, find_floorplan, find_profile  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent
 PAPER_TABLE1 = {8: {"grid": 55.7, "power": 33.15, "position": 26.55, "joint": 15.4},
