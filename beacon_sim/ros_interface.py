@@ -420,9 +420,13 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
         print(f"{program}: command line: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
         return 2
     stop, spinning = threading.Event(), threading.Event()
+    # The handler only appends here: it runs on the main thread, which may be inside stop.wait() holding the
+    # Event's own lock, and a stop.set() from the handler would then wait for that lock forever (a CI run's node
+    # hung so, its stack: run_node -> Event.wait -> Condition._is_owned -> on_signal -> Event.set -> lock).
+    signalled: list[int] = []
 
-    def on_signal(*_) -> None:
-        stop.set()
+    def on_signal(signum, _frame) -> None:
+        signalled.append(signum)
         if not spinning.is_set():  # still building the node: abandon the build now
             raise KeyboardInterrupt
 
@@ -450,8 +454,9 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, *, progr
         spinner = threading.Thread(target=spin, name="executor", daemon=True)
         spinner.start()
         spinning.set()
-        while not stop.wait(STOP_POLL_S):  # short waits: a signal is handled at the next one on every platform
+        while not signalled and not stop.wait(STOP_POLL_S):  # short waits: a signal is seen within one
             pass
+        stop.set()  # the spinner's flag, set here and never from the handler
         for sig in STOP_SIGNALS:
             signal.signal(sig, signal.SIG_IGN)
         spinner.join(timeout=STOP_CALLBACK_S)  # the callback in progress finishes; the spinner sees the flag

@@ -329,6 +329,51 @@ def test_a_teardown_that_hangs_ends_the_process_with_the_threads_printed(tmp_pat
     assert STOP_TEARDOWN_S <= took < STOP_TEARDOWN_S + 3.0, took
 
 
+# The stop signal lands while the main thread is inside the stop Event's wait, holding the Event's own lock: CPython
+# runs a handler at any bytecode, and a CI run's node once hung so (its stack: run_node -> Event.wait ->
+# Condition._is_owned -> on_signal -> Event.set, waiting for the lock its own thread held). This Event takes its
+# lock and raises the signal inside it, on the main thread's first timed wait after the node is up: every time.
+_SIGNAL_IN_WAIT_NODE = '''
+import signal, threading
+from beacon_sim import ros_interface
+from beacon_sim.ros_env import exit_process
+from rclpy.node import Node
+
+class SignalInsideWait(threading.Event):
+    raised = False
+
+    def wait(self, timeout=None):
+        if (timeout is not None and not SignalInsideWait.raised
+                and threading.current_thread() is threading.main_thread()):
+            SignalInsideWait.raised = True
+            with self._cond:  # held, as Condition.wait holds it while it checks ownership
+                signal.raise_signal(signal.SIGINT)  # the handler runs here, before the with block ends
+                print("handled inside the lock", flush=True)
+        return super().wait(timeout)
+
+class Quiet(Node):
+    def __init__(self):
+        super().__init__("quiet")
+
+ros_interface.threading.Event = SignalInsideWait  # run_node's stop and spinning flags
+exit_process(ros_interface.run_node(Quiet, program="quiet"))
+'''
+
+
+@pytest.mark.ros
+def test_a_signal_that_lands_inside_the_stop_wait_still_stops_the_node(tmp_path, ros_domain):
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", _SIGNAL_IN_WAIT_NODE], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env)
+    try:
+        out = proc.communicate(timeout=20)[0]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("the node did not stop: its signal handler waits for a lock its own thread holds")
+    assert "handled inside the lock" in out and proc.returncode == 0 and "Traceback" not in out, out
+
+
 # A node module whose import takes seconds (torch's 1.7 s on this project's CPU), run as the console scripts run theirs.
 _SLOW_IMPORT_NODE = '''
 import sys, time
