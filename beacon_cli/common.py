@@ -173,6 +173,7 @@ class ProgressBar:
         self.message = ""
         self.values: dict = {}
         self._cancel = threading.Event()
+        self._queued: list[str] = []  # notes from a signal handler, written by the next update (note_soon)
         self._last_draw = -math.inf
         self._drawn = False  # a partial (\r) line is on screen
 
@@ -181,6 +182,7 @@ class ProgressBar:
         self.fraction = min(max(float(fraction), 0.0), 1.0) if math.isfinite(fraction) else self.fraction
         self.message = message
         self.values = values
+        self.flush_notes()
         now = self.clock()
         interval = self.min_interval if self.tty else self.line_interval
         if self.enabled and (now - self._last_draw >= interval or (self.fraction >= 1.0 and not self.tty)):
@@ -219,6 +221,20 @@ class ProgressBar:
             self.stream.write(self.render(now) + "\n")
         self.stream.flush()
 
+    def note_soon(self, text: str) -> None:
+        """
+        Queue a message line for the next update (:meth:`flush_notes`): what a signal handler may do.
+
+        A handler runs between any two bytecodes of the main thread, perhaps inside this stream's own write, where a
+        second write raises "reentrant call".
+        """
+        self._queued.append(text)
+
+    def flush_notes(self) -> None:
+        """Write the queued message lines."""
+        while self._queued:
+            self.note(self._queued.pop(0))
+
     def note(self, text: str) -> None:
         """Write a message line that does not garble the bar."""
         if self._drawn:
@@ -228,6 +244,7 @@ class ProgressBar:
         self.stream.flush()
 
     def close(self) -> None:
+        self.flush_notes()
         if self.enabled and self._drawn:
             self._draw(self.clock())
             self.stream.write("\n")
@@ -256,15 +273,16 @@ def interrupts(progress: ProgressBar) -> Iterator[ProgressBar]:
     def on_sigint(signum, frame):
         if progress.cancelled():
             raise KeyboardInterrupt
-        progress.cancel()
-        progress.note(f"{progress.label}: stopping at the next check, keeping the best result "
-                      "(Ctrl-C again to abort)")
+        progress.cancel()  # an Event the main thread never waits on: setting it here cannot meet its own lock
+        progress.note_soon(f"{progress.label}: stopping at the next check, keeping the best result "
+                           "(Ctrl-C again to abort)")
 
     previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         yield progress
     finally:
         signal.signal(signal.SIGINT, previous)
+        progress.flush_notes()
 
 
 # ---- localizer evaluation arguments (evaluate, compare, show, replay) ---------------------------------------------

@@ -328,6 +328,11 @@ def test_first_ctrl_c_cancels_second_raises():
     with interrupts(bar):
         os.kill(os.getpid(), signal.SIGINT)
         assert bar.cancelled()
+        # The handler only queues its note (a write from a handler may land inside the stream's own write, where a
+        # second one raises "reentrant call"); the next update writes it.
+        assert bar.stream.getvalue() == ""
+        bar(0.5)
+        assert "Ctrl-C again" in bar.stream.getvalue()
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
     assert signal.getsignal(signal.SIGINT) is before
