@@ -308,13 +308,18 @@ exit_process(run_node(Hanging, program="hanging"))
 '''
 
 
+def _node_process(tmp_path, code: str) -> subprocess.Popen:
+    """Run ``code`` (a node script) in a fresh interpreter that imports this checkout, output on stdout."""
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=tmp_path, env=env)
+
+
 @pytest.mark.ros
 def test_a_teardown_that_hangs_ends_the_process_with_the_threads_printed(tmp_path, ros_domain):
     from beacon_sim.ros_interface import STOP_TEARDOWN_S
-    root = Path(__file__).resolve().parent.parent
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, "-c", _HANGING_TEARDOWN_NODE], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env)
+    proc = _node_process(tmp_path, _HANGING_TEARDOWN_NODE)
     try:
         assert proc.stdout.readline().strip() == "up"
         sent = time.monotonic()
@@ -362,10 +367,7 @@ exit_process(ros_interface.run_node(Quiet, program="quiet"))
 
 @pytest.mark.ros
 def test_a_signal_that_lands_inside_the_stop_wait_still_stops_the_node(tmp_path, ros_domain):
-    root = Path(__file__).resolve().parent.parent
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, "-c", _SIGNAL_IN_WAIT_NODE], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env)
+    proc = _node_process(tmp_path, _SIGNAL_IN_WAIT_NODE)
     try:
         out = proc.communicate(timeout=20)[0]
     except subprocess.TimeoutExpired:
