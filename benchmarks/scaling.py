@@ -95,11 +95,11 @@ def measure(job: dict) -> dict:
     start = time.perf_counter()
     if name == "joint":
         return _measure_joint(job, scene, pts, base)
+    locality = {"dense": False, "local": True}.get(name.rsplit("-", 1)[-1], "auto")
     if name == "lse":
         from beacon_localizer.lse import LeastSquaresEstimator
         est = LeastSquaresEstimator(scene, grid_step=step)
-    locality = {"dense": False, "local": True}.get(name.rsplit("-", 1)[-1], "auto")
-    if name.startswith("sbl"):
+    elif name.startswith("sbl"):
         from beacon_localizer.sbl import SequenceEstimator
         est = SequenceEstimator(scene, resolution=step, locality=locality)
     elif name.startswith("knn"):
