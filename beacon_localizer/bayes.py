@@ -55,6 +55,7 @@ import numpy as np
 import torch
 
 from beacon_sim.errors import ConfigError
+from beacon_sim.floorplan import FloorPlan
 from beacon_sim.geometry import PathFeatures, path_features
 from beacon_sim.propagation import BeaconTensors, PropagationModel
 from beacon_sim.scene import Scene
@@ -69,6 +70,11 @@ from .grids import (PositionGrid, box_from_map, check_device, check_positive, lo
 # reading, 7.5 ms a particle-filter step; local 0.12, 2.2 and 3.8 ms. 60 x 30 m, 18 beacons (0.13M): dense 0.05 / 0.22
 # / 2.3 ms, local 0.05 / 1.1 / 2.1 ms.
 DENSE_BAYES_PAIRS = 1 << 20
+# Cells along the longer side of a plan without metric units (the NBP maps). There the interference model's posterior
+# is often sharper than 1/100 of the map, and the mean of a posterior on too coarse cells is off by a good part of a
+# cell. Measured (2000 x 20 readings, RMSE at 1/100 / 1/150 / 1/200 / 1/300 of the side): a Map 1 joint layout of 23
+# beacons 0.0344 / 0.0312 / 0.0309 / 0.0309; Map 2, a regular grid of 35 beacons 0.0724 / 0.0585 / 0.0548 / 0.0537.
+UNIT_PLAN_CELLS = 200
 _LOG_TINY = -700.0  # log of a probability that underflowed (keeps every cell finite)
 _MAX_SHAPE = 1e8  # gamma shape cap: beyond it the gamma is a Gaussian to double precision anyway
 
@@ -229,12 +235,20 @@ def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:
 LOOKUP_MAX_CELL = 0.5  # metres: grids this fine give particles their cell's likelihood (see the module docstring)
 
 
+def default_grid_step(plan: FloorPlan) -> float:
+    """Return the bayes grid's default cell: :func:`physical_step` on a metre plan, 1/``UNIT_PLAN_CELLS`` else."""
+    if plan.units == "m":
+        return physical_step(plan)
+    return physical_step(plan, per_side=UNIT_PLAN_CELLS)
+
+
 @register("bayes")
 class GridBayesEstimator(Estimator):
     """
     Grid posterior with the propagation model's own measurement likelihood (method ``bayes``).
 
-    Options: ``grid_step`` (default: 1/100 of the longer side, at most 0.5 m on metre plans), ``box`` (restrict
+    Options: ``grid_step`` (default: 1/100 of the longer side, at most 0.5 m, on metre plans; 1/``UNIT_PLAN_CELLS``
+    of it on plans without units), ``box`` (restrict
     the grid; map frame), ``model_error_db`` (log_distance: added to sigma_db in quadrature), ``device`` (torch
     device, default CPU), ``locality`` (``auto``, ``true``, ``false``: tiled tables and a branch and bound over
     tiles instead of dense cells x beacons tables, :mod:`beacon_localizer.bayes_tiles`; ``auto`` takes them for a
@@ -247,7 +261,7 @@ class GridBayesEstimator(Estimator):
     def __init__(self, scene: Scene, *, grid_step: float | None = None, box=None, model_error_db: float = 0.5,
                  device: torch.device | str = "cpu", particle_lookup: bool | None = None, locality="auto"):
         super().__init__(scene)
-        step = check_positive("grid_step", grid_step if grid_step is not None else physical_step(scene.plan))
+        step = check_positive("grid_step", grid_step if grid_step is not None else default_grid_step(scene.plan))
         self.grid: PositionGrid = position_grid(scene.plan, step, box_from_map(scene.plan, box))
         self.device = check_device(device)
         self.measurement = MeasurementModel(scene.model, scene.beacons, device=self.device,

@@ -120,27 +120,60 @@ def test_options_are_checked():
 
 
 @pytest.mark.slow
+def _map1_layout(plan, rows) -> Layout:
+    """Return a Map 1 layout from (candidate column, candidate row, channel) rows."""
+    rows = np.asarray(rows, dtype=int)
+    nx, ny = plan.candidate_grid
+    xs = np.linspace(0, plan.width, nx + 2)[1:-1]
+    ys = np.linspace(0, plan.height, ny + 2)[1:-1]
+    return Layout(np.column_stack([xs[rows[:, 0]], ys[rows[:, 1]]]), rows[:, 2], np.zeros(len(rows)), 8)
+
+
 def test_map1_handcrafted_b_matches_the_paper(nbp_maps, nbp_layouts):
     """
     Map 1 with handcrafted B matches the paper.
 
     Schaff et al. Table I: handcrafted B on Map 1 has RMSE 0.0811 (their network); the model's own posterior
-    mean on a 100 x 70 grid gets about 0.08.
+    mean on the default 200 x 140 grid gets about 0.08.
     """
     torch.set_num_threads(1)
     plan = find_floorplan(nbp_maps / "map1.txt")
-    rows = np.loadtxt(nbp_layouts / "handcrafted_b.txt", dtype=int, comments="#")
-    nx, ny = plan.candidate_grid
-    xs = np.linspace(0, plan.width, nx + 2)[1:-1]
-    ys = np.linspace(0, plan.height, ny + 2)[1:-1]
-    layout = Layout(np.column_stack([xs[rows[:, 0]], ys[rows[:, 1]]]), rows[:, 2], np.zeros(len(rows)), 8)
+    layout = _map1_layout(plan, np.loadtxt(nbp_layouts / "handcrafted_b.txt", dtype=int, comments="#"))
     scene = Scene(plan, find_profile("nbp_paper"), layout)
     est = build_estimator("bayes", scene)
-    assert est.grid.shape == (100, 70)
+    assert est.grid.shape == (200, 140)
     pts = plan.sample_free(1500, np.random.default_rng(0))
     out = est.estimate(scene.sample_rss(pts, torch.Generator().manual_seed(0)))
     rmse = float(np.sqrt(((out.position - pts) ** 2).sum(1).mean()))
-    assert 0.070 < rmse < 0.090
+    assert 0.065 < rmse < 0.090
+
+
+# A 23-beacon Map 1 layout of the joint planner (15 minutes, AVX2, seed 0): (candidate column, row, channel).
+MAP1_JOINT_LAYOUT = [(0, 4, 5), (0, 13, 5), (0, 17, 6), (0, 22, 0), (0, 23, 2), (1, 0, 2), (2, 0, 5), (3, 6, 1),
+                     (4, 15, 4), (4, 21, 5), (7, 0, 3), (8, 0, 5), (15, 22, 0), (16, 4, 7), (17, 18, 3), (18, 10, 6),
+                     (19, 22, 2), (21, 8, 2), (22, 2, 4), (23, 24, 2), (24, 1, 0), (24, 16, 6), (24, 17, 1)]
+
+
+def test_the_default_grid_of_a_unit_map_resolves_posteriors_sharper_than_a_hundredth(nbp_maps):
+    """
+    On a good Map 1 layout the default grid (1/200 of the side) gives the converged posterior mean.
+
+    The same readings on 1/100 cells (the old default) lose 5-7 % of median error to the cells' quantisation; on
+    1/250 cells the median moves by under 2 %.
+    """
+    torch.set_num_threads(1)
+    plan = find_floorplan(nbp_maps / "map1.txt")
+    scene = Scene(plan, find_profile("nbp_paper"), _map1_layout(plan, MAP1_JOINT_LAYOUT))
+    pts = plan.sample_free(2000, np.random.default_rng(1))
+    rss = scene.sample_rss(pts, torch.Generator().manual_seed(1))
+
+    def median_error(**options) -> float:
+        out = build_estimator("bayes", scene, **options).estimate(rss)
+        return float(np.median(np.hypot(*(out.position - pts).T)))
+
+    default, coarse, fine = median_error(), median_error(grid_step=0.01), median_error(grid_step=0.004)
+    assert abs(default / fine - 1) < 0.025
+    assert coarse > 1.04 * default
 
 
 def test_build_estimator_names_unknown_options():
