@@ -18,7 +18,8 @@ Benchmark: Schaff et al.'s Table I setting on the NBP maps (not a test; minutes 
 
 For each map: the joint planner (``--minutes`` of training) and, with ``--baselines``, the handcrafted layouts A and B
 (``grid-a``, ``grid-b``) with a localizer trained for them for the same time, also scored with the paper's ``knn``
-baseline and the training-free ``bayes`` estimator (the practical floor for a fixed layout). Every result is measured
+baseline and the training-free ``bayes`` estimator (the practical floor for a fixed layout; every row, joint ones
+too, reports both, so a row shows how far its net is from its layout's floor). Every result is measured
 as the paper does, on ``--locations`` test locations x ``--samples`` readings each (2000 x 20, seed ``--test-seed``)
 through the ``net`` estimator as a user would run it: RMSE, worst-case RMSE (sqrt of the mean over locations of the
 largest squared error of its readings), failure rates at 0.1 / 0.2 / 0.5. ``--seeds`` repeats the training for a mean
@@ -216,11 +217,12 @@ def main(argv: list[str] | None = None) -> int:
                 record.update(method=line, reg=args.reg if method == "joint" else None, map=number, seed=seed,
                               profile=profile.name, machine=machine,
                               **evaluate(out_dir, plan, profile, args.locations, args.samples, args.test_seed))
-                if method != "joint":  # the paper's kNN line and our training-free reference for a fixed layout
-                    for name in ("knn", "bayes"):
-                        other = evaluate(out_dir, plan, profile, args.locations, args.samples, args.test_seed, name)
-                        record[f"{name}_rmse"] = other["rmse"]
-                        record[f"{name}_worst_rmse"] = other["worst_rmse"]
+                # the paper's kNN line and our training-free reference: the layout's own posterior mean (the lowest
+                # RMSE any localizer can expect on it), so the net's gap to its layout shows in every row
+                for name in ("knn", "bayes"):
+                    other = evaluate(out_dir, plan, profile, args.locations, args.samples, args.test_seed, name)
+                    record[f"{name}_rmse"] = other["rmse"]
+                    record[f"{name}_worst_rmse"] = other["worst_rmse"]
                 rows.append(record)
                 print(format_row(record), flush=True)
     print(summary_table(rows))
