@@ -76,7 +76,8 @@ class JointOptions:
     profile: str = option("fast", "localizer/optimiser settings: fast (2-core CPU) or paper (Schaff et al.)",
                           metavar="{fast,paper}")  # checked against PROFILES when used: tests register more
     device: str = option("cpu", "torch device for training, e.g. cpu or cuda", metavar="DEV")
-    precision: str = option("auto", "training arithmetic: bfloat16 autocast is ~3x faster where the hardware has it",
+    precision: str = option("auto", "training arithmetic: bfloat16 autocast is ~3x faster where the hardware has it "
+                            "(in float32 on a CPU the fast profile's network is 256 wide, not 512: ~4x the steps)",
                             choices=("auto", "float32", "bfloat16"))
     hard_fraction: float | None = option(None, "budget fraction at which the layout is frozen to its argmax "
                                          "(default 0.3; profile paper: 0.9)", metavar="F", minimum=0.0, maximum=1.0)

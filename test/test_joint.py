@@ -195,6 +195,22 @@ def test_site_learning_rate_scales_up_to_a_short_soft_phase():
     assert site_group["lr"] == pytest.approx(TINY.site_lr * 400 / 90)
 
 
+def test_float32_cpu_training_uses_the_profile_s_narrower_network():
+    """A profile's ``float32_cpu_width`` is the network's width where CPU steps run in float32, not in bfloat16."""
+    plan = tiny_plan()
+    model = find_profile("nbp_paper").model
+    narrow = replace(TINY, float32_cpu_width=32)
+
+    def width(precision: str, profile=narrow) -> int:
+        trainer = Trainer(plan, model, plan.candidates, 8, tiny_config(profile=profile, precision=precision))
+        return trainer.network.spec.width
+
+    assert width("float32") == 32
+    assert width("bfloat16") == 64
+    assert width("float32", TINY) == 64  # no float32 width: the profile's network everywhere
+    assert PROFILES["fast"].float32_cpu_width == 256 and PROFILES["fast"].network["width"] == 512
+
+
 def test_pool_is_the_same_whatever_its_chunk_size():
     from beacon_planner.training.pool import build_pool
 

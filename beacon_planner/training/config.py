@@ -57,10 +57,15 @@ class TrainingProfile:
     site_init_std: float = 1e-3  # w ~ N(0, site_init_std^2)
     lr_final: float = 1.0  # learning-rate multiplier reached at f = 1 (cosine from lr_decay_start); 1 = constant
     lr_decay_start: float = 0.9
+    # The network's width where its steps run in float32 on a CPU (no fast bfloat16): about 4x the steps of the
+    # profile's width there (None: the profile's network everywhere). See PROFILES.
+    float32_cpu_width: int | None = None
 
     def network_spec(self, inputs: int, transform: str | None = None, *, masked: bool = False,
-                     full_body: bool = False) -> NetworkSpec:
+                     full_body: bool = False, float32_cpu: bool = False) -> NetworkSpec:
         net = dict(self.network)
+        if float32_cpu and self.float32_cpu_width is not None:
+            net["width"] = self.float32_cpu_width
         if transform is not None:
             net["transform"] = transform
         return NetworkSpec(inputs=inputs, masked=masked, full_body=full_body, **net)
@@ -75,9 +80,12 @@ class TrainingProfile:
 PROFILES = {
     # Cosine decay of the learning rate over the hard phase: 7 % lower RMSE for the same steps (fixed 25-beacon layout
     # on Map 1, 1500 steps: 0.108 vs 0.116).
+    # Where steps run in float32 on a CPU the MLP is 256 wide: Map 1, a fixed 23-beacon layout (its bayes RMSE
+    # 0.0309), 3.85 minutes from scratch under the AVX2 emulation, 2 threads: 512 wide 4,919 steps, RMSE 0.0346;
+    # 256 wide 19,934 steps, 0.0327.
     "fast": TrainingProfile(name="fast", network={"kind": "mlp", "width": 512, "depth": 4, "transform": "log"},
                             optimizer="adam", lr=2e-3, site_lr=2e-3, batch_size=1024, pool_size=120_000,
-                            lr_final=0.05, lr_decay_start=0.9),
+                            lr_final=0.05, lr_decay_start=0.9, float32_cpu_width=256),
     "paper": TrainingProfile(name="paper", network={"kind": "paper", "width": 1024, "blocks": 6, "layers_per_block": 2,
                                                     "pool": 4, "transform": "identity"},
                              optimizer="sgd", lr=0.01, site_lr=0.01, momentum=0.9, batch_size=1000,
