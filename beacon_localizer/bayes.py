@@ -248,11 +248,11 @@ class GridBayesEstimator(Estimator):
     Grid posterior with the propagation model's own measurement likelihood (method ``bayes``).
 
     Options: ``grid_step`` (default: 1/100 of the longer side, at most 0.5 m, on metre plans; 1/``UNIT_PLAN_CELLS``
-    of it on plans without units), ``box`` (restrict
-    the grid; map frame), ``model_error_db`` (log_distance: added to sigma_db in quadrature), ``device`` (torch
-    device, default CPU), ``locality`` (``auto``, ``true``, ``false``: tiled tables and a branch and bound over
-    tiles instead of dense cells x beacons tables, :mod:`beacon_localizer.bayes_tiles`; ``auto`` takes them for a
-    log_distance profile with a sensitivity floor once the dense tables would pass ``DENSE_PAIRS`` pairs).
+    of it on plans without units), ``box`` (restrict the grid; map frame), ``model_error_db`` (log_distance: added
+    to sigma_db in quadrature), ``device`` (torch device, default CPU), ``locality`` (``auto``, ``true``, ``false``:
+    tiled tables and a branch and bound over tiles instead of dense cells x beacons tables,
+    :mod:`beacon_localizer.bayes_tiles`; ``auto`` takes them for a log_distance profile with a sensitivity floor
+    once the dense tables would pass ``DENSE_BAYES_PAIRS`` pairs).
     """
 
     batch_rows = 256
