@@ -119,7 +119,6 @@ def test_options_are_checked():
     assert est.tables.linear.device.type == "cpu"
 
 
-@pytest.mark.slow
 def _map1_layout(plan, rows) -> Layout:
     """Return a Map 1 layout from (candidate column, candidate row, channel) rows."""
     rows = np.asarray(rows, dtype=int)
@@ -129,6 +128,7 @@ def _map1_layout(plan, rows) -> Layout:
     return Layout(np.column_stack([xs[rows[:, 0]], ys[rows[:, 1]]]), rows[:, 2], np.zeros(len(rows)), 8)
 
 
+@pytest.mark.slow
 def test_map1_handcrafted_b_matches_the_paper(nbp_maps, nbp_layouts):
     """
     Map 1 with handcrafted B matches the paper.
@@ -154,6 +154,7 @@ MAP1_JOINT_LAYOUT = [(0, 4, 5), (0, 13, 5), (0, 17, 6), (0, 22, 0), (0, 23, 2), 
                      (19, 22, 2), (21, 8, 2), (22, 2, 4), (23, 24, 2), (24, 1, 0), (24, 16, 6), (24, 17, 1)]
 
 
+@pytest.mark.slow
 def test_the_default_grid_of_a_unit_map_resolves_posteriors_sharper_than_a_hundredth(nbp_maps):
     """
     On a good Map 1 layout the default grid (1/200 of the side) gives the converged posterior mean.
