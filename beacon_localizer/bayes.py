@@ -192,7 +192,22 @@ class MeasurementModel:
         Log p(rss_b | point p), (B, P), for rss (B, K) with presence ``mask`` (B, K) (None: all present).
 
         Uncensored entries contribute  linear * s + log_term * log s + constant  (+ the Gaussian's -s^2 / (2 sigma^2)),
-        censored ones the tabled log-probability, absent ones nothing: one product with the stacked tables.
+        censored ones the tabled log-probability, absent ones nothing: one product with the stacked tables
+        (:meth:`design`).
+        """
+        x, row = self.design(rss, tables, mask)
+        out = x @ tables.stacked[:, :x.shape[1]].T
+        if row is not None:
+            out += row
+        return out
+
+    def design(self, rss, tables: LikelihoodTables, mask=None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """
+        Return (X, row): log p(rss_b | p) = (X @ tables.stacked[:, :X.shape[1]].T)[b, p] + row[b].
+
+        X (B, nK) holds the blocks [keep * s | keep | censored | keep * log s] that the model needs (keep: present and
+        uncensored); ``row`` (B, 1), the log-distance Gaussian's -sum s^2 / (2 sigma^2), is free of the point (None
+        for interference), so a posterior over points needs the product alone.
         """
         s = torch.as_tensor(rss, dtype=torch.float64, device=self.device)
         entries = tables.linear.shape[1]  # 0 for a layout with no beacon at all: every point equally likely
@@ -212,10 +227,10 @@ class MeasurementModel:
             parts.append(cens.to(torch.float64))
         if self.kind != "log_distance":
             parts.append(keep * torch.log(s.clamp(min=1e-300)))
-        out = torch.cat(parts, 1) @ tables.stacked[:, :len(parts) * entries].T
+        row = None
         if self.kind == "log_distance":
-            out -= (0.5 / self.sigma ** 2) * (keep * s * s).sum(1, keepdim=True)
-        return out
+            row = -(0.5 / self.sigma ** 2) * (keep * s * s).sum(1, keepdim=True)
+        return torch.cat(parts, 1), row
 
 
 def _nearest_cell_index(grid: PositionGrid) -> np.ndarray:

@@ -57,6 +57,13 @@ from a random layout, 900 moves scored in full, replayed): the stages (1/4, z 1)
 and 30 % of the moves, and 2 of the 31 accepted ones, both early in the search (none of 7 in its second half). Run for
 50 s on this project's 2-core CPU: 46.6 evaluations a second instead of 22.6 (robust 1: 15.5 instead of 9.0), and a
 layout of fresh-reading RMSE 0.036 instead of 0.041 (robust 1: 0.047 instead of 0.055).
+
+The posterior's two products and its softmax run in float32 (``precision``; the tables are built in float64 and
+centred over the grid, which leaves every posterior as it was): a reading's terms X_bk T_pk are rounded to 2^-24 of
+their size, so a block of readings with a term above ``SINGLE_TERM_MAX`` (a gamma shape near its cap) is scored in
+float64. On Map 1 (1500 evaluations from a random 25-beacon layout, 2 threads) float32 made 1.34-1.38x the
+evaluations a second (1.33x under the AVX2 emulation) and the same search, move for move; about 1 % of the blocks
+fell back, most of them early, on crowded layouts.
 """
 from __future__ import annotations
 
@@ -94,6 +101,9 @@ class SearchConfig:
     # (fraction of the round's readings, z): a trial worse than the current layout by more than z paired standard
     # errors on that first fraction of the readings is dropped there (a futility stop); () scores every trial in full
     futility: tuple[tuple[float, float], ...] = ((0.25, 1.0), (0.5, 0.0))
+    # The posterior's products and softmax in float32 (see the module docstring), or "float64": the bayes
+    # estimator's own arithmetic, to the bit
+    precision: str = "float32"
 
 
 @dataclass
@@ -214,8 +224,11 @@ class LayoutScorer:
         self.plan, self.model, self.channels, self.config = plan, model, channels, config
         self.device = torch.device(device)
         self.candidates = np.asarray(candidates, dtype=float).reshape(-1, 2)
+        if config.precision not in ("float32", "float64"):
+            raise ConfigError("search", "precision", f"must be float32 or float64, got {config.precision!r}")
         grid = position_grid(plan, config.grid_step or 2.0 * default_step(plan))
         self.grid_points = torch.as_tensor(grid.points, dtype=torch.float64, device=self.device)
+        self._grid_points32_t = self.grid_points.T.to(torch.float32).contiguous()  # (2, P)
         self.grid_features = path_features(plan, grid.points, self.candidates, dtype=torch.float64,
                                            device=self.device)
         if model.kind == "log_distance" and config.robust:
@@ -334,11 +347,38 @@ class LayoutScorer:
     def _squared_errors(self, rss: torch.Tensor, truth: torch.Tensor, measurement: MeasurementModel,
                         tables) -> np.ndarray:
         """Per-reading squared error of the posterior mean over ``rss`` under ``measurement``'s ``tables``, (n,)."""
+        single = _single_precision_tables(tables) if self.config.precision == "float32" else None
         out = []
         for start in range(0, len(rss), self.config.batch):
-            w = torch.softmax(measurement.log_likelihood(rss[start:start + self.config.batch], tables), dim=1)
-            out.append(((w @ self.grid_points - truth[start:start + self.config.batch]) ** 2).sum(1))
+            rows = slice(start, start + self.config.batch)
+            x, _ = measurement.design(rss[rows], tables)  # the row term is free of the point: the softmax drops it
+            if single is not None and x.shape[1] and float((x.abs().amax(0) * single[1][:x.shape[1]]).max()) \
+                    <= SINGLE_TERM_MAX:
+                # linear (X T^T), not X @ T.T: 2-3x faster for these shapes (and for the (P, 2) mean)
+                w = torch.softmax(torch.nn.functional.linear(x.to(torch.float32), single[0][:, :x.shape[1]]), dim=1)
+                mean = torch.nn.functional.linear(w, self._grid_points32_t).to(torch.float64)
+            else:
+                w = torch.softmax(measurement.log_likelihood(rss[rows], tables), dim=1)
+                mean = w @ self.grid_points
+            out.append(((mean - truth[rows]) ** 2).sum(1))
         return torch.cat(out).cpu().numpy() if out else np.zeros(0)
+
+
+# float32 keeps a product term to within 2^-24 of its size: below 2^22 (a rounding of at most 1/8 nat a term) the
+# search's posterior takes it in float32, above it (a gamma shape near its cap, a likelihood sharper than the grid)
+# in float64.
+SINGLE_TERM_MAX = float(2 ** 22)
+
+
+def _single_precision_tables(tables) -> tuple[torch.Tensor, torch.Tensor]:
+    """
+    Return the stacked tables centred over the points, in float32, and the largest magnitude of each column.
+
+    Centring subtracts sum_k X_bk mean_p T_pk from reading b's log-likelihood at every point alike: the posterior is
+    unchanged, and the terms float32 rounds are the tables' variation over the floor, not their offset.
+    """
+    centred = tables.stacked - tables.stacked.mean(0, keepdim=True)
+    return centred.to(torch.float32), centred.abs().amax(0)
 
 
 class _Trial:

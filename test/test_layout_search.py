@@ -22,7 +22,7 @@ import pytest
 import torch
 
 from beacon_localizer.bayes import GridBayesEstimator
-from beacon_planner import joint
+from beacon_planner import joint, layout_search
 from beacon_planner.base import NullProgress
 from beacon_planner.layout_search import (LayoutScore, LayoutScorer, SearchConfig, SearchState, neighbour_table,
                                           search_layout)
@@ -56,10 +56,48 @@ def test_score_is_the_bayes_estimators_rmse_on_the_same_readings(scorer):
     truth = scorer.points.numpy()
     est = estimator.estimate(rss.numpy()).position
     expected = float(np.sqrt(np.mean(np.sum((est - truth) ** 2, axis=1))))
-    assert scorer.score(sites, channels) == pytest.approx(expected, rel=1e-9)
+    exact = LayoutScorer(plan, profile.model, plan.candidates, 8, replace(SMALL, precision="float64"), seed=3)
+    exact.round = scorer.round
+    assert exact.score(sites, channels) == pytest.approx(expected, rel=1e-9)  # the estimator's own arithmetic
+    assert scorer.score(sites, channels) == pytest.approx(expected, rel=1e-5)  # the default: float32 posteriors
     assert scorer.score(sites, channels) == scorer.score(sites, channels)  # common random numbers
     order = np.array([3, 0, 4, 1, 2])
-    assert scorer.score(sites[order], channels[order]) == pytest.approx(expected, rel=1e-12)  # order plays no part
+    assert scorer.score(sites[order], channels[order]) == pytest.approx(scorer.score(sites, channels), rel=1e-6)
+    assert exact.score(sites[order], channels[order]) == pytest.approx(expected, rel=1e-12)  # order plays no part
+
+
+def test_float32_posteriors_score_like_float64_and_fall_back_where_a_term_outgrows_float32(scorer, monkeypatch):
+    plan, model = tiny_plan(), find_profile("nbp_paper").model
+    exact = LayoutScorer(plan, model, plan.candidates, 8, replace(SMALL, precision="float64"), seed=3)
+    rng = np.random.default_rng(5)
+    scorer.round = exact.round = 0
+    took = []
+    for _ in range(6):
+        sites = rng.choice(len(plan.candidates), 6, replace=False)
+        channels = rng.integers(8, size=6)
+        single, double = scorer.evaluate(sites, channels).errors, exact.evaluate(sites, channels).errors
+        # each reading's posterior mean to a thousandth of the 0.02 cell, so the paired tests decide alike
+        assert np.abs(np.sqrt(single) - np.sqrt(double)).max() < 2e-5
+        assert np.sqrt(single.mean()) == pytest.approx(np.sqrt(double.mean()), rel=1e-5)
+        # the round's readings are one block: float32 unless one of its terms X_bk T_pk outgrows SINGLE_TERM_MAX
+        trial = layout_search._Trial(exact, sites, channels)
+        x, _ = trial.measurement.design(exact._readings(sites, channels), trial.tables)
+        centred = trial.tables.stacked - trial.tables.stacked.mean(0)
+        largest = float((x.abs()[:, None, :] * centred.abs()[None]).max())
+        took.append(largest <= layout_search.SINGLE_TERM_MAX)
+        assert np.array_equal(single, double) == (not took[-1])
+    assert any(took) and not all(took)  # (these six layouts exercise both paths)
+    corner = np.argsort(np.hypot(*plan.candidates.T))[:4]
+    a = search_layout(scorer, corner, np.zeros(4, dtype=np.int64), seed=0, evaluations=35)
+    scorer.round = 0
+    b = search_layout(exact, corner, np.zeros(4, dtype=np.int64), seed=0, evaluations=35)
+    assert np.array_equal(a.sites, b.sites) and np.array_equal(a.channels, b.channels) and a.accepted == b.accepted
+    # A term float32 cannot hold (here: every term) sends its block of readings to float64: the exact scores.
+    monkeypatch.setattr(layout_search, "SINGLE_TERM_MAX", 0.0)
+    exact.round = scorer.round = 0
+    assert np.array_equal(scorer.evaluate(sites, channels).errors, exact.evaluate(sites, channels).errors)
+    with pytest.raises(ConfigError, match="precision"):
+        LayoutScorer(plan, model, plan.candidates, 8, replace(SMALL, precision="half"))
 
 
 def test_each_round_has_its_own_test_points_and_a_round_comes_back_the_same(scorer):
@@ -105,7 +143,12 @@ def test_a_staged_trial_gets_the_full_score_or_is_dropped_where_a_stage_finds_it
     assert good.errors.shape == (1 + robust, n) == bad.errors.shape
     # A survivor's score is evaluate's, reading by reading: the stages' ranges of readings make up the whole round.
     survivor = staged.challenge(bad, spread, spread_channels)
-    assert survivor is not None and np.allclose(survivor.errors, good.errors, rtol=1e-12, atol=0.0)
+    # (float32 products of other row counts round differently, at a millionth; float64 ones agree to the bit)
+    assert survivor is not None and np.allclose(survivor.errors, good.errors, rtol=1e-5, atol=0.0)
+    exact = LayoutScorer(plan, scorer.model, plan.candidates, 8, replace(SMALL, robust=robust, precision="float64"),
+                         seed=3)
+    assert np.allclose(exact.challenge(bad, spread, spread_channels).errors,
+                       exact.evaluate(spread, spread_channels).errors, rtol=1e-12, atol=0.0)
     # The first stage (a quarter of the readings, z 1) sees the crowded layout lose and drops it there.
     quarter = round(SMALL.futility[0][0] * n)
     assert bad.prefix(quarter).worse_than(good.prefix(quarter), SMALL.futility[0][1])
