@@ -80,10 +80,12 @@ class JointOptions:
                             "(in float32 on a CPU the fast profile's network is 256 wide, not 512: ~4x the steps)",
                             choices=("auto", "float32", "bfloat16"))
     hard_fraction: float | None = option(None, "budget fraction at which the layout is frozen to its argmax "
-                                         "(default 0.3; profile paper: 0.9)", metavar="F", minimum=0.0, maximum=1.0)
-    search: float | None = option(None, "budget fraction of the Bayes-scored layout search right after freezing "
-                                  "(default 0.4; profile paper: 0, the paper's recipe)", metavar="F", minimum=0.0,
-                                  maximum=1.0)
+                                         "(default 0.3, or 0.1 for an interference profile trained in float32 on a "
+                                         "CPU; profile paper: 0.9)", metavar="F", minimum=0.0, maximum=1.0)
+    search: float | None = option(None, "budget fraction of the Bayes-scored layout search right after freezing, at "
+                                  "most (where steps are slow it hands up to half to the final training; default "
+                                  "0.4, or 0.8 with --hard-fraction's 0.1; profile paper: 0, the paper's recipe)",
+                                  metavar="F", minimum=0.0, maximum=1.0)
     input_dropout: float | None = option(None, "share of training readings with random entries absent, so that the "
                                          "network localizes partial readings (missed scans, dead beacons) too "
                                          "(default 0.5; profile paper: 0, full readings only)", metavar="F",
@@ -110,17 +112,43 @@ class JointOptions:
                                        maximum=86400.0)
 
 
-def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None = None) -> TrainConfig:
+# The fast profile's budget split: (freeze the layout at, search share at most), where an interference plan's steps
+# run in float32 on a CPU, and everywhere else. Measured on Map 1 (25 beacons of 625 sites, AVX2 emulation, 7.7
+# minutes, 2 threads, seeds 0 / 1 / 2): freezing at 0.1 and searching up to 0.8 (0.4 after the step-rate rule) gave
+# RMSE 0.0307 / 0.0330 / 0.0299 with 18-21 beacons, where (0.3, 0.4) gave 0.0350 / 0.0338 (seed 2: 0.0329 the
+# session before). At that rate 0.1 of the budget is ~1,400 soft steps, after which the argmax holds 4-5 beacons:
+# the search builds the layout by its add moves, better than two more minutes of the relaxation would. With fast
+# bfloat16 (15 minutes) the relaxation makes 3x the steps and its argmax holds 20 beacons at 0.1; there the early
+# freeze gave 0.0329 (seed 0) and 0.0280 (seed 1), where (0.3, 0.4) gave 0.0292-0.0362 and 0.0292-0.0331 over
+# three runs each: no clear gain, so it keeps (0.3, 0.4). Log-distance plans (gated entries, the office's figures,
+# zones) were measured with (0.3, 0.4) only.
+DEFAULT_SPLIT = (0.3, 0.4)
+FLOAT32_CPU_SPLIT = (0.1, 0.8)
+
+
+def default_split(kind: str, float32_cpu: bool) -> tuple[float, float]:
+    """Return the fast profile's (hard_fraction, search) for a ``kind`` profile (see :data:`FLOAT32_CPU_SPLIT`)."""
+    return FLOAT32_CPU_SPLIT if kind == "interference" and float32_cpu else DEFAULT_SPLIT
+
+
+def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None = None,
+                        kind: str = "interference") -> TrainConfig:
     """
-    Build a :class:`TrainConfig` from ``request.options``.
+    Build a :class:`TrainConfig` from ``request.options`` for a profile of ``kind``.
 
     The options are checked as :class:`JointOptions`; errors name the flag.
     """
-    return train_config(options_from(JointOptions, options), seed, max_beacons=max_beacons)
+    return train_config(options_from(JointOptions, options), seed, max_beacons=max_beacons, kind=kind)
 
 
-def train_config(opts: JointOptions, seed: int = 0, *, max_beacons: int | None = None) -> TrainConfig:
-    """Build a :class:`TrainConfig` from checked :class:`JointOptions` (the profile-dependent defaults filled in)."""
+def train_config(opts: JointOptions, seed: int = 0, *, max_beacons: int | None = None,
+                 kind: str = "interference") -> TrainConfig:
+    """
+    Build a :class:`TrainConfig` from checked :class:`JointOptions` (the profile-dependent defaults filled in).
+
+    ``kind`` (the propagation model's) and the steps' arithmetic pick the default budget split
+    (:func:`default_split`).
+    """
     if opts.profile not in PROFILES:
         raise ConfigError("--profile", None, f"must be one of {', '.join(sorted(PROFILES))}, got {opts.profile!r}")
     budget = Budget(iterations=opts.iterations,
@@ -138,8 +166,10 @@ def train_config(opts: JointOptions, seed: int = 0, *, max_beacons: int | None =
     def profile_default(value, fast: float, paper_value: float) -> float:
         return (paper_value if paper else fast) if value is None else value
 
-    hard = profile_default(opts.hard_fraction, 0.3, 0.9)
-    search = profile_default(opts.search, 0.4, 0.0)
+    steps = TrainConfig(device=opts.device, precision=opts.precision)  # how the steps will run
+    split = default_split(kind, dev.type == "cpu" and steps.autocast_dtype() is None)
+    hard = profile_default(opts.hard_fraction, split[0], 0.9)
+    search = profile_default(opts.search, min(split[1], 1.0 - hard), 0.0)  # the default fits a later freeze
     if hard + search > 1.0:
         raise ConfigError("--search", None, f"--hard-fraction {hard:g} + --search {search:g} exceed the budget (1)")
     return TrainConfig(profile=PROFILES[opts.profile], budget=budget, reg=RegSchedule.parse(opts.reg),
@@ -259,7 +289,7 @@ def _plan_whole(request: PlanRequest, progress: Progress, opts: JointOptions, ch
     caps the profile's training pool (a zone's: :data:`ZONE_POOL_PER_SITE`).
     """
     plan, profile = request.plan, request.profile
-    config = train_config(opts, request.seed, max_beacons=request.beacons)
+    config = train_config(opts, request.seed, max_beacons=request.beacons, kind=profile.kind)
     if max_pool is not None and config.pool > max_pool:
         config = replace(config, pool_size=max_pool)
     out = Path(request.out_dir)

@@ -272,7 +272,11 @@ def test_short_joint_run_localizes_far_better_than_the_centroid(tmp_path, tiny_p
     header, *rows = (tmp_path / "training.csv").read_text().splitlines()
     assert header.split(",")[:2] == ["iteration", "seconds"] and "heldout_rmse" in header
     assert rows[-1].split(",")[0] == "300" and rows[-1].endswith("hard")
-    assert torch.load(tmp_path / "model.pt", weights_only=True)["metadata"]["scene"]["beacon_count"] == layout.count
+    meta = torch.load(tmp_path / "model.pt", weights_only=True)["metadata"]
+    assert meta["scene"]["beacon_count"] == layout.count
+    # the default split of an interference plan, by how its steps ran (float32 on a CPU: frozen at 0.1)
+    split = joint.default_split("interference", meta["training"]["precision"] == "float32")
+    assert (meta["training"]["hard_fraction"], meta["training"]["configured_search_fraction"]) == split
 
 
 def test_same_seed_same_layout_and_network(tmp_path, tiny_profile):

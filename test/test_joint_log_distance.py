@@ -104,6 +104,8 @@ def test_joint_on_log_distance_places_beacons_that_its_net_localizes_with(tmp_pa
     got = rmse(points, net.estimate(rss).position)
     assert got < 0.6 * centroid
     assert abs(result.summary["heldout_rmse"] - got) < 0.25 * got  # the recorded figure is the net's own
+    training = torch.load(tmp_path / "a" / "model.pt", weights_only=True)["metadata"]["training"]
+    assert training["hard_fraction"] == 0.3  # a log-distance plan's default freeze, in any arithmetic
 
 
 def test_same_seed_same_log_distance_plan(tmp_path):

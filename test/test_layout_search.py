@@ -353,10 +353,20 @@ def test_a_slow_cpu_moves_search_budget_to_the_final_training(tmp_path):
 def test_search_flags_parse_and_bad_values_are_config_errors():
     config = joint.config_from_options({"iterations": 10, "search": 0.3, "hard_fraction": 0.4})
     assert config.search_fraction == 0.3 and config.hard_fraction == 0.4
-    fast, paper = joint.config_from_options({"iterations": 10}), joint.config_from_options({"iterations": 10,
-                                                                                           "profile": "paper"})
-    assert (fast.hard_fraction, fast.search_fraction) == (0.3, 0.4)
-    assert (paper.hard_fraction, paper.search_fraction) == (0.9, 0.0)  # the paper's recipe
+
+    def split(kind="interference", **options):
+        config = joint.config_from_options({"iterations": 10, **options}, kind=kind)
+        return config.hard_fraction, config.search_fraction
+
+    # Interference plans whose steps run in float32 on a CPU freeze early and search long; bfloat16 steps (3x the
+    # relaxation's steps), and log-distance plans in any arithmetic, keep (0.3, 0.4).
+    assert split(precision="float32") == (0.1, 0.8)
+    assert split(precision="bfloat16") == (0.3, 0.4)
+    assert split("log_distance", precision="float32") == split("log_distance", precision="bfloat16") == (0.3, 0.4)
+    assert split(precision="float32", search=0.5) == (0.1, 0.5)  # each flag overrides its own default only
+    assert split(precision="float32", hard_fraction=0.2) == (0.2, 0.8)
+    assert split(precision="float32", hard_fraction=0.3) == (0.3, 0.7)  # a later freeze: the default fits in
+    assert split(profile="paper", precision="float32") == (0.9, 0.0)  # the paper's recipe
     for options, flag in (({"search": 1.5}, "--search"), ({"hard_fraction": -0.1}, "--hard-fraction"),
                           ({"search": "lots"}, "--search"), ({"search": 0.6, "hard_fraction": 0.6}, "--search")):
         with pytest.raises(ConfigError, match=flag):

@@ -40,19 +40,18 @@ time budget), so a short run follows the same course as a long one:
   iterations gamma = growth / T^2 (the authors' code: growth 125 over T = 1e6, i.e. gamma = 1.25e-10).
 * regularizer weight lambda(f) = lambda0 * decay^(periods * f) (paper: 0.2, decay 0.25 every 100k of 1e6 iterations,
   so periods = 10), or a fixed lambda.
-* for f >= hard_fraction (paper: 0.9; ours 0.3) the layout is frozen to its argmax and the localizer alone is trained
-  on it.
-* layout search (beyond the paper, ``search_fraction`` of the budget right after hardening; ours 0.4, the paper's
-  recipe 0): the argmax layout is improved by a greedy local search scored by the grid-Bayes estimator
-  (:mod:`beacon_planner.layout_search`) before the localizer trains on it. Measured on Map 1 (15 minutes on one
-  core, at most 25 beacons, three seeds): the search takes the layout's bayes score from 0.053-0.060 to 0.029-0.033
-  and the final network's RMSE is 0.029-0.030, against 0.041-0.045 with the paper's recipe in the same time. The
-  search is checkpointed like the training (:class:`~beacon_planner.layout_search.SearchState`): ``--resume``
-  after Ctrl-C or a crash continues it where it stood (with an iteration budget: the same moves and scores as a run
-  that never stopped). With a wall-clock budget the share is settled after the layout freezes, from the rate of
-  its first 200 steps on the frozen layout: where steps are slow (a CPU without fast bfloat16), the search hands
-  budget to the final training, down to half its share, so that the network gets ~20k steps on the searched layout
-  (``Trainer.adapted_search_fraction``).
+* for f >= hard_fraction (paper: 0.9; ours 0.3, or 0.1 for an interference plan whose steps run in float32 on a CPU:
+  ``joint.default_split``) the layout is frozen to its argmax and the localizer alone is trained on it.
+* layout search (beyond the paper, ``search_fraction`` of the budget right after hardening; ours 0.4, or 0.8 with the
+  freeze at 0.1; the paper's recipe 0): the argmax layout is improved by a greedy local search scored by the grid-Bayes
+  estimator (:mod:`beacon_planner.layout_search`) before the localizer trains on it. Measured on Map 1 (15 minutes on
+  one core, at most 25 beacons, three seeds): the search takes the layout's bayes score from 0.053-0.060 to 0.029-0.033
+  and the final network's RMSE is 0.029-0.030, against 0.041-0.045 with the paper's recipe in the same time. The search
+  is checkpointed like the training (:class:`~beacon_planner.layout_search.SearchState`): ``--resume`` after Ctrl-C or a
+  crash continues it where it stood (with an iteration budget: the same moves and scores as a run that never stopped).
+  With a wall-clock budget the share is settled after the layout freezes, from the rate of its first 200 steps on the
+  frozen layout: where steps are slow (a CPU without fast bfloat16), the search hands budget to the final training, down
+  to half its share, so that the network gets ~20k steps on the searched layout (``Trainer.adapted_search_fraction``).
 * learning rate: constant, then (``fast`` profile) a cosine decay to 5 % over the hard phase.
 
 Training matmuls run under a bfloat16 autocast where the hardware makes that fast (``TrainConfig.precision``);
