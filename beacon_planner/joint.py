@@ -80,8 +80,9 @@ class JointOptions:
                             "(in float32 on a CPU the fast profile's network is 256 wide, not 512: ~4x the steps)",
                             choices=("auto", "float32", "bfloat16"))
     hard_fraction: float | None = option(None, "budget fraction at which the layout is frozen to its argmax "
-                                         "(default 0.3, or 0.1 for an interference profile trained in float32 on a "
-                                         "CPU; profile paper: 0.9)", metavar="F", minimum=0.0, maximum=1.0)
+                                         "(default 0.3, or 0.1 for an interference plan with --beacons trained in "
+                                         "float32 on a CPU; profile paper: 0.9)", metavar="F", minimum=0.0,
+                                         maximum=1.0)
     search: float | None = option(None, "budget fraction of the Bayes-scored layout search right after freezing, at "
                                   "most (where steps are slow it hands up to half to the final training; default "
                                   "0.4, or 0.8 with --hard-fraction's 0.1; profile paper: 0, the paper's recipe)",
@@ -120,15 +121,21 @@ class JointOptions:
 # the search builds the layout by its add moves, better than two more minutes of the relaxation would. With fast
 # bfloat16 (15 minutes) the relaxation makes 3x the steps and its argmax holds 20 beacons at 0.1; there the early
 # freeze gave 0.0329 (seed 0) and 0.0280 (seed 1), where (0.3, 0.4) gave 0.0292-0.0362 and 0.0292-0.0331 over
-# three runs each: no clear gain, so it keeps (0.3, 0.4). Log-distance plans (gated entries, the office's figures,
+# three runs each: no clear gain, so it keeps (0.3, 0.4). The search adds beacons only up to a cap (--beacons): without
+# one the relaxation alone sets the count, and the early freeze left the office 4 beacons (3 minutes, seed 0: net
+# RMSE 2.92 m), so an uncapped plan keeps (0.3, 0.4) too. Log-distance plans (gated entries, the office's figures,
 # zones) were measured with (0.3, 0.4) only.
 DEFAULT_SPLIT = (0.3, 0.4)
 FLOAT32_CPU_SPLIT = (0.1, 0.8)
 
 
-def default_split(kind: str, float32_cpu: bool) -> tuple[float, float]:
-    """Return the fast profile's (hard_fraction, search) for a ``kind`` profile (see :data:`FLOAT32_CPU_SPLIT`)."""
-    return FLOAT32_CPU_SPLIT if kind == "interference" and float32_cpu else DEFAULT_SPLIT
+def default_split(kind: str, float32_cpu: bool, capped: bool) -> tuple[float, float]:
+    """
+    Return the fast profile's (hard_fraction, search) for a ``kind`` profile (see :data:`FLOAT32_CPU_SPLIT`).
+
+    ``capped``: the plan has a beacon cap, up to which the search's add moves can build the layout.
+    """
+    return FLOAT32_CPU_SPLIT if kind == "interference" and float32_cpu and capped else DEFAULT_SPLIT
 
 
 def config_from_options(options: dict, seed: int = 0, *, max_beacons: int | None = None,
@@ -167,7 +174,7 @@ def train_config(opts: JointOptions, seed: int = 0, *, max_beacons: int | None =
         return (paper_value if paper else fast) if value is None else value
 
     steps = TrainConfig(device=opts.device, precision=opts.precision)  # how the steps will run
-    split = default_split(kind, dev.type == "cpu" and steps.autocast_dtype() is None)
+    split = default_split(kind, dev.type == "cpu" and steps.autocast_dtype() is None, max_beacons is not None)
     hard = profile_default(opts.hard_fraction, split[0], 0.9)
     search = profile_default(opts.search, min(split[1], 1.0 - hard), 0.0)  # the default fits a later freeze
     if hard + search > 1.0:

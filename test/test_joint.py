@@ -274,9 +274,17 @@ def test_short_joint_run_localizes_far_better_than_the_centroid(tmp_path, tiny_p
     assert rows[-1].split(",")[0] == "300" and rows[-1].endswith("hard")
     meta = torch.load(tmp_path / "model.pt", weights_only=True)["metadata"]
     assert meta["scene"]["beacon_count"] == layout.count
-    # the default split of an interference plan, by how its steps ran (float32 on a CPU: frozen at 0.1)
-    split = joint.default_split("interference", meta["training"]["precision"] == "float32")
-    assert (meta["training"]["hard_fraction"], meta["training"]["configured_search_fraction"]) == split
+    # an uncapped interference plan's default split, in any arithmetic (the search cannot add beacons there)
+    assert (meta["training"]["hard_fraction"], meta["training"]["configured_search_fraction"]) == (0.3, 0.4)
+
+
+def test_a_capped_float32_plan_freezes_early_and_searches_up_to_its_cap(tmp_path, tiny_profile):
+    request = replace(plan_request(tmp_path, iterations=60, precision="float32"), beacons=6)
+    result = run_planner("joint", request)
+    training = torch.load(tmp_path / "model.pt", weights_only=True)["metadata"]["training"]
+    assert (training["hard_fraction"], training["configured_search_fraction"]) == joint.FLOAT32_CPU_SPLIT
+    assert training["precision"] == "float32" and training["search"]["evaluations"] == round(0.8 * 60 / 10)
+    assert 0 < result.summary["beacons"] <= 6
 
 
 def test_same_seed_same_layout_and_network(tmp_path, tiny_profile):

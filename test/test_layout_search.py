@@ -354,13 +354,14 @@ def test_search_flags_parse_and_bad_values_are_config_errors():
     config = joint.config_from_options({"iterations": 10, "search": 0.3, "hard_fraction": 0.4})
     assert config.search_fraction == 0.3 and config.hard_fraction == 0.4
 
-    def split(kind="interference", **options):
-        config = joint.config_from_options({"iterations": 10, **options}, kind=kind)
+    def split(kind="interference", max_beacons=25, **options):
+        config = joint.config_from_options({"iterations": 10, **options}, kind=kind, max_beacons=max_beacons)
         return config.hard_fraction, config.search_fraction
 
-    # Interference plans whose steps run in float32 on a CPU freeze early and search long; bfloat16 steps (3x the
-    # relaxation's steps), and log-distance plans in any arithmetic, keep (0.3, 0.4).
+    # Capped interference plans whose steps run in float32 on a CPU freeze early and search long; bfloat16 steps (3x
+    # the relaxation's steps), uncapped plans (the search adds no beacon there) and log-distance plans keep (0.3, 0.4).
     assert split(precision="float32") == (0.1, 0.8)
+    assert split(precision="float32", max_beacons=None) == (0.3, 0.4)
     assert split(precision="bfloat16") == (0.3, 0.4)
     assert split("log_distance", precision="float32") == split("log_distance", precision="bfloat16") == (0.3, 0.4)
     assert split(precision="float32", search=0.5) == (0.1, 0.5)  # each flag overrides its own default only

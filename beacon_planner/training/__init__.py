@@ -40,8 +40,9 @@ time budget), so a short run follows the same course as a long one:
   iterations gamma = growth / T^2 (the authors' code: growth 125 over T = 1e6, i.e. gamma = 1.25e-10).
 * regularizer weight lambda(f) = lambda0 * decay^(periods * f) (paper: 0.2, decay 0.25 every 100k of 1e6 iterations,
   so periods = 10), or a fixed lambda.
-* for f >= hard_fraction (paper: 0.9; ours 0.3, or 0.1 for an interference plan whose steps run in float32 on a CPU:
-  ``joint.default_split``) the layout is frozen to its argmax and the localizer alone is trained on it.
+* for f >= hard_fraction (paper: 0.9; ours 0.3, or 0.1 for an interference plan with a beacon cap whose steps run in
+  float32 on a CPU: ``joint.default_split``) the layout is frozen to its argmax and the localizer alone is trained on
+  it.
 * layout search (beyond the paper, ``search_fraction`` of the budget right after hardening; ours 0.4, or 0.8 with the
   freeze at 0.1; the paper's recipe 0): the argmax layout is improved by a greedy local search scored by the grid-Bayes
   estimator (:mod:`beacon_planner.layout_search`) before the localizer trains on it. Measured on Map 1 (15 minutes on
