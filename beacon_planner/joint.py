@@ -174,7 +174,7 @@ def train_config(opts: JointOptions, seed: int = 0, *, max_beacons: int | None =
         return (paper_value if paper else fast) if value is None else value
 
     steps = TrainConfig(device=opts.device, precision=opts.precision)  # how the steps will run
-    split = default_split(kind, dev.type == "cpu" and steps.autocast_dtype() is None, max_beacons is not None)
+    split = default_split(kind, steps.float32_cpu, max_beacons is not None)
     hard = profile_default(opts.hard_fraction, split[0], 0.9)
     search = profile_default(opts.search, min(split[1], 1.0 - hard), 0.0)  # the default fits a later freeze
     if hard + search > 1.0:

@@ -351,9 +351,12 @@ class LayoutScorer:
         out = []
         for start in range(0, len(rss), self.config.batch):
             rows = slice(start, start + self.config.batch)
-            x, _ = measurement.design(rss[rows], tables)  # the row term is free of the point: the softmax drops it
-            if single is not None and x.shape[1] and float((x.abs().amax(0) * single[1][:x.shape[1]]).max()) \
-                    <= SINGLE_TERM_MAX:
+            x = None
+            if single is not None:
+                x, _ = measurement.design(rss[rows], tables)  # the row term is free of the point: the softmax drops it
+                if not x.shape[1] or float((x.abs().amax(0) * single[1][:x.shape[1]]).max()) > SINGLE_TERM_MAX:
+                    x = None
+            if x is not None:
                 # linear (X T^T), not X @ T.T: 2-3x faster for these shapes (and for the (P, 2) mean)
                 w = torch.softmax(torch.nn.functional.linear(x.to(torch.float32), single[0][:, :x.shape[1]]), dim=1)
                 mean = torch.nn.functional.linear(w, self._grid_points32_t).to(torch.float64)

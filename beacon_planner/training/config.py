@@ -138,6 +138,11 @@ class TrainConfig:
         return torch.bfloat16 if dev.type == "cpu" and fast_bfloat16_cpu() else None
 
     @property
+    def float32_cpu(self) -> bool:
+        """Whether training steps run in float32 on a CPU (the narrower network, the joint planner's early freeze)."""
+        return self.autocast_dtype() is None and torch.device(self.device).type == "cpu"
+
+    @property
     def pool(self) -> int:
         return self.pool_size if self.pool_size is not None else self.profile.pool_size
 

@@ -139,7 +139,7 @@ class Trainer:
         # A gated network's complete readings (every candidate site) never occur: no complete-readings body there.
         spec = prof.network_spec(inputs, transform or (None if model.kind == "interference" else "identity"),
                                  masked=masked, full_body=masked and not self.gated and config.full_body_from < 1.0,
-                                 float32_cpu=self.autocast is None and self.device.type == "cpu")
+                                 float32_cpu=config.float32_cpu)
         self.network: Localizer = build_localizer(spec, plan.width, plan.height, seed=config.seed, device=self.device)
         groups = [{"params": list(self.network.parameters()), "lr": prof.lr, "base_lr": prof.lr}]
         if self.joint:
