@@ -31,13 +31,13 @@ random presence masks: ``beacon_planner.training.random_presence``). The input s
 variance over present values only.
 
 A masked localizer with ``full_body`` holds a second body for complete readings: once it is forked
-(:meth:`Localizer.fork_full_body`, late in training, as a copy of the same function), rows with every entry present go
-through it and the others through the masked body. Training on partial readings costs a network accuracy on complete
-ones. Measured on Map 1, a fixed 22-beacon layout, 7 minutes of training from scratch, two seeds each, 2000 x 20
-test readings: RMSE 0.0334 / 0.0333 with half the training readings partial, 0.0313 / 0.0316 with none; with the
-complete-readings body forked at 0.85 of the budget 0.0327 / 0.0324, i.e. 40 % of the cost won back, while on
-readings with 30 % of their entries missing the masked body stays where it was (0.1241 / 0.1242 against 0.1237 /
-0.1238; bayes 0.1208).
+(:meth:`Localizer.fork_full_body`, as a copy of the same function; by default halfway through the training on the
+final layout), rows with every entry present go through it and the others through the masked body. Training on
+partial readings costs a network accuracy on complete ones. Measured on Map 1, a fixed 22-beacon layout, 7 minutes
+of training from scratch, two seeds each, 2000 x 20 test readings: RMSE 0.0334 / 0.0333 with half the training
+readings partial, 0.0313 / 0.0316 with none; with the complete-readings body forked at 0.85 of the budget 0.0327 /
+0.0324, i.e. 40 % of the cost won back, while on readings with 30 % of their entries missing the masked body stays
+where it was (0.1241 / 0.1242 against 0.1237 / 0.1238; bayes 0.1208).
 """
 from __future__ import annotations
 

@@ -91,10 +91,10 @@ class JointOptions:
                                          "network localizes partial readings (missed scans, dead beacons) too "
                                          "(default 0.5; profile paper: 0, full readings only)", metavar="F",
                                          minimum=0.0, maximum=1.0)
-    full_body_from: float = option(0.85, "budget fraction from which the readings with every entry present train a "
-                                   "body of the network of their own (its copy at that point), the partial ones the "
-                                   "masked body (1: one body for every reading)", metavar="F", minimum=0.0,
-                                   maximum=1.0)
+    full_body_from: float = option(0.5, "share of the training on the final layout (after the search) after which "
+                                   "the readings with every entry present train a body of the network of their own "
+                                   "(its copy at that point), the partial ones the masked body (1: one body for "
+                                   "every reading)", metavar="F", minimum=0.0, maximum=1.0)
     robust: int = option(0, "place for beacons that die: the layout search scores the mean of the intact RMSE and "
                          "the RMSE with K beacons dead (every single one for K = 1), and the network trains with K "
                          "beacons dead in a quarter of its readings after the layout is frozen (0: intact only)",

@@ -177,8 +177,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="share of training readings with entries absent (default: the planner's, 0.5, so that "
                              "the net also localizes partial readings; 0: the paper's full readings only)")
     parser.add_argument("--full-body-from", type=float, default=None,
-                        help="budget fraction from which complete readings train a body of the net of their own "
-                             "(default: the planner's, 0.85; 1: one body)")
+                        help="share of the training on the final layout after which complete readings train a "
+                             "body of the net of their own (default: the planner's, 0.5; 1: one body)")
     parser.add_argument("--tag", default="", help="results file benchmarks/results/reproduce_nbp[-TAG].json, so "
                                                   "runs in parallel (one core each) keep their own")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "nbp_bench")

@@ -301,7 +301,7 @@ def test_same_seed_same_layout_and_network(tmp_path, tiny_profile):
     assert not (np.array_equal(a.positions, c.positions) and np.array_equal(a.channel, c.channel))
 
 
-@pytest.mark.parametrize("stop", [50, 110])  # before and after the complete-readings body forks (at 0.85 * 120)
+@pytest.mark.parametrize("stop", [50, 110])  # before and after the complete-readings body forks (at iteration 78)
 def test_resume_continues_to_the_same_result(tmp_path, stop):
     plan = tiny_plan()
     model = find_profile("nbp_paper").model
@@ -319,7 +319,7 @@ def test_resume_continues_to_the_same_result(tmp_path, stop):
 
     first = Trainer(plan, model, plan.candidates, 8, config)
     assert not first.run(StopAt(first), tmp_path / "checkpoint.pt")
-    assert first.iteration == stop and bool(first.network.full_body_ready) == (stop > 102)
+    assert first.iteration == stop and bool(first.network.full_body_ready) == (stop > 78)
     resumed = Trainer(plan, model, plan.candidates, 8, config)
     resumed.load_checkpoint(tmp_path / "checkpoint.pt")
     assert resumed.iteration == stop and resumed.run()
@@ -332,6 +332,43 @@ def test_resume_continues_to_the_same_result(tmp_path, stop):
     other = Trainer(plan, model, plan.candidates, 8, replace(config, seed=1))
     with pytest.raises(ConfigError, match="seed"):
         other.load_checkpoint(tmp_path / "checkpoint.pt")
+
+
+@pytest.mark.parametrize("search", [0.4, 0.0])
+def test_complete_readings_body_forks_partway_through_the_final_layouts_training(search):
+    """
+    The fork comes ``full_body_from`` of the way from the first step on the final layout to the end of the budget.
+
+    An iteration budget of 100, frozen in the step at iteration 20: without a search the final layout trains from
+    that step (fraction 0.2), a search (by evaluations, no steps) comes after it and the final layout trains from the
+    next (0.21). A fork at 0.455 then comes at 0.2 + 0.455 * 0.8 = 0.564 or 0.21 + 0.455 * 0.79 = 0.569, in the step
+    taken at iteration 57 either way; a fixed layout trains from 0: 0.455, iteration 46.
+    """
+    plan = tiny_plan()
+    model = find_profile("nbp_paper").model
+    config = tiny_config(100, hard_fraction=0.2, search_fraction=search, full_body_from=0.455)
+
+    class Watch(NullProgress):
+        def __init__(self, trainer):
+            self.trainer, self.forked_after = trainer, None
+
+        def cancelled(self):
+            if self.forked_after is None and bool(self.trainer.network.full_body_ready):
+                self.forked_after = self.trainer.iteration  # the steps done when the fork is first seen
+            return False
+
+    joint_trainer = Trainer(plan, model, plan.candidates, 8, config)
+    watch = Watch(joint_trainer)
+    assert joint_trainer.run(watch)
+    assert joint_trainer.final_start == pytest.approx(0.21 if search else 0.2)
+    assert (joint_trainer.search_result is not None) == (search > 0)
+    assert watch.forked_after == 58  # 58 steps done: forked in the one taken at iteration 57
+
+    layout = BeaconTensors(torch.as_tensor(plan.candidates[:6], dtype=torch.float32), torch.eye(8)[:6],
+                           torch.zeros(6))
+    fixed = Trainer(plan, model, plan.candidates[:6], 8, config, fixed=layout)
+    watch = Watch(fixed)
+    assert fixed.run(watch) and fixed.final_start == 0.0 and watch.forked_after == 47
 
 
 def test_ctrl_c_stops_cleanly_and_resume_finishes(tmp_path, tiny_profile):

@@ -107,9 +107,13 @@ class TrainConfig:
     device: str = "cpu"
     precision: str = "auto"  # training matmuls: "float32", "bfloat16" (autocast) or "auto" (bf16 where it is fast)
     input_dropout: float = 0.5  # share of training readings with entries absent (0: a full-readings-only network)
-    # Budget fraction from which a masked network's complete readings train a body of their own (its copy at that
-    # point; networks.Localizer.fork_full_body), once the layout is hard; 1: never (one body for every reading).
-    full_body_from: float = 0.85
+    # Share of the training on the final layout (a joint plan's: after its search) after which a masked network's
+    # complete readings train a body of their own (its copy at that point; networks.Localizer.fork_full_body); 1:
+    # never (one body for every reading). Map 1 under the AVX2 emulation, fixed layouts of 21 and 19 beacons, 12k
+    # float32 steps from scratch (the final training's steps in a 7.7-minute plan), 2000 x 20 test readings: forked at
+    # 0.85 RMSE 0.0343 / 0.0292, at 0.5 0.0334 / 0.0284 (21 beacons: at 0.25 0.0334, at 0 0.0333); with 30 % of
+    # entries missing the masked body 0.1261 at 0.85 and 0.1265 at 0.5.
+    full_body_from: float = 0.5
     robust: int = 0  # K > 0: after hardening, a share ROBUST_ROWS of training readings have K beacons dead
     pool_size: int | None = None  # None: the profile's
     eval_points: int = 2000  # fixed held-out set logged during training

@@ -160,6 +160,9 @@ class Trainer:
         self.search_fraction = config.search_fraction  # the search's budget share, settled when hardening
         self.split_settled = True  # False from hardening until RATE_PROBE_STEPS hard steps have set search_fraction
         self.hard_start: tuple[int, float] | None = None  # (iteration, seconds) at hardening
+        # Budget fraction of the first step on the final layout (after the search; 0 for a fixed layout): the
+        # complete-readings body forks at a share of the training from there (see full_body_fork)
+        self.final_start: float | None = None if self.joint else 0.0
         self.search_state: SearchState | None = None  # a search under way (checkpointed, resumed exactly)
         self._checkpoint_cost = 0.0  # seconds the last checkpoint took to write
 
@@ -190,6 +193,18 @@ class Trainer:
     @property
     def hardened(self) -> bool:
         return not self.joint or self.hard_channels is not None
+
+    @property
+    def full_body_fork(self) -> float | None:
+        """
+        Return the budget fraction at which the complete-readings body forks (None: the final layout is not reached).
+
+        That is ``full_body_from`` of the way through the training on the final layout, f0 + r (1 - f0) with f0 =
+        :attr:`final_start`: a fixed layout trains on it from f0 = 0, a joint plan from the end of its search.
+        """
+        if self.final_start is None:
+            return None
+        return self.final_start + self.config.full_body_from * (1.0 - self.final_start)
 
     def current_hard_layout(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(site indices, channels) of the layout the run would output now."""
@@ -370,7 +385,9 @@ class Trainer:
         f = self.fraction
         if self.joint and not self.hardened and f >= self.config.hard_fraction:
             self.harden()
-        if (self.network.spec.full_body and f >= self.config.full_body_from and self.hardened and self.searched
+        if self.final_start is None and self.hardened and self.searched:
+            self.final_start = f
+        if (self.network.spec.full_body and self.final_start is not None and f >= self.full_body_fork
                 and not bool(self.network.full_body_ready)):
             fork_optimizer_state(self.optimizer, self.network.fork_full_body())
         loss, mse = self.batch_loss(f)
@@ -545,6 +562,7 @@ class Trainer:
             "search_fraction": self.search_fraction,
             "split_settled": self.split_settled,
             "hard_start": None if self.hard_start is None else [int(self.hard_start[0]), float(self.hard_start[1])],
+            "final_start": self.final_start,
             "history": [asdict(r) for r in self.history],
         }
 
@@ -600,6 +618,8 @@ class Trainer:
         self.split_settled = bool(state.get("split_settled", True))
         if state.get("hard_start") is not None:
             self.hard_start = (int(state["hard_start"][0]), float(state["hard_start"][1]))
+        if self.joint and state.get("final_start") is not None:
+            self.final_start = float(state["final_start"])
         if state.get("search") is not None:
             summary = state["search"]
             self.search_result = SearchResult(self.hard_sites.cpu().numpy(), self.hard_channels.cpu().numpy(),
