@@ -17,7 +17,8 @@ The joint planner's training steps per budget on this CPU, natively and as an AV
 
 Issue 18's reference: on a 2-core AMD EPYC (AVX2, no AVX-512, no AMX) ``beacon plan --method joint`` on Map 1 with a
 2-minute budget and 2 threads made 1,122 training iterations (1 thread: 758). This script runs the same command
-twice in fresh processes: as this CPU runs it (``--precision auto``), and emulating an AVX2-only CPU
+twice in fresh processes, with the reference's 512-wide network (see REFERENCE_WORK): as this CPU runs it
+(``--precision auto``), and emulating an AVX2-only CPU
 (``ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 --precision float32``), and prints
 iterations, search evaluations, precision and the machine facts of each, and the emulation's iterations against
 the reference (goal: within ~20 %, which makes the emulation a fair stand-in for an AVX2 machine of that class).
@@ -51,9 +52,17 @@ REFERENCE_ITERATIONS = {1: 758, 2: 1122}  # issue 18: 2-core AMD EPYC (AVX2), Ma
 GOAL_FACTOR = 0.2
 
 
+# The reference machine ran the issue's code, whose fast profile trained the same 512-wide network in float32 as in
+# bfloat16. Since 2026-12-25 a float32 CPU gets a 256-wide one (about 4x the steps), so the runs here put the
+# profile's network back to 512 wide: the ratio then compares CPUs on the reference's work, not two networks
+# (the narrower network made 4,200 iterations here where the 512-wide one made 2,435).
+REFERENCE_WORK = ("from dataclasses import replace; from beacon_planner.training import config; "
+                  "config.PROFILES['fast'] = replace(config.PROFILES['fast'], float32_cpu_width=None); ")
+
+
 def run(map_path: Path, minutes: float, threads: int, precision: str, env_extra: dict, out: Path) -> dict:
-    program = ("import sys, torch; torch.set_num_threads(int(sys.argv[1])); from beacon_cli.main import main; "
-               "sys.exit(main(sys.argv[2:]))")
+    program = ("import sys, torch; torch.set_num_threads(int(sys.argv[1])); " + REFERENCE_WORK
+               + "from beacon_cli.main import main; sys.exit(main(sys.argv[2:]))")
     args = [sys.executable, "-c", program, str(threads), "plan", "--method", "joint", "--floorplan", str(map_path),
             "--propagation", "nbp_paper", "--minutes", f"{minutes:g}", "--precision", precision, "--out", str(out),
             "--quiet", "--json"]

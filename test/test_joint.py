@@ -301,7 +301,7 @@ def test_same_seed_same_layout_and_network(tmp_path, tiny_profile):
     assert not (np.array_equal(a.positions, c.positions) and np.array_equal(a.channel, c.channel))
 
 
-@pytest.mark.parametrize("stop", [50, 110])  # before and after the complete-readings body forks (at iteration 78)
+@pytest.mark.parametrize("stop", [50, 110])  # before and after the complete-readings body forks (step 79)
 def test_resume_continues_to_the_same_result(tmp_path, stop):
     plan = tiny_plan()
     model = find_profile("nbp_paper").model
@@ -319,7 +319,7 @@ def test_resume_continues_to_the_same_result(tmp_path, stop):
 
     first = Trainer(plan, model, plan.candidates, 8, config)
     assert not first.run(StopAt(first), tmp_path / "checkpoint.pt")
-    assert first.iteration == stop and bool(first.network.full_body_ready) == (stop > 78)
+    assert first.iteration == stop and bool(first.network.full_body_ready) == (stop >= 80)
     resumed = Trainer(plan, model, plan.candidates, 8, config)
     resumed.load_checkpoint(tmp_path / "checkpoint.pt")
     assert resumed.iteration == stop and resumed.run()
