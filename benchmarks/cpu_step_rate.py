@@ -53,9 +53,9 @@ GOAL_FACTOR = 0.2
 
 
 # The reference machine ran the code, whose fast profile trained the same 512-wide network in float32 as in
-# bfloat16. Since 2026-12-25 a float32 CPU gets a 256-wide one (about 4x the steps), so the runs here put the
-# profile's network back to 512 wide: the ratio then compares CPUs on the reference's work, not two networks
-# (the narrower network made 4,200 iterations here where the 512-wide one made 2,435).
+# bfloat16. Since 2026-12-25 a float32 CPU gets a 256-wide one, so the runs here put the profile's network back to
+# 512 wide: the ratio then compares CPUs on the reference's work, not two networks (2026-12-25, under the emulation:
+# 4,200 iterations with the 256-wide network at 12:35, 1,667 with the 512-wide one at 12:55).
 REFERENCE_WORK = ("from dataclasses import replace; from beacon_planner.training import config; "
                   "config.PROFILES['fast'] = replace(config.PROFILES['fast'], float32_cpu_width=None); ")
 
