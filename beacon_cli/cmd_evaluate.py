@@ -24,7 +24,9 @@ latency per estimate; also the median, p95, max error and the 95 % ellipse cover
 Readings as real receivers deliver them, besides: ``--missing P`` (each entry of each reading lost with probability
 P) gives the same figures again for such readings; ``--dead K`` runs every set of K dead beacons (or, when there
 are more than ``--dead-sets``, a seeded sample of that many) and reports the mean and the worst RMSE over the sets
-(with ``--missing``, readings lose entries there too).
+(with ``--missing``, readings lose entries there too). The localizer is not told which beacons died, unless
+``--told``: then it is rebuilt for each set on the layout without them, as ``localizer_node`` is when a layout
+without the dead beacons is published (methods built from the layout: bayes, knn, sbl, lse).
 Ctrl-C stops at the next chunk and reports the locations done (a second Ctrl-C aborts).
 """
 from __future__ import annotations
@@ -63,6 +65,8 @@ def register(subparsers) -> None:
                    help="also evaluate with K dead beacons: every set of K (or --dead-sets of them), mean and worst")
     p.add_argument("--dead-sets", type=positive_int, default=64, metavar="N",
                    help="at most this many sets of dead beacons (a seeded sample beyond; default %(default)s)")
+    p.add_argument("--told", action="store_true",
+                   help="with --dead: the localizer is told, rebuilt on the layout without the dead beacons")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="also write a report folder: report.json, report.md, layout / heat map / CDF pictures")
@@ -74,6 +78,11 @@ def register(subparsers) -> None:
 def handle(args: argparse.Namespace) -> int:
     if args.out:
         check_report_target(args.out)  # before the run, not after it
+    if args.told and args.dead is None:
+        raise ConfigError("--told", None, "needs --dead K (the beacons the localizer is told are dead)")
+    if args.told and args.method == "net":
+        raise ConfigError("--told", None, "a net is trained for its layout and cannot be rebuilt without it: "
+                                          "use bayes, knn, sbl or lse")
     scene = load_scene(args.floorplan, args.propagation, args.layout, scale=args.scale, receiver_z=args.receiver_z)
     options = estimator_options(args.method, strict=True, **localizer_options(args))
     estimator = build_estimator(args.method, scene, **options)
@@ -87,6 +96,7 @@ def handle(args: argparse.Namespace) -> int:
                           f"{args.method} cannot take partial readings (its model was trained on full readings only)")
     if args.dead is not None and args.dead >= scene.layout.count:
         raise ConfigError("--dead", None, f"must leave a beacon: the layout has {scene.layout.count}")
+    rebuild = (lambda survivors: build_estimator(args.method, survivors, **options)) if args.told else None
     with ProgressBar(f"evaluate {args.method}", enabled=not args.quiet) as bar, interrupts(bar):
         result = evaluate(scene, estimator, args.locations, args.samples, args.seed, args.thresholds, progress=bar)
         partial = failures = None
@@ -96,7 +106,7 @@ def handle(args: argparse.Namespace) -> int:
         if args.dead and not bar.cancelled():
             failures = evaluate_failures(scene, estimator, args.dead, result.locations, args.samples, args.seed,
                                          args.thresholds, max_sets=args.dead_sets, missing=args.missing or 0.0,
-                                         progress=bar)
+                                         progress=bar, rebuild=rebuild)
     if not result.count:
         raise ConfigError("evaluate", None, "stopped before the first batch: nothing to report")
     report = result.to_dict()
@@ -121,7 +131,8 @@ def handle(args: argparse.Namespace) -> int:
                                                                      partial.worst_rmse),
                  (f"coverage95, {args.missing:g} missing", report["missing"]["coverage95"])]
     if failures is not None:
-        label = f"{args.dead} dead ({len(failures.sets)} sets{', all' if failures.exhaustive else ', sampled'})"
+        label = (f"{args.dead} dead ({len(failures.sets)} sets{', all' if failures.exhaustive else ', sampled'}"
+                 f"{', told' if failures.told else ''})")
         rows += [(f"rmse, {label}: mean", failures.mean_rmse), (f"rmse, {label}: worst", failures.worst_rmse)]
     width = max(len(name) for name, _ in rows)
     for name, value in rows:

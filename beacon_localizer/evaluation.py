@@ -42,7 +42,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -193,7 +193,7 @@ def evaluate(scene: Scene, estimator: Estimator, locations: int | np.ndarray = D
         raise ConfigError("estimator", None, f"the {estimator.name} estimator cannot take partial readings "
                                              "(a net trained on full readings only: retrain it)")
     alive = np.setdiff1d(np.arange(scene.layout.count), dead)
-    source = scene if not dead else Scene(scene.plan, scene.profile, scene.layout.subset(alive))
+    source = scene if not dead else scene_without(scene, dead)
     loss_rng = np.random.default_rng([seed, 17])
     if isinstance(samples, bool) or int(samples) != samples or samples < 1:
         raise ConfigError("samples", None, f"expected a positive integer, got {samples!r}")
@@ -274,6 +274,7 @@ class FailureEvaluation:
     sets: list[tuple[str, ...]]  # the beacon ids of each set
     evaluations: list[Evaluation]
     exhaustive: bool  # every set of K was run
+    told: bool = False  # each set scored by a localizer rebuilt on the layout without its dead beacons
 
     @property
     def rmses(self) -> np.ndarray:
@@ -292,7 +293,7 @@ class FailureEvaluation:
         return self.sets[int(np.argmax(self.rmses))] if self.evaluations else ()
 
     def to_dict(self) -> dict:
-        return {"dead": self.dead, "sets": len(self.sets), "exhaustive": self.exhaustive,
+        return {"dead": self.dead, "sets": len(self.sets), "exhaustive": self.exhaustive, "told": self.told,
                 "mean_rmse": self.mean_rmse, "worst_rmse": self.worst_rmse, "worst_set": list(self.worst_set),
                 "per_set": [{"dead": list(ids), "rmse": e.rmse, "worst_rmse": e.worst_rmse}
                             for ids, e in zip(self.sets, self.evaluations)]}
@@ -317,11 +318,28 @@ def failure_sets(count: int, k: int, max_sets: int, seed: int) -> tuple[list[tup
     return sorted(seen), False
 
 
-def evaluate_failures(scene: Scene, estimator: Estimator, k: int, locations: int | np.ndarray = DEFAULT_LOCATIONS,
-                      samples: int = DEFAULT_SAMPLES, seed: int = 0, thresholds: Sequence[float] = DEFAULT_THRESHOLDS,
-                      *, max_sets: int = 64, missing: float = 0.0, progress: Progress | None = None
-                      ) -> FailureEvaluation:
-    """:func:`evaluate` with each set of ``k`` dead beacons (:func:`failure_sets`), the same locations for all."""
+def scene_without(scene: Scene, dead: Sequence[int]) -> Scene:
+    """Return ``scene`` with the beacons ``dead`` (layout indices) taken out of its layout."""
+    alive = np.setdiff1d(np.arange(scene.layout.count), np.asarray(dead, dtype=np.int64))
+    return Scene(scene.plan, scene.profile, scene.layout.subset(alive))
+
+
+def evaluate_failures(scene: Scene, estimator: Estimator | None, k: int,
+                      locations: int | np.ndarray = DEFAULT_LOCATIONS, samples: int = DEFAULT_SAMPLES, seed: int = 0,
+                      thresholds: Sequence[float] = DEFAULT_THRESHOLDS, *, max_sets: int = 64, missing: float = 0.0,
+                      progress: Progress | None = None,
+                      rebuild: Callable[[Scene], Estimator] | None = None) -> FailureEvaluation:
+    """
+    :func:`evaluate` with each set of ``k`` dead beacons (:func:`failure_sets`), the same locations for all.
+
+    ``estimator`` is not told which beacons died: it reads their silence (on an interference profile, a channel sum
+    without them). With ``rebuild``, each set is scored instead by ``rebuild(scene without them)``, the localizer
+    told of the failure, as ``localizer_node`` is when a layout without the dead beacons is published; the readings
+    are the same draws (with ``missing``, the lost entries are drawn over the survivors' entries), and ``estimator``
+    may be None.
+    """
+    if estimator is None and rebuild is None:
+        raise ValueError("evaluate_failures needs an estimator or a rebuild")
     progress = progress or NullProgress()
     sets, exhaustive = failure_sets(scene.layout.count, int(k), int(max_sets), seed)
     points = test_locations(scene, int(locations), seed) if np.ndim(locations) == 0 else locations
@@ -330,7 +348,12 @@ def evaluate_failures(scene: Scene, estimator: Estimator, k: int, locations: int
     for i, dead in enumerate(sets):
         if progress.cancelled():
             break
-        result = evaluate(scene, estimator, points, samples, seed, thresholds, missing=missing, dead=dead)
+        if rebuild is None:
+            result = evaluate(scene, estimator, points, samples, seed, thresholds, missing=missing, dead=dead)
+        else:
+            survivors = scene_without(scene, dead)
+            result = evaluate(survivors, rebuild(survivors), points, samples, seed, thresholds, missing=missing)
         results.append(result)
         progress((i + 1) / len(sets), f"{i + 1}/{len(sets)} sets of {k} dead", rmse=result.rmse)
-    return FailureEvaluation(int(k), [tuple(ids[j] for j in d) for d in sets[:len(results)]], results, exhaustive)
+    return FailureEvaluation(int(k), [tuple(ids[j] for j in d) for d in sets[:len(results)]], results, exhaustive,
+                             told=rebuild is not None)

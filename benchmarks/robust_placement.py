@@ -26,13 +26,17 @@ Three plans, each with ``--minutes`` of training, at most 25 beacons for the joi
 Each layout is scored with its trained ``net`` as a user runs it, which is not told that a beacon died: the intact
 RMSE on ``--locations`` x ``--samples`` readings, and the mean and worst RMSE over every single-beacon failure
 (each on ``--failure-locations`` x ``--failure-samples`` readings; a dead beacon's signal leaves its channel's sum).
-Prints a table and writes ``benchmarks/results/robust_placement.json``.
+Then with ``bayes`` told of the failure: rebuilt on the layout without the dead beacon, as ``localizer_node`` is when
+such a layout is published (``beacon evaluate --dead 1 --told``), against its own intact RMSE on the same locations.
+Prints a table and writes ``benchmarks/results/robust_placement.json``. ``--score-only`` scores the plans of an
+earlier run in ``--out`` again.
 
 Goal: with ``--robust 1`` the mean single-failure RMSE is at most 1.15x the intact RMSE, and the intact RMSE stays
 <= 0.033 with <= 25 beacons.
 
     .venv/bin/python benchmarks/robust_placement.py --jobs 2              # two plans at a time, one core each
     .venv/bin/python benchmarks/robust_placement.py --quick              # 1-minute plans: a smoke run
+    .venv/bin/python benchmarks/robust_placement.py --score-only         # score the plans in --out again
 """
 from __future__ import annotations
 
@@ -77,7 +81,7 @@ def plan_one(name: str, args: argparse.Namespace) -> dict:
 
 
 def score(name: str, args: argparse.Namespace) -> dict:
-    """Intact and single-failure RMSE of the run's layout with its net (and, for reference, bayes intact)."""
+    """Intact and single-failure RMSE of the run's layout with its net, and bayes intact and told of the failure."""
     import torch
     torch.set_num_threads(args.threads)
     from beacon_localizer.base import build_estimator
@@ -95,10 +99,14 @@ def score(name: str, args: argparse.Namespace) -> dict:
                                  max_sets=scene.layout.count)
     bayes = evaluate(scene, build_estimator("bayes", scene), args.failure_locations, args.failure_samples,
                      args.test_seed)
+    told = evaluate_failures(scene, None, 1, args.failure_locations, args.failure_samples, args.test_seed,
+                             max_sets=scene.layout.count, rebuild=lambda survivors: build_estimator("bayes", survivors))
     return {"run": name, "beacons": scene.layout.count, "intact_rmse": intact.rmse, "intact_worst": intact.worst_rmse,
             "failure_mean_rmse": failures.mean_rmse, "failure_worst_rmse": failures.worst_rmse,
             "failure_worst_set": list(failures.worst_set), "failure_sets": len(failures.sets),
             "ratio": failures.mean_rmse / intact.rmse, "bayes_intact_rmse": bayes.rmse,
+            "bayes_told_mean_rmse": told.mean_rmse, "bayes_told_worst_rmse": told.worst_rmse,
+            "bayes_told_ratio": told.mean_rmse / bayes.rmse,
             "score_s": round(time.monotonic() - start, 1)}
 
 
@@ -115,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--failure-samples", type=int, default=8)
     ap.add_argument("--test-seed", type=int, default=12345)
     ap.add_argument("--quick", action="store_true", help="1-minute plans and fewer test readings")
+    ap.add_argument("--score-only", action="store_true", help="score the plans already in --out, plan nothing")
     ap.add_argument("--out", type=Path, default=ROOT / "build" / "robust_placement")
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "robust_placement.json")
     args = ap.parse_args(argv)
@@ -126,16 +135,25 @@ def main(argv: list[str] | None = None) -> int:
         args.failure_locations, args.failure_samples = 200, 4
     started = time.monotonic()
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        plans = list(pool.map(plan_one, args.runs, [args] * len(args.runs)))
+        if args.score_only:
+            missing = [name for name in args.runs if not (args.out / name / "layout.yaml").is_file()]
+            if missing:
+                print(f"robust_placement: --score-only: no {args.out / missing[0] / 'layout.yaml'}", file=sys.stderr)
+                return 2
+            plans = [{"run": name, "plan_s": None, "summary": None} for name in args.runs]
+        else:
+            plans = list(pool.map(plan_one, args.runs, [args] * len(args.runs)))
         scores = list(pool.map(score, args.runs, [args] * len(args.runs)))
     rows = [{**p, **s} for p, s in zip(plans, scores)]
     print(f"\nMap 1, nbp_paper, {args.minutes:g} min per plan ({args.jobs} at a time, {args.threads} thread(s) each); "
           f"net RMSE, intact on {args.locations} x {args.samples}, single failures on "
           f"{args.failure_locations} x {args.failure_samples} each")
-    print(f"  {'run':<15}{'beacons':>8}{'intact':>9}{'fail mean':>11}{'fail worst':>12}{'ratio':>8}{'bayes':>9}")
+    print(f"  {'run':<15}{'beacons':>8}{'intact':>9}{'fail mean':>11}{'fail worst':>12}{'ratio':>8}"
+          f"{'bayes':>9}{'told mean':>11}{'told worst':>12}{'ratio':>8}   (told: bayes rebuilt without the dead one)")
     for r in rows:
         print(f"  {r['run']:<15}{r['beacons']:>8}{r['intact_rmse']:>9.4f}{r['failure_mean_rmse']:>11.4f}"
-              f"{r['failure_worst_rmse']:>12.4f}{r['ratio']:>8.3f}{r['bayes_intact_rmse']:>9.4f}")
+              f"{r['failure_worst_rmse']:>12.4f}{r['ratio']:>8.3f}{r['bayes_intact_rmse']:>9.4f}"
+              f"{r['bayes_told_mean_rmse']:>11.4f}{r['bayes_told_worst_rmse']:>12.4f}{r['bayes_told_ratio']:>8.3f}")
     robust = next((r for r in rows if r["run"] == "joint-robust1"), None)
     goals = None
     if robust is not None:
@@ -144,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  goal (--robust 1): failure mean <= {GOAL_RATIO}x intact: {'met' if goals['ratio'] else 'MISSED'}; "
               f"intact <= {GOAL_RMSE}: {'met' if goals['intact_rmse'] else 'MISSED'}; <= {GOAL_BEACONS} beacons: "
               f"{'met' if goals['beacons'] else 'MISSED'}")
+        goals["told_ratio"] = robust["bayes_told_ratio"] <= GOAL_RATIO
+        print(f"  told of the failure (bayes rebuilt without it): failure mean {robust['bayes_told_ratio']:.3f}x its "
+              f"intact: {'within' if goals['told_ratio'] else 'above'} {GOAL_RATIO}x")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
     machine = {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),

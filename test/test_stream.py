@@ -243,6 +243,26 @@ def test_missing_readings_and_dead_beacons_cost_accuracy_as_expected():
     assert failure_sets(30, 3, 50, 0)[1] is False and len(failure_sets(30, 3, 50, 0)[0]) == 50
 
 
+def test_a_localizer_told_of_a_dead_beacon_is_rebuilt_without_it_and_does_better():
+    # Interference channels: a dead beacon's channel still reads (its co-channel beacon, noise), so a posterior that
+    # is not told expects the dead beacon's signal there; told, it is the posterior of the layout without it.
+    scene = interference_scene()
+    bayes = build_estimator("bayes", scene, grid_step=0.25)
+    unaware = evaluate_failures(scene, bayes, 1, 150, 3, seed=2)
+    told = evaluate_failures(scene, bayes, 1, 150, 3, seed=2,
+                             rebuild=lambda survivors: build_estimator("bayes", survivors, grid_step=0.25))
+    assert told.told and not unaware.told and told.to_dict()["told"] is True
+    assert told.sets == unaware.sets and len(told.sets) == 8
+    # Set 3 by hand: the layout without beacon 3, on the same test locations and the same draws of readings.
+    survivors = Scene(scene.plan, scene.profile, scene.layout.subset(np.arange(8) != 3))
+    alone = evaluate(survivors, build_estimator("bayes", survivors, grid_step=0.25),
+                     told.evaluations[3].locations, 3, seed=2)
+    assert told.evaluations[3].rmse == pytest.approx(alone.rmse, rel=1e-12)
+    assert np.array_equal(told.evaluations[3].locations, unaware.evaluations[3].locations)
+    assert told.mean_rmse < 0.8 * unaware.mean_rmse, (told.mean_rmse, unaware.mean_rmse)
+    assert all(t <= u * 1.05 for t, u in zip(told.rmses, unaware.rmses)), (told.rmses, unaware.rmses)
+
+
 def test_evaluate_cli_reports_missing_and_dead(tmp_path, capsys):
     scene = log_distance_scene(3.0, sensitivity_db=-90.0)
     floor = tmp_path / "room.yaml"
@@ -262,7 +282,12 @@ def test_evaluate_cli_reports_missing_and_dead(tmp_path, capsys):
     assert main(argv + ["--dead", "1", "--dead-sets", "3"]) == 0
     text = capsys.readouterr().out
     assert "1 dead (3 sets, sampled)" in text and "worst set:" in text
-    for bad, message in ((["--dead", "8"], "--dead: must leave a beacon"), (["--missing", "1"], "--missing")):
+    assert main(argv + ["--dead", "1", "--told", "--json"]) == 0
+    told = json.loads(capsys.readouterr().out)["failures"]
+    assert told["told"] is True and told["sets"] == 8 and math.isfinite(told["mean_rmse"])
+    for bad, message in ((["--dead", "8"], "--dead: must leave a beacon"), (["--missing", "1"], "--missing"),
+                         (["--told"], "--told: needs --dead"),
+                         (["--dead", "1", "--told", "--method", "net"], "--told: a net is trained for its layout")):
         assert main(argv + bad) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and message in err, err
