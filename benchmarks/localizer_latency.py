@@ -429,11 +429,25 @@ def first_poses(env: dict, folder: Path, listener, starts: int, model: Path | No
     return rows
 
 
+def compile_bytecode() -> None:
+    """
+    Write the packages' bytecode, as an install does, so that a start times the node and not the compiler.
+
+    Under ``PYTHONDONTWRITEBYTECODE`` (set in some shells and containers) an editable checkout never keeps its
+    ``.pyc`` files, and every start then compiles the node's modules again (0.1-0.2 s here).
+    """
+    import compileall
+
+    for package in ("beacon_sim", "beacon_localizer"):
+        compileall.compile_dir(str(ROOT / package), quiet=1)
+
+
 def startup(folder: Path, domain: int, starts: int, iterations: int) -> list[dict]:
     """Run the start-up part: a net trained briefly for ``net`` (none when ``iterations`` is 0), then first_poses."""
     from node_lifecycle import Listener
 
     write_ld_layout(folder)
+    compile_bytecode()
     model = train_tiny_net(load_scene(layout="office_demo"), folder / "startup_net", iterations) if iterations else None
     env = ros_env(domain)
     print(f"\nfirst pose after process start, s (office floor, {starts} starts each, a field node already publishing)")
