@@ -99,6 +99,9 @@ def register(subparsers) -> None:
                                                                              "(default %(default)s)")
     p.add_argument("--tracking", action="store_true",
                    help="wrap each method in a tracker, as localizer_node's tracking parameter")
+    p.add_argument("--detect-failures", action="store_true",
+                   help="interference profiles, bayes / knn / sbl: find a dead beacon from the readings and localize "
+                        "on the layout without it, as localizer_node's detect_failures parameter")
     p.add_argument("--tracker", choices=TRACKERS, default="particles",
                    help="tracking: the particle filter (particles, default; follows odometry) or the exact Bayes "
                         "filter on the estimator's grid (grid)")
@@ -206,7 +209,8 @@ def replay_bag(args: argparse.Namespace, bag: BagReader, progress=None) -> tuple
         config = EstimatorConfig(method=method, tracking=args.tracking, tracker=args.tracker, k=given["k"] or 4,
                                  grid_step=given["grid_step"] or 0.0, particles=args.particles,
                                  model_path=given["model_path"] or "", device=given["device"] or "cpu",
-                                 seed=args.seed, locality=given["locality"] or "auto")
+                                 seed=args.seed, locality=given["locality"] or "auto",
+                                 detect_failures=args.detect_failures)
         return build_pipeline(scene, config)
 
     poses, counts = localize(rec, scenes, index, make_pipeline, methods, window_s=args.window,

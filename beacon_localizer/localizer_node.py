@@ -113,6 +113,9 @@ PARAMS = (
     ParamSpec("locality", "auto", "bayes, lse, sbl, knn: tables of the pairs that matter, for large floors (auto: past "
                                   "1M cell x beacon pairs for bayes, 4M for lse and knn, 16.7M pairs of ranks for sbl)",
               choices=LOCALITY),
+    ParamSpec("detect_failures", False, "interference profiles, bayes / knn / sbl: find a dead beacon from the "
+                                        "readings (a CUSUM of each single failure's Bayes factor) and serve the "
+                                        "layout without it until it transmits again; dead_beacon in /diagnostics"),
     ParamSpec("particles", 2000, "tracking: particle count", minimum=10, maximum=1_000_000),
     ParamSpec("max_speed", 0.0, "tracking without odometry: the largest robot speed, floor units per second (0: "
                                 "2 m/s on metre plans, 1/15 of the larger extent per second otherwise)", minimum=0.0),
@@ -451,6 +454,9 @@ class LocalizerNode(Node):
             level, message = DiagnosticStatus.WARN, f"rejected the last layout: {self.layout_error}"
         elif dropped > self._last_counts[1]:
             level, message = DiagnosticStatus.WARN, "falling behind: queue overflow dropped RSS messages"
+        dead = getattr(pipeline.estimator, "dead_id", "") if pipeline else ""
+        if dead and level == DiagnosticStatus.OK:
+            level, message = DiagnosticStatus.WARN, f"beacon {dead} reads as dead: serving the layout without it"
         self._last_counts = (received, dropped)
         if final:
             message = f"stopped ({message})"
@@ -490,6 +496,7 @@ class LocalizerNode(Node):
             "layouts_received": self.layouts_received, "layouts_rejected": sum(self.layouts_rejected.values()),
             **{f"layouts_rejected_{c}": self.layouts_rejected[c] for c in LAYOUT_REJECT_CAUSES},
             "layout_error": self.layout_error,
+            "dead_beacon": dead,
         }
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: localization", message=message,
                                   hardware_id=self.get_fully_qualified_name(),

@@ -34,7 +34,7 @@ from .tracking import ParticleFilter
 
 METHODS = ("net", "sbl", "lse", "knn", "bayes")
 ESTIMATOR_FIELDS = ("method", "tracking", "tracker", "k", "grid_step", "particles", "max_speed", "model_path", "device",
-                    "seed", "locality")
+                    "seed", "locality", "detect_failures")
 TRACKERS = ("particles", "grid")  # tracking: the particle filter (follows odometry) or the grid HMM (exact, no heading)
 LOCALITY = ("auto", "true", "false")  # bayes, lse, sbl, knn: local tables on large floors (see their docstrings)
 
@@ -54,6 +54,7 @@ class EstimatorConfig:
     device: str = "cpu"
     seed: int = 0
     locality: str = "auto"
+    detect_failures: bool = False  # interference: find a dead beacon from the readings, serve the layout without it
 
     @classmethod
     def from_params(cls, params: dict) -> "EstimatorConfig":
@@ -65,9 +66,10 @@ class EstimatorConfig:
                                  locality=self.locality)
 
     def describe(self) -> str:
+        method = f"{self.method} (detecting dead beacons)" if self.detect_failures else self.method
         if not self.tracking:
-            return self.method
-        return f"{self.method} + {'grid filter' if self.tracker == 'grid' else 'particle filter'}"
+            return method
+        return f"{method} + {'grid filter' if self.tracker == 'grid' else 'particle filter'}"
 
 
 def check_config(scene: Scene, config: EstimatorConfig) -> None:
@@ -80,6 +82,15 @@ def check_config(scene: Scene, config: EstimatorConfig) -> None:
                                                     f"{scene.profile.kind} (use bayes, knn or sbl)")
     if config.tracker not in TRACKERS:
         raise ConfigError("parameter tracker", None, f"{config.tracker!r} is not one of {', '.join(TRACKERS)}")
+    if config.detect_failures:
+        if scene.profile.kind != "interference":
+            raise ConfigError("parameter detect_failures", None, "log-distance readings name their beacons: a dead "
+                                                                 "one is absent from them, nothing to detect")
+        if config.method == "net":
+            raise ConfigError("parameter detect_failures", None, "a net is trained for its layout and cannot be "
+                                                                 "rebuilt without a beacon: use bayes, knn or sbl")
+        if config.tracking:
+            raise ConfigError("parameter detect_failures", None, "not with tracking yet")
 
 
 def default_max_speed(scene: Scene) -> float:
@@ -109,6 +120,11 @@ def build_pipeline(scene: Scene, config: EstimatorConfig) -> Pipeline:
     check_config(scene, config)
     start = time.perf_counter()
     estimator = build_estimator(config.method, scene, **config.options())
+    if config.detect_failures:
+        from .failure_detection import FailureAware  # imports bayes: only where it is asked for (start-up time)
+
+        estimator = FailureAware(estimator, lambda survivors: build_estimator(config.method, survivors,
+                                                                              **config.options()))
     tracker = None
     if config.tracking and config.tracker == "grid":
         tracker = GridFilter(estimator, max_speed=config.max_speed or default_max_speed(scene),

@@ -341,3 +341,12 @@ def test_one_beacon_messages_replay_like_the_vectors_they_came_from(tmp_path, ca
             np.testing.assert_allclose(last[w.stamp_ns], w.position, atol=1e-9)
         report = bag_eval(capsys, out)["/pose_bayes"]
         assert report["count"] == len(readings) and report["unmatched"] == 0
+
+
+def test_replay_detect_failures_is_wired_to_the_pipeline(tmp_path, capsys, profile):
+    layout = grid_layout(profile)
+    points = path_points()
+    bag = write_bag(tmp_path / "in", simulate([layout], points), points, [(0, layout)])
+    err = one_line_error(capsys, ["replay", str(bag), "--method", "bayes", "--detect-failures", "--csv",
+                                  str(tmp_path / "poses.csv"), "--quiet"])
+    assert "detect_failures" in err and "log-distance readings name their beacons" in err, err

@@ -16,7 +16,8 @@
 Tests of readings as scanners deliver them, across real processes over real DDS.
 
 Readings as scanners deliver them, across real processes over real DDS: one-beacon messages give the poses of the
-vectors they came from (with and without tracking), and beacons dying mid-run do not stop the poses.
+vectors they came from (with and without tracking), beacons dying mid-run do not stop the poses, and a localizer
+detecting failures names a dead interference beacon.
 """
 from __future__ import annotations
 
@@ -38,7 +39,7 @@ from beacon_sim.trajectory import TrajectoryConfig, plan_trajectory
 from ros_helpers import NodeProcess, covariance_of, ros_graph, stamp_of, xy_of  # noqa: F401 - ros_graph: fixture
 
 from beacon_sim.ros_interface import rss_to_msg, stream_qos
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
@@ -180,3 +181,43 @@ def test_beacons_dying_mid_run_do_not_stop_the_poses(ros_graph, tmp_path, office
     assert len(errors) >= 8 and np.sqrt(np.mean(errors ** 2)) < 6.0, errors
     assert "stopped transmitting" in field.stderr() and "Traceback" not in loc.stderr()
     assert torch.isfinite(torch.as_tensor(np.array([_cov(p) for p in late]))).all()
+
+
+def _diagnostic_value(msg, key: str) -> str | None:
+    return next((kv.value for kv in msg.status[0].values if kv.key == key), None)
+
+
+@pytest.mark.timeout(150)
+def test_a_localizer_detecting_failures_reports_a_dead_beacon_and_keeps_publishing(ros_graph, tmp_path):
+    """
+    A localizer detecting failures reports a dead beacon and keeps publishing.
+
+    field_node on the office demo layout (interference channels) with b5 dead from the start; localizer_node with
+    ``detect_failures`` names b5 in /diagnostics (a warning) and its poses go on; one without it names none.
+    """
+    g = ros_graph
+    diag = g.collect(DiagnosticArray, "/diagnostics", stream_qos(10))
+    poses = g.collect(PoseWithCovarianceStamped, "pose", stream_qos(1000))
+    common = {"layout": "office_demo", "diagnostics_period": 0.5}
+    field_params = {"layout": "office_demo", "seed": 0, "rate": 10.0, "dead_beacons": "b5"}
+    plain_args = ["-r", "pose:=pose_plain", "-r", "__node:=plain"]
+    with NodeProcess("localizer_node", tmp_path, params={**common, "detect_failures": True},
+                     ros_args=["-r", "__node:=detecting"], name="detecting") as loc, \
+            NodeProcess("localizer_node", tmp_path, params=common, ros_args=plain_args, name="plain") as plain, \
+            NodeProcess("field_node", tmp_path, params=field_params) as field:
+
+        def reported() -> bool:
+            return any(d.status[0].name.startswith("detecting") and _diagnostic_value(d, "dead_beacon") == "b5"
+                       for d in diag)
+
+        assert g.spin_until(reported, 90), loc.output() + field.output()
+        count = len(poses)
+        assert g.spin_until(lambda: len(poses) >= count + 10, 10), loc.output()  # it goes on publishing
+        assert loc.stop() == 0 and plain.stop() == 0 and field.stop() == 0
+    mine = [d for d in diag if d.status[0].name.startswith("detecting")]
+    first = next(i for i, d in enumerate(mine) if _diagnostic_value(d, "dead_beacon") == "b5")
+    assert mine[first].status[0].level == DiagnosticStatus.WARN and "b5" in mine[first].status[0].message
+    assert all(_diagnostic_value(d, "dead_beacon") in ("", "b5") for d in mine)
+    assert all(_diagnostic_value(d, "dead_beacon") == "" for d in diag if d.status[0].name.startswith("plain"))
+    assert "(detecting dead beacons)" in _diagnostic_value(mine[-1], "requested_method")
+    assert "Traceback" not in loc.stderr() + plain.stderr()
