@@ -28,8 +28,10 @@ RMSE on ``--locations`` x ``--samples`` readings, and the mean and worst RMSE ov
 (each on ``--failure-locations`` x ``--failure-samples`` readings; a dead beacon's signal leaves its channel's sum).
 Then with ``bayes`` told of the failure: rebuilt on the layout without the dead beacon, as ``localizer_node`` is when
 such a layout is published (``beacon evaluate --dead 1 --told``), against its own intact RMSE on the same locations.
-Prints a table and writes ``benchmarks/results/robust_placement.json``. ``--score-only`` scores the plans of an
-earlier run in ``--out`` again.
+And the failure detector (``detect_failures``): for each single failure, how many of ``--detect-readings`` readings at
+random places it takes to name the dead beacon, and its verdicts on as many intact readings. Prints a table and
+writes ``benchmarks/results/robust_placement.json``. ``--score-only`` scores the plans of an earlier run in ``--out``
+again.
 
 Goal: with ``--robust 1`` the mean single-failure RMSE is at most 1.15x the intact RMSE, and the intact RMSE stays
 <= 0.033 with <= 25 beacons.
@@ -85,7 +87,7 @@ def score(name: str, args: argparse.Namespace) -> dict:
     import torch
     torch.set_num_threads(args.threads)
     from beacon_localizer.base import build_estimator
-    from beacon_localizer.evaluation import evaluate, evaluate_failures
+    from beacon_localizer.evaluation import evaluate, evaluate_detection, evaluate_failures
     from beacon_sim.floorplan import load_floorplan
     from beacon_sim.layout import load_layout
     from beacon_sim.scene import Scene, find_profile
@@ -101,7 +103,9 @@ def score(name: str, args: argparse.Namespace) -> dict:
                      args.test_seed)
     told = evaluate_failures(scene, None, 1, args.failure_locations, args.failure_samples, args.test_seed,
                              max_sets=scene.layout.count, rebuild=lambda survivors: build_estimator("bayes", survivors))
-    return {"run": name, "beacons": scene.layout.count, "intact_rmse": intact.rmse, "intact_worst": intact.worst_rmse,
+    detection = evaluate_detection(scene, args.detect_readings, args.test_seed).to_dict()
+    return {"run": name, "beacons": scene.layout.count, "detection": detection, "intact_rmse": intact.rmse,
+            "intact_worst": intact.worst_rmse,
             "failure_mean_rmse": failures.mean_rmse, "failure_worst_rmse": failures.worst_rmse,
             "failure_worst_set": list(failures.worst_set), "failure_sets": len(failures.sets),
             "ratio": failures.mean_rmse / intact.rmse, "bayes_intact_rmse": bayes.rmse,
@@ -122,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--failure-locations", type=int, default=500)
     ap.add_argument("--failure-samples", type=int, default=8)
     ap.add_argument("--test-seed", type=int, default=12345)
+    ap.add_argument("--detect-readings", type=int, default=200, help="readings per failure for the detector")
     ap.add_argument("--quick", action="store_true", help="1-minute plans and fewer test readings")
     ap.add_argument("--score-only", action="store_true", help="score the plans already in --out, plan nothing")
     ap.add_argument("--out", type=Path, default=ROOT / "build" / "robust_placement")
@@ -132,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.quick:
         args.minutes, args.locations, args.samples = 1.0, 500, 4
-        args.failure_locations, args.failure_samples = 200, 4
+        args.failure_locations, args.failure_samples, args.detect_readings = 200, 4, 50
     started = time.monotonic()
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         if args.score_only:
@@ -154,6 +159,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {r['run']:<15}{r['beacons']:>8}{r['intact_rmse']:>9.4f}{r['failure_mean_rmse']:>11.4f}"
               f"{r['failure_worst_rmse']:>12.4f}{r['ratio']:>8.3f}{r['bayes_intact_rmse']:>9.4f}"
               f"{r['bayes_told_mean_rmse']:>11.4f}{r['bayes_told_worst_rmse']:>12.4f}{r['bayes_told_ratio']:>8.3f}")
+    for r in rows:
+        d = r["detection"]
+        print(f"  {r['run']:<15} detect_failures: {round(d['detected'] * d['failures'])} of {d['failures']} named "
+              f"within {d['readings']} readings (median {d['delay_median']}, at most {d['delay_max']}), "
+              f"{d['wrong_readings']} readings naming a wrong one, {d['false_alarms']} of {d['intact_readings']} "
+              f"intact readings with a verdict")
     robust = next((r for r in rows if r["run"] == "joint-robust1"), None)
     goals = None
     if robust is not None:
