@@ -65,6 +65,9 @@ from .bayes import LikelihoodTables, MeasurementModel, default_grid_step
 from .grids import position_grid
 
 _BLOCK = 16  # readings per (block, cells, beacons) tensor: 16 x 7,000 cells x 25 beacons is 22 MB
+# Cells x beacons of the tables without each beacon: four float64 tables, 256 MB at this size, and about that many
+# multiply-adds a reading (Map 1: 7,000 cells x 25 beacons, 175,000)
+MAX_PAIRS = 8_000_000
 
 
 @dataclass(frozen=True)
@@ -108,6 +111,11 @@ class FailureDetector:
                                                 f"{config.cap_factor}")
         self.scene, self.config = scene, config
         step = config.grid_step or 2.0 * default_grid_step(scene.plan)
+        cells = max(1, round(scene.plan.width / step)) * max(1, round(scene.plan.height / step))  # before allocating
+        if cells * scene.layout.count > MAX_PAIRS:
+            raise ConfigError("detector", None, f"{cells:,} cells x {scene.layout.count:,} beacons exceed its "
+                                                f"budget of {MAX_PAIRS:,} pairs (a coarser grid_step, fewer "
+                                                "beacons)")
         grid = position_grid(scene.plan, step)
         features = scene.features(grid.points)
         beacons = scene.beacons.to(dtype=torch.float64)
@@ -156,10 +164,11 @@ class FailureDetector:
 
     def suspect(self) -> int | None:
         """Return the beacon whose statistic passes the threshold and leads by the margin (None: all alive)."""
-        order = np.argsort(self.scores)
+        scores = self.scores  # one read: /diagnostics asks from another thread while readings replace the array
+        order = np.argsort(scores)
         j = int(order[-1])
-        runner_up = self.scores[order[-2]] if len(order) > 1 else 0.0
-        return j if self.scores[j] > self.config.threshold and self.scores[j] - runner_up > self.config.margin else None
+        runner_up = scores[order[-2]] if len(order) > 1 else 0.0
+        return j if scores[j] > self.config.threshold and scores[j] - runner_up > self.config.margin else None
 
     def reset(self) -> None:
         self.scores = np.zeros(self.beacons)

@@ -126,3 +126,5 @@ def test_failure_detection_is_refused_where_it_cannot_work():
                                     "not with tracking")):
         with pytest.raises(ConfigError, match=message):
             check_config(scene, config)
+    with pytest.raises(ConfigError, match="exceed its budget"):
+        FailureDetector(interference_scene(), DetectorConfig(grid_step=0.005))  # 4M cells x 8 beacons
