@@ -174,12 +174,18 @@ class FailureDetector:
         self.scores = np.zeros(self.beacons)
 
 
+# What a tracker asks of its estimator besides estimate(): answered by the estimator serving the current verdict.
+SERVED = ("log_likelihood", "log_likelihood_at", "posterior_support", "grid", "sensor_model")
+
+
 class FailureAware(Estimator):
     """
     ``estimator`` behind a :class:`FailureDetector` of its scene (see the module docstring).
 
     ``rebuild(scene)`` makes the same method for a scene without a dead beacon. Building it takes what the method's
     first build took (bayes on Map 1: ~0.1 s), once per beacon ever reported dead, on the thread that estimates.
+    A tracker wrapped around it sees the estimator serving the current verdict (its likelihood, its grid), and
+    feeds the detector through :meth:`observe` where it takes readings without estimates (bayes + tracking).
     """
 
     def __init__(self, estimator: Estimator, rebuild: Callable[[Scene], Estimator],
@@ -191,6 +197,12 @@ class FailureAware(Estimator):
         self.detector = FailureDetector(estimator.scene, config)
         self._rebuild = rebuild
         self._without: dict[int, Estimator] = {}
+
+    def __getattr__(self, name: str):
+        # Only for the names a tracker probes with hasattr (and only once built): the serving estimator's.
+        if name in SERVED and "intact" in self.__dict__:
+            return getattr(self.serving(), name)
+        raise AttributeError(name)
 
     @property
     def dead(self) -> int | None:
@@ -214,11 +226,16 @@ class FailureAware(Estimator):
             self._without[j] = self._rebuild(scene_without(self.scene, [j]))
         return self._without[j]
 
-    def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
-        """Update the detector with the complete rows of ``rss``, then estimate every row with :meth:`serving`."""
+    def observe(self, rss: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """Update the detector with the complete rows of ``rss`` (B, K); return ``rss`` as (B, K) float64."""
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
         complete = rss if mask is None else rss[mask.all(1)]
         if len(complete):
             self.detector.update(complete)
-        return self.serving().estimate(rss, mask)
+        return rss
+
+    def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
+        """Observe the complete rows of ``rss``, then estimate every row with :meth:`serving`."""
+        rss = self.observe(rss, mask)
+        return self.serving().estimate(rss, presence_mask(rss, mask))

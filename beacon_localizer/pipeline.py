@@ -89,8 +89,6 @@ def check_config(scene: Scene, config: EstimatorConfig) -> None:
         if config.method == "net":
             raise ConfigError("parameter detect_failures", None, "a net is trained for its layout and cannot be "
                                                                  "rebuilt without a beacon: use bayes, knn or sbl")
-        if config.tracking:
-            raise ConfigError("parameter detect_failures", None, "not with tracking yet")
 
 
 def default_max_speed(scene: Scene) -> float:

@@ -299,6 +299,9 @@ class StreamLocalizer:
             values, mask = self.window.current(self.window_ns)
             context = ReadingMeasurement(values, mask) if mask.any() else None
             self.window.add(reading, stamp)
+            observe = getattr(self.estimator, "observe", None)  # a failure detector: each reading once
+            if observe is not None and reading.mask.all():
+                observe(reading.values[None])
             measurement = ReadingMeasurement(reading.values, None if reading.mask.all() else reading.mask)
             estimates.append((self._update(measurement, stamp, context), reading.present))
         else:

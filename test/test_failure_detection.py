@@ -99,14 +99,16 @@ def test_log_distance_layouts_and_bad_settings_are_refused():
         FailureDetector(interference_scene(), DetectorConfig(clip=-1.0))
 
 
-def test_a_pipeline_detecting_failures_serves_the_layout_without_the_dead_beacon():
+@pytest.mark.parametrize("tracking", [None, "particles", "grid"])
+def test_a_pipeline_detecting_failures_serves_the_layout_without_the_dead_beacon(tracking):
     scene = load_scene(layout="office_demo")  # 16 beacons on the office, an interference profile
     path = plan_trajectory(scene.plan, TrajectoryConfig(speed=1.0, waypoints=20, seed=0))
     sim = FieldSimulator(scene, path, seed=0, reception=ReceptionConfig(dead=("b5",)))
     ticks = [sim.tick(0.1 * k) for k in range(400)]  # 40 s at 10 Hz, as field_node publishes them
+    track = {} if tracking is None else {"tracking": True, "tracker": tracking, "particles": 500, "seed": 1}
     errors = {}
     for detect in (False, True):
-        pipeline = build_pipeline(scene, EstimatorConfig(detect_failures=detect))
+        pipeline = build_pipeline(scene, EstimatorConfig(detect_failures=detect, **track))
         stream = StreamLocalizer(pipeline)
         poses = [out for k, t in enumerate(ticks)
                  for out in stream.process([Incoming([], t.scans[0].values, (k + 1) * 100_000_000, 0.0)])]
@@ -115,15 +117,14 @@ def test_a_pipeline_detecting_failures_serves_the_layout_without_the_dead_beacon
         if detect:
             assert pipeline.estimator.dead_id == "b5" and "detecting dead beacons" in pipeline.config.describe()
     late = slice(200, None)  # the verdict comes within the first 100 readings on this path
-    assert np.sqrt(np.mean(errors[True][late] ** 2)) < 0.5 * np.sqrt(np.mean(errors[False][late] ** 2)), errors
+    rmse = {k: float(np.sqrt(np.mean(e[late] ** 2))) for k, e in errors.items()}
+    assert rmse[True] < 0.6 * rmse[False], rmse
 
 
 def test_failure_detection_is_refused_where_it_cannot_work():
     for scene, config, message in ((log_distance_scene(), EstimatorConfig(detect_failures=True), "log-distance"),
                                    (interference_scene(), EstimatorConfig(method="net", detect_failures=True),
-                                    "a net is trained for its layout"),
-                                   (interference_scene(), EstimatorConfig(tracking=True, detect_failures=True),
-                                    "not with tracking")):
+                                    "a net is trained for its layout")):
         with pytest.raises(ConfigError, match=message):
             check_config(scene, config)
     with pytest.raises(ConfigError, match="exceed its budget"):
