@@ -84,18 +84,6 @@ class DetectorConfig:
     grid_step: float | None = None  # cells of the evidence (default: twice the bayes estimator's)
 
 
-def _channel_log_likelihood(s: torch.Tensor, censored: torch.Tensor, tables: LikelihoodTables) -> torch.Tensor:
-    """
-    Return l_k(s_bk | p), (B, P, K): each entry's log-likelihood at each cell (interference tables).
-
-    Uncensored: linear s + log_term log s + constant; censored (at the clip value): the tabled log-probability.
-    """
-    keep = (~censored).to(s.dtype)[:, None, :]
-    logs = torch.log(s.clamp(min=1e-300))[:, None, :]
-    body = tables.linear[None] * s[:, None, :] + tables.log_term[None] * logs + tables.constant[None]
-    return keep * body + (1.0 - keep) * tables.censored[None]
-
-
 class FailureDetector:
     """The sequential test of the module docstring for one layout: H_0 against each single failure H_j."""
 
@@ -138,6 +126,17 @@ class FailureDetector:
     def beacons(self) -> int:
         return int(len(self.channel))
 
+    def _per_entry(self, s: torch.Tensor, tables: LikelihoodTables) -> torch.Tensor:
+        """
+        Return l_k(s_bk | p), (B, P, K): each entry's log-likelihood at each cell, not summed over the entries.
+
+        The bayes estimator's own terms (:meth:`MeasurementModel.design`: X = [keep s | keep | censored | keep log s],
+        against the stacked [linear | constant | censored | log_term]), block by block per entry.
+        """
+        x, _ = self.measurement.design(s, tables)  # interference: no row term
+        k = tables.linear.shape[1]
+        return torch.einsum("bck,pck->bpk", x.view(len(s), 4, k), tables.stacked.view(-1, 4, k))
+
     @torch.no_grad()
     def log_factors(self, rss: np.ndarray) -> np.ndarray:
         """Return B_bj = log p(s_b | H_j) - log p(s_b | H_0) of readings (B, C), (B, L)."""
@@ -146,10 +145,9 @@ class FailureDetector:
         out = []
         for start in range(0, len(s_all), _BLOCK):
             s = s_all[start:start + _BLOCK]
-            cens = self.measurement.censored_mask(s)
-            per_channel = _channel_log_likelihood(s, cens, self.tables)  # (B, P, C)
+            per_channel = self._per_entry(s, self.tables)  # (B, P, C)
             total = per_channel.sum(2)  # (B, P)
-            alt = _channel_log_likelihood(s[:, channel], cens[:, channel], self.without)  # (B, P, L)
+            alt = self._per_entry(s[:, channel], self.without)  # (B, P, L): hypothesis j reads j's channel
             hypotheses = total[:, :, None] - per_channel[:, :, channel] + alt
             evidence0 = torch.logsumexp(total, 1)  # the common -log P cancels
             out.append((torch.logsumexp(hypotheses, 1) - evidence0[:, None]).numpy())
@@ -226,16 +224,16 @@ class FailureAware(Estimator):
             self._without[j] = self._rebuild(scene_without(self.scene, [j]))
         return self._without[j]
 
-    def observe(self, rss: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-        """Update the detector with the complete rows of ``rss`` (B, K); return ``rss`` as (B, K) float64."""
+    def observe(self, rss: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Update the detector with the complete rows of ``rss`` (B, K); return (rss (B, K) float64, its mask)."""
         rss = np.asarray(rss, dtype=np.float64).reshape(-1, self.input_length)
         mask = presence_mask(rss, mask)
         complete = rss if mask is None else rss[mask.all(1)]
         if len(complete):
             self.detector.update(complete)
-        return rss
+        return rss, mask
 
     def estimate(self, rss: np.ndarray, mask: np.ndarray | None = None) -> Estimate:
         """Observe the complete rows of ``rss``, then estimate every row with :meth:`serving`."""
-        rss = self.observe(rss, mask)
-        return self.serving().estimate(rss, presence_mask(rss, mask))
+        rss, mask = self.observe(rss, mask)
+        return self.serving().estimate(rss, mask)
