@@ -147,6 +147,26 @@ class MeasurementModel:
                 censored = torch.special.log_ndtr(z)
             return LikelihoodTables(mu / var, torch.zeros_like(mu), constant, censored.clamp(min=_LOG_TINY))
         m, v = self.model.moments(features, self.beacons)
+        return self._gamma_tables(m, v)
+
+    def cell_tables(self, features: PathFeatures, subpoints: int) -> LikelihoodTables:
+        """
+        Interference tables of cells, each averaged over its ``subpoints`` points (rows p * S .. p * S + S - 1).
+
+        A receiver anywhere in the cell reads a mixture over its points; the gamma takes that mixture's moments
+        (the law of total variance): mean E_s[m_s], variance E_s[v_s] + Var_s[m_s]. Where the mean changes a lot
+        within a cell (near a beacon, at a wall) the cell's likelihood widens accordingly instead of being that of
+        its centre, which a reading a little off the centre misfits by many nats.
+        """
+        if self.kind != "interference":
+            raise ValueError("cell_tables: interference profiles only")
+        features = features.to(device=self.device, dtype=torch.float64)
+        m, v = self.model.moments(features, self.beacons)
+        m, v = m.reshape(-1, subpoints, m.shape[1]), v.reshape(-1, subpoints, v.shape[1])
+        return self._gamma_tables(m.mean(1), v.mean(1) + m.var(1, unbiased=False))
+
+    def _gamma_tables(self, m: torch.Tensor, v: torch.Tensor) -> LikelihoodTables:
+        """Return the moment-matched gamma tables of readings with mean ``m`` and variance ``v`` (P, K)."""
         m = m.clamp(min=1e-300)
         v = torch.maximum(v, (m * 1e-4) ** 2)
         shape = (m * m / v).clamp(max=_MAX_SHAPE)

@@ -364,32 +364,35 @@ class DetectionEvaluation:
     """How a :class:`~beacon_localizer.failure_detection.FailureDetector` does on streams of readings."""
 
     readings: int  # per stream
-    delays: list[int | None]  # per single failure: readings until the dead beacon was first reported (None: never)
-    final: list[int | None]  # per single failure: the verdict after the whole stream
-    wrong: list[int]  # per single failure: readings during which another beacon was reported dead
+    sets: list[tuple[int, ...]]  # the dead beacons (layout indices) of each stream
+    delays: list[int | None]  # per stream: readings until the verdict was first the whole set (None: never)
+    final: list[tuple[int, ...]]  # per stream: the verdict after the whole stream
+    wrong: list[int]  # per stream: readings during which a beacon outside the set was reported dead
     intact_readings: int
     false_alarms: int  # readings of the intact stream during which some beacon was reported dead
 
     @property
     def detected(self) -> float:
-        """Share of the failures reported (correctly) by the end of their stream."""
-        return float(np.mean([f == j for j, f in enumerate(self.final)])) if self.final else float("nan")
+        """Share of the streams whose verdict is their dead set at the end."""
+        return float(np.mean([f == d for d, f in zip(self.sets, self.final)])) if self.final else float("nan")
 
     def to_dict(self) -> dict:
         found = [d for d in self.delays if d is not None]
-        return {"readings": self.readings, "failures": len(self.delays), "detected": self.detected,
+        return {"readings": self.readings, "dead": len(self.sets[0]) if self.sets else 0, "failures": len(self.sets),
+                "detected": self.detected,
                 "delay_median": float(np.median(found)) if found else None,
                 "delay_max": max(found) if found else None, "never": sum(d is None for d in self.delays),
                 "wrong_readings": int(sum(self.wrong)), "intact_readings": self.intact_readings,
                 "false_alarms": self.false_alarms}
 
 
-def evaluate_detection(scene: Scene, readings: int = 200, seed: int = 0, *, intact_readings: int | None = None,
-                       config=None) -> DetectionEvaluation:
+def evaluate_detection(scene: Scene, readings: int = 200, seed: int = 0, *, dead: int = 1, max_sets: int = 64,
+                       intact_readings: int | None = None, config=None) -> DetectionEvaluation:
     """
-    Run a failure detector over a stream of ``readings`` readings at random places for each single dead beacon.
+    Run a failure detector over a stream of ``readings`` readings at random places for each set of ``dead`` beacons.
 
-    Each stream is read one reading at a time from the layout without that beacon, from a fresh detector; then one
+    The sets are those of :func:`failure_sets` (every single failure for ``dead`` = 1 up to ``max_sets`` beacons).
+    Each stream is read one reading at a time from the layout without that set, from a fresh detector; then one
     stream of ``intact_readings`` (default: as many as all the failure streams together) from the intact layout
     counts the false alarms.
     """
@@ -397,23 +400,24 @@ def evaluate_detection(scene: Scene, readings: int = 200, seed: int = 0, *, inta
 
     detector = FailureDetector(scene, config or DetectorConfig())
     generator = torch.Generator().manual_seed(int(seed))
+    sets, _ = failure_sets(scene.layout.count, int(dead), int(max_sets), seed)
     delays, final, wrong = [], [], []
-    for j in range(scene.layout.count):
-        rss = scene_without(scene, [j]).sample_rss(test_locations(scene, readings, seed + 1 + j), generator)
+    for n, failed in enumerate(sets):
+        rss = scene_without(scene, failed).sample_rss(test_locations(scene, readings, seed + 1 + n), generator)
         detector.reset()
         first, other = None, 0
         for i in range(len(rss)):
             verdict = detector.update(rss[i:i + 1])
-            if verdict == j and first is None:
+            if verdict == failed and first is None:
                 first = i + 1
-            other += verdict is not None and verdict != j
+            other += not set(verdict) <= set(failed)
         delays.append(first)
-        final.append(detector.suspect())
+        final.append(detector.dead)
         wrong.append(other)
-    total = readings * scene.layout.count if intact_readings is None else int(intact_readings)
+    total = readings * len(sets) if intact_readings is None else int(intact_readings)
     detector.reset()
     alarms = 0
-    rss = scene.sample_rss(test_locations(scene, total, seed), generator)
+    rss = scene.sample_rss(test_locations(scene, total, seed), generator) if total else ()
     for i in range(len(rss)):
-        alarms += detector.update(rss[i:i + 1]) is not None
-    return DetectionEvaluation(int(readings), delays, final, wrong, total, alarms)
+        alarms += detector.update(rss[i:i + 1]) != ()
+    return DetectionEvaluation(int(readings), sets, delays, final, wrong, total, alarms)

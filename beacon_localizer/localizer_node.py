@@ -113,9 +113,10 @@ PARAMS = (
     ParamSpec("locality", "auto", "bayes, lse, sbl, knn: tables of the pairs that matter, for large floors (auto: past "
                                   "1M cell x beacon pairs for bayes, 4M for lse and knn, 16.7M pairs of ranks for sbl)",
               choices=LOCALITY),
-    ParamSpec("detect_failures", False, "interference profiles, bayes / knn / sbl: find a dead beacon from the "
-                                        "readings (a CUSUM of each single failure's Bayes factor) and serve the "
-                                        "layout without it until it transmits again; dead_beacon in /diagnostics"),
+    ParamSpec("detect_failures", False, "interference profiles, bayes / knn / sbl: find dead beacons from the "
+                                        "readings (a CUSUM of the Bayes factor of each beacon's death or revival, "
+                                        "and of a pair's) and serve the layout without them, rebuilt on a thread "
+                                        "of its own, until they transmit again; dead_beacon in /diagnostics"),
     ParamSpec("particles", 2000, "tracking: particle count", minimum=10, maximum=1_000_000),
     ParamSpec("max_speed", 0.0, "tracking without odometry: the largest robot speed, floor units per second (0: "
                                 "2 m/s on metre plans, 1/15 of the larger extent per second otherwise)", minimum=0.0),
@@ -183,7 +184,7 @@ class LocalizerNode(Node):
         self.add_post_set_parameters_callback(self.on_parameters_set)
         self.create_timer(p["diagnostics_period"], self.publish_diagnostics)
         if scene.layout is not None:
-            self._install(build_pipeline(scene, self.config))  # at start: a bad configuration exits 2
+            self._install(build_pipeline(scene, self.config, background=True))  # at start: a bad configuration exits 2
         for target, name in ((self._work, "localizer-worker"), (self._build_loop, "localizer-builder")):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
@@ -340,7 +341,7 @@ class LocalizerNode(Node):
                 with self._build_cond:
                     self._building = (scene, config, ReadingSchema.for_scene(scene))
             try:
-                pipeline = build_pipeline(scene, config)
+                pipeline = build_pipeline(scene, config, background=True)
             except Exception as exc:  # noqa: BLE001 - a failed build must not kill the builder: keep serving
                 self.build_error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 active = self.active
@@ -456,7 +457,9 @@ class LocalizerNode(Node):
             level, message = DiagnosticStatus.WARN, "falling behind: queue overflow dropped RSS messages"
         dead = getattr(pipeline.estimator, "dead_id", "") if pipeline else ""
         if dead and level == DiagnosticStatus.OK:
-            level, message = DiagnosticStatus.WARN, f"beacon {dead} reads as dead: serving the layout without it"
+            level, message = DiagnosticStatus.WARN, (f"beacon {dead} reads as dead: serving the layout without it"
+                                                     if "," not in dead else
+                                                     f"beacons {dead} read as dead: serving the layout without them")
         self._last_counts = (received, dropped)
         if final:
             message = f"stopped ({message})"

@@ -113,16 +113,23 @@ class Pipeline:
         return self.estimator.input_length
 
 
-def build_pipeline(scene: Scene, config: EstimatorConfig) -> Pipeline:
-    """Build the estimator (the slow part: grids, face maps, surveys, model loading). ConfigError when it cannot."""
+def build_pipeline(scene: Scene, config: EstimatorConfig, *, background: bool = False) -> Pipeline:
+    """
+    Build the estimator (the slow part: grids, face maps, surveys, model loading). ConfigError when it cannot.
+
+    ``background`` (the live node): what a verdict of ``detect_failures`` needs rebuilt is built on a thread of its
+    own while the readings go on (offline runs build it in line, so that a seeded run repeats its numbers).
+    """
     check_config(scene, config)
     start = time.perf_counter()
     estimator = build_estimator(config.method, scene, **config.options())
     if config.detect_failures:
         from .failure_detection import FailureAware  # imports bayes: only where it is asked for (start-up time)
 
-        estimator = FailureAware(estimator, lambda survivors: build_estimator(config.method, survivors,
-                                                                              **config.options()))
+        def rebuild(survivors: Scene) -> Estimator:
+            return build_estimator(config.method, survivors, **config.options())
+
+        estimator = FailureAware(estimator, rebuild, background=background)
     tracker = None
     if config.tracking and config.tracker == "grid":
         tracker = GridFilter(estimator, max_speed=config.max_speed or default_max_speed(scene),

@@ -171,11 +171,13 @@ class StreamLocalizer:
         self.min_gap_ns = int(round(1e9 / publish_rate)) if publish_rate > 0 else 0
         self.counts = counts if counts is not None else Counter()
         self.window = ReadingWindow(self.schema.length)
+        self._observe = getattr(self.estimator, "observe", None)  # a failure detector sees every reading once
         self.last_error = ""
         self._restart(None)
 
     def _restart(self, stamp_ns: int | None) -> None:
         self.window.reset()
+        self._round = np.zeros(self.schema.length, dtype=bool)  # entries of the failure detector's current round
         if self.tracker is not None:
             self.tracker.reset()
         self._origin = stamp_ns
@@ -212,6 +214,27 @@ class StreamLocalizer:
             self.counts["stale"] += 1
             return False
         return True
+
+    def _take(self, reading: Reading, stamp_ns: int) -> None:
+        """
+        Add the reading to the window; a failure detector weighs its new entries given the others of their round.
+
+        A round ends when one of its entries reports again. Weighed entry by entry, each given the ones before it in
+        its round, a round's factors add up to those of the round's reading as a whole (the chain rule), as if it had
+        come in one message; given every other entry of the window instead, each entry would count the evidence of
+        the position the others pin down once more.
+        """
+        taken = self.window.add(reading, stamp_ns)
+        if self._observe is None or not taken.any():
+            return
+        if (taken & self._round).any():
+            self._round[:] = False
+        values, mask = self.window.current(self.window_ns)
+        new = taken & mask
+        context = self._round & mask
+        self._round |= new
+        if new.any():
+            self._observe(values[None], (context | new)[None], context[None])
 
     def _due(self, stamp_ns: int) -> bool:
         if not self.min_gap_ns:
@@ -261,6 +284,9 @@ class StreamLocalizer:
                 self._origin = messages[0].stamp_ns
             last = Reading(values[-1], np.ones(len(values[-1]), dtype=bool))
             self.window.add(last, messages[-1].stamp_ns)
+            if self._observe is not None:
+                self._observe(values)  # whole vectors: each one a round
+                self._round[:] = True
             due = [i for i, m in enumerate(messages) if self._due(m.stamp_ns)]
             if not due:
                 return []
@@ -273,7 +299,7 @@ class StreamLocalizer:
             reading = self.parse(message)
             if reading is None or not self._admit(reading, message.stamp_ns):
                 continue
-            self.window.add(reading, message.stamp_ns)
+            self._take(reading, message.stamp_ns)
             if not self._due(self.window.newest):
                 continue
             values, mask = self.window.current(self.window_ns)
@@ -298,16 +324,13 @@ class StreamLocalizer:
         if self.tracker.by_likelihood:
             values, mask = self.window.current(self.window_ns)
             context = ReadingMeasurement(values, mask) if mask.any() else None
-            self.window.add(reading, stamp)
-            observe = getattr(self.estimator, "observe", None)  # a failure detector: each reading once
-            if observe is not None and reading.mask.all():
-                observe(reading.values[None])
+            self._take(reading, stamp)
             measurement = ReadingMeasurement(reading.values, None if reading.mask.all() else reading.mask)
             estimates.append((self._update(measurement, stamp, context), reading.present))
         else:
             if (reading.mask & self.window.fresh).any():  # an entry reports again: the round before is complete
                 estimates.extend(self._pose_update())
-            self.window.add(reading, stamp)
+            self._take(reading, stamp)
             if self._rounds and not (self.window.within(self.window_ns) & ~self.window.fresh).any():
                 estimates.extend(self._pose_update())  # every entry in the window has reported anew
         out = []

@@ -26,8 +26,8 @@
     grid_step: 0.0         # sbl face-map cell / lse, bayes grid / knn survey spacing, floor units
                            # (0: the method's default, 1/100 of the longer side, for lse and bayes at most
                            # 0.5 m on a metre plan; sbl 1/200)
-    detect_failures: false # interference, bayes / knn / sbl: find a dead beacon from the readings, serve the
-                           # layout without it until it transmits again
+    detect_failures: false # interference, bayes / knn / sbl: find dead beacons from the readings, serve the
+                           # layout without them until they transmit again
     particles: 2000        # tracking: particles
     max_speed: 0.0         # tracking without odometry: top speed, floor units/s (0: 2 m/s on metre plans,
                            # 1/15 of the larger extent per second otherwise)
