@@ -29,7 +29,8 @@ RMSE on ``--locations`` x ``--samples`` readings, and the mean and worst RMSE ov
 Then with ``bayes`` told of the failure: rebuilt on the layout without the dead beacon, as ``localizer_node`` is when
 such a layout is published (``beacon evaluate --dead 1 --told``), against its own intact RMSE on the same locations.
 And the failure detector (``detect_failures``): for each single failure, how many of ``--detect-readings`` readings at
-random places it takes to name the dead beacon, and its verdicts on as many intact readings. Prints a table and
+random places it takes to name the dead beacon, and its verdicts on as many intact readings; then the same for 32
+sampled pairs of beacons dead at once, on 1.5x as many readings each. Prints a table and
 writes ``benchmarks/results/robust_placement.json``. ``--score-only`` scores the plans of an earlier run in ``--out``
 again.
 
@@ -104,7 +105,10 @@ def score(name: str, args: argparse.Namespace) -> dict:
     told = evaluate_failures(scene, None, 1, args.failure_locations, args.failure_samples, args.test_seed,
                              max_sets=scene.layout.count, rebuild=lambda survivors: build_estimator("bayes", survivors))
     detection = evaluate_detection(scene, args.detect_readings, args.test_seed).to_dict()
-    return {"run": name, "beacons": scene.layout.count, "detection": detection, "intact_rmse": intact.rmse,
+    pairs = evaluate_detection(scene, round(1.5 * args.detect_readings), args.test_seed, dead=2, max_sets=32,
+                               intact_readings=0).to_dict()
+    return {"run": name, "beacons": scene.layout.count, "detection": detection, "detection_pairs": pairs,
+            "intact_rmse": intact.rmse,
             "intact_worst": intact.worst_rmse,
             "failure_mean_rmse": failures.mean_rmse, "failure_worst_rmse": failures.worst_rmse,
             "failure_worst_set": list(failures.worst_set), "failure_sets": len(failures.sets),
@@ -160,11 +164,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['failure_worst_rmse']:>12.4f}{r['ratio']:>8.3f}{r['bayes_intact_rmse']:>9.4f}"
               f"{r['bayes_told_mean_rmse']:>11.4f}{r['bayes_told_worst_rmse']:>12.4f}{r['bayes_told_ratio']:>8.3f}")
     for r in rows:
-        d = r["detection"]
+        d, p = r["detection"], r["detection_pairs"]
         print(f"  {r['run']:<15} detect_failures: {round(d['detected'] * d['failures'])} of {d['failures']} named "
               f"within {d['readings']} readings (median {d['delay_median']}, at most {d['delay_max']}), "
               f"{d['wrong_readings']} readings naming a wrong one, {d['false_alarms']} of {d['intact_readings']} "
-              f"intact readings with a verdict")
+              f"intact readings with a verdict; two at once: {round(p['detected'] * p['failures'])} of "
+              f"{p['failures']} pairs named within {p['readings']} readings (median {p['delay_median']}), "
+              f"{p['wrong_readings']} readings naming a wrong one")
     robust = next((r for r in rows if r["run"] == "joint-robust1"), None)
     goals = None
     if robust is not None:
