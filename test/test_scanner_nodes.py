@@ -188,18 +188,20 @@ def _diagnostic_value(msg, key: str) -> str | None:
 
 
 @pytest.mark.timeout(150)
-def test_a_localizer_detecting_failures_reports_a_dead_beacon_and_keeps_publishing(ros_graph, tmp_path):
+def test_a_localizer_detecting_failures_reports_dead_beacons_and_keeps_publishing(ros_graph, tmp_path):
     """
-    A localizer detecting failures reports a dead beacon and keeps publishing.
+    A localizer detecting failures reports two dead beacons and keeps publishing.
 
-    field_node on the office demo layout (interference channels) with b5 dead from the start; localizer_node with
-    ``detect_failures`` names b5 in /diagnostics (a warning) and its poses go on; one without it names none.
+    field_node on the office demo layout (interference channels) with b5 and b10 dead from the start, each channel
+    in a message of its own (``per_beacon``); localizer_node with ``detect_failures`` names both in /diagnostics (a
+    warning) and its poses go on; one without it names none.
     """
     g = ros_graph
     diag = g.collect(DiagnosticArray, "/diagnostics", stream_qos(10))
     poses = g.collect(PoseWithCovarianceStamped, "pose", stream_qos(1000))
-    common = {"layout": "office_demo", "diagnostics_period": 0.5}
-    field_params = {"layout": "office_demo", "seed": 0, "rate": 10.0, "dead_beacons": "b5"}
+    common = {"layout": "office_demo", "diagnostics_period": 0.5, "publish_rate": 10.0}
+    field_params = {"layout": "office_demo", "seed": 0, "rate": 10.0, "dead_beacons": "b5,b10",
+                    "publish_mode": "per_beacon"}
     plain_args = ["-r", "pose:=pose_plain", "-r", "__node:=plain"]
     with NodeProcess("localizer_node", tmp_path, params={**common, "detect_failures": True},
                      ros_args=["-r", "__node:=detecting"], name="detecting") as loc, \
@@ -207,7 +209,7 @@ def test_a_localizer_detecting_failures_reports_a_dead_beacon_and_keeps_publishi
             NodeProcess("field_node", tmp_path, params=field_params) as field:
 
         def reported() -> bool:
-            return any(d.status[0].name.startswith("detecting") and _diagnostic_value(d, "dead_beacon") == "b5"
+            return any(d.status[0].name.startswith("detecting") and _diagnostic_value(d, "dead_beacon") == "b5,b10"
                        for d in diag)
 
         assert g.spin_until(reported, 90), loc.output() + field.output()
@@ -215,9 +217,9 @@ def test_a_localizer_detecting_failures_reports_a_dead_beacon_and_keeps_publishi
         assert g.spin_until(lambda: len(poses) >= count + 10, 10), loc.output()  # it goes on publishing
         assert loc.stop() == 0 and plain.stop() == 0 and field.stop() == 0
     mine = [d for d in diag if d.status[0].name.startswith("detecting")]
-    first = next(i for i, d in enumerate(mine) if _diagnostic_value(d, "dead_beacon") == "b5")
-    assert mine[first].status[0].level == DiagnosticStatus.WARN and "b5" in mine[first].status[0].message
-    assert all(_diagnostic_value(d, "dead_beacon") in ("", "b5") for d in mine)
+    first = next(i for i, d in enumerate(mine) if _diagnostic_value(d, "dead_beacon") == "b5,b10")
+    assert mine[first].status[0].level == DiagnosticStatus.WARN and "b5,b10" in mine[first].status[0].message
+    assert all(_diagnostic_value(d, "dead_beacon") in ("", "b5", "b10", "b5,b10") for d in mine)
     assert all(_diagnostic_value(d, "dead_beacon") == "" for d in diag if d.status[0].name.startswith("plain"))
     assert "(detecting dead beacons)" in _diagnostic_value(mine[-1], "requested_method")
     assert "Traceback" not in loc.stderr() + plain.stderr()
