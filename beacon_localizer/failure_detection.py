@@ -40,13 +40,13 @@ pair (j, k) gets a statistic of its own, the CUSUM of
     log p(s | H_{D xor {j, k}}) - max(log p(s | H_{D xor {j}}), log p(s | H_{D xor {k}}))
 
 (both flipped against the better of the two alone), and both flips are made once it passes the threshold. More dead
-beacons come one flip or one pair at a time. The floor at 0 keeps the evidence for H_D from piling up against a later
-change; readings far from beacon j carry B_j ~ 0, so a verdict holds while the receiver is elsewhere; the cap
-(``cap_factor`` x threshold) bounds how long old evidence holds a statistic up. The clip makes it robust: the
-likelihood is the bayes estimator's moment-matched gamma per channel, whose tails are not the phasor sum's, and on a
-toy room of two beacons a channel, the rare readings in those tails (factors down to -530 nats) turned the mean
-factor of a true failure negative while its median was positive; clipped at 3 nats every true failure's mean factor
-is positive and every intact one negative.
+beacons come one flip or one pair at a time, as long as two beacons are left alive. The floor at 0 keeps the evidence
+for H_D from piling up against a later change; readings far from beacon j carry B_j ~ 0, so a verdict holds while
+the receiver is elsewhere; the cap (``cap_factor`` x threshold) bounds how long old evidence holds a statistic up.
+The clip makes it robust: the likelihood is the bayes estimator's moment-matched gamma per channel, whose tails are
+not the phasor sum's, and on a toy room of two beacons a channel, the rare readings in those tails (factors down to
+-530 nats) turned the mean factor of a true failure negative while its median was positive; clipped at 3 nats every
+true failure's mean factor is positive and every intact one negative.
 
 Readings at different places are taken as independent given their positions (each with its own uniform prior): a
 composite likelihood that a moving receiver's readings fit. A reading that completes a window of older entries (a
@@ -297,13 +297,15 @@ class FailureDetector:
         self.scores = np.clip(self.scores + np.clip(factors, -cfg.clip, cfg.clip), 0.0, cap)
         if pair_factor is not None:
             self.pair_score = float(np.clip(self.pair_score + np.clip(pair_factor, -cfg.clip, cfg.clip), 0.0, cap))
+        if len(self.dead) >= self.beacons - 2:  # two beacons left: a further death could not be served
+            self.scores[self._alive(self.dead)] = 0.0
         order = np.argsort(self.scores)
         j, k = int(order[-1]), int(order[-2])
         first, second = self.scores[j], self.scores[k]
         if first > cfg.threshold and first - second > cfg.margin:
             self._flip({j})
             return True
-        if first > cfg.threshold and second > cfg.threshold:
+        if first > cfg.threshold and second > cfg.threshold and len(set(self.dead) ^ {j, k}) <= self.beacons - 2:
             pair = (min(j, k), max(j, k))
             if pair != self._pair:
                 self._pair, self.pair_score = pair, 0.0
@@ -357,6 +359,8 @@ class FailureAware(Estimator):
         self._served: tuple[int, ...] = ()
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="rebuild") if background else None
         self._building: dict[tuple[int, ...], Future] = {}
+        self._failed: set[tuple[int, ...]] = set()  # verdicts whose rebuild raised: not tried again
+        self.rebuild_error = ""
 
     def __getattr__(self, name: str):
         # Only for the names a tracker probes with hasattr (and only once built): the serving estimator's.
@@ -385,9 +389,15 @@ class FailureAware(Estimator):
         from .evaluation import scene_without  # evaluation imports this module for its detection figures
 
         key = self.dead
+        if key in self._failed:
+            return self._built[self._served]
         if key not in self._built:
             if self._executor is None:
-                self._keep(key, self._rebuild(scene_without(self.scene, key)))
+                job: Future = Future()
+                try:
+                    job.set_result(self._rebuild(scene_without(self.scene, key)))
+                except Exception as exc:  # noqa: BLE001 - reported like a failed background build
+                    job.set_exception(exc)
             else:
                 job = self._building.get(key)
                 if job is None:
@@ -395,7 +405,11 @@ class FailureAware(Estimator):
                 if not job.done():
                     return self._built[self._served]
                 del self._building[key]
-                self._keep(key, job.result())
+            if job.exception() is not None:  # keep serving the verdict before, and say why
+                self._failed.add(key)
+                self.rebuild_error = f"rebuild without {self.dead_id} failed: {job.exception()}"
+                return self._built[self._served]
+            self._keep(key, job.result())
         self._built.move_to_end(key)
         self._served = key
         return self._built[key]

@@ -456,6 +456,9 @@ class LocalizerNode(Node):
         elif dropped > self._last_counts[1]:
             level, message = DiagnosticStatus.WARN, "falling behind: queue overflow dropped RSS messages"
         dead = getattr(pipeline.estimator, "dead_id", "") if pipeline else ""
+        rebuild_error = getattr(pipeline.estimator, "rebuild_error", "") if pipeline else ""
+        if rebuild_error and level == DiagnosticStatus.OK:
+            level, message = DiagnosticStatus.WARN, rebuild_error
         if dead and level == DiagnosticStatus.OK:
             level, message = DiagnosticStatus.WARN, (f"beacon {dead} reads as dead: serving the layout without it"
                                                      if "," not in dead else

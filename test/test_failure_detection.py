@@ -219,6 +219,37 @@ def test_a_rebuild_in_the_background_leaves_the_old_layout_serving_until_it_is_r
     np.testing.assert_allclose(aware.estimate(dead[:5]).position, told.position)
 
 
+def test_a_rebuild_that_fails_leaves_the_verdict_before_serving_and_says_why():
+    scene = interference_scene()
+    dead = scene_without(scene, [1]).sample_rss(test_locations(scene, 150, 6), torch.Generator().manual_seed(6))
+    calls = []
+
+    def rebuild(survivors):
+        calls.append(survivors.layout.count)
+        raise ConfigError("layout", None, "no room for it")
+
+    for background in (False, True):
+        calls.clear()
+        aware = FailureAware(build_estimator("bayes", scene), rebuild, DetectorConfig(grid_step=STEP),
+                             background=background)
+        assert aware.observe(dead) == (1,)
+        deadline = time.monotonic() + 30
+        while not aware.rebuild_error and time.monotonic() < deadline:
+            aware.serving()
+            time.sleep(0.01)
+        assert "rebuild without b1 failed" in aware.rebuild_error and "no room for it" in aware.rebuild_error
+        np.testing.assert_array_equal(aware.estimate(dead[:3]).position, aware.intact.estimate(dead[:3]).position)
+        assert calls == [7]  # tried once, not at every reading
+
+
+def test_no_verdict_leaves_fewer_than_two_beacons_alive():
+    scene = scene_without(interference_scene(shared=False), [3, 4, 5, 6, 7])  # three beacons, a channel each
+    detector = FailureDetector(scene, DetectorConfig(grid_step=STEP))
+    noise = np.random.default_rng(0).exponential(2 * scene.model.noise_var, (400, scene.rss_length))  # all silent
+    verdicts = [detector.update(noise[i:i + 1]) for i in range(len(noise))]
+    assert max(len(v) for v in verdicts) == 1, verdicts  # one named dead, never a second
+
+
 def test_a_stream_of_one_channel_messages_finds_the_dead_beacon():
     scene = load_scene(layout="office_demo")
     path = plan_trajectory(scene.plan, TrajectoryConfig(speed=1.0, waypoints=20, seed=0))
