@@ -258,10 +258,17 @@ class FailureDetector:
         singles, pairs = [], []
         for start in range(0, len(s_all), _BLOCK):
             block = slice(start, start + _BLOCK)
-            one, both = self._relative_evidence(s_all[block], None if m_all is None else m_all[block], pair)
+            m_block = None if m_all is None else m_all[block]
+            one, both = self._relative_evidence(s_all[block], m_block, pair)
             if c_all is not None and bool(c_all[block].any()):
-                one_old, both_old = self._relative_evidence(s_all[block], c_all[block], pair)
+                # One reading given the entries before it in its round: those entries alone are what the stream's
+                # previous reading was weighed with, so their evidence is usually the one just computed.
+                remembered = self._remembered(s_all[block], c_all[block], pair)
+                one_old, both_old = remembered or self._relative_evidence(s_all[block], c_all[block], pair)
+                self._remember(s_all[block], m_block, pair, (one, both))
                 one, both = one - one_old, None if both is None else both - both_old
+            elif c_all is not None:
+                self._remember(s_all[block], m_block, pair, (one, both))
             singles.append(one.numpy())
             if both is not None:
                 j, k = pair
@@ -269,6 +276,20 @@ class FailureDetector:
         if not singles:
             return np.zeros((0, self.beacons)), (np.zeros(0) if pair else None)
         return np.concatenate(singles), (np.concatenate(pairs) if pair else None)
+
+    def _memo_key(self, s: torch.Tensor, mask: np.ndarray | None, pair) -> tuple | None:
+        if len(s) != 1:
+            return None
+        present = np.ones(s.shape[1], dtype=bool) if mask is None else np.asarray(mask[0], dtype=bool)
+        return self.dead, pair, present.tobytes(), s[0].numpy()[present].tobytes()
+
+    def _remember(self, s: torch.Tensor, mask: np.ndarray | None, pair, evidence) -> None:
+        key = self._memo_key(s, mask, pair)
+        self._memo = None if key is None else (key, evidence)
+
+    def _remembered(self, s: torch.Tensor, mask: np.ndarray, pair):
+        key = self._memo_key(s, mask, pair)
+        return self._memo[1] if key is not None and self._memo is not None and self._memo[0] == key else None
 
     # ---- the test -------------------------------------------------------------------------------------------------
     def update(self, rss: np.ndarray, mask: np.ndarray | None = None,
@@ -321,6 +342,7 @@ class FailureDetector:
         self._restart()
 
     def _restart(self) -> None:
+        self._memo: tuple | None = None  # the last single reading's evidence, for the next one of its round
         self.scores = np.zeros(self.beacons)
         self._pair, self.pair_score = None, 0.0
         self._reference(frozenset(self.dead))

@@ -85,7 +85,7 @@ def test_a_partial_reading_is_weighed_given_the_entries_before_it():
     # A scanner's channels one at a time, each given the ones before it: the increments add up to the whole reading
     # (the chain rule p(s_1..s_C) = prod_c p(s_c | s_1..s_c-1)).
     order = [2, 0, 3, 1]
-    total = np.zeros_like(whole)
+    total, one_by_one = np.zeros_like(whole), np.zeros_like(whole)
     for n in range(len(order)):
         mask = np.zeros(rss.shape, dtype=bool)
         mask[:, order[:n + 1]] = True
@@ -94,6 +94,15 @@ def test_a_partial_reading_is_weighed_given_the_entries_before_it():
         part, _ = detector.log_factors(np.where(mask, rss, np.nan), mask, context)
         total += part
     np.testing.assert_allclose(total, whole, rtol=1e-9, atol=1e-8)
+    for b in range(len(rss)):  # a stream's way: one reading at a time, the round's evidence so far remembered
+        for n in range(len(order)):
+            mask = np.zeros((1, rss.shape[1]), dtype=bool)
+            mask[:, order[:n + 1]] = True
+            context = mask.copy()
+            context[:, order[n]] = False
+            part, _ = detector.log_factors(np.where(mask, rss[b:b + 1], np.nan), mask, context)
+            one_by_one[b] += part[0]
+    np.testing.assert_allclose(one_by_one, whole, rtol=1e-9, atol=1e-8)
     # A flip changes one channel's column: with that channel absent, its factor is 0.
     partial = rss.copy()
     partial[:, 0] = np.nan  # channel 0: beacons 0 and 5
