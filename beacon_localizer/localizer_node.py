@@ -117,6 +117,9 @@ PARAMS = (
                                         "readings (a CUSUM of the Bayes factor of each beacon's death or revival, "
                                         "and of a pair's) and serve the layout without them, rebuilt on a thread "
                                         "of its own, until they transmit again; dead_beacon in /diagnostics"),
+    ParamSpec("silence_s", 10.0, "log-distance profiles with a sensitivity floor: report a beacon in /diagnostics "
+                                 "(silent_beacons) once it has gone unheard this many seconds where the poses say it "
+                                 "should be heard (0: never)", minimum=0.0, maximum=86400.0),
     ParamSpec("particles", 2000, "tracking: particle count", minimum=10, maximum=1_000_000),
     ParamSpec("max_speed", 0.0, "tracking without odometry: the largest robot speed, floor units per second (0: "
                                 "2 m/s on metre plans, 1/15 of the larger extent per second otherwise)", minimum=0.0),
@@ -358,7 +361,7 @@ class LocalizerNode(Node):
 
     def _install(self, pipeline: Pipeline) -> None:
         self.active = StreamLocalizer(pipeline, self.odometry, window_s=self.params["window"],
-                                      publish_rate=self.params["publish_rate"])
+                                      publish_rate=self.params["publish_rate"], silence_s=self.params["silence_s"])
 
     # ---- processing (worker thread) ----
     def _work(self) -> None:
@@ -459,6 +462,10 @@ class LocalizerNode(Node):
         rebuild_error = getattr(pipeline.estimator, "rebuild_error", "") if pipeline else ""
         if rebuild_error and level == DiagnosticStatus.OK:
             level, message = DiagnosticStatus.WARN, rebuild_error
+        silence = active.silence if active is not None else None
+        silent = ",".join(silence.silent()) if silence is not None else ""
+        if silent and level == DiagnosticStatus.OK:
+            level, message = DiagnosticStatus.WARN, f"not heard where they should be: {silent}"
         if dead and level == DiagnosticStatus.OK:
             level, message = DiagnosticStatus.WARN, (f"beacon {dead} reads as dead: serving the layout without it"
                                                      if "," not in dead else
@@ -503,6 +510,7 @@ class LocalizerNode(Node):
             **{f"layouts_rejected_{c}": self.layouts_rejected[c] for c in LAYOUT_REJECT_CAUSES},
             "layout_error": self.layout_error,
             "dead_beacon": dead,
+            "silent_beacons": silent,
         }
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: localization", message=message,
                                   hardware_id=self.get_fully_qualified_name(),

@@ -52,6 +52,7 @@ from beacon_sim.readings import MalformedMessage, Reading
 
 from .base import Estimate
 from .pipeline import Pipeline
+from .silence import SilenceConfig, SilenceMonitor, applies
 from .tracking import ReadingMeasurement
 
 TRACK_RESET_S = 5.0  # a gap (or a backwards step) in stamps longer than this restarts the stream
@@ -161,7 +162,8 @@ class StreamLocalizer:
     """
 
     def __init__(self, pipeline: Pipeline, odometry: OdometryBuffer | None = None, *,
-                 window_s: float = DEFAULT_WINDOW_S, publish_rate: float = 0.0, counts: Counter | None = None):
+                 window_s: float = DEFAULT_WINDOW_S, publish_rate: float = 0.0, counts: Counter | None = None,
+                 silence_s: float = SilenceConfig.seconds):
         self.pipeline = pipeline
         self.estimator = pipeline.estimator
         self.tracker = pipeline.tracker
@@ -172,12 +174,17 @@ class StreamLocalizer:
         self.counts = counts if counts is not None else Counter()
         self.window = ReadingWindow(self.schema.length)
         self._observe = getattr(self.estimator, "observe", None)  # a failure detector sees every reading once
+        # Log-distance beacons that go unheard where the poses say they should be heard (silence_s 0: none).
+        self.silence = (SilenceMonitor(pipeline.scene, SilenceConfig(seconds=silence_s))
+                        if silence_s > 0 and applies(pipeline.scene) else None)
         self.last_error = ""
         self._restart(None)
 
     def _restart(self, stamp_ns: int | None) -> None:
         self.window.reset()
         self._round = np.zeros(self.schema.length, dtype=bool)  # entries of the failure detector's current round
+        if getattr(self, "silence", None) is not None:
+            self.silence.reset()
         if self.tracker is not None:
             self.tracker.reset()
         self._origin = stamp_ns
@@ -225,6 +232,8 @@ class StreamLocalizer:
         the position the others pin down once more.
         """
         taken = self.window.add(reading, stamp_ns)
+        if self.silence is not None:
+            self.silence.heard(reading.mask)
         if self._observe is None or not taken.any():
             return
         if (taken & self._round).any():
@@ -248,10 +257,13 @@ class StreamLocalizer:
     def process(self, messages: Sequence[Incoming]) -> list[Output]:
         """Every pose these messages produce, in order."""
         if self.tracker is None:
-            return self._estimate_windows(messages)
-        out = []
-        for message in messages:
-            out.extend(self._track(message))
+            out = self._estimate_windows(messages)
+        else:
+            out = []
+            for message in messages:
+                out.extend(self._track(message))
+        if self.silence is not None and out:
+            self.silence.check(out[-1].position, out[-1].stamp_ns)
         return out
 
     def _full_vectors(self, messages: Sequence[Incoming]) -> np.ndarray | None:
@@ -284,6 +296,8 @@ class StreamLocalizer:
                 self._origin = messages[0].stamp_ns
             last = Reading(values[-1], np.ones(len(values[-1]), dtype=bool))
             self.window.add(last, messages[-1].stamp_ns)
+            if self.silence is not None:
+                self.silence.heard(np.ones(values.shape[1], dtype=bool))
             if self._observe is not None:
                 self._observe(values)  # whole vectors: each one a round
                 self._round[:] = True

@@ -16,8 +16,8 @@
 Tests of readings as scanners deliver them, across real processes over real DDS.
 
 Readings as scanners deliver them, across real processes over real DDS: one-beacon messages give the poses of the
-vectors they came from (with and without tracking), beacons dying mid-run do not stop the poses, and a localizer
-detecting failures names a dead interference beacon.
+vectors they came from (with and without tracking), beacons dying mid-run do not stop the poses (and the dead BLE
+beacon is named in /diagnostics), and a localizer detecting failures names dead interference beacons.
 """
 from __future__ import annotations
 
@@ -151,10 +151,12 @@ def test_beacons_dying_mid_run_do_not_stop_the_poses(ros_graph, tmp_path, office
     poses = g.collect(PoseWithCovarianceStamped, "pose", stream_qos(1000))
     truth = g.collect(PoseStamped, "ground_truth", stream_qos(1000))
     rss = g.collect(JointState, "rss", stream_qos(1000))
+    diag = g.collect(DiagnosticArray, "/diagnostics", stream_qos(10))
     field_params = {"layout": layout, "seed": seed, "rate": 5.0, "publish_mode": "per_beacon", "detection": 0.9,
                     "dead_beacons": "b3", "beacon_failure_rate": 0.08}
-    with NodeProcess("localizer_node", tmp_path, params={"layout": layout, "window": 1.0, "publish_rate": 5.0}) \
-            as loc, NodeProcess("field_node", tmp_path, params=field_params) as field:
+    loc_params = {"layout": layout, "window": 1.0, "publish_rate": 5.0, "silence_s": 2.0, "diagnostics_period": 0.5}
+    with NodeProcess("localizer_node", tmp_path, params=loc_params) as loc, \
+            NodeProcess("field_node", tmp_path, params=field_params) as field:
         assert g.wait_for_messages(rss, 20), field.output()
         # The field's clock starts before discovery completes, so the first messages heard may come seconds in:
         # its start, in stamps, is read back from the log line of the first death (b3, dead from the start).
@@ -181,6 +183,11 @@ def test_beacons_dying_mid_run_do_not_stop_the_poses(ros_graph, tmp_path, office
     assert len(errors) >= 8 and np.sqrt(np.mean(errors ** 2)) < 6.0, errors
     assert "stopped transmitting" in field.stderr() and "Traceback" not in loc.stderr()
     assert torch.isfinite(torch.as_tensor(np.array([_cov(p) for p in late]))).all()
+    # /diagnostics names b3 (unheard for 2 s where the poses say it should be heard), and only beacons that died.
+    silent = [set(v.split(",")) for v in (_diagnostic_value(d, "silent_beacons") for d in diag) if v]
+    assert any("b3" in named for named in silent), [_diagnostic_value(d, "silent_beacons") for d in diag]
+    dead_by_end = {i for i in ids if life[i] < (stamp_of(rss[-1]) - start) * 1e-9}
+    assert set().union(*silent) <= dead_by_end, (silent, dead_by_end)
 
 
 def _diagnostic_value(msg, key: str) -> str | None:

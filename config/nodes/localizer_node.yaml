@@ -28,6 +28,8 @@
                            # 0.5 m on a metre plan; sbl 1/200)
     detect_failures: false # interference, bayes / knn / sbl: find dead beacons from the readings, serve the
                            # layout without them until they transmit again
+    silence_s: 10.0        # log-distance with a sensitivity floor: a beacon unheard this long where the poses
+                           # say it should be heard is named in /diagnostics (silent_beacons; 0: never)
     particles: 2000        # tracking: particles
     max_speed: 0.0         # tracking without odometry: top speed, floor units/s (0: 2 m/s on metre plans,
                            # 1/15 of the larger extent per second otherwise)
