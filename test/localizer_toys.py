@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ import torch
 from beacon_sim.floorplan import FloorPlan, floorplan_from_dict
 from beacon_sim.layout import Layout
 from beacon_sim.propagation import InterferenceModel, LogDistanceModel, Profile
-from beacon_sim.scene import Scene
+from beacon_sim.scene import Scene, default_layout, find_floorplan, find_profile
 
 WALL = [5.0, 0.0, 5.0, 6.0]  # from the bottom edge up to y = 6: the room's two halves meet above it
 BEACONS = np.array([[1, 1], [9, 1], [1, 9], [9, 9], [5, 9.5], [3, 5], [7, 5], [5, 0.5]], dtype=float)
@@ -80,3 +81,14 @@ def single_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def write_ble_office(folder: Path) -> Path:
+    """Write a BLE-like profile (3 dB shadowing, a -95 dBm floor) and a 4 x 2 grid of beacons on the office."""
+    import yaml
+
+    (folder / "ld.yaml").write_text(yaml.safe_dump({"model": "log_distance", "name": "ld", "sigma_db": 3.0,
+                                                    "sensitivity_db": -95.0}))
+    plan, profile = find_floorplan("office"), find_profile(folder / "ld.yaml")
+    default_layout(plan, profile, 10).save(folder / "grid.yaml")
+    return folder / "grid.yaml"

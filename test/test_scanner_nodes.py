@@ -27,12 +27,11 @@ import signal
 import numpy as np
 import pytest
 import torch
-import yaml
 
 from beacon_localizer.pipeline import EstimatorConfig, build_pipeline
 from beacon_localizer.stream import Incoming, OdometryBuffer, StreamLocalizer
 from beacon_sim.readings import entry_labels
-from beacon_sim.scene import default_layout, find_floorplan, find_profile, load_scene
+from beacon_sim.scene import load_scene
 from beacon_sim.simulator import FieldSimulator, ReceptionConfig
 from beacon_sim.trajectory import TrajectoryConfig, plan_trajectory
 
@@ -44,16 +43,13 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
 
-from localizer_toys import single_torch_thread  # noqa: F401 - autouse fixture
+from localizer_toys import single_torch_thread, write_ble_office  # noqa: F401 - autouse fixture
 
 
 @pytest.fixture(scope="module")
 def office(tmp_path_factory):
     folder = tmp_path_factory.mktemp("scanner")
-    (folder / "ld.yaml").write_text(yaml.safe_dump({"model": "log_distance", "name": "ld", "sigma_db": 3.0,
-                                                    "sensitivity_db": -95.0}))
-    plan, profile = find_floorplan("office"), find_profile(folder / "ld.yaml")
-    default_layout(plan, profile, 10).save(folder / "grid.yaml")  # 4 x 2 beacons
+    write_ble_office(folder)  # grid.yaml: 4 x 2 beacons
     return folder
 
 

@@ -17,28 +17,22 @@
 import numpy as np
 import pytest
 import torch
-import yaml
 
 from beacon_localizer.pipeline import EstimatorConfig, build_pipeline
 from beacon_localizer.silence import SilenceConfig, SilenceMonitor
 from beacon_localizer.stream import Incoming, StreamLocalizer
 from beacon_sim.errors import ConfigError
 from beacon_sim.readings import ReadingSchema
-from beacon_sim.scene import default_layout, find_floorplan, find_profile, load_scene
+from beacon_sim.scene import load_scene
 from beacon_sim.simulator import FieldSimulator, ReceptionConfig
 from beacon_sim.trajectory import TrajectoryConfig, plan_trajectory
-from localizer_toys import interference_scene, single_torch_thread  # noqa: F401 - autouse fixture
+from localizer_toys import interference_scene, single_torch_thread, write_ble_office  # noqa: F401
 
 
 @pytest.fixture(scope="module")
 def ble(tmp_path_factory):
     """Return the office with a BLE-like profile (3 dB shadowing, a -95 dBm floor) and a 4 x 2 grid of beacons."""
-    folder = tmp_path_factory.mktemp("silence")
-    (folder / "ld.yaml").write_text(yaml.safe_dump({"model": "log_distance", "name": "ld", "sigma_db": 3.0,
-                                                    "sensitivity_db": -95.0}))
-    plan, profile = find_floorplan("office"), find_profile(folder / "ld.yaml")
-    default_layout(plan, profile, 10).save(folder / "grid.yaml")
-    return load_scene(layout=str(folder / "grid.yaml"))
+    return load_scene(layout=str(write_ble_office(tmp_path_factory.mktemp("silence"))))
 
 
 def test_a_beacon_expected_and_unheard_for_long_enough_is_named_and_cleared_by_one_reading(ble):
