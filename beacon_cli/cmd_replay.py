@@ -242,7 +242,8 @@ def handle(args: argparse.Namespace) -> int:
         write_replay_report(Path(args.report), args, result, rec)
     for p in result.poses.values():
         per = 1e3 * p.seconds / len(p.stamp) if len(p.stamp) else float("nan")
-        print(f"{p.topic}: {len(p.stamp)} poses, {per:.3g} ms per estimate (batched)", file=sys.stderr)
+        silent = f"; not heard where they should be: {', '.join(p.silent)}" if p.silent else ""
+        print(f"{p.topic}: {len(p.stamp)} poses, {per:.3g} ms per estimate (batched){silent}", file=sys.stderr)
     if result.malformed:
         print(f"beacon replay: skipped {result.malformed} of {result.readings} readings (malformed, or every entry "
               "unusable)", file=sys.stderr)

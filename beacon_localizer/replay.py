@@ -153,6 +153,7 @@ class ReplayedPoses:
     position: np.ndarray  # (N, 2) map frame
     covariance: np.ndarray  # (N, 2, 2)
     seconds: float = 0.0  # summed wall time of the stream processing
+    silent: tuple[str, ...] = ()  # beacons named silent at some point (log-distance: unheard where expected)
 
     @property
     def topic(self) -> str:
@@ -194,6 +195,7 @@ def localize(rec: Recording, scenes: Sequence[Scene], scene_index: np.ndarray,
         counts: Counter = Counter()
         parts: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         seconds = 0.0
+        silent: set[str] = set()
         for lo, hi in zip(bounds[:-1], bounds[1:]):
             scene = scenes[int(scene_index[lo])]
             key = (distinct[id(scene)], method)
@@ -212,6 +214,8 @@ def localize(rec: Recording, scenes: Sequence[Scene], scene_index: np.ndarray,
                 results = stream.process(messages)
                 elapsed = time.perf_counter() - t0
                 seconds += elapsed
+                if stream.silence is not None:
+                    silent.update(stream.silence.silent())
                 if results:
                     per = int(round(elapsed / len(results) * 1e9))
                     # Estimators work in the plan frame; a replayed pose, like a published one, is in the map frame.
@@ -226,5 +230,6 @@ def localize(rec: Recording, scenes: Sequence[Scene], scene_index: np.ndarray,
             method=method, stamp=np.array([p[0] for p in parts], dtype=np.int64),
             received=np.array([p[1] for p in parts], dtype=np.int64),
             position=np.array([p[2] for p in parts], dtype=np.float64).reshape(-1, 2),
-            covariance=np.array([p[3] for p in parts], dtype=np.float64).reshape(-1, 2, 2), seconds=seconds)
+            covariance=np.array([p[3] for p in parts], dtype=np.float64).reshape(-1, 2, 2), seconds=seconds,
+            silent=tuple(sorted(silent)))
     return out, first_counts

@@ -27,7 +27,9 @@ and a beacon is reported *silent* once it has gone unheard for ``seconds`` of st
 expected at the poses estimated meanwhile. Any reading of it (even one at the floor) clears it at once: a dead beacon
 delivers nothing. Far beacons, out of range on a large floor, are never expected and so never reported; a pose
 estimated in the wrong room can make a beacon expected that is not, which is why the report needs many seconds of
-it. Poses are checked at most every ``every`` seconds of stream time (each check is one point's path geometry).
+it. Poses are checked at most every ``every`` seconds of stream time (each check is one point's path geometry), and
+a batch's readings and poses are taken in stamp order, so replaying a bag in batches of a thousand counts what a
+node taking them one by one counts.
 """
 from __future__ import annotations
 
@@ -75,10 +77,31 @@ class SilenceMonitor:
         self.unheard_s = np.zeros(len(self.ids))  # expected-but-unheard stream time of each beacon
         self._heard = np.zeros(len(self.ids), dtype=bool)  # heard since the last check
         self._last_check: int | None = None  # stamp (ns) of the last check
+        self._pending: list[tuple[int, np.ndarray]] = []  # readings not yet placed among the poses
 
-    def heard(self, present: np.ndarray) -> None:
-        """Note the beacons ``present`` (K,) in a reading: each is alive, its count restarts."""
-        present = np.asarray(present, dtype=bool)
+    def heard(self, present: np.ndarray, stamp_ns: int) -> None:
+        """Note a reading of the beacons ``present`` (K,) at ``stamp_ns``; :meth:`advance` places it in time."""
+        self._pending.append((int(stamp_ns), np.array(present, dtype=bool)))
+
+    def advance(self, poses) -> None:
+        """
+        Take a batch's poses ((stamp_ns, position (2,)) in order) and the readings noted since the last batch.
+
+        Readings count before the poses stamped at or after them, so a batch of any size gives what reading by
+        reading would (a heard beacon restarts its count; then each pose is checked).
+        """
+        events = sorted(self._pending, key=lambda e: e[0])
+        self._pending = []
+        i = 0
+        for stamp_ns, position in poses:
+            while i < len(events) and events[i][0] <= stamp_ns:
+                self._note(events[i][1])
+                i += 1
+            self.check(position, stamp_ns)
+        for _, present in events[i:]:
+            self._note(present)
+
+    def _note(self, present: np.ndarray) -> None:
         self._heard |= present
         self.unheard_s[present] = 0.0
 

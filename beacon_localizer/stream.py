@@ -233,7 +233,7 @@ class StreamLocalizer:
         """
         taken = self.window.add(reading, stamp_ns)
         if self.silence is not None:
-            self.silence.heard(reading.mask)
+            self.silence.heard(reading.mask, stamp_ns)
         if self._observe is None or not taken.any():
             return
         if (taken & self._round).any():
@@ -262,8 +262,8 @@ class StreamLocalizer:
             out = []
             for message in messages:
                 out.extend(self._track(message))
-        if self.silence is not None and out:
-            self.silence.check(out[-1].position, out[-1].stamp_ns)
+        if self.silence is not None:
+            self.silence.advance([(o.stamp_ns, o.position) for o in out])
         return out
 
     def _full_vectors(self, messages: Sequence[Incoming]) -> np.ndarray | None:
@@ -297,7 +297,9 @@ class StreamLocalizer:
             last = Reading(values[-1], np.ones(len(values[-1]), dtype=bool))
             self.window.add(last, messages[-1].stamp_ns)
             if self.silence is not None:
-                self.silence.heard(np.ones(values.shape[1], dtype=bool))
+                every = np.ones(values.shape[1], dtype=bool)
+                for m in messages:
+                    self.silence.heard(every, m.stamp_ns)
             if self._observe is not None:
                 self._observe(values)  # whole vectors: each one a round
                 self._round[:] = True

@@ -350,3 +350,32 @@ def test_replay_detect_failures_is_wired_to_the_pipeline(tmp_path, capsys, profi
     err = one_line_error(capsys, ["replay", str(bag), "--method", "bayes", "--detect-failures", "--csv",
                                   str(tmp_path / "poses.csv"), "--quiet"])
     assert "detect_failures" in err and "log-distance readings name their beacons" in err, err
+
+
+def test_replay_names_a_beacon_that_goes_unheard_where_it_should_be_heard(tmp_path, capsys):
+    """A bag whose readings never hold b4 (15 s in the middle of the 9-beacon square): replay names it silent."""
+    floor = tmp_path / "floor.yaml"
+    floor.write_text("name: floor\nmodel: log_distance\np_d0_db: 37.0\nd0: 1.0\neta: 2.0\nsigma_db: 1.0\n"
+                     "wall_loss_db: 5.0\nd_min: 0.01\nsensitivity_db: -95.0\n")
+    layout = grid_layout(floor)
+    points = path_points(150)  # 15 s at 10 Hz
+    readings = simulate([layout], points)
+    named = {}
+    for missing in (None, 4):
+        store = typestore()
+        bag = tmp_path / f"in{missing}"
+        with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            rss = writer.add_connection("/rss", "sensor_msgs/msg/JointState", typestore=store)
+            lay = writer.add_connection("/layout", "std_msgs/msg/String", typestore=store)
+            writer.write(lay, T0, store.serialize_cdr(T["std_msgs/msg/String"](data=layout.to_yaml()),
+                                                      "std_msgs/msg/String"))
+            for i, values in enumerate(readings):
+                keep = [e for e in range(len(values)) if e != missing]
+                msg = T["sensor_msgs/msg/JointState"](header=header(T0 + i * STEP, "robot"),
+                                                      name=[f"b{e}" for e in keep], position=values[keep],
+                                                      velocity=np.zeros(0), effort=np.zeros(0))
+                writer.write(rss, T0 + i * STEP + 2, store.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+        assert main(["replay", str(bag), "--method", "bayes", "--csv", str(tmp_path / "poses.csv"), "--quiet"]) == 0
+        err = capsys.readouterr().err
+        named[missing] = err.split("not heard where they should be: ")[1].split()[0] if "not heard" in err else ""
+    assert named == {None: "", 4: "b4"}, named

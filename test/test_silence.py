@@ -47,18 +47,31 @@ def test_a_beacon_expected_and_unheard_for_long_enough_is_named_and_cleared_by_o
     others = np.ones(k, dtype=bool)
     others[2] = False
     for step in range(8):  # 0.5 s apart: beacon 2 unheard for 3.5 s of checks, the others heard
-        monitor.heard(others)
-        monitor.check(near, int(step * 0.5e9))
+        monitor.heard(others, int(step * 0.5e9))
+        monitor.advance([(int(step * 0.5e9), near)])
     assert monitor.silent() == [ble.layout.beacon_ids[2]], monitor.unheard_s
     assert monitor.unheard_s[2] == pytest.approx(3.5) and np.all(monitor.unheard_s[others] == 0.0)
-    monitor.heard(~others)  # one reading of it, even at the floor: alive
+    monitor.heard(~others, int(3.6e9))  # one reading of it, even at the floor: alive
+    monitor.advance([])
     assert monitor.silent() == []
     for step in range(8, 48):  # 20 s at the far corner without a reading of beacon 0: it is not expected there
-        monitor.heard(np.arange(k) != 0)
-        monitor.check(far, int(step * 0.5e9))
+        monitor.heard(np.arange(k) != 0, int(step * 0.5e9))
+        monitor.advance([(int(step * 0.5e9), far)])
     assert monitor.unheard_s[0] == 0.0 and monitor.silent() == []
-    monitor.check(near, int(33.5e9))  # 10 s after the last check, unheard, expected: a gap counts 2 s at most
+    monitor.advance([(int(33.5e9), near)])  # 10 s after the last check, unheard, expected: a gap counts 2 s at most
     assert monitor.unheard_s[0] == pytest.approx(2.0)
+    # A batch is placed in time: readings count before the poses stamped at or after them, in any batch size.
+    batched = SilenceMonitor(ble, SilenceConfig(seconds=3.0, every=0.5))
+    stamps = [int(t * 0.5e9) for t in range(10)]
+    for t in stamps:
+        batched.heard(others if t < 3e9 else np.ones(k, dtype=bool), t)
+    batched.advance([(t, near) for t in stamps])
+    assert batched.unheard_s[2] == 0.0 and batched.silent() == []  # heard again at 3 s, before the later poses
+    one_by_one = SilenceMonitor(ble, SilenceConfig(seconds=3.0, every=0.5))
+    for t in stamps[:6]:
+        one_by_one.heard(others, t)
+        one_by_one.advance([(t, near)])
+    assert one_by_one.unheard_s[2] == pytest.approx(2.5)
 
 
 def test_a_stream_names_the_dead_ble_beacon_and_no_other(ble):
