@@ -100,8 +100,8 @@ def register(subparsers) -> None:
     p.add_argument("--tracking", action="store_true",
                    help="wrap each method in a tracker, as localizer_node's tracking parameter")
     p.add_argument("--detect-failures", action="store_true",
-                   help="interference profiles, bayes / knn / sbl: find a dead beacon from the readings and localize "
-                        "on the layout without it, as localizer_node's detect_failures parameter")
+                   help="interference profiles: find dead beacons from the readings and localize on the layout "
+                        "without them (a net: bayes on the survivors), as localizer_node's detect_failures parameter")
     p.add_argument("--tracker", choices=TRACKERS, default="particles",
                    help="tracking: the particle filter (particles, default; follows odometry) or the exact Bayes "
                         "filter on the estimator's grid (grid)")

@@ -113,7 +113,8 @@ PARAMS = (
     ParamSpec("locality", "auto", "bayes, lse, sbl, knn: tables of the pairs that matter, for large floors (auto: past "
                                   "1M cell x beacon pairs for bayes, 4M for lse and knn, 16.7M pairs of ranks for sbl)",
               choices=LOCALITY),
-    ParamSpec("detect_failures", False, "interference profiles, bayes / knn / sbl: find dead beacons from the "
+    ParamSpec("detect_failures", False, "interference profiles, any method but lse (a net: bayes serves the "
+                                        "survivors after a verdict): find dead beacons from the "
                                         "readings (a CUSUM of the Bayes factor of each beacon's death or revival, "
                                         "and of a pair's) and serve the layout without them, rebuilt on a thread "
                                         "of its own, until they transmit again; dead_beacon in /diagnostics"),

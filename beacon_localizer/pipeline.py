@@ -21,7 +21,7 @@ localizer node and bag replay build theirs the same way.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from beacon_sim.errors import ConfigError
 from beacon_sim.readings import ReadingSchema
@@ -66,7 +66,9 @@ class EstimatorConfig:
                                  locality=self.locality)
 
     def describe(self) -> str:
-        method = f"{self.method} (detecting dead beacons)" if self.detect_failures else self.method
+        method = self.method
+        if self.detect_failures:
+            method += " (detecting dead beacons" + ("; bayes on the survivors)" if self.method == "net" else ")")
         if not self.tracking:
             return method
         return f"{method} + {'grid filter' if self.tracker == 'grid' else 'particle filter'}"
@@ -86,9 +88,6 @@ def check_config(scene: Scene, config: EstimatorConfig) -> None:
         if scene.profile.kind != "interference":
             raise ConfigError("parameter detect_failures", None, "log-distance readings name their beacons: a dead "
                                                                  "one is absent from them, nothing to detect")
-        if config.method == "net":
-            raise ConfigError("parameter detect_failures", None, "a net is trained for its layout and cannot be "
-                                                                 "rebuilt without a beacon: use bayes, knn or sbl")
 
 
 def default_max_speed(scene: Scene) -> float:
@@ -126,8 +125,11 @@ def build_pipeline(scene: Scene, config: EstimatorConfig, *, background: bool = 
     if config.detect_failures:
         from .failure_detection import FailureAware  # imports bayes: only where it is asked for (start-up time)
 
+        # A net is trained for its layout and cannot be rebuilt without a beacon: bayes serves the survivors.
+        survivors_config = replace(config, method="bayes") if config.method == "net" else config
+
         def rebuild(survivors: Scene) -> Estimator:
-            return build_estimator(config.method, survivors, **config.options())
+            return build_estimator(survivors_config.method, survivors, **survivors_config.options())
 
         estimator = FailureAware(estimator, rebuild, background=background)
     tracker = None

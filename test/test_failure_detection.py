@@ -28,8 +28,9 @@ from beacon_localizer.grids import position_grid
 from beacon_localizer.pipeline import EstimatorConfig, build_pipeline, check_config
 from beacon_localizer.stream import Incoming, StreamLocalizer
 from beacon_sim.errors import ConfigError
+from beacon_sim.layout import Layout
 from beacon_sim.readings import ReadingSchema
-from beacon_sim.scene import load_scene
+from beacon_sim.scene import Scene, load_scene
 from beacon_sim.simulator import FieldSimulator, ReceptionConfig
 from beacon_sim.trajectory import TrajectoryConfig, plan_trajectory
 from localizer_toys import interference_scene, log_distance_scene, single_torch_thread  # noqa: F401
@@ -278,11 +279,31 @@ def test_a_stream_of_one_channel_messages_finds_the_dead_beacon():
     assert verdicts == {(): "", ("b5",): "b5"}, verdicts
 
 
+def test_a_net_detecting_failures_serves_bayes_on_the_survivors(tmp_path):
+    from beacon_planner.joint import train_localizer
+    from test_joint import tiny_config
+
+    toy = interference_scene()
+    layout = Layout(toy.layout.positions, toy.layout.channel, np.zeros(toy.layout.count), toy.layout.channels,
+                    model="model.pt", source=str(tmp_path / "layout.yaml"))
+    scene = Scene(toy.plan, toy.profile, layout)
+    train_localizer(scene, tiny_config(30, calibration_points=200, test_points=100), out_dir=tmp_path)
+    pipeline = build_pipeline(scene, EstimatorConfig(method="net", detect_failures=True))
+    assert "bayes on the survivors" in pipeline.config.describe()
+    stream = StreamLocalizer(pipeline)
+    generator = torch.Generator().manual_seed(6)
+    dead = scene_without(scene, [1]).sample_rss(test_locations(scene, 200, 6), generator)
+    first = stream.process([Incoming([], dead[0], 100_000_000, 0.0)])[0]
+    np.testing.assert_allclose(first.position, pipeline.estimator.intact.estimate(dead[:1]).position[0])
+    stream.process([Incoming([], dead[i], (i + 1) * 100_000_000, 0.0) for i in range(1, 150)])
+    assert pipeline.estimator.dead_id == "b1" and pipeline.estimator.serving().name == "bayes"
+    last = stream.process([Incoming([], dead[150], 151 * 100_000_000, 0.0)])[0]
+    told = build_estimator("bayes", scene_without(scene, [1])).estimate(dead[150:151])
+    np.testing.assert_allclose(last.position, told.position[0])
+
+
 def test_failure_detection_is_refused_where_it_cannot_work():
-    for scene, config, message in ((log_distance_scene(), EstimatorConfig(detect_failures=True), "log-distance"),
-                                   (interference_scene(), EstimatorConfig(method="net", detect_failures=True),
-                                    "a net is trained for its layout")):
-        with pytest.raises(ConfigError, match=message):
-            check_config(scene, config)
+    with pytest.raises(ConfigError, match="log-distance"):
+        check_config(log_distance_scene(), EstimatorConfig(detect_failures=True))
     with pytest.raises(ConfigError, match="exceed its budget"):
         FailureDetector(interference_scene(), DetectorConfig(grid_step=0.005))  # 4M cells x 8 beacons

@@ -26,8 +26,8 @@
     grid_step: 0.0         # sbl face-map cell / lse, bayes grid / knn survey spacing, floor units
                            # (0: the method's default, 1/100 of the longer side, for lse and bayes at most
                            # 0.5 m on a metre plan; sbl 1/200)
-    detect_failures: false # interference, bayes / knn / sbl: find dead beacons from the readings, serve the
-                           # layout without them until they transmit again
+    detect_failures: false # interference, any method (a net: bayes on the survivors): find dead beacons from
+                           # the readings, serve the layout without them until they transmit again
     silence_s: 10.0        # log-distance with a sensitivity floor: a beacon unheard this long where the poses
                            # say it should be heard is named in /diagnostics (silent_beacons; 0: never)
     particles: 2000        # tracking: particles
