@@ -43,9 +43,8 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 import torch
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
+from beacon_sim import path_cache
 from beacon_sim.errors import ConfigError
 from beacon_sim.floorplan import FloorPlan
 from beacon_sim.geometry import PathFeatures, expand_ranges, path_features, segments_cross_walls
@@ -58,6 +57,8 @@ _CHUNK_WORDS = 1 << 18  # uint64 words materialised at once while matching (2x f
 MAX_CODE_BYTES = 2 << 30  # a dense face map's codes, faces x beacon pairs bits (240 m x 120 m at 0.5 m: 0.6 GiB)
 _SMALL_WORDS = 1 << 16  # (B x W x F) up to which all words are compared at once (per-call overhead dominates)
 SMALL_TIES = 48  # tied faces up to which a partial match unites them in plain Python (numpy calls cost more)
+FACE_CACHE_TAG = "face-map-1"  # bump when the labelling or the arrays of a FaceMap change
+FACE_ARRAYS = ("cell_face", "codes", "counts", "areas", "centroids", "covariances")  # what a cached face map keeps
 DENSE_ADJACENCY_FACES = 4096  # faces up to which a map keeps a dense (F, F) adjacency for its ties (16 MB)
 
 
@@ -353,6 +354,9 @@ class FaceMap(FaceViews):
         fp = self.face_pairs
         same = fp[group[fp[:, 0]] == group[fp[:, 1]]]
         n = self.face_count
+        from scipy.sparse import coo_matrix  # here: a node whose face map came from the cache never imports it
+        from scipy.sparse.csgraph import connected_components
+
         graph = coo_matrix((np.ones(len(same), dtype=np.int8), (same[:, 0], same[:, 1])), shape=(n, n))
         n_sub, comp = connected_components(graph, directed=False)
         counts = np.bincount(comp, weights=self.counts, minlength=n_sub)
@@ -424,10 +428,24 @@ class FaceMapBuilder:
         self._last = (keys, features)
         return features
 
-    def build(self, beacons: BeaconTensors) -> FaceMap:
+    def build(self, beacons: BeaconTensors, *, cache: bool = False) -> FaceMap:
+        """
+        Return the face map of ``beacons``.
+
+        With ``cache`` (an estimator's one build, not a planner's thousands), the labelled faces are kept on disk
+        (:mod:`beacon_sim.path_cache`) keyed by the ranking values, the grid and its links, everything they depend
+        on: a node restarted on the same building and layout reads them back instead of labelling the grid again.
+        """
         beacons = beacons.to(device="cpu", dtype=torch.float64)
         values = ranking_values(self.model, self.features(beacons.positions.numpy()), beacons)
-        return faces_from_values(self.grid, self._pairs, values)
+        key = path_cache.key_of(values, self.grid.points, self._pairs, tag=FACE_CACHE_TAG) if cache else None
+        stored = path_cache.load(key) if key is not None else None
+        if stored is not None and set(stored) == set(FACE_ARRAYS):
+            return FaceMap(grid=self.grid, items=values.shape[1], pairs=self._pairs, **stored)
+        faces = faces_from_values(self.grid, self._pairs, values)
+        if key is not None:
+            path_cache.store(key, {name: getattr(faces, name) for name in FACE_ARRAYS})
+        return faces
 
 
 def adjacent_faces(cell_face: np.ndarray, pairs: np.ndarray) -> np.ndarray:
@@ -535,6 +553,9 @@ def label_faces(grid: PositionGrid, pairs: np.ndarray, rank_id: np.ndarray) -> F
     """
     same = pairs[rank_id[pairs[:, 0]] == rank_id[pairs[:, 1]]]
     n = grid.count
+    from scipy.sparse import coo_matrix  # here: scipy.sparse.csgraph is 0.25-0.4 s of a node's start
+    from scipy.sparse.csgraph import connected_components
+
     graph = coo_matrix((np.ones(len(same), dtype=np.int8), (same[:, 0], same[:, 1])), shape=(n, n))
     n_faces, comp = connected_components(graph, directed=False)
     counts = np.bincount(comp, minlength=n_faces)

@@ -87,7 +87,7 @@ class SequenceEstimator(Estimator):
             self.tiled = build_tiled_face_map(scene.plan, model, scene.beacons, self.builder.grid,
                                               self.builder.neighbour_pairs,
                                               far_sigmas=check_positive("far_sigmas", far_sigmas))
-        self.face_map: FaceMap | TiledFaceMap = self.tiled or self.builder.build(scene.beacons)
+        self.face_map: FaceMap | TiledFaceMap = self.tiled or self.builder.build(scene.beacons, cache=True)
         self._subsets: OrderedDict[bytes, FaceMap] = OrderedDict()
         self._seen: dict[bytes, int] = {}  # how often each subset came
         samples = check_positive("calibration_samples", calibration_samples, integer=True, allow_zero=True)

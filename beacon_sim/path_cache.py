@@ -24,6 +24,9 @@ depends on (the points, the sites, the wall segments and their weights, the outp
 through a temporary file and a rename (a reader never sees a partial entry); a file that does not load is dropped and
 recomputed. The oldest entries go once the folder passes ``BEACON_CACHE_MAX_MB`` (default 2048).
 
+The same store keeps the sbl estimator's labelled face map (:meth:`beacon_localizer.facemap.FaceMapBuilder.build`,
+keyed by its ranking values, grid and links; its own tag), which spares a restarted node scipy.sparse's import.
+
 Where: ``BEACON_CACHE_DIR``, else ``$XDG_CACHE_HOME/beacon_localization/paths``, else
 ``~/.cache/beacon_localization/paths``. ``BEACON_PATH_CACHE=0`` turns it off.
 """

@@ -378,6 +378,7 @@ def test_sbl_default_cell_is_physical():
 def test_a_dense_face_map_is_coded_in_chunks_within_a_budget(monkeypatch):
     """The (faces, beacon pairs) booleans once came at once: 24 GB on 240 x 120 m at 0.5 m (the OOM killer took it)."""
     import beacon_localizer.facemap as facemap
+    monkeypatch.setenv("BEACON_PATH_CACHE", "0")  # each build labels and codes its faces (none read back)
     scene = building_scene(60.0, 30.0)
     whole = SequenceEstimator(scene, locality=False, calibration_samples=0).face_map
     monkeypatch.setattr(facemap, "_CHUNK_BITS", 1000)  # about 6 faces a chunk

@@ -244,6 +244,32 @@ def test_builder_rebuild_matches_fresh_build_after_power_and_position_changes():
     assert first.max_area == first.areas.max() and first.labels.shape == first.grid.shape
 
 
+def test_an_estimators_face_map_is_read_back_from_the_disk_cache_as_it_was_built(tmp_path, monkeypatch):
+    from beacon_localizer import facemap
+    monkeypatch.setenv("BEACON_CACHE_DIR", str(tmp_path / "cache"))
+    scene = log_distance_scene()
+    pos = scene.layout.positions.copy()
+    built = FaceMapBuilder(scene.plan, scene.model, 0.1).build(beacons(pos), cache=True)
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 1
+    labelled = []
+    monkeypatch.setattr(facemap, "faces_from_values", lambda *a: labelled.append(a) or pytest.fail("relabelled"))
+    again = FaceMapBuilder(scene.plan, scene.model, 0.1).build(beacons(pos), cache=True)
+    for name in facemap.FACE_ARRAYS + ("items",):
+        assert np.array_equal(getattr(again, name), getattr(built, name)), name
+    assert np.array_equal(again.pairs, built.pairs) and again.grid is not built.grid and not labelled
+    monkeypatch.undo()
+    monkeypatch.setenv("BEACON_CACHE_DIR", str(tmp_path / "cache"))
+    pos[2] = [2.0, 8.0]  # another layout: another key, labelled afresh
+    moved = FaceMapBuilder(scene.plan, scene.model, 0.1).build(beacons(pos), cache=True)
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 2 and not np.array_equal(moved.cell_face, built.cell_face)
+    for entry in (tmp_path / "cache").glob("*.npz"):
+        entry.write_bytes(b"not a zip")  # a damaged entry is dropped and rebuilt
+    again = FaceMapBuilder(scene.plan, scene.model, 0.1).build(beacons(pos), cache=True)
+    assert np.array_equal(again.cell_face, moved.cell_face)
+    uncached = FaceMapBuilder(scene.plan, scene.model, 0.1).build(beacons(pos))  # a planner's builds: no file
+    assert np.array_equal(uncached.codes, moved.codes) and len(list((tmp_path / "cache").glob("*.npz"))) == 2
+
+
 def test_calibrated_covariance_matches_the_error_on_fresh_noisy_data():
     scene = log_distance_scene(sigma_db=3.0)
     est = build_estimator("sbl", scene, resolution=0.1, calibration_samples=1500, seed=4)
