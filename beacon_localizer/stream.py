@@ -183,7 +183,7 @@ class StreamLocalizer:
     def _restart(self, stamp_ns: int | None) -> None:
         self.window.reset()
         self._round = np.zeros(self.schema.length, dtype=bool)  # entries of the failure detector's current round
-        if getattr(self, "silence", None) is not None:
+        if self.silence is not None:
             self.silence.reset()
         if self.tracker is not None:
             self.tracker.reset()
