@@ -260,15 +260,15 @@ class FailureDetector:
             block = slice(start, start + _BLOCK)
             m_block = None if m_all is None else m_all[block]
             one, both = self._relative_evidence(s_all[block], m_block, pair)
-            if c_all is not None and bool(c_all[block].any()):
-                # One reading given the entries before it in its round: those entries alone are what the stream's
-                # previous reading was weighed with, so their evidence is usually the one just computed.
-                remembered = self._remembered(s_all[block], c_all[block], pair)
-                one_old, both_old = remembered or self._relative_evidence(s_all[block], c_all[block], pair)
-                self._remember(s_all[block], m_block, pair, (one, both))
-                one, both = one - one_old, None if both is None else both - both_old
-            elif c_all is not None:
-                self._remember(s_all[block], m_block, pair, (one, both))
+            if c_all is not None:
+                weighed = (one, both)
+                if bool(c_all[block].any()):
+                    # One reading given the entries before it in its round: those entries alone are what the
+                    # stream's previous reading was weighed with, so their evidence is usually the one just computed.
+                    one_old, both_old = (self._remembered(s_all[block], c_all[block], pair)
+                                         or self._relative_evidence(s_all[block], c_all[block], pair))
+                    one, both = one - one_old, None if both is None else both - both_old
+                self._remember(s_all[block], m_block, pair, weighed)
             singles.append(one.numpy())
             if both is not None:
                 j, k = pair

@@ -54,7 +54,7 @@ class EstimatorConfig:
     device: str = "cpu"
     seed: int = 0
     locality: str = "auto"
-    detect_failures: bool = False  # interference: find a dead beacon from the readings, serve the layout without it
+    detect_failures: bool = False  # interference: find dead beacons from the readings, serve the layout without them
 
     @classmethod
     def from_params(cls, params: dict) -> "EstimatorConfig":
